@@ -1,0 +1,86 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_annopref import RewardModelEnsemble
+from torchrl_annopref.reward import ACTIVATIONS
+
+
+def test_defaults_are_the_papers():
+    ens = RewardModelEnsemble(5, 2)
+    assert ens.num_members == 3
+    assert ens.num_cells == [300, 300, 300]
+    assert ens.output_activation == "tanh"
+    assert [tuple(w.shape) for w in ens.weights] == [(3, 7, 300), (3, 300, 300), (3, 300, 300), (3, 300, 1)]
+
+
+def test_tensordict_io_member_dim_first():
+    ens = RewardModelEnsemble(4, 2, num_cells=8, seed=0)
+    td = TensorDict(observation=torch.randn(5, 7, 4), action=torch.randn(5, 7, 2), batch_size=[5, 7])
+    out = ens(td)
+    assert out.batch_size == torch.Size([3, 5, 7])
+    assert out["member_reward"].shape == (3, 5, 7, 1)
+    assert out["member_reward"].abs().max() <= 1  # tanh output
+
+
+@pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
+def test_vectorised_equals_independent_members(activation):
+    ens = RewardModelEnsemble(4, 2, num_cells=[9, 7], activation=activation, seed=1)
+    obs, act = torch.randn(6, 3, 4), torch.randn(6, 3, 2)
+    rewards = ens.member_rewards(obs, act)
+    x = torch.cat([obs, act], -1)
+    for m in range(3):
+        member = ens.member_module(m)
+        torch.testing.assert_close(rewards[m], member(x).squeeze(-1))
+
+
+@pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
+@pytest.mark.parametrize("output_activation", ["tanh", "sigmoid", "identity"])
+def test_analytic_input_gradient_equals_autograd(activation, output_activation):
+    ens = RewardModelEnsemble(
+        4, 2, num_cells=[9, 7, 5], activation=activation, output_activation=output_activation, seed=2
+    )
+    x = torch.randn(10, 6, requires_grad=True)
+    reward, grad = ens.reward_and_input_gradient(x)
+    for m in range(3):
+        member = ens.member_module(m)
+        (expected,) = torch.autograd.grad(member(x).sum(), x)
+        torch.testing.assert_close(grad[m], expected)
+        torch.testing.assert_close(reward[m], member(x).squeeze(-1))
+
+
+def test_seeded_construction_is_reproducible_and_members_differ():
+    a, b, c = RewardModelEnsemble(3, 1, seed=7), RewardModelEnsemble(3, 1, seed=7), RewardModelEnsemble(3, 1, seed=8)
+    for wa, wb, wc in zip(a.weights, b.weights, c.weights):
+        assert torch.equal(wa, wb)
+        assert not torch.equal(wa, wc)
+        assert not torch.equal(wa[0], wa[1])  # members initialised separately
+
+
+def test_padding_does_not_change_parameters_or_state_dict():
+    ens = RewardModelEnsemble(3, 1, num_cells=[5, 300], seed=0)
+    # stored parameters keep their real sizes; padding exists only at compute time
+    assert {k: tuple(v.shape) for k, v in ens.state_dict().items()} == {
+        "weights.0": (3, 4, 5), "weights.1": (3, 5, 300), "weights.2": (3, 300, 1),
+        "biases.0": (3, 5), "biases.1": (3, 300), "biases.2": (3, 1),
+    }
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"activation": "gelu"}, "activation='gelu'"),
+        ({"output_activation": "softmax"}, "output_activation='softmax'"),
+        ({"num_members": 0}, "num_members"),
+        ({"num_cells": [4, 0]}, "num_cells"),
+    ],
+)
+def test_bad_construction(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RewardModelEnsemble(3, 1, **kwargs)
+
+
+def test_bad_input_shape_names_dims():
+    ens = RewardModelEnsemble(3, 1, num_cells=4)
+    with pytest.raises(ValueError, match=r"observation \[..., 3\] and action \[..., 1\]"):
+        ens.member_rewards(torch.randn(2, 4), torch.randn(2, 1))

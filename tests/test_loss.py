@@ -1,0 +1,181 @@
+import math
+
+import pytest
+import torch
+
+from conftest import make_queries
+from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
+
+OBS, ACT, T = 4, 2, 6
+
+
+@pytest.fixture
+def ens():
+    return RewardModelEnsemble(OBS, ACT, num_cells=[16, 16], activation="tanh", seed=0)
+
+
+def _segments(batch):
+    obs = torch.stack([batch["segment_0", "observation"], batch["segment_1", "observation"]], 1)
+    act = torch.stack([batch["segment_0", "action"], batch["segment_1", "action"]], 1)
+    return torch.cat([obs, act], -1)  # [N, 2, T, D]
+
+
+def _member_returns(ens, batch):
+    x = _segments(batch)
+    return [ens.member_module(m)(x).squeeze(-1).sum(-1) for m in range(ens.num_members)]  # E x [N, 2]
+
+
+def _member_saliency(ens, batch):
+    """ξ with plain gradients, per member, by autograd on an independent copy."""
+    x = _segments(batch).requires_grad_(True)
+    out = []
+    for m in range(ens.num_members):
+        (g,) = torch.autograd.grad(ens.member_module(m)(x).sum(), x)
+        out.append(g.abs().sum(-1))  # [N, 2, T]
+    return out
+
+
+def _total(out):
+    return sum(v for k, v in out.items() if k.startswith("loss_"))
+
+
+def test_preference_loss_and_probability_by_hand(ens):
+    batch = make_queries(5, T, OBS, ACT, seed=1)
+    out = AnnotatedPreferenceLoss(ens, annotation_coef=0, structural_coef=0)(batch)
+    expected, correct, decisive = 0.0, 0, 0
+    for returns in _member_returns(ens, batch):
+        for n in range(5):
+            p = 1 / (1 + math.exp(-(returns[n, 1] - returns[n, 0]).item()))  # Bradley-Terry
+            y = batch["preference"][n].item()
+            expected += -(y * math.log(p) + (1 - y) * math.log(1 - p)) / (5 * 3)
+            if y != 0.5:
+                decisive += 1
+                correct += (p > 0.5) == (y == 1.0)
+    assert batch["preference"].eq(0.5).any()  # soft labels are in the batch
+    assert out["loss_preference"].item() == pytest.approx(expected, rel=1e-5)
+    assert out["preference_accuracy"].item() == pytest.approx(correct / decisive)
+
+
+def test_soft_label_loss_is_minimal_at_equal_returns():
+    ens = RewardModelEnsemble(OBS, ACT, num_cells=[4], output_activation="identity", seed=0)
+    for w in ens.weights:
+        torch.nn.init.zeros_(w.data)
+    batch = make_queries(3, T, OBS, ACT)
+    batch["preference"] = torch.full((3,), 0.5)
+    out = AnnotatedPreferenceLoss(ens, annotation_coef=0, structural_coef=0)(batch)
+    assert out["loss_preference"].item() == pytest.approx(math.log(2))
+    assert math.isnan(out["preference_accuracy"].item())  # no decisive label
+
+
+@pytest.mark.parametrize("logits", ["raw", "standardized"])
+def test_annotation_and_structural_terms_equal_the_equations(ens, logits):
+    batch = make_queries(6, T, OBS, ACT, seed=2)
+    batch["annotated"][:2] = False  # contribute to the preference term only
+    a1, a2, eps = 0.25, 0.1, 0.2
+    loss = AnnotatedPreferenceLoss(
+        ens, annotation_coef=a1, structural_coef=a2, label_smoothing=eps, saliency="gradient", logits=logits
+    )
+    out = loss(batch)
+    ann = batch["annotated"]
+    marks = torch.stack([batch["segment_0", "explanation"], batch["segment_1", "explanation"]], 1)[ann].float()
+    target = marks * (1 - eps) + eps / 2
+    n_ann = int(ann.sum())
+    l_ann = l_struct = 0.0
+    for xi in _member_saliency(ens, batch):
+        xi = xi[ann]
+        z = xi if logits == "raw" else (xi - xi.mean(-1, keepdim=True)) / (xi.std(-1, keepdim=True, unbiased=False) + 1e-6)
+        bce = -(target * torch.log(torch.sigmoid(z)) + (1 - target) * torch.log(1 - torch.sigmoid(z)))
+        l_ann += bce.sum() / (2 * n_ann) / 3
+        l_struct += xi.abs().sum() / (2 * n_ann) / 3
+    assert out["loss_annotation"].item() == pytest.approx(a1 * l_ann.item(), rel=1e-5)
+    assert out["loss_structural"].item() == pytest.approx(a2 * l_struct.item(), rel=1e-5)
+
+
+def test_zero_coefficients_give_exactly_the_pebble_loss_and_gradients(ens):
+    batch = make_queries(6, T, OBS, ACT, seed=3)
+    out = AnnotatedPreferenceLoss(ens, annotation_coef=0, structural_coef=0)(batch)
+    assert set(out.keys()) == {"loss_preference", "loss_annotation", "loss_structural", "preference_accuracy"}
+    assert out["loss_annotation"].item() == 0 and out["loss_structural"].item() == 0
+    _total(out).backward()
+    ours = [p.grad.clone() for p in ens.parameters()]
+    ens.zero_grad()
+    # PEBBLE's loss written out: BCE on the return difference, averaged over pairs and members
+    returns = ens.member_rewards(_segments(batch)[..., :OBS], _segments(batch)[..., OBS:]).sum(-1)
+    pebble = torch.nn.functional.binary_cross_entropy_with_logits(
+        returns[..., 1] - returns[..., 0], batch["preference"].expand(3, -1)
+    )
+    assert torch.equal(out["loss_preference"], pebble)
+    pebble.backward()
+    for a, b in zip(ours, ens.parameters()):
+        assert torch.equal(a, b.grad)
+
+
+def test_unannotated_queries_only_enter_the_preference_term(ens):
+    batch = make_queries(6, T, OBS, ACT, seed=4)
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient")
+    batch["annotated"][3:] = False
+    full = loss(batch)
+    subset = loss(batch[:3])
+    for key in ("loss_annotation", "loss_structural"):
+        assert full[key].item() == pytest.approx(subset[key].item(), rel=1e-6)
+    batch["annotated"][:] = False
+    none = loss(batch)
+    assert none["loss_annotation"].item() == 0 and none["loss_structural"].item() == 0
+    assert none["loss_preference"].item() == pytest.approx(full["loss_preference"].item())
+
+
+def test_gradients_reach_every_member_and_differ(ens):
+    batch = make_queries(6, T, OBS, ACT, seed=5)
+    out = AnnotatedPreferenceLoss(ens, smoothgrad_samples=4)(batch)
+    _total(out).backward()
+    for p in ens.parameters():
+        assert p.grad is not None
+        per_member = p.grad.flatten(1)
+        assert (per_member.abs().sum(1) > 0).all()
+        assert not torch.allclose(per_member[0], per_member[1])
+
+
+def test_annotation_gradient_matches_double_backward(ens):
+    """The loss trains through the saliency: compare with create_graph autograd on a copy."""
+    batch = make_queries(4, T, OBS, ACT, seed=6)
+    loss = AnnotatedPreferenceLoss(ens, annotation_coef=1.0, structural_coef=0.5, saliency="gradient")
+    out = loss(batch)
+    (out["loss_annotation"] + out["loss_structural"]).backward()
+    x = _segments(batch).requires_grad_(True)
+    target = torch.stack([batch["segment_0", "explanation"], batch["segment_1", "explanation"]], 1).float() * 0.9 + 0.05
+    for m in range(3):
+        member = ens.member_module(m)
+        (g,) = torch.autograd.grad(member(x).sum(), x, create_graph=True)
+        xi = g.abs().sum(-1)
+        term = torch.nn.functional.binary_cross_entropy_with_logits(xi, target, reduction="none").sum(-1).mean()
+        term = (1.0 * term + 0.5 * xi.sum(-1).mean()) / 3
+        (expected,) = torch.autograd.grad(term, member[0].weight)
+        torch.testing.assert_close(ens.weights[0].grad[m], expected.T)
+
+
+def test_set_keys_reads_renamed_entries(ens):
+    batch = make_queries(4, T, OBS, ACT, seed=7)
+    renamed = batch.clone().rename_key_("preference", "label").rename_key_("segment_0", "left")
+    reference = AnnotatedPreferenceLoss(ens, saliency="gradient")(batch)
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient")
+    loss.set_keys(preference="label", segment_0="left")
+    assert ("left", "observation") in loss.in_keys and "label" in loss.in_keys
+    out = loss(renamed)
+    for key in reference.keys():
+        torch.testing.assert_close(out[key], reference[key])
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(reward="r")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"saliency": "lime"}, "saliency='lime'"),
+        ({"logits": "softmax"}, "logits='softmax'"),
+        ({"annotation_coef": -1}, "annotation_coef"),
+        ({"label_smoothing": 2}, "label_smoothing"),
+    ],
+)
+def test_bad_options(ens, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        AnnotatedPreferenceLoss(ens, **kwargs)

@@ -1,0 +1,31 @@
+"""torchrl-annopref: preference-based RL with step-level explanations, on TorchRL."""
+
+from torchrl_annopref.data import PreferenceBuffer, TrajectoryBuffer
+from torchrl_annopref.objectives import AnnotatedPreferenceLoss
+from torchrl_annopref.queries import sample_queries, select_queries
+from torchrl_annopref.reward import RewardModelEnsemble, RewardModelTransform
+from torchrl_annopref.teachers import (
+    GroundTruthOracle,
+    IntegratedGradientsOracle,
+    MarkRestrictions,
+    ScriptedTeacher,
+)
+from torchrl_annopref.training import make_reward_optimizer, train_reward_model
+
+__version__ = "0.1.0.dev0"
+
+__all__ = [
+    "AnnotatedPreferenceLoss",
+    "GroundTruthOracle",
+    "IntegratedGradientsOracle",
+    "MarkRestrictions",
+    "PreferenceBuffer",
+    "RewardModelEnsemble",
+    "RewardModelTransform",
+    "ScriptedTeacher",
+    "TrajectoryBuffer",
+    "make_reward_optimizer",
+    "sample_queries",
+    "select_queries",
+    "train_reward_model",
+]

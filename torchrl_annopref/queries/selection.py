@@ -1,0 +1,168 @@
+"""Which segment pairs to ask the trainer about (B-Pref / PEBBLE query selection).
+
+Every informative method scores a pool of candidate pairs with the reward
+ensemble and keeps the ``num_queries`` highest scores. Scores, for member m's
+P_m = P_m(σ1 ≻ σ0) = sigmoid(R_m(σ1) − R_m(σ0)) with R_m the sum of member m's
+per-step rewards over the segment:
+
+- ``"disagreement"``: the standard deviation of P_m across members
+  (population std, as B-Pref's ``np.std``).
+- ``"entropy"``: B-Pref's definition, the mean over members of each member's
+  Bernoulli entropy H(P_m).
+- ``"predictive_entropy"``: the entropy of the members' mean, H(mean_m P_m).
+- ``"uniform"``: no score; a uniformly random subset.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+
+__all__ = [
+    "SELECTION_METHODS",
+    "member_preference_logits",
+    "disagreement_scores",
+    "entropy_scores",
+    "predictive_entropy_scores",
+    "select_indices",
+    "select_queries",
+    "sample_queries",
+]
+
+SELECTION_METHODS = ("uniform", "disagreement", "entropy", "predictive_entropy")
+
+
+def member_preference_logits(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+    """R_m(σ1) − R_m(σ0) for every member and pair, ``[E, N]``.
+
+    Args:
+        candidates: queries ``[N]`` with ``("segment_i", "observation")``
+            ``[N, T, obs_dim]`` and ``("segment_i", "action")`` ``[N, T, act_dim]``.
+        ensemble: has ``member_rewards(observation, action) -> [E, *B]``, as
+            :class:`~torchrl_annopref.RewardModelEnsemble`.
+    """
+    with torch.no_grad():
+        returns = [
+            ensemble.member_rewards(candidates.get((s, "observation")), candidates.get((s, "action"))).sum(-1)
+            for s in SEGMENT_KEYS
+        ]
+    return returns[1] - returns[0]
+
+
+def _bernoulli_entropy(logit: torch.Tensor) -> torch.Tensor:
+    # H(sigmoid(z)) with log p and log(1 - p) from logsigmoid, stable for large |z|.
+    p = torch.sigmoid(logit)
+    return -(p * torch.nn.functional.logsigmoid(logit) + (1 - p) * torch.nn.functional.logsigmoid(-logit))
+
+
+def disagreement_scores(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+    """Std across members of P_m(σ1 ≻ σ0), ``[N]``."""
+    return torch.sigmoid(member_preference_logits(candidates, ensemble)).std(0, correction=0)
+
+
+def entropy_scores(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+    """B-Pref's entropy: mean over members of H(P_m(σ1 ≻ σ0)), ``[N]``."""
+    return _bernoulli_entropy(member_preference_logits(candidates, ensemble)).mean(0)
+
+
+def predictive_entropy_scores(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+    """Entropy of the ensemble's mean prediction, H(mean_m P_m), ``[N]``."""
+    p = torch.sigmoid(member_preference_logits(candidates, ensemble)).mean(0)
+    # p is an average of sigmoids, so it is never exactly 0 or 1 unless it saturates.
+    p = p.clamp(torch.finfo(p.dtype).tiny, 1 - torch.finfo(p.dtype).eps)
+    return -(p * p.log() + (1 - p) * (1 - p).log())
+
+
+_SCORES = {
+    "disagreement": disagreement_scores,
+    "entropy": entropy_scores,
+    "predictive_entropy": predictive_entropy_scores,
+}
+
+
+def _check(method: str, num_queries: int) -> None:
+    if method not in SELECTION_METHODS:
+        raise ValueError(f"method={method!r} is not a selection method; choose one of {SELECTION_METHODS}.")
+    if isinstance(num_queries, bool) or not isinstance(num_queries, int) or num_queries < 1:
+        raise ValueError(f"num_queries must be a positive int, got {num_queries!r}.")
+
+
+def select_indices(
+    candidates: TensorDictBase,
+    ensemble,
+    num_queries: int,
+    method: str = "disagreement",
+    *,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Indices ``[num_queries]`` of the chosen candidates, highest score first.
+
+    ``"uniform"`` draws a random subset (with ``generator``) and ignores
+    ``ensemble``, which may then be ``None``.
+    """
+    _check(method, num_queries)
+    n = candidates.batch_size[0]
+    if num_queries > n:
+        raise ValueError(f"cannot select num_queries={num_queries} from {n} candidates.")
+    if method == "uniform":
+        return torch.randperm(n, generator=generator)[:num_queries]
+    return _SCORES[method](candidates, ensemble).topk(num_queries).indices.cpu()
+
+
+def select_queries(
+    candidates: TensorDictBase,
+    ensemble,
+    num_queries: int,
+    method: str = "disagreement",
+    *,
+    generator: torch.Generator | None = None,
+) -> TensorDictBase:
+    """The ``num_queries`` candidates ``[num_queries]`` that ``method`` ranks highest.
+
+    Args:
+        candidates: query TensorDict ``[N]`` (see :func:`member_preference_logits`).
+        ensemble: the reward ensemble (unused for ``"uniform"``).
+        num_queries: how many to keep, at most N.
+        method: one of :data:`SELECTION_METHODS`.
+
+    Keyword Args:
+        generator: RNG of ``"uniform"``.
+    """
+    return candidates[select_indices(candidates, ensemble, num_queries, method, generator=generator)]
+
+
+def sample_queries(
+    buffer,
+    ensemble,
+    num_queries: int,
+    method: str = "disagreement",
+    *,
+    large_batch: int = 10,
+    segment_length: int | None = None,
+) -> TensorDictBase:
+    """Samples candidates from ``buffer`` and selects ``num_queries`` of them (B-Pref's scheme).
+
+    ``"uniform"`` samples ``num_queries`` pairs directly; the informative
+    methods score ``large_batch * num_queries`` uniformly sampled pairs and
+    keep the top ``num_queries``. (Using uniform for the first round, before
+    the ensemble has learnt anything, is the caller's choice.)
+
+    Args:
+        buffer: has ``sample(num_pairs, segment_length) -> queries``, as
+            :class:`~torchrl_annopref.data.segments.TrajectoryBuffer`; its
+            generator drives all the randomness here.
+        ensemble, num_queries, method: as :func:`select_queries`.
+
+    Keyword Args:
+        large_batch (int): candidate pool size as a multiple of ``num_queries``. Default 10 (B-Pref).
+        segment_length (int, optional): forwarded to ``buffer.sample``.
+    """
+    _check(method, num_queries)
+    if isinstance(large_batch, bool) or not isinstance(large_batch, int) or large_batch < 1:
+        raise ValueError(f"large_batch must be a positive int, got {large_batch!r}.")
+    if method == "uniform":
+        return buffer.sample(num_queries, segment_length)
+    candidates = buffer.sample(large_batch * num_queries, segment_length)
+    return select_queries(candidates, ensemble, num_queries, method)

@@ -1,0 +1,4 @@
+from torchrl_annopref.reward.ensemble import ACTIVATIONS, RewardModelEnsemble
+from torchrl_annopref.reward.transform import RewardModelTransform
+
+__all__ = ["ACTIVATIONS", "RewardModelEnsemble", "RewardModelTransform"]

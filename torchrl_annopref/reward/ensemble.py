@@ -1,0 +1,264 @@
+"""An ensemble of reward MLPs run as one vectorised computation.
+
+Members' parameters are stacked along a leading member dimension and each
+member's function is mapped over them with :func:`torch.vmap`, so the ensemble
+costs one batched matmul per layer rather than a Python loop over members.
+Because every member is a plain MLP, the gradient of its reward with respect
+to its input is written out layer by layer (:meth:`reward_and_input_gradient`):
+that is what the saliency terms of the loss need, and autograd can train
+through it with ordinary first-order backward passes instead of
+``create_graph=True`` double-backward.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+# Each activation with its backward: ``backward(g, z, y)`` = g · act'(z), where
+# z is the pre-activation and y = act(z). The fused ATen backward kernels do it
+# in one pass over memory and are themselves differentiable.
+_LEAKY_SLOPE = 0.01
+ACTIVATIONS = {
+    "leaky_relu": (
+        lambda z: torch.nn.functional.leaky_relu(z, _LEAKY_SLOPE),
+        lambda g, z, y: torch.ops.aten.leaky_relu_backward(g, z, _LEAKY_SLOPE, False),
+    ),
+    "relu": (torch.relu, lambda g, z, y: torch.ops.aten.threshold_backward(g, y, 0)),
+    "tanh": (torch.tanh, lambda g, z, y: torch.ops.aten.tanh_backward(g, y)),
+    "sigmoid": (torch.sigmoid, lambda g, z, y: torch.ops.aten.sigmoid_backward(g, y)),
+    "silu": (torch.nn.functional.silu, lambda g, z, y: torch.ops.aten.silu_backward(g, z)),
+    "identity": (lambda z: z, lambda g, z, y: g),
+}
+_TORCH_MODULES = {
+    "leaky_relu": lambda: nn.LeakyReLU(_LEAKY_SLOPE),
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "sigmoid": nn.Sigmoid,
+    "silu": nn.SiLU,
+    "identity": nn.Identity,
+}
+# Matmuls whose output width is a multiple of the SIMD width run up to ~1.8x
+# faster on CPU (300 -> 304 measured in benchmarks/). Hidden layers are padded
+# at compute time with units whose in- and out-weights are constant zeros, so
+# the function and every gradient are unchanged.
+_PAD_TO = 16
+
+
+def _activation(name: str, what: str):
+    if name not in ACTIVATIONS:
+        raise ValueError(
+            f"{what}={name!r} is not supported; choose one of {sorted(ACTIVATIONS)}."
+        )
+    return ACTIVATIONS[name]
+
+
+class RewardModelEnsemble(TensorDictModuleBase):
+    """Ensemble of reward MLPs r_m(s, a), members vectorised with vmap.
+
+    Reads ``"observation"`` ``[*B, obs_dim]`` and ``"action"`` ``[*B, act_dim]``
+    and returns a new TensorDict of batch ``[E, *B]`` (member dimension first,
+    as :class:`tensordict.nn.EnsembleModule`) holding ``"member_reward"``
+    ``[E, *B, 1]``.
+
+    Args:
+        observation_dim: size of the observation vector.
+        action_dim: size of the action vector.
+
+    Keyword Args:
+        num_members (int): ensemble size E. Default 3 (the paper).
+        num_cells (int or sequence of int): hidden widths. An int is repeated
+            ``depth`` times. Default 300.
+        depth (int): number of hidden layers when ``num_cells`` is an int. Default 3.
+        activation (str): hidden activation, one of :data:`ACTIVATIONS`.
+            Default ``"leaky_relu"`` (B-Pref's reward network).
+        output_activation (str): squashing of the reward. Default ``"tanh"``.
+        seed (int, optional): seeds the initialisation through a private
+            generator, leaving the global RNG untouched. Same seed, same weights.
+        observation_key, action_key, out_key: tensordict keys.
+
+    Each member is initialised independently with the default of
+    :class:`torch.nn.Linear` (uniform in ±1/sqrt(fan_in)).
+
+    Examples:
+        >>> ens = RewardModelEnsemble(4, 2, num_cells=16, seed=0)
+        >>> out = ens(TensorDict(observation=torch.randn(5, 4), action=torch.randn(5, 2), batch_size=[5]))
+        >>> out["member_reward"].shape
+        torch.Size([3, 5, 1])
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        *,
+        num_members: int = 3,
+        num_cells: int | Sequence[int] = 300,
+        depth: int = 3,
+        activation: str = "leaky_relu",
+        output_activation: str = "tanh",
+        seed: int | None = None,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        out_key: NestedKey = "member_reward",
+    ):
+        super().__init__()
+        for name, value in (
+            ("observation_dim", observation_dim),
+            ("action_dim", action_dim),
+            ("num_members", num_members),
+        ):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}.")
+        if isinstance(num_cells, int):
+            num_cells = [num_cells] * depth
+        num_cells = list(num_cells)
+        if any(not isinstance(c, int) or c < 1 for c in num_cells):
+            raise ValueError(f"num_cells must be positive ints, got {num_cells!r}.")
+        self._act, self._act_backward = _activation(activation, "activation")
+        self._out, self._out_backward = _activation(output_activation, "output_activation")
+        self.activation = activation
+        self.output_activation = output_activation
+        self.observation_dim = observation_dim
+        self.action_dim = action_dim
+        self.num_members = num_members
+        self.num_cells = num_cells
+        self.in_keys = [observation_key, action_key]
+        self.out_keys = [out_key]
+
+        generator = None
+        if seed is not None:
+            generator = torch.Generator().manual_seed(seed)
+        sizes = [observation_dim + action_dim, *num_cells, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = 1.0 / math.sqrt(fan_in)
+            w = torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
+            b = torch.empty(num_members, fan_out).uniform_(-bound, bound, generator=generator)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+
+    @property
+    def input_dim(self) -> int:
+        """Size of x = concat(observation, action)."""
+        return self.observation_dim + self.action_dim
+
+    # -- per-member functions, mapped over the stacked parameters -------------
+    def _padded_parameters(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        weights, biases = [], []
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            pad_in = 0 if i == 0 else -w.shape[1] % _PAD_TO
+            pad_out = 0 if i == last else -w.shape[2] % _PAD_TO
+            weights.append(torch.nn.functional.pad(w, (0, pad_out, 0, pad_in)))
+            biases.append(torch.nn.functional.pad(b, (0, pad_out)))
+        return weights, biases
+
+    def _member_reward(self, weights, biases, x):
+        h = x
+        for w, b in zip(weights[:-1], biases[:-1]):
+            h = self._act(torch.addmm(b, h, w))
+        return self._out(torch.addmm(biases[-1], h, weights[-1])).squeeze(-1)
+
+    def _member_reward_and_grad(self, weights, biases, x):
+        pre, post = [], []
+        h = x
+        for w, b in zip(weights[:-1], biases[:-1]):
+            z = torch.addmm(b, h, w)
+            h = self._act(z)
+            pre.append(z)
+            post.append(h)
+        u = torch.addmm(biases[-1], h, weights[-1])
+        r = self._out(u)
+        # dr/dh_last = out'(u) · w_out: an outer product, cheaper as a broadcast multiply.
+        g = self._out_backward(torch.ones_like(u), u, r) * weights[-1].squeeze(-1)
+        for w, z, y in zip(reversed(weights[:-1]), reversed(pre), reversed(post)):
+            g = self._act_backward(g, z, y) @ w.T
+        return r.squeeze(-1), g
+
+    def _map(self, fn, x: torch.Tensor):
+        """Runs ``fn`` for every member on the shared input ``x`` ``[*B, D]``."""
+        batch_shape = x.shape[:-1]
+        weights, biases = self._padded_parameters()
+        out = torch.vmap(fn, in_dims=(0, 0, None))(weights, biases, x.reshape(-1, x.shape[-1]))
+        if isinstance(out, tuple):
+            return tuple(o.reshape(self.num_members, *batch_shape, *o.shape[2:]) for o in out)
+        return out.reshape(self.num_members, *batch_shape)
+
+    def _check_input(self, x: torch.Tensor) -> None:
+        if x.shape[-1] != self.input_dim:
+            raise ValueError(
+                f"expected inputs whose last dimension is observation_dim + action_dim = "
+                f"{self.observation_dim} + {self.action_dim} = {self.input_dim}, got shape {tuple(x.shape)}."
+            )
+
+    # -- public API ----------------------------------------------------------
+    def concat_inputs(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """x = concat(observation, action) ``[*B, obs_dim + act_dim]``, with shape checks."""
+        if observation.shape[-1] != self.observation_dim or action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"expected observation [..., {self.observation_dim}] and action [..., {self.action_dim}], "
+                f"got {tuple(observation.shape)} and {tuple(action.shape)}."
+            )
+        if observation.shape[:-1] != action.shape[:-1]:
+            raise ValueError(
+                f"observation {tuple(observation.shape)} and action {tuple(action.shape)} "
+                "must share their batch dimensions."
+            )
+        # Envs may hand float64 actions to transforms (after DoubleToFloat's inverse).
+        dtype = self.weights[0].dtype
+        return torch.cat([observation.to(dtype), action.to(dtype)], dim=-1)
+
+    def rewards_from_input(self, x: torch.Tensor) -> torch.Tensor:
+        """Member rewards ``[E, *B]`` for inputs x ``[*B, D]``."""
+        self._check_input(x)
+        return self._map(self._member_reward, x)
+
+    def member_rewards(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Member rewards r_m(s, a) ``[E, *B]`` (no trailing singleton)."""
+        return self.rewards_from_input(self.concat_inputs(observation, action))
+
+    def reward_and_input_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rewards ``[E, *B]`` and their input gradients ∇_x r_m(x) ``[E, *B, D]``.
+
+        Computed analytically (a hand-written backward pass through the MLP);
+        both outputs are differentiable functions of the parameters, so a loss
+        on the gradient trains the members with a plain ``backward()``.
+        """
+        self._check_input(x)
+        return self._map(self._member_reward_and_grad, x)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.in_keys[0])
+        act = tensordict.get(self.in_keys[1])
+        reward = self.member_rewards(obs, act).unsqueeze(-1)
+        return TensorDict(
+            {self.out_keys[0]: reward},
+            batch_size=[self.num_members, *tensordict.batch_size],
+            device=reward.device,
+        )
+
+    def member_module(self, index: int) -> nn.Sequential:
+        """Member ``index`` as an independent :class:`torch.nn.Sequential` (a copy)."""
+        layers = []
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            linear = nn.Linear(w.shape[1], w.shape[2])
+            with torch.no_grad():
+                linear.weight.copy_(w[index].T)
+                linear.bias.copy_(b[index])
+            layers.append(linear)
+            last = i == len(self.weights) - 1
+            layers.append(_TORCH_MODULES[self.output_activation if last else self.activation]())
+        return nn.Sequential(*layers)
+
+    def extra_repr(self) -> str:
+        return (
+            f"members={self.num_members}, in={self.input_dim}, cells={self.num_cells}, "
+            f"activation={self.activation}, output_activation={self.output_activation}"
+        )

@@ -1,0 +1,119 @@
+"""Per-step saliency of a reward ensemble on trajectory segments.
+
+Every method here turns gradients of the reward with respect to x_t =
+concat(s_t, a_t) into one number per step, ``Σ_features |·|`` (the paper's
+step-level explanation ξ). Inputs are segments ``[*B, T, obs_dim]`` and
+``[*B, T, act_dim]``; outputs are ``[E, *B, T]``, one row per ensemble member.
+
+The gradients come from :meth:`RewardModelEnsemble.reward_and_input_gradient`,
+which is differentiable with respect to the parameters, so these maps can be
+used inside a loss and trained through with a plain ``backward()``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchrl_annopref.reward.ensemble import RewardModelEnsemble
+
+SALIENCY_METHODS = ("smoothgrad", "gradient", "integrated_gradients")
+
+
+def _step_magnitude(grad: torch.Tensor) -> torch.Tensor:
+    return grad.abs().sum(-1)
+
+
+def gradient_saliency(
+    model: RewardModelEnsemble, observation: torch.Tensor, action: torch.Tensor
+) -> torch.Tensor:
+    """Plain input-gradient saliency ξ_t = Σ_f |∂r/∂x_{t,f}|, ``[E, *B, T]``."""
+    x = model.concat_inputs(observation, action)
+    _, grad = model.reward_and_input_gradient(x)
+    return _step_magnitude(grad)
+
+
+def smoothgrad_saliency(
+    model: RewardModelEnsemble,
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    *,
+    samples: int = 16,
+    noise: float = 0.01,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """SmoothGrad saliency ξ_t = Σ_f |(1/K) Σ_k ∂r/∂x_{t,f}(x + ε_k)|, ``[E, *B, T]``.
+
+    ε_k ~ N(0, (noise · std(x))²) with the std taken per feature over the
+    segment's T steps (the paper: noise "derived from the input trajectory").
+    The same K noise draws are used by every member.
+
+    Args:
+        samples: K, the number of noisy copies (≥ 1).
+        noise: noise scale relative to each feature's std over the segment.
+        generator: optional RNG for the noise.
+    """
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}.")
+    if noise < 0:
+        raise ValueError(f"noise must be >= 0, got {noise}.")
+    x = model.concat_inputs(observation, action)
+    scale = noise * x.detach().std(dim=-2, keepdim=True, correction=0)
+    eps = torch.randn(
+        (samples, *x.shape), generator=generator, dtype=x.dtype, device=x.device
+    )
+    _, grad = model.reward_and_input_gradient(x + eps * scale)  # [E, K, *B, T, D]
+    return _step_magnitude(grad.mean(1))
+
+
+def integrated_gradients_saliency(
+    model: RewardModelEnsemble,
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    *,
+    steps: int = 32,
+    baseline: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Integrated-Gradients saliency ξ_t = Σ_f |IG_{t,f}|, ``[E, *B, T]``.
+
+    IG_{t,f} = (x − x0)_{t,f} · (1/S) Σ_{s} ∂r/∂x_{t,f}(x0 + α_s (x − x0)),
+    with the midpoint rule α_s = (s + 1/2)/S (captum's ``riemann_middle``).
+
+    Args:
+        steps: S, the number of points on the path.
+        baseline: x0, broadcastable to ``[*B, T, D]``; zeros by default.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}.")
+    x = model.concat_inputs(observation, action)
+    x0 = torch.zeros_like(x) if baseline is None else baseline.expand_as(x)
+    alphas = (torch.arange(steps, dtype=x.dtype, device=x.device) + 0.5) / steps
+    alphas = alphas.view(steps, *([1] * x.ndim))
+    _, grad = model.reward_and_input_gradient(x0 + alphas * (x - x0))  # [E, S, *B, T, D]
+    return _step_magnitude((x - x0) * grad.mean(1))
+
+
+def segment_saliency(
+    model: RewardModelEnsemble,
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    method: str = "smoothgrad",
+    **kwargs,
+) -> torch.Tensor:
+    """Dispatches to one of :data:`SALIENCY_METHODS` by name; ``[E, *B, T]``."""
+    functions = {
+        "smoothgrad": smoothgrad_saliency,
+        "gradient": gradient_saliency,
+        "integrated_gradients": integrated_gradients_saliency,
+    }
+    if method not in functions:
+        raise ValueError(f"saliency method {method!r} is not one of {SALIENCY_METHODS}.")
+    return functions[method](model, observation, action, **kwargs)
+
+
+__all__ = [
+    "SALIENCY_METHODS",
+    "gradient_saliency",
+    "integrated_gradients_saliency",
+    "segment_saliency",
+    "smoothgrad_saliency",
+]

@@ -1,0 +1,35 @@
+"""Simulated trainers: B-Pref scripted teachers and step-level explanation oracles."""
+
+from torchrl_annopref.teachers.explanations import (
+    EXPERT_CHECKPOINT_KEYS,
+    ExplanationOracle,
+    GroundTruthOracle,
+    IntegratedGradientsOracle,
+    MarkRestrictions,
+    RandomMarks,
+    build_expert_networks,
+    integrated_gradients,
+    load_expert_actor,
+    load_expert_checkpoint,
+    load_expert_critic,
+    save_expert_checkpoint,
+)
+from torchrl_annopref.teachers.scripted import PRESETS, ScriptedTeacher, myopic_returns
+
+__all__ = [
+    "PRESETS",
+    "ScriptedTeacher",
+    "myopic_returns",
+    "MarkRestrictions",
+    "ExplanationOracle",
+    "GroundTruthOracle",
+    "IntegratedGradientsOracle",
+    "RandomMarks",
+    "integrated_gradients",
+    "EXPERT_CHECKPOINT_KEYS",
+    "build_expert_networks",
+    "save_expert_checkpoint",
+    "load_expert_checkpoint",
+    "load_expert_critic",
+    "load_expert_actor",
+]
