@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 
+from torchrl_annopref._utils import make_generator
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
 
 __all__ = ["TrajectoryBuffer"]
@@ -90,13 +91,7 @@ class TrajectoryBuffer:
         self.reward_key = unravel_key(reward_key)
         self.done_keys = [unravel_key(k) for k in done_keys]
         self.include_ongoing = include_ongoing
-        if generator is None:
-            generator = torch.Generator()
-            if seed is None:
-                generator.seed()
-            else:
-                generator.manual_seed(seed)
-        self.generator = generator
+        self.generator = make_generator(generator, seed)
         self._finished: deque[TensorDict] = deque()
         self._ongoing: list[list[TensorDict]] | None = None  # per stream, chunks of the running episode
         self._storage: tuple | None = None  # (T, steps, offsets, windows), cached until extend

@@ -27,6 +27,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.modules import MLP
 
+from torchrl_annopref._utils import make_generator
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
 
 __all__ = [
@@ -43,17 +44,6 @@ __all__ = [
     "load_expert_critic",
     "load_expert_actor",
 ]
-
-
-def _make_generator(generator: torch.Generator | None, seed: int | None) -> torch.Generator:
-    if generator is not None:
-        return generator
-    generator = torch.Generator()
-    if seed is None:
-        generator.seed()
-    else:
-        generator.manual_seed(seed)
-    return generator
 
 
 def _probability(name: str, value) -> float:
@@ -225,7 +215,7 @@ class ExplanationOracle(TensorDictModuleBase):
         super().__init__()
         self.restrictions = MarkRestrictions() if restrictions is None else restrictions
         self.annotation_prob = _probability("annotation_prob", annotation_prob)
-        self.generator = _make_generator(generator, seed)
+        self.generator = make_generator(generator, seed)
         self.explanation_keys = [unravel_key((s, explanation_key)) for s in SEGMENT_KEYS]
         self.annotated_key = unravel_key(annotated_key)
         self.in_keys = []  # set by subclasses
@@ -452,7 +442,7 @@ class RandomMarks(TensorDictModuleBase):
         explanation_key: NestedKey = "explanation",
     ):
         super().__init__()
-        self.generator = _make_generator(generator, seed)
+        self.generator = make_generator(generator, seed)
         self.in_keys = [unravel_key((s, explanation_key)) for s in SEGMENT_KEYS]
         self.out_keys = list(self.in_keys)
 

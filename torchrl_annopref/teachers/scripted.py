@@ -16,6 +16,7 @@ import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_annopref._utils import make_generator
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
 
 __all__ = ["PRESETS", "ScriptedTeacher", "myopic_returns"]
@@ -125,15 +126,7 @@ class ScriptedTeacher(TensorDictModuleBase):
         self.eps_mistake = _check_number("eps_mistake", eps_mistake, 0.0, 1.0)
         self.eps_skip = _check_number("eps_skip", eps_skip, 0.0)
         self.eps_equal = _check_number("eps_equal", eps_equal, 0.0)
-        if generator is None:
-            generator = torch.Generator()
-            if seed is None:
-                generator.seed()
-            else:
-                generator.manual_seed(seed)
-        elif generator.device.type != "cpu":
-            raise ValueError(f"generator must be a CPU generator, got one on {generator.device}.")
-        self.generator = generator
+        self.generator = make_generator(generator, seed)
         self.reward_key = reward_key
         self.in_keys = [unravel_key((s, reward_key)) for s in SEGMENT_KEYS]
         self.out_keys = [preference_key]

@@ -1,0 +1,20 @@
+"""Small helpers shared across the package."""
+
+from __future__ import annotations
+
+import torch
+
+
+def make_generator(generator: torch.Generator | None = None, seed: int | None = None) -> torch.Generator:
+    """The CPU generator to draw from: ``generator`` if given, else a new one seeded by ``seed``
+    (non-deterministically when ``seed`` is None)."""
+    if generator is not None:
+        if generator.device.type != "cpu":
+            raise ValueError(f"generator must be a CPU generator, got one on {generator.device}.")
+        return generator
+    generator = torch.Generator()
+    if seed is None:
+        generator.seed()
+    else:
+        generator.manual_seed(seed)
+    return generator
