@@ -1,0 +1,240 @@
+"""Annotated PEBBLE on TorchRL SAC: ``python recipes/sac_annopref.py [method=annopref|pebble|sac] [preset=quick]``.
+
+One loop for the three methods; the method only switches pieces on and off:
+
+- ``sac``: SAC on the true reward (an upper reference).
+- ``pebble``: random seed steps, state-entropy pre-training, then SAC on a reward
+  learnt from B-Pref teacher preferences, the replay buffer relabelled after
+  every reward update and the critic reset after pre-training.
+- ``annopref``: PEBBLE whose teacher also marks the steps that mattered, and whose
+  reward loss adds the annotation and structural terms.
+
+Feedback rounds, evaluations and checkpoints happen at episode ends, so a
+resumed run restarts from a fresh episode exactly as the killed one would
+have. ``resume=true`` continues the run in ``run_dir``.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+
+import hydra
+import torch
+import tqdm
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torchrl._utils import logger as torchrl_logger
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from utils import (
+    METHODS,
+    FeedbackHook,
+    SACAgent,
+    StateEntropyReward,
+    StopRun,
+    evaluate,
+    env_dims,
+    make_env,
+    make_explanation_oracle,
+    make_replay_buffer,
+    make_reward_learning,
+    max_episode_steps,
+)
+from torchrl_annopref import PreferenceBuffer, ScriptedTeacher, TrajectoryBuffer
+
+CSV_FIELDS = [
+    "step", "time", "fps", "train/return", "train/learned_return", "eval/return", "eval/score",
+    "eval/learned_return", "loss/actor", "loss/qvalue", "loss/alpha", "alpha", "reward/loss_preference",
+    "reward/loss_annotation", "reward/loss_structural", "reward/preference_accuracy", "reward/epoch",
+    "feedback/labels", "feedback/queries", "feedback/annotated", "feedback/rounds",
+]
+
+
+class MetricsLog:
+    """The run's metrics: one CSV row per record in ``run_dir/metrics.csv``, and wandb when enabled."""
+
+    def __init__(self, cfg: DictConfig, run_dir: Path, resume: bool):
+        self.path = run_dir / "metrics.csv"
+        if not (resume and self.path.exists()):
+            with self.path.open("w", newline="") as f:
+                csv.DictWriter(f, CSV_FIELDS).writeheader()
+        self.wandb = None
+        if cfg.logger.backend == "wandb":
+            from torchrl.record.loggers.wandb import WandbLogger
+
+            id_file = run_dir / "wandb_id"
+            run_id = id_file.read_text() if resume and id_file.exists() else None
+            self.wandb = WandbLogger(
+                exp_name=run_dir.as_posix().replace("/", "-"), offline=cfg.logger.mode == "offline",
+                save_dir=str(run_dir), project=cfg.logger.project, id=run_id, resume="allow",
+                config=OmegaConf.to_container(cfg, resolve=True),
+            )
+            id_file.write_text(self.wandb.experiment.id)
+
+    def __call__(self, step: int, metrics: dict) -> None:
+        row = {k: v for k, v in metrics.items() if k in CSV_FIELDS}
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, CSV_FIELDS).writerow({"step": step, **row})
+        if self.wandb is not None:
+            for key, value in metrics.items():
+                self.wandb.log_scalar(key, value, step=step)
+
+
+def run(cfg: DictConfig) -> dict:
+    """Trains one run; returns its final counters and last evaluation."""
+    if cfg.method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {cfg.method!r}.")
+    learned = cfg.method != "sac"
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = run_dir / "checkpoint.pt"
+    resume = bool(cfg.resume) and checkpoint_path.exists()
+    torch.manual_seed(cfg.seed)
+
+    # Environments: the training env carries the learned reward; the eval env only the true one.
+    obs_dim, act_dim = env_dims(cfg.env)
+    episode_steps = max_episode_steps(cfg.env)
+    ensemble = loss_reward = optim_reward = None
+    if learned:
+        ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
+    env = make_env(cfg.env, cfg.env.seed, ensemble)
+    eval_env = make_env(cfg.env, cfg.env.eval_seed)
+    reward_key = ("next", "env_reward") if learned else ("next", "reward")
+
+    # Agent, replay buffer, and the PEBBLE pieces.
+    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
+    replay_buffer = make_replay_buffer(cfg)
+    entropy_reward = StateEntropyReward(k=cfg.pebble.knn_k)
+    feedback = None
+    if learned:
+        episodes = TrajectoryBuffer(
+            cfg.feedback.max_episodes, cfg.feedback.segment_length, reward_key=reward_key, seed=cfg.seed
+        )
+        feedback = FeedbackHook(
+            cfg, episodes, ensemble, loss_reward, optim_reward,
+            PreferenceBuffer(cfg.feedback.max, path=run_dir / "preferences"),
+            ScriptedTeacher.from_preset(cfg.feedback.teacher, seed=cfg.seed),
+            make_explanation_oracle(cfg, obs_dim, act_dim, cfg.seed),
+            env.transform[-1], episode_steps, cfg.seed,
+        )
+        feedback.stop_after_labels = cfg.stop_after.labels
+    pretrain_end = cfg.collector.init_random_frames + (cfg.collector.unsup_frames if learned else 0)
+
+    # Counters, restored with everything else on resume.
+    state = {"step": 0, "next_feedback": pretrain_end, "next_eval": cfg.eval.every,
+             "next_checkpoint": cfg.checkpoint.every, "critic_reset": False}
+    if resume:
+        ckpt = torch.load(checkpoint_path, weights_only=False)
+        state = ckpt["state"]
+        agent.load_state_dict(ckpt["agent"])
+        entropy_reward.load_state_dict(ckpt["entropy_reward"])
+        replay_buffer.loads(run_dir / "replay_buffer")
+        if feedback is not None:
+            feedback.load_state_dict(ckpt["feedback"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
+
+    def save_checkpoint():
+        replay_buffer.dumps(run_dir / "replay_buffer")
+        ckpt = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
+                "feedback": None if feedback is None else feedback.state_dict(), "torch_rng": torch.get_rng_state()}
+        torch.save(ckpt, checkpoint_path.with_suffix(".tmp"))
+        checkpoint_path.with_suffix(".tmp").replace(checkpoint_path)  # atomic: never a half-written checkpoint
+
+    log = MetricsLog(cfg, run_dir, resume)
+    pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
+    td = env.reset()
+    episode_return = episode_learned = 0.0
+    metrics: dict = {}
+    last_eval: dict = {}
+    start_time, start_step, next_log = time.time(), state["step"], state["step"] + cfg.logger.log_every
+    at_episode_end = resume  # checkpoints are taken at episode ends: a resumed run starts at one
+
+    while True:
+        step = state["step"]
+        if at_episode_end:
+            # Feedback, evaluation and checkpoints happen between episodes.
+            if feedback is not None and not feedback.done and step >= state["next_feedback"]:
+                save_checkpoint()  # a crash during the round resumes here, with its labels kept
+                metrics.update(feedback(replay_buffer))
+                state["next_feedback"] = step + cfg.feedback.every
+                if not state["critic_reset"]:
+                    agent.reset_critic()  # PEBBLE: the critic learnt on the intrinsic reward is dropped
+                    state["critic_reset"] = True
+                state["next_checkpoint"] = step  # checkpoint the finished round now
+            if step >= state["next_eval"] or step >= cfg.collector.total_frames:
+                last_eval = evaluate(eval_env, agent.actor, cfg.eval.episodes, episode_steps, ensemble)
+                if cfg.env.score_max:
+                    last_eval["eval/score"] = last_eval["eval/return"] / cfg.env.score_max
+                metrics.update(last_eval)
+                state["next_eval"] = step + cfg.eval.every
+                pbar.set_postfix(ret=f"{last_eval['eval/return']:.1f}", labels=feedback.labels_counted if feedback else 0)
+            if step >= state["next_checkpoint"]:
+                state["next_checkpoint"] = step + cfg.checkpoint.every
+                save_checkpoint()
+        if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
+            metrics.update(fps=(step - start_step) / (time.time() - start_time), time=time.time() - start_time)
+            log(step, metrics)
+            metrics = {}
+            next_log = step + cfg.logger.log_every
+        if step >= cfg.collector.total_frames:
+            break
+
+        # Collect frames_per_batch steps: random during the seed steps, then the stochastic policy.
+        steps = []
+        for _ in range(cfg.collector.frames_per_batch):
+            if state["step"] < cfg.collector.init_random_frames:
+                td.set("action", env.action_spec.rand())
+            else:
+                with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                    agent.actor(td)
+            transition, td = env.step_and_maybe_reset(td)
+            steps.append(transition.exclude("loc", "scale"))
+            state["step"] += 1
+            episode_return += transition[reward_key].item()
+            episode_learned += transition["next", "reward"].item()
+            if transition["next", "done"].item():
+                metrics.update({"train/return": episode_return, "train/learned_return": episode_learned})
+                episode_return = episode_learned = 0.0
+        batch = torch.stack(steps)
+        replay_buffer.extend(batch)
+        if feedback is not None:
+            feedback.episodes.extend(batch)
+        pbar.update(len(steps))
+        step = state["step"]
+        at_episode_end = bool(batch["next", "done"].any()) or step >= cfg.collector.total_frames
+
+        # SAC updates: on the state-entropy reward during pre-training, then on ("next", "reward").
+        if step >= cfg.collector.init_random_frames:
+            unsupervised = learned and step < pretrain_end
+            for _ in range(cfg.collector.frames_per_batch * cfg.optim.utd_ratio):
+                sample = replay_buffer.sample()
+                if unsupervised:
+                    all_obs = replay_buffer.storage[: len(replay_buffer)]["observation"]
+                    sample.set(("next", "reward"), entropy_reward(sample["observation"], all_obs))
+                out = agent.update(sample)
+            metrics.update({"loss/actor": out["loss_actor"].item(), "loss/qvalue": out["loss_qvalue"].item(),
+                            "loss/alpha": out["loss_alpha"].item(), "alpha": out["alpha"].item()})
+        if cfg.stop_after.frames is not None and step >= cfg.stop_after.frames:
+            raise StopRun(f"stop_after.frames={cfg.stop_after.frames} reached")
+
+    pbar.close()
+    save_checkpoint()
+    env.close()
+    eval_env.close()
+    summary = {"step": state["step"], **last_eval}
+    if feedback is not None:
+        summary.update(labels=feedback.labels_counted, queries=feedback.queries_asked, rounds=feedback.rounds)
+    torchrl_logger.info(f"done: {summary}")
+    return summary
+
+
+@hydra.main(config_path=".", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

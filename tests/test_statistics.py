@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+from scipy import stats
+
+from torchrl_annopref.evaluation import (
+    aggregate_with_ci,
+    bootstrap_ci,
+    iqm,
+    mean,
+    median,
+    optimality_gap,
+    performance_profile,
+    probability_of_improvement,
+)
+
+
+def test_point_estimates_against_closed_forms():
+    scores = np.array([[0.1, 0.9], [0.4, 0.5], [0.7, 1.2], [0.2, 0.3]])  # [runs=4, tasks=2]
+    assert mean(scores) == pytest.approx(scores.mean())
+    assert median(scores) == pytest.approx(np.median([0.35, 0.725]))
+    # pooled and sorted: .1 .2 .3 .4 | .5 .7 .9 1.2 -> middle four .3 .4 .5 .7
+    assert iqm(scores) == pytest.approx((0.3 + 0.4 + 0.5 + 0.7) / 4)
+    assert optimality_gap(scores) == pytest.approx(np.mean([0.9, 0.1, 0.6, 0.5, 0.3, 0.0, 0.8, 0.7]))
+    rng = np.random.default_rng(0)
+    for n in (7, 10, 13):
+        x = rng.normal(size=(n, 3))
+        assert iqm(x) == pytest.approx(stats.trim_mean(x.ravel(), 0.25))
+
+
+def test_probability_of_improvement_equals_brute_force_and_mann_whitney():
+    rng = np.random.default_rng(1)
+    x, y = rng.integers(0, 5, size=(6, 3)).astype(float), rng.integers(0, 5, size=(4, 3)).astype(float)
+    brute = np.mean(
+        [np.mean([(a > b) + 0.5 * (a == b) for a in x[:, t] for b in y[:, t]]) for t in range(3)]
+    )
+    assert probability_of_improvement(x, y) == pytest.approx(brute)
+    u = [stats.mannwhitneyu(x[:, t], y[:, t]).statistic / (6 * 4) for t in range(3)]
+    assert probability_of_improvement(x, y) == pytest.approx(np.mean(u))
+    assert probability_of_improvement(x, x) == pytest.approx(0.5)
+
+
+def test_stratified_bootstrap_equals_a_brute_force_loop():
+    rng = np.random.default_rng(2)
+    scores = rng.uniform(size=(5, 3))
+    estimate, low, high = bootstrap_ci(iqm, scores, reps=300, seed=7)
+    # the same draws, written as a loop: per replicate, per task, resample that task's runs
+    draw_rng = np.random.default_rng(7)
+    index = draw_rng.integers(0, 5, size=(300, 5, 3))
+    values = [iqm(np.stack([scores[index[r, :, t], t] for t in range(3)], 1)) for r in range(300)]
+    assert estimate == pytest.approx(iqm(scores))
+    assert (low, high) == pytest.approx(tuple(np.quantile(values, [0.025, 0.975])))
+
+
+def test_bootstrap_interval_of_the_mean_matches_the_normal_interval():
+    scores = np.random.default_rng(3).normal(loc=0.5, scale=0.1, size=(400, 1))
+    estimate, low, high = bootstrap_ci(mean, scores, reps=2000, seed=0)
+    half = 1.96 * scores.std(ddof=1) / np.sqrt(400)
+    assert low == pytest.approx(estimate - half, abs=0.002)
+    assert high == pytest.approx(estimate + half, abs=0.002)
+
+
+def test_interval_covers_the_truth_at_the_stated_rate():
+    rng = np.random.default_rng(4)
+    covered = 0
+    for trial in range(100):
+        scores = rng.normal(loc=1.0, size=(30, 2))
+        _, low, high = bootstrap_ci(mean, scores, reps=400, seed=trial)
+        covered += low <= 1.0 <= high
+    assert 87 <= covered <= 100  # 95 % nominal; binomial(100, .95) is >= 89 with probability > .98
+
+
+def test_aggregates_and_profiles():
+    scores = np.linspace(0, 1, 12).reshape(4, 3)
+    out = aggregate_with_ci(scores, reps=200)
+    assert set(out) == {"mean", "median", "iqm", "optimality_gap"}
+    for estimate, low, high in out.values():
+        assert low <= estimate <= high or np.isclose(low, estimate) or np.isclose(high, estimate)
+    profile = performance_profile(scores, [-1, 0.5, 2])
+    np.testing.assert_allclose(profile, [1.0, (scores > 0.5).mean(), 0.0])
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="NaN"):
+        mean([[0.1, np.nan]])
+    with pytest.raises(ValueError, match=r"\[runs, tasks\]"):
+        mean(np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="same tasks"):
+        probability_of_improvement(np.zeros((3, 2)), np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="confidence"):
+        bootstrap_ci(mean, np.zeros((3, 2)), confidence=1.5)
