@@ -179,3 +179,17 @@ def test_set_keys_reads_renamed_entries(ens):
 def test_bad_options(ens, kwargs, message):
     with pytest.raises(ValueError, match=message):
         AnnotatedPreferenceLoss(ens, **kwargs)
+
+
+def test_structural_scope_all_covers_unannotated_pairs(ens):
+    """The structural-only control: no marks asked, the sparsity term on every pair."""
+    batch = make_queries(5, T, OBS, ACT, seed=8, annotated=False)
+    control = AnnotatedPreferenceLoss(ens, annotation_coef=0.0, structural_scope="all", saliency="gradient")
+    out = control(batch)
+    expected = sum(xi.sum() / (2 * 5) for xi in _member_saliency(ens, batch)) / 3
+    assert out["loss_structural"].item() == pytest.approx(0.1 * expected.item(), rel=1e-5)
+    assert out["loss_annotation"].item() == 0
+    # the default scope ignores unannotated pairs
+    assert AnnotatedPreferenceLoss(ens, saliency="gradient")(batch)["loss_structural"].item() == 0
+    with pytest.raises(ValueError, match="structural_scope='some'"):
+        AnnotatedPreferenceLoss(ens, structural_scope="some")

@@ -1,3 +1,7 @@
-from torchrl_annopref.objectives.annotated_preference import LOGIT_MODES, AnnotatedPreferenceLoss
+from torchrl_annopref.objectives.annotated_preference import (
+    LOGIT_MODES,
+    STRUCTURAL_SCOPES,
+    AnnotatedPreferenceLoss,
+)
 
-__all__ = ["LOGIT_MODES", "AnnotatedPreferenceLoss"]
+__all__ = ["LOGIT_MODES", "STRUCTURAL_SCOPES", "AnnotatedPreferenceLoss"]

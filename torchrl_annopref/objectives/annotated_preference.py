@@ -13,6 +13,7 @@ from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 from torchrl_annopref.saliency import SALIENCY_METHODS, segment_saliency
 
 LOGIT_MODES = ("raw", "standardized")
+STRUCTURAL_SCOPES = ("annotated", "all")
 
 
 class AnnotatedPreferenceLoss(LossModule):
@@ -31,7 +32,9 @@ class AnnotatedPreferenceLoss(LossModule):
     - L_structural = (1/2N) Σ_{annotated pairs, both segments} ‖ξ(σ)‖₁.
 
     N counts the annotated pairs of the batch; queries without explanations
-    contribute to the preference term only. With both coefficients 0 no
+    contribute to the preference term only, unless ``structural_scope="all"``,
+    which puts every pair of the batch in the structural term (it needs no
+    marks: the structural-only control is ``annotation_coef=0`` with it). With both coefficients 0 no
     saliency is computed and the loss is exactly the PEBBLE loss.
 
     Reads a batch ``[N]`` of :class:`~torchrl_annopref.PreferenceBuffer`
@@ -59,6 +62,8 @@ class AnnotatedPreferenceLoss(LossModule):
         saliency: one of ``"smoothgrad"``, ``"gradient"``, ``"integrated_gradients"``.
         logits: ``"raw"`` (default, the paper) or ``"standardized"``.
         ig_steps: path points for ``saliency="integrated_gradients"``.
+        structural_scope: ``"annotated"`` (default) or ``"all"``: which pairs the
+            structural term covers.
         generator: RNG for the SmoothGrad noise (global RNG if None).
     """
 
@@ -95,6 +100,7 @@ class AnnotatedPreferenceLoss(LossModule):
         saliency: str = "smoothgrad",
         logits: str = "raw",
         ig_steps: int = 32,
+        structural_scope: str = "annotated",
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -102,6 +108,8 @@ class AnnotatedPreferenceLoss(LossModule):
             raise ValueError(f"saliency={saliency!r} is not one of {SALIENCY_METHODS}.")
         if logits not in LOGIT_MODES:
             raise ValueError(f"logits={logits!r} is not one of {LOGIT_MODES}.")
+        if structural_scope not in STRUCTURAL_SCOPES:
+            raise ValueError(f"structural_scope={structural_scope!r} is not one of {STRUCTURAL_SCOPES}.")
         for name, value in (("annotation_coef", annotation_coef), ("structural_coef", structural_coef)):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}.")
@@ -113,6 +121,7 @@ class AnnotatedPreferenceLoss(LossModule):
         self.label_smoothing = float(label_smoothing)
         self.saliency = saliency
         self.logits = logits
+        self.structural_scope = structural_scope
         self.generator = generator
         saliency_options = {
             "smoothgrad": {"samples": smoothgrad_samples, "noise": smoothgrad_noise},
@@ -187,14 +196,18 @@ class AnnotatedPreferenceLoss(LossModule):
             "preference_accuracy": accuracy,
         }
         annotated = tensordict.get(k.annotated)
-        if (self.annotation_coef > 0 or self.structural_coef > 0) and annotated.any():
-            index = annotated.nonzero().squeeze(-1)
-            xi = self.saliency_map(observation[index], action[index])  # [E, Na, 2, T]
-            marks = self._pair(tensordict, k.explanation)[index].to(xi.dtype)  # [Na, 2, T]
-            if self.annotation_coef > 0:
-                target = marks * (1 - self.label_smoothing) + self.label_smoothing / 2
+        scope = annotated
+        if self.structural_coef > 0 and self.structural_scope == "all":
+            scope = torch.ones_like(annotated)
+        if (self.annotation_coef > 0 or self.structural_coef > 0) and scope.any():
+            index = scope.nonzero().squeeze(-1)
+            xi = self.saliency_map(observation[index], action[index])  # [E, Ns, 2, T]
+            marked = annotated[index]
+            marks = self._pair(tensordict, k.explanation)[index].to(xi.dtype)  # [Ns, 2, T]
+            if self.annotation_coef > 0 and marked.any():
+                target = marks[marked] * (1 - self.label_smoothing) + self.label_smoothing / 2
                 bce = F.binary_cross_entropy_with_logits(
-                    self._explanation_logits(xi), target.expand_as(xi), reduction="none"
+                    self._explanation_logits(xi[:, marked]), target.expand_as(xi[:, marked]), reduction="none"
                 )
                 out["loss_annotation"] = self.annotation_coef * bce.sum(-1).mean()
             if self.structural_coef > 0:
