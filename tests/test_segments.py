@@ -195,3 +195,26 @@ def test_with_a_torchrl_collector():
     queries = buffer.sample(4)
     assert queries["segment_1", "observation"].shape == (4, 50, 3)
     assert queries["segment_1", "action"].shape == (4, 50, 1)
+
+
+def test_extra_keys_are_carried_into_segments_unchanged():
+    steps = 12
+    td = TensorDict(
+        {
+            "observation": torch.randn(steps, 3),
+            "action": torch.randn(steps, 1),
+            "physics": torch.arange(steps * 2, dtype=torch.float64).reshape(steps, 2),
+            "next": {"reward": torch.randn(steps, 1), "done": torch.zeros(steps, 1, dtype=torch.bool)},
+        },
+        batch_size=[steps],
+    )
+    buffer = TrajectoryBuffer(segment_length=4, extra_keys=["physics"], seed=0)
+    buffer.extend(td)
+    queries = buffer.sample(5)
+    physics, obs = queries["segment_0", "physics"], queries["segment_0", "observation"]
+    assert physics.dtype == torch.float64 and physics.shape == (5, 4, 2)
+    start = (physics[:, 0, 0] / 2).long()  # physics row i holds 2i, 2i+1
+    index = start[:, None] + torch.arange(4)
+    assert torch.equal(obs, td["observation"][index])
+    with pytest.raises(KeyError, match="extra key"):
+        TrajectoryBuffer(extra_keys=["qpos"]).extend(td)

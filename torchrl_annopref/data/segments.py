@@ -54,6 +54,10 @@ class TrajectoryBuffer:
             ``("next", "truncated")``; those present are OR-ed, at least one
             must be.
         include_ongoing (bool): sample from running episodes too. Default True.
+        extra_keys (sequence of NestedKey): further per-step entries carried into
+            the segments unchanged under the same key, e.g. ``"physics"`` (the
+            states :class:`~torchrl_annopref.human.DMCPhysicsState` records, which
+            the labelling app needs to render a clip). Default none.
         generator (torch.Generator, optional) / seed (int, optional): the
             sampling RNG, as in :class:`~torchrl_annopref.ScriptedTeacher`.
 
@@ -77,6 +81,7 @@ class TrajectoryBuffer:
         reward_key: NestedKey = ("next", "reward"),
         done_keys: Sequence[NestedKey] = _DONE_KEYS,
         include_ongoing: bool = True,
+        extra_keys: Sequence[NestedKey] = (),
         generator: torch.Generator | None = None,
         seed: int | None = None,
     ):
@@ -91,6 +96,7 @@ class TrajectoryBuffer:
         self.reward_key = unravel_key(reward_key)
         self.done_keys = [unravel_key(k) for k in done_keys]
         self.include_ongoing = include_ongoing
+        self.extra_keys = [unravel_key(k) for k in extra_keys]
         self.generator = make_generator(generator, seed)
         self._finished: deque[TensorDict] = deque()
         self._ongoing: list[list[TensorDict]] | None = None  # per stream, chunks of the running episode
@@ -156,6 +162,10 @@ class TrajectoryBuffer:
                 f"the reward at {self.reward_key!r} must have shape [*batch] or [*batch, 1], "
                 f"got {tuple(reward.shape)}."
             )
+        for key in self.extra_keys:
+            if key not in transitions.keys(include_nested=True):
+                raise KeyError(f"transitions lack the extra key {key!r}; they have {_keys(transitions)}.")
+            values[key] = transitions.get(key)  # as is: physics states must replay exactly
         # A copy: collectors may hand out the same buffers again on the next iteration.
         return TensorDict(values, batch_size=transitions.batch_size).clone()
 

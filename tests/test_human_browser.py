@@ -1,0 +1,143 @@
+"""End to end in real headless Chromium: mark steps in both clips, choose, find the quintuple stored.
+
+Needs Debian's ``chromium`` and Python ``playwright`` (scripts/install_browser_test_deps.sh);
+skips with the reason when either is missing. Uses a fake renderer: real MuJoCo
+rendering is tested in test_human_api.py.
+"""
+
+import os
+import shutil
+import socket
+import tempfile
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+CHROMIUM = os.environ.get("ANNOPREF_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+
+T = 12
+
+
+def _need_browser():
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError as err:
+        pytest.skip(f"Python playwright is not installed ({err}); run scripts/install_browser_test_deps.sh")
+    if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
+        pytest.skip(f"no chromium at {CHROMIUM}; run scripts/install_browser_test_deps.sh")
+    pytest.importorskip("uvicorn")
+    pytest.importorskip("fastapi")
+
+
+def stripes(render_info, segment):
+    """96x96 frames: a bar that moves with the step, blue for one clip and green for the other."""
+    side = int(segment["observation"][0, 0] > 0)
+    for t in range(segment["observation"].shape[0]):
+        f = np.full((96, 96, 3), 235, np.uint8)
+        x = int(8 + 80 * t / max(1, T - 1))
+        f[20:76, x - 4:x + 4] = (40, 90, 200) if side == 0 else (40, 160, 80)
+        yield f
+
+
+@pytest.fixture
+def server(tmp_path):
+    _need_browser()
+    import uvicorn
+
+    from torchrl_annopref.human import QueryQueue, create_app
+    from tests.test_human_api import make_pending
+
+    queue = QueryQueue(tmp_path / "run", env_name="fake")
+    pending = make_pending(2, T=T)
+    pending["segment_0", "observation"][..., 0, 0] = -1.0
+    pending["segment_1", "observation"][..., 0, 0] = 1.0
+    qids = queue.publish(pending)
+    app = create_app(queue, renderer=stripes, token="tok123", prerender=2)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=srv.run, daemon=True)
+    th.start()
+    deadline = time.time() + 10
+    while not srv.started and time.time() < deadline:
+        time.sleep(0.02)
+    assert srv.started, "uvicorn did not start"
+    yield f"http://127.0.0.1:{port}/?token=tok123", queue, qids, pending
+    srv.should_exit = True
+    th.join(5)
+
+
+def test_label_a_pair_in_chromium(server):
+    from playwright.sync_api import expect, sync_playwright
+
+    url, queue, qids, pending = server
+    profile = tempfile.mkdtemp(prefix="annopref-chromium-")
+    try:
+        with sync_playwright() as pw:
+            ctx = pw.chromium.launch_persistent_context(
+                profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
+                viewport={"width": 1000, "height": 820})
+            page = ctx.new_page()
+            page.set_default_timeout(10_000)
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            expect(page.locator("#progress")).to_contain_text("Query 1 of 2")
+            expect(page.locator("#timeline-0 .cell")).to_have_count(T)
+            expect(page.locator("#timeline-1 .cell:not(.missing)")).to_have_count(T)  # all frames loaded
+            # playback moves the frame
+            page.click("#play")
+            page.wait_for_function("window.annopref.t >= 3")
+            page.click("#play")
+            # a click marks one step in the left clip ...
+            page.click("#timeline-0 .cell[data-t='2']")
+            # ... a drag marks steps 5..8 in the right clip
+            box = lambda t: page.locator(f"#timeline-1 .cell[data-t='{t}']").bounding_box()  # noqa: E731
+            b5, b8 = box(5), box(8)
+            page.mouse.move(b5["x"] + b5["width"] / 2, b5["y"] + b5["height"] / 2)
+            page.mouse.down()
+            page.mouse.move(b8["x"] + b8["width"] / 2, b8["y"] + b8["height"] / 2, steps=6)
+            page.mouse.up()
+            expect(page.locator("#marks-1")).to_have_text("marked: 5–8")
+            expect(page.locator("#marks-0")).to_have_text("marked: 2")
+            assert page.locator("#img-1").evaluate("i => i.naturalWidth") == 96
+            page.click("#btn-right")
+            expect(page.locator("#message")).to_contain_text("saved: right, 5 steps marked")
+            expect(page.locator("#progress")).to_contain_text("Query 2 of 2")
+
+            # the second pair by keyboard: mark the current step of the left clip, choose left, then undo it
+            page.keyboard.press("1")
+            page.keyboard.press("ArrowLeft")
+            expect(page.locator("#message")).to_contain_text("saved: left, 1 step marked")
+            page.keyboard.press("u")
+            expect(page.locator("#message")).to_contain_text("undone: left")
+            expect(page.locator("#marks-0")).to_have_text("marked: 0")  # restored on screen
+            page.keyboard.press("s")
+            expect(page.locator("#message")).to_contain_text("saved: skip")
+            expect(page.locator("#empty")).to_be_visible()
+            assert not errors, errors
+            ctx.close()
+    finally:
+        shutil.rmtree(profile, ignore_errors=True)
+
+    label = queue.label(qids[0])
+    assert label.choice == "right" and label.labeller.startswith("tab-")
+    got = queue.consume()
+    assert got.shape == (1,)  # the skipped second query is not a label
+    expected = [t == 2 for t in range(T)], [5 <= t <= 8 for t in range(T)]
+    assert got["preference"].tolist() == [1.0]
+    assert got["annotated"].tolist() == [True]
+    assert got["segment_0", "explanation"][0].tolist() == expected[0]
+    assert got["segment_1", "explanation"][0].tolist() == expected[1]
+    for seg in ("segment_0", "segment_1"):
+        torch.testing.assert_close(got[seg, "observation"][0], pending[seg, "observation"][0])
+        torch.testing.assert_close(got[seg, "action"][0], pending[seg, "action"][0])
+    assert queue.label(qids[1]).choice == "skip"

@@ -1,0 +1,89 @@
+"""``HumanTeacher``: a teacher whose labels come from people using the web app."""
+
+from __future__ import annotations
+
+import os
+import time
+
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_annopref.human.queue import QueryQueue
+
+__all__ = ["HumanTeacher"]
+
+
+class HumanTeacher:
+    """Publishes queries to the run directory and returns the labels people gave.
+
+    Called like a :class:`~torchrl_annopref.ScriptedTeacher`:
+    ``labelled = teacher(queries)`` with ``queries`` a TensorDict ``[N]`` in the
+    PreferenceBuffer layout (plus ``("segment_i","physics")`` for rendering);
+    the result is ready for :meth:`PreferenceBuffer.extend` (batch ``[n]``,
+    ``n`` may be 0; skipped queries are never in it). Each label is returned
+    exactly once, across calls and across restarts of the trainer.
+
+    Args:
+        run_dir: the run directory the app serves (``python -m torchrl_annopref.human RUN_DIR``).
+
+    Keyword Args:
+        env_name: dm_control ``domain-task`` used to render, e.g. ``"walker-walk"``.
+        wait: ``True`` blocks until every query of this call is answered (labelled or
+            skipped) or ``timeout`` passes; ``False`` returns at once with whatever labels
+            have arrived so far (from this call or earlier ones).
+        timeout: seconds to wait (``None``: no limit). On timeout the labels that arrived are
+            returned and the rest stay pending; they come back from a later call.
+        min_labels: with ``wait``, return as soon as this many new labels are in.
+        poll_interval: seconds between looks at the queue while waiting.
+        buffer: optional PreferenceBuffer; labels are added to it in the same transaction
+            that marks them consumed (so a failed ``extend`` consumes nothing).
+        fps: playback rate the page uses.
+    """
+
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        *,
+        env_name: str | None = None,
+        wait: bool = True,
+        timeout: float | None = None,
+        min_labels: int | None = None,
+        poll_interval: float = 1.0,
+        buffer=None,
+        fps: float = 20.0,
+    ):
+        self.queue = QueryQueue(run_dir, env_name=env_name, fps=fps)
+        self.wait, self.timeout, self.min_labels = wait, timeout, min_labels
+        self.poll_interval = poll_interval
+        self.buffer = buffer
+        self.last_query_ids: list[str] = []
+
+    def publish(self, queries: TensorDictBase) -> list[str]:
+        self.last_query_ids = self.queue.publish(queries)
+        return self.last_query_ids
+
+    def collect(self) -> TensorDict:
+        """Every label not consumed yet (no waiting)."""
+        return self.queue.consume(buffer=self.buffer)
+
+    def __call__(self, queries: TensorDictBase | None = None) -> TensorDict:
+        qids = self.publish(queries) if queries is not None and queries.numel() else []
+        if self.wait and qids:
+            deadline = None if self.timeout is None else time.monotonic() + self.timeout
+            while True:
+                states = self.queue.status_of(qids).values()
+                answered = sum(s != "pending" for s in states)
+                labelled = sum(s == "labelled" for s in states)
+                if answered == len(qids) or (self.min_labels is not None and labelled >= self.min_labels):
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                time.sleep(self.poll_interval if deadline is None else
+                           max(0.0, min(self.poll_interval, deadline - time.monotonic())))
+        return self.collect()
+
+    @property
+    def counts(self) -> dict:
+        return self.queue.counts()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(run_dir={str(self.queue.run_dir)!r}, wait={self.wait}, timeout={self.timeout})"
