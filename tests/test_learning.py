@@ -24,13 +24,13 @@ def make_pairs(n, generator):
     return td
 
 
-def held_out_accuracy(num_labels, annotated, seed, test):
+def held_out_accuracy(num_labels, annotated, seed, test, **loss_options):
     generator = torch.Generator().manual_seed(seed)
     buffer = PreferenceBuffer(num_labels)
     buffer.extend(make_pairs(num_labels, generator))
     ensemble = RewardModelEnsemble(OBS, ACT, num_cells=64, depth=2, seed=seed)
     coefs = {} if annotated else {"annotation_coef": 0.0, "structural_coef": 0.0}
-    loss = AnnotatedPreferenceLoss(ensemble, generator=generator, **coefs)  # the paper's defaults
+    loss = AnnotatedPreferenceLoss(ensemble, generator=generator, **coefs, **loss_options)  # paper defaults
     train_reward_model(loss, buffer, max_epochs=300, generator=generator)
     with torch.no_grad():
         obs = torch.stack([test["segment_0", "observation"], test["segment_1", "observation"]], 1)
@@ -42,11 +42,21 @@ def held_out_accuracy(num_labels, annotated, seed, test):
 def test_explanations_need_fewer_labels_for_the_same_accuracy():
     test = make_pairs(1000, torch.Generator().manual_seed(999))
 
-    def mean_accuracy(num_labels, annotated):
-        return sum(held_out_accuracy(num_labels, annotated, seed, test) for seed in range(3)) / 3
+    def mean_accuracy(num_labels, annotated, **options):
+        return sum(held_out_accuracy(num_labels, annotated, seed, test, **options) for seed in range(3)) / 3
 
     annotated_16 = mean_accuracy(16, annotated=True)
     plain_16 = mean_accuracy(16, annotated=False)
     plain_32 = mean_accuracy(32, annotated=False)
     assert annotated_16 >= TARGET > plain_16, (annotated_16, plain_16)
     assert plain_32 >= TARGET  # the plain loss needs twice the labels to get there
+
+
+def test_contribution_marks_beat_twice_the_plain_labels():
+    """explanation="contribution": marks act on the per-step reward the Bradley-Terry sum compares."""
+    test = make_pairs(1000, torch.Generator().manual_seed(999))
+    contribution_16 = sum(
+        held_out_accuracy(16, True, seed, test, explanation="contribution", structural_coef=0.0) for seed in range(3)
+    ) / 3
+    plain_32 = sum(held_out_accuracy(32, False, seed, test) for seed in range(3)) / 3
+    assert contribution_16 >= 0.75 > plain_32, (contribution_16, plain_32)

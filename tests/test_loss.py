@@ -193,3 +193,33 @@ def test_structural_scope_all_covers_unannotated_pairs(ens):
     assert AnnotatedPreferenceLoss(ens, saliency="gradient")(batch)["loss_structural"].item() == 0
     with pytest.raises(ValueError, match="structural_scope='some'"):
         AnnotatedPreferenceLoss(ens, structural_scope="some")
+
+
+def test_contribution_variant_equals_its_equation(ens):
+    batch = make_queries(6, T, OBS, ACT, seed=9)
+    batch["annotated"][0] = False
+    eps = 0.1
+    loss = AnnotatedPreferenceLoss(ens, explanation="contribution", structural_coef=0.0, label_smoothing=eps)
+    out = loss(batch)
+    assert "saliency_mean" not in out.keys()  # no input gradients needed
+    x = _segments(batch)
+    expected = 0.0
+    for m in range(3):
+        r = ens.member_module(m)(x).squeeze(-1)  # [N, 2, T]
+        for n in range(1, 6):
+            y = batch["preference"][n].item()
+            centred = r[n] - r[n].mean()
+            for i in range(2):
+                seg = f"segment_{i}"
+                if y == 0.5:
+                    c = centred[i].abs()
+                else:
+                    preferred = (y == 1.0) == (i == 1)
+                    c = centred[i] if preferred else -centred[i]
+                z = (c - c.mean()) / (c.std(unbiased=False) + 1e-6)
+                e = batch[seg, "explanation"][n].float() * (1 - eps) + eps / 2
+                bce = -(e * torch.log(torch.sigmoid(z)) + (1 - e) * torch.log(1 - torch.sigmoid(z)))
+                expected += bce.sum().item() / (3 * 5 * 2)
+    assert out["loss_annotation"].item() == pytest.approx(0.25 * expected, rel=1e-5)
+    with pytest.raises(ValueError, match="explanation='gradcam'"):
+        AnnotatedPreferenceLoss(ens, explanation="gradcam")

@@ -56,7 +56,7 @@ def train_reward_model(
             optimizer.step()
             decisive = float((batch["preference"] != 0.5).sum())
             scalars = {key: float(value.detach()) for key, value in losses.items()}
-            scalars["loss"] = float(total)
+            scalars["loss"] = float(total.detach())
             for key, value in scalars.items():
                 weight = decisive if key == "preference_accuracy" else float(batch.shape[0])
                 if math.isnan(value) or weight == 0:

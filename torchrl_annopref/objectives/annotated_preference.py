@@ -14,6 +14,7 @@ from torchrl_annopref.saliency import SALIENCY_METHODS, segment_saliency
 
 LOGIT_MODES = ("raw", "standardized")
 STRUCTURAL_SCOPES = ("annotated", "all")
+EXPLANATION_MODES = ("saliency", "contribution")
 
 
 class AnnotatedPreferenceLoss(LossModule):
@@ -30,6 +31,13 @@ class AnnotatedPreferenceLoss(LossModule):
       with ẽ = e(1 − ε) + ε/2 (label smoothing ε) and logit = ξ (``"raw"``, the
       paper) or ξ standardised over the segment's steps (``"standardized"``).
     - L_structural = (1/2N) Σ_{annotated pairs, both segments} ‖ξ(σ)‖₁.
+
+    With ``explanation="contribution"`` the annotation term reads the marks
+    against the reward itself instead of its saliency: each step's learned
+    reward, centred on the pair's mean and signed towards the preferred segment
+    (its magnitude for a 0.5 label), standardised over the segment's steps, is
+    the logit that the step was marked. The marks then ask the steps they point
+    at to carry the preference, in the very sum the Bradley–Terry model compares.
 
     N counts the annotated pairs of the batch; queries without explanations
     contribute to the preference term only, unless ``structural_scope="all"``,
@@ -64,6 +72,8 @@ class AnnotatedPreferenceLoss(LossModule):
         ig_steps: path points for ``saliency="integrated_gradients"``.
         structural_scope: ``"annotated"`` (default) or ``"all"``: which pairs the
             structural term covers.
+        explanation: ``"saliency"`` (default, the paper) or ``"contribution"``:
+            what the annotation term compares the marks with.
         generator: RNG for the SmoothGrad noise (global RNG if None).
     """
 
@@ -101,6 +111,7 @@ class AnnotatedPreferenceLoss(LossModule):
         logits: str = "raw",
         ig_steps: int = 32,
         structural_scope: str = "annotated",
+        explanation: str = "saliency",
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -108,6 +119,8 @@ class AnnotatedPreferenceLoss(LossModule):
             raise ValueError(f"saliency={saliency!r} is not one of {SALIENCY_METHODS}.")
         if logits not in LOGIT_MODES:
             raise ValueError(f"logits={logits!r} is not one of {LOGIT_MODES}.")
+        if explanation not in EXPLANATION_MODES:
+            raise ValueError(f"explanation={explanation!r} is not one of {EXPLANATION_MODES}.")
         if structural_scope not in STRUCTURAL_SCOPES:
             raise ValueError(f"structural_scope={structural_scope!r} is not one of {STRUCTURAL_SCOPES}.")
         for name, value in (("annotation_coef", annotation_coef), ("structural_coef", structural_coef)):
@@ -122,6 +135,7 @@ class AnnotatedPreferenceLoss(LossModule):
         self.saliency = saliency
         self.logits = logits
         self.structural_scope = structural_scope
+        self.explanation = explanation
         self.generator = generator
         saliency_options = {
             "smoothgrad": {"samples": smoothgrad_samples, "noise": smoothgrad_noise},
@@ -166,12 +180,23 @@ class AnnotatedPreferenceLoss(LossModule):
             options["generator"] = self.generator
         return segment_saliency(self.reward_model, observation, action, self.saliency, **options)
 
-    def _explanation_logits(self, xi: torch.Tensor) -> torch.Tensor:
-        if self.logits == "raw":
-            return xi
-        mean = xi.mean(-1, keepdim=True)
-        std = xi.std(-1, keepdim=True, correction=0)
-        return (xi - mean) / (std + 1e-6)
+    @staticmethod
+    def _standardized(x: torch.Tensor) -> torch.Tensor:
+        """``x`` standardised over its last (step) dimension."""
+        return (x - x.mean(-1, keepdim=True)) / (x.std(-1, keepdim=True, correction=0) + 1e-6)
+
+    def _mark_bce(self, logits: torch.Tensor, marks: torch.Tensor) -> torch.Tensor:
+        """Σ_t BCE(sigmoid(logit_t), smoothed mark_t), averaged over members and segments."""
+        target = marks * (1 - self.label_smoothing) + self.label_smoothing / 2
+        bce = F.binary_cross_entropy_with_logits(logits, target.expand_as(logits), reduction="none")
+        return bce.sum(-1).mean()
+
+    @staticmethod
+    def _contributions(rewards: torch.Tensor, preference: torch.Tensor) -> torch.Tensor:
+        """Per-step rewards ``[E, N, 2, T]`` centred on the pair's mean, signed towards the label."""
+        centred = rewards - rewards.mean((-2, -1), keepdim=True)
+        toward = torch.stack([1 - 2 * preference, 2 * preference - 1], -1)[..., None]  # [N, 2, 1]
+        return torch.where((preference == 0.5)[:, None, None], centred.abs(), centred * toward)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
@@ -179,7 +204,8 @@ class AnnotatedPreferenceLoss(LossModule):
         action = self._pair(tensordict, k.action)
         preference = tensordict.get(k.preference).to(observation.dtype)  # [N]
 
-        returns = self.reward_model.member_rewards(observation, action).sum(-1)  # [E, N, 2]
+        rewards = self.reward_model.member_rewards(observation, action)  # [E, N, 2, T]
+        returns = rewards.sum(-1)
         logits = returns[..., 1] - returns[..., 0]  # [E, N]
         loss_preference = F.binary_cross_entropy_with_logits(logits, preference.expand_as(logits))
 
@@ -196,23 +222,29 @@ class AnnotatedPreferenceLoss(LossModule):
             "preference_accuracy": accuracy,
         }
         annotated = tensordict.get(k.annotated)
+        marks = self._pair(tensordict, k.explanation).to(rewards.dtype)  # [N, 2, T]
+        if self.annotation_coef > 0 and self.explanation == "contribution" and annotated.any():
+            contributions = self._contributions(rewards[:, annotated], preference[annotated])
+            out["loss_annotation"] = self.annotation_coef * self._mark_bce(
+                self._standardized(contributions), marks[annotated]
+            )
+        annotate_saliency = self.annotation_coef > 0 and self.explanation == "saliency"
         scope = annotated
         if self.structural_coef > 0 and self.structural_scope == "all":
             scope = torch.ones_like(annotated)
-        if (self.annotation_coef > 0 or self.structural_coef > 0) and scope.any():
+        if (annotate_saliency or self.structural_coef > 0) and scope.any():
             index = scope.nonzero().squeeze(-1)
             xi = self.saliency_map(observation[index], action[index])  # [E, Ns, 2, T]
             marked = annotated[index]
-            marks = self._pair(tensordict, k.explanation)[index].to(xi.dtype)  # [Ns, 2, T]
-            if self.annotation_coef > 0 and marked.any():
-                target = marks[marked] * (1 - self.label_smoothing) + self.label_smoothing / 2
-                bce = F.binary_cross_entropy_with_logits(
-                    self._explanation_logits(xi[:, marked]), target.expand_as(xi[:, marked]), reduction="none"
+            if annotate_saliency and marked.any():
+                xi_marked = xi[:, marked]
+                explanation_logits = xi_marked if self.logits == "raw" else self._standardized(xi_marked)
+                out["loss_annotation"] = self.annotation_coef * self._mark_bce(
+                    explanation_logits, marks[index][marked]
                 )
-                out["loss_annotation"] = self.annotation_coef * bce.sum(-1).mean()
             if self.structural_coef > 0:
                 out["loss_structural"] = self.structural_coef * xi.sum(-1).mean()
             with torch.no_grad():
                 out["saliency_mean"] = xi.mean()
-                out["saliency_marked_share"] = (xi * marks).sum() / xi.sum().clamp_min(1e-12)
+                out["saliency_marked_share"] = (xi * marks[index]).sum() / xi.sum().clamp_min(1e-12)
         return TensorDict(out, batch_size=[])
