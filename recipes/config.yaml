@@ -6,8 +6,10 @@ defaults:
 
 method: annopref          # annopref | pebble | sac (sac: the true reward, an upper reference)
 seed: 0                   # network, replay and label seed
+threads: null             # torch CPU threads; null: torch's default (1 helps on a shared 2-core CPU)
 run_dir: runs/${env.name}/${method}/seed${seed}
 resume: false             # continue the run in run_dir from its last checkpoint
+expert_out: ${run_dir}/expert.pt  # where recipes/train_expert.py writes the expert
 
 env:
   backend: dm_control     # dm_control | gym
@@ -58,6 +60,8 @@ reward:
   label_smoothing: 0.1
   saliency: smoothgrad    # smoothgrad | gradient | integrated_gradients
   logits: raw             # raw (the paper) | standardized
+  explanation: saliency   # saliency (the paper) | contribution (marks on the per-step learned reward)
+  structural_scope: annotated  # annotated | all (all + annotation_coef=0: the structural-only control)
 
 feedback:
   every: 20000

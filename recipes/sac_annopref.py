@@ -91,6 +91,8 @@ def run(cfg: DictConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / "checkpoint.pt"
     resume = bool(cfg.resume) and checkpoint_path.exists()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
     # Environments: the training env carries the learned reward; the eval env only the true one.
@@ -224,7 +226,7 @@ def run(cfg: DictConfig) -> dict:
     save_checkpoint()
     env.close()
     eval_env.close()
-    summary = {"step": state["step"], **last_eval}
+    summary = {"step": state["step"], "start_step": start_step, **last_eval}
     if feedback is not None:
         summary.update(labels=feedback.labels_counted, queries=feedback.queries_asked, rounds=feedback.rounds)
     torchrl_logger.info(f"done: {summary}")

@@ -262,6 +262,8 @@ def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int):
         label_smoothing=rcfg.label_smoothing,
         saliency=rcfg.saliency,
         logits=rcfg.logits,
+        explanation=rcfg.explanation,
+        structural_scope=rcfg.structural_scope,
         generator=torch.Generator().manual_seed(seed + 1),
     )
     optimizer = make_reward_optimizer(loss, lr=rcfg.lr, betas=tuple(rcfg.betas), weight_decay=rcfg.weight_decay)

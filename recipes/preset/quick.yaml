@@ -1,9 +1,14 @@
 # @package _global_
-# A 10-minute demo on a 2-core CPU: small nets, 30k steps, 120 labels, SmoothGrad K=4.
+# The short CPU demo: `python recipes/sac_annopref.py preset=quick`.
+# walker-walk with an action repeat of 4 (episodes of 250 agent steps), 10k agent steps,
+# 256x2 SAC nets, batch 256, UTD 1, a 3 x 2x128 reward ensemble, 100 labels, SmoothGrad K=4.
+threads: 1
+env:
+  frame_skip: 4
 collector:
-  total_frames: 30000
+  total_frames: 10000
   init_random_frames: 1000
-  unsup_frames: 4000
+  unsup_frames: 1000
 network:
   num_cells: [256, 256]
 optim:
@@ -11,18 +16,21 @@ optim:
 replay_buffer:
   size: 100000
 reward:
+  # Raw logits (the paper) did not learn at this scale: eval return 47 at 10k steps, a random
+  # policy's ~48; standardised logits reached 74 (one seed each, docs/recipe.md).
+  logits: standardized
   num_cells: 128
   depth: 2
   smoothgrad_samples: 4
-  max_epochs: 30
+  max_epochs: 20
 feedback:
-  every: 5000
+  every: 1500
   per_round: 20
-  max: 120
+  max: 100
 eval:
-  every: 5000
+  every: 2000
   episodes: 3
 checkpoint:
-  every: 5000
+  every: 2000
 logger:
   log_every: 500

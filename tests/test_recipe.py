@@ -1,0 +1,172 @@
+"""The recipe end to end: tiny runs of every method, resume after a crash, the printed config."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from torchrl.envs.utils import check_env_specs
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+from sac_annopref import run  # noqa: E402
+from utils import SACAgent, env_dims, make_env, make_reward_learning  # noqa: E402
+
+from torchrl_annopref import PreferenceBuffer  # noqa: E402
+
+# walker-walk with an action repeat of 20: episodes of 50 steps, so a few hundred steps hold several.
+TINY = [
+    "env.frame_skip=20",
+    "collector.total_frames=300",
+    "collector.init_random_frames=50",
+    "collector.unsup_frames=50",
+    "network.num_cells=[32,32]",
+    "optim.batch_size=32",
+    "replay_buffer.size=1000",
+    "reward.num_cells=16",
+    "reward.depth=1",
+    "reward.smoothgrad_samples=2",
+    "reward.max_epochs=2",
+    "feedback.every=100",
+    "feedback.per_round=4",
+    "feedback.max=12",
+    "feedback.segment_length=10",
+    "feedback.large_batch=2",
+    "eval.every=150",
+    "eval.episodes=1",
+    "checkpoint.every=100",
+    "logger.backend=csv",
+    "logger.progress_bar=false",
+    "logger.log_every=50",
+]
+
+
+def tiny_cfg(run_dir, *overrides):
+    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
+        return compose("config", overrides=[*TINY, f"run_dir={run_dir}", *overrides])
+
+
+def pair_keys(buffer: PreferenceBuffer) -> list[bytes]:
+    """One fingerprint per stored query (both segments' observations)."""
+    data = buffer[:]
+    obs = torch.cat([data["segment_0", "observation"], data["segment_1", "observation"]], 1)
+    return [row.numpy().tobytes() for row in obs]
+
+
+def test_envs_pass_check_env_specs(tmp_path):
+    cfg = tiny_cfg(tmp_path)
+    obs_dim, act_dim = env_dims(cfg.env)
+    ensemble, _, _ = make_reward_learning(obs_dim, act_dim, cfg, seed=0)
+    for env in (make_env(cfg.env, 0, ensemble), make_env(cfg.env, 1)):
+        check_env_specs(env)
+        env.close()
+    gym_cfg = tiny_cfg(tmp_path, "env.backend=gym", "env.name=HalfCheetah-v5", "env.frame_skip=1")
+    obs_dim, act_dim = env_dims(gym_cfg.env)
+    ensemble, _, _ = make_reward_learning(obs_dim, act_dim, gym_cfg, seed=0)
+    env = make_env(gym_cfg.env, 0, ensemble)
+    check_env_specs(env)
+    env.close()
+
+
+@pytest.mark.parametrize("method", ["annopref", "pebble", "sac"])
+def test_tiny_run(tmp_path, method):
+    summary = run(tiny_cfg(tmp_path, f"method={method}"))
+    assert summary["step"] == 300
+    assert torch.isfinite(torch.tensor(summary["eval/return"]))
+    header, *rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert "eval/return" in header and len(rows) >= 3
+    if method == "sac":
+        assert "labels" not in summary
+        return
+    buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
+    assert summary["labels"] == len(buffer) == 12
+    assert buffer.num_annotated == (12 if method == "annopref" else 0)
+
+
+def test_resume_after_crash_loses_and_repeats_no_label(tmp_path):
+    # Crash right after the second round's labels are written, before its reward update and checkpoint.
+    from utils import StopRun
+
+    with pytest.raises(StopRun):
+        run(tiny_cfg(tmp_path, "stop_after.labels=8"))
+    saved_step = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["state"]["step"]
+    assert len(PreferenceBuffer(12, path=tmp_path / "preferences")) == 8
+    summary = run(tiny_cfg(tmp_path, "resume=true"))
+    assert summary["start_step"] == saved_step > 0
+    assert summary["step"] == 300
+    buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
+    assert summary["labels"] == summary["queries"] == len(buffer) == 12  # as an uninterrupted run
+    keys = pair_keys(buffer)
+    assert len(set(keys)) == len(keys)  # no query asked twice
+
+
+def test_cfg_job_prints_the_paper_config():
+    out = subprocess.run(
+        [sys.executable, str(RECIPES / "sac_annopref.py"), "--cfg", "job"],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    for line in ("lr: 0.0003", "batch_size: 512", "size: 1000000", "tau: 0.005", "gamma: 0.99",
+                 "num_members: 3", "num_cells: 300", "lr: 0.0005", "batch_size: 32",
+                 "annotation_coef: 0.25", "structural_coef: 0.1", "smoothgrad_samples: 16",
+                 "smoothgrad_noise: 0.01", "every: 20000", "per_round: 70", "max: 700",
+                 "segment_length: 50", "selection: disagreement", "total_frames: 2000000",
+                 "every: 10000", "episodes: 5"):
+        assert line in out, line
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("teacher", ["oracle", "noisy", "mistake", "skip", "equal", "myopic"])
+def test_every_teacher_preset(tmp_path, teacher):
+    summary = run(tiny_cfg(tmp_path, f"feedback.teacher={teacher}"))
+    assert summary["queries"] == 12
+    assert summary["labels"] <= 12  # skip drops pairs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("oracle", ["random", "none"])
+def test_explanation_controls(tmp_path, oracle):
+    summary = run(tiny_cfg(tmp_path, f"feedback.oracle={oracle}"))
+    buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
+    assert summary["labels"] == 12
+    assert buffer.num_annotated == (12 if oracle == "random" else 0)
+
+
+@pytest.mark.slow
+def test_expert_then_ig_oracle(tmp_path):
+    expert = tmp_path / "expert.pt"
+    subprocess.run(
+        [sys.executable, str(RECIPES / "train_expert.py"), *TINY, f"run_dir={tmp_path / 'expert'}",
+         f"expert_out={expert}"],
+        check=True, capture_output=True,
+    )
+    summary = run(tiny_cfg(tmp_path / "ig", f"feedback.expert_path={expert}"))
+    assert summary["labels"] == 12
+    assert PreferenceBuffer(12, path=tmp_path / "ig" / "preferences").num_annotated == 12
+
+
+@pytest.mark.slow
+def test_same_seeds_same_run(tmp_path):
+    first = run(tiny_cfg(tmp_path / "a"))
+    second = run(tiny_cfg(tmp_path / "b"))
+    assert first["eval/return"] == second["eval/return"]
+    assert pair_keys(PreferenceBuffer(12, path=tmp_path / "a" / "preferences")) == pair_keys(
+        PreferenceBuffer(12, path=tmp_path / "b" / "preferences")
+    )
+
+
+def test_expert_networks_have_the_checkpoint_layout(tmp_path):
+    from torchrl_annopref.teachers import build_expert_networks
+
+    cfg = tiny_cfg(tmp_path)
+    obs_dim, act_dim = env_dims(cfg.env)
+    env = make_env(cfg.env, 0)
+    actor, critic = SACAgent(obs_dim, act_dim, env.action_spec, cfg).expert_networks()
+    ref_actor, ref_critic = build_expert_networks(obs_dim, act_dim, {"num_cells": list(cfg.network.num_cells)})
+    assert actor.state_dict().keys() == ref_actor.state_dict().keys()
+    assert critic.state_dict().keys() == ref_critic.state_dict().keys()
+    env.close()
