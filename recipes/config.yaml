@@ -72,7 +72,12 @@ feedback:
   first_selection: uniform
   large_batch: 10
   max_episodes: 100       # recent episodes queries are drawn from
-  teacher: oracle         # B-Pref preset: oracle | noisy | mistake | skip | equal | myopic
+  teacher: oracle         # B-Pref preset: oracle | noisy | mistake | skip | equal | myopic; or human
+  human:                  # teacher=human: people label in `python -m torchrl_annopref.human RUN_DIR`
+    wait: true            # true: each round waits for its answers; false: train on, use labels as they come
+    timeout: null         # seconds a round waits at most (null: no limit)
+    min_labels: null      # a waiting round returns once this many new labels are in
+    poll_interval: 1.0    # seconds between looks at the queue while waiting
   oracle: auto            # explanations: auto (ig with expert_path, else ground_truth) | ground_truth | ig | random | none
   expert_path: null       # expert checkpoint from recipes/train_expert.py
   marks:

@@ -38,11 +38,12 @@ from utils import (
     env_dims,
     make_env,
     make_explanation_oracle,
+    make_teacher,
     make_replay_buffer,
     make_reward_learning,
     max_episode_steps,
 )
-from torchrl_annopref import PreferenceBuffer, ScriptedTeacher, TrajectoryBuffer
+from torchrl_annopref import PreferenceBuffer, TrajectoryBuffer
 
 CSV_FIELDS = [
     "step", "time", "fps", "train/return", "train/learned_return", "eval/return", "eval/score",
@@ -101,7 +102,8 @@ def run(cfg: DictConfig) -> dict:
     ensemble = loss_reward = optim_reward = None
     if learned:
         ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
-    env = make_env(cfg.env, cfg.env.seed, ensemble)
+    human = learned and cfg.feedback.teacher == "human"
+    env = make_env(cfg.env, cfg.env.seed, ensemble, record_physics=human)
     eval_env = make_env(cfg.env, cfg.env.eval_seed)
     reward_key = ("next", "env_reward") if learned else ("next", "reward")
 
@@ -112,13 +114,14 @@ def run(cfg: DictConfig) -> dict:
     feedback = None
     if learned:
         episodes = TrajectoryBuffer(
-            cfg.feedback.max_episodes, cfg.feedback.segment_length, reward_key=reward_key, seed=cfg.seed
+            cfg.feedback.max_episodes, cfg.feedback.segment_length, reward_key=reward_key, seed=cfg.seed,
+            extra_keys=["physics"] if human else (),
         )
+        preferences = PreferenceBuffer(cfg.feedback.max, path=run_dir / "preferences")
         feedback = FeedbackHook(
-            cfg, episodes, ensemble, loss_reward, optim_reward,
-            PreferenceBuffer(cfg.feedback.max, path=run_dir / "preferences"),
-            ScriptedTeacher.from_preset(cfg.feedback.teacher, seed=cfg.seed),
-            make_explanation_oracle(cfg, obs_dim, act_dim, cfg.seed),
+            cfg, episodes, ensemble, loss_reward, optim_reward, preferences,
+            make_teacher(cfg, run_dir, preferences),
+            None if human else make_explanation_oracle(cfg, obs_dim, act_dim, cfg.seed),  # people mark steps
             env.transform[-1], episode_steps, cfg.seed,
         )
         feedback.stop_after_labels = cfg.stop_after.labels

@@ -42,6 +42,7 @@ from torchrl_annopref import (
     sample_queries,
     train_reward_model,
 )
+from torchrl_annopref.human import DMCPhysicsState, HumanTeacher
 from torchrl_annopref.teachers import RandomMarks, load_expert_critic
 
 METHODS = ("annopref", "pebble", "sac")
@@ -67,13 +68,20 @@ def make_base_env(env_cfg) -> TransformedEnv:
     return TransformedEnv(base, Compose(*transforms, StepCounter()))
 
 
-def make_env(env_cfg, seed: int, reward_model: RewardModelEnsemble | None = None) -> TransformedEnv:
+def make_env(
+    env_cfg, seed: int, reward_model: RewardModelEnsemble | None = None, *, record_physics: bool = False
+) -> TransformedEnv:
     """A seeded env; with ``reward_model`` its ``("next", "reward")`` is the learned one.
 
     The :class:`~torchrl_annopref.RewardModelTransform` goes last (outermost), so the
-    true reward is kept as ``("next", "env_reward")``.
+    true reward is kept as ``("next", "env_reward")``. ``record_physics`` adds dm_control's
+    physics state as ``"physics"`` at every step, which the labelling app renders clips from.
     """
     env = make_base_env(env_cfg)
+    if record_physics:
+        if env_cfg.backend != "dm_control":
+            raise ValueError("feedback.teacher=human renders clips from dm_control: env.backend must be dm_control.")
+        env.append_transform(DMCPhysicsState())
     if reward_model is not None:
         env.append_transform(RewardModelTransform(reward_model))
     env.set_seed(seed)
@@ -300,13 +308,31 @@ def make_explanation_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
     raise ValueError(f"feedback.oracle must be auto, ground_truth, ig, random or none; got {kind!r}.")
 
 
+def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer):
+    """A B-Pref :class:`~torchrl_annopref.ScriptedTeacher` by preset name, or, for
+    ``feedback.teacher=human``, a :class:`~torchrl_annopref.human.HumanTeacher` serving
+    ``run_dir`` to ``python -m torchrl_annopref.human RUN_DIR``; its labels go into
+    ``preference_buffer`` in the same transaction that takes them off the queue."""
+    fcfg = cfg.feedback
+    if fcfg.teacher == "human":
+        return HumanTeacher(
+            run_dir, env_name=cfg.env.name, wait=fcfg.human.wait, timeout=fcfg.human.timeout,
+            min_labels=fcfg.human.min_labels, poll_interval=fcfg.human.poll_interval, buffer=preference_buffer,
+        )
+    return ScriptedTeacher.from_preset(fcfg.teacher, seed=cfg.seed)
+
+
 class FeedbackHook:
     """One PEBBLE feedback round, called by the collection loop at an episode end.
 
     Asks ``per_round`` queries (uniform in the first round, ``selection`` after),
     labels them with the B-Pref teacher (and the explanation oracle), stores
     them in the durable :class:`~torchrl_annopref.PreferenceBuffer`, retrains
-    the reward model and relabels the whole replay buffer.
+    the reward model and relabels the whole replay buffer. With a
+    :class:`~torchrl_annopref.human.HumanTeacher` the queries are published to
+    the labelling app and the labels that have arrived (from this round or
+    earlier ones) are stored by the teacher itself; a round without any label
+    yet leaves the reward model as it is.
 
     Crash safety: the preference buffer is written before the reward model
     trains. If a run dies after that write and before its next checkpoint, the
@@ -315,13 +341,14 @@ class FeedbackHook:
     """
 
     def __init__(self, cfg, episodes: TrajectoryBuffer, ensemble, loss, optimizer, preference_buffer: PreferenceBuffer,
-                 teacher: ScriptedTeacher, oracle, reward_transform: RewardModelTransform, episode_steps: int, seed: int):
+                 teacher: ScriptedTeacher | HumanTeacher, oracle, reward_transform: RewardModelTransform, episode_steps: int, seed: int):
         self.cfg = cfg.feedback
         self.reward_cfg = cfg.reward
         self.episodes = episodes
         self.ensemble, self.loss, self.optimizer = ensemble, loss, optimizer
         self.preference_buffer = preference_buffer
         self.teacher, self.oracle = teacher, oracle
+        self.human = isinstance(teacher, HumanTeacher)  # labels and thresholds live in the app's queue
         self.reward_transform = reward_transform
         self.episode_steps = episode_steps
         self.generator = torch.Generator().manual_seed(seed)  # minibatch order of reward training
@@ -341,36 +368,39 @@ class FeedbackHook:
             asked = stored_unseen
         else:
             asked = min(self.cfg.per_round, self.cfg.max - self.queries_asked)
-            self.teacher.update_thresholds(
-                self.episodes.mean_episode_return(last=10), self.cfg.segment_length, self.episode_steps
-            )
+            if not self.human:
+                self.teacher.update_thresholds(
+                    self.episodes.mean_episode_return(last=10), self.cfg.segment_length, self.episode_steps
+                )
             method = self.cfg.first_selection if self.rounds == 0 else self.cfg.selection
             queries = sample_queries(self.episodes, self.ensemble, asked, method, large_batch=self.cfg.large_batch)
             labelled = self.teacher(queries)
             if self.oracle is not None:
                 labelled = self.oracle(labelled)
-            if labelled.batch_size[0]:
+            if labelled.batch_size[0] and not self.human:
                 self.preference_buffer.extend(labelled)
         self.queries_asked += asked
         self.labels_counted = len(self.preference_buffer)
         self.rounds += 1
         if self.stop_after_labels is not None and self.labels_counted >= self.stop_after_labels:
             raise StopRun(f"stop_after.labels={self.stop_after_labels} reached")
+        metrics = {"feedback/labels": self.labels_counted, "feedback/queries": self.queries_asked,
+                   "feedback/annotated": self.preference_buffer.num_annotated, "feedback/rounds": self.rounds}
+        if not len(self.preference_buffer):
+            return metrics  # a human teacher that has not answered yet
         history = train_reward_model(
             self.loss, self.preference_buffer, self.optimizer, batch_size=self.reward_cfg.batch_size,
             max_epochs=self.reward_cfg.max_epochs, target_accuracy=self.reward_cfg.target_accuracy,
             generator=self.generator,
         )
         self.reward_transform.relabel_replay_buffer(replay_buffer)
-        metrics = {f"reward/{k}": v for k, v in history[-1].items()}
-        metrics.update({"feedback/labels": self.labels_counted, "feedback/queries": self.queries_asked,
-                        "feedback/annotated": self.preference_buffer.num_annotated, "feedback/rounds": self.rounds})
+        metrics.update({f"reward/{k}": v for k, v in history[-1].items()})
         return metrics
 
     def state_dict(self) -> dict:
         return {
             "rounds": self.rounds, "queries_asked": self.queries_asked, "labels_counted": self.labels_counted,
-            "generator": self.generator.get_state(), "teacher": self.teacher.state(),
+            "generator": self.generator.get_state(), "teacher": None if self.human else self.teacher.state(),
             "episodes": self.episodes.state(), "ensemble": self.ensemble.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "loss_generator": self.loss.generator.get_state(),
@@ -380,7 +410,8 @@ class FeedbackHook:
     def load_state_dict(self, state: dict) -> None:
         self.rounds, self.queries_asked, self.labels_counted = state["rounds"], state["queries_asked"], state["labels_counted"]
         self.generator.set_state(state["generator"])
-        self.teacher.load_state(state["teacher"])
+        if not self.human:
+            self.teacher.load_state(state["teacher"])
         self.episodes.load_state(state["episodes"])
         self.ensemble.load_state_dict(state["ensemble"])
         self.optimizer.load_state_dict(state["optimizer"])

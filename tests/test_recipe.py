@@ -170,3 +170,37 @@ def test_expert_networks_have_the_checkpoint_layout(tmp_path):
     assert actor.state_dict().keys() == ref_actor.state_dict().keys()
     assert critic.state_dict().keys() == ref_critic.state_dict().keys()
     env.close()
+
+
+def test_human_teacher_labels_arrive_through_the_queue(tmp_path):
+    """teacher=human: queries go to the app's queue; a simulated person answers them there."""
+    import threading
+
+    from torchrl_annopref.human import QueryQueue
+
+    stop = threading.Event()
+    answered = []
+
+    def person():
+        queue = QueryQueue(tmp_path, env_name="walker-walk")
+        while not stop.is_set():
+            for qid in queue.pending_ids():
+                marks = [t == 3 for t in range(10)]  # segment_length=10 in TINY
+                queue.add_label(qid, "right" if len(answered) % 2 else "left", marks, marks, labeller="test")
+                answered.append(qid)
+            stop.wait(0.05)
+
+    thread = threading.Thread(target=person, daemon=True)
+    thread.start()
+    try:
+        summary = run(tiny_cfg(tmp_path, "feedback.teacher=human", "feedback.human.timeout=60",
+                               "feedback.human.poll_interval=0.05"))
+    finally:
+        stop.set()
+        thread.join()
+    buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
+    assert summary["labels"] == len(buffer) == len(answered) == 12
+    data = buffer[:]
+    assert data["annotated"].all()
+    assert data["segment_0", "explanation"].sum(-1).eq(1).all() and data["segment_0", "explanation"][:, 3].all()
+    assert sorted(data["preference"].tolist()) == [0.0] * 6 + [1.0] * 6
