@@ -5,7 +5,8 @@
 Nothing from the recipe is used: the reward ensemble goes into the env as a
 transform, a collector feeds a TrajectoryBuffer, and every few batches a B-Pref
 teacher with ground-truth marks labels queries, the ensemble is retrained with
-the annotated loss and the replay buffer relabelled. About two minutes on a 2-core CPU.
+the annotated loss and the replay buffer relabelled. About five minutes on a 2-core CPU
+(measured while the machine was shared: 11k frames in 8 minutes).
 """
 
 import torch
@@ -39,7 +40,7 @@ loss = TD3Loss(actor, qvalue, action_spec=env.action_spec)
 updater = SoftUpdate(loss, tau=0.005)
 optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
 
-collector = Collector(env, exploration, frames_per_batch=200, total_frames=12_000, init_random_frames=1_000)
+collector = Collector(env, exploration, frames_per_batch=200, total_frames=6_000, init_random_frames=1_000)
 replay = ReplayBuffer(storage=LazyTensorStorage(20_000), batch_size=128)
 episodes = TrajectoryBuffer(50, segment_length=25, reward_key=("next", "env_reward"), seed=0)
 labels = PreferenceBuffer(200)
