@@ -23,10 +23,11 @@ def test_tensordict_io_member_dim_first():
     assert out["member_reward"].abs().max() <= 1  # tanh output
 
 
+@pytest.mark.parametrize("rows", [18, 2048], ids=["unpadded", "padded"])  # padding starts at 1024 rows
 @pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
-def test_vectorised_equals_independent_members(activation):
+def test_vectorised_equals_independent_members(activation, rows):
     ens = RewardModelEnsemble(4, 2, num_cells=[9, 7], activation=activation, seed=1)
-    obs, act = torch.randn(6, 3, 4), torch.randn(6, 3, 2)
+    obs, act = torch.randn(rows // 3, 3, 4), torch.randn(rows // 3, 3, 2)
     rewards = ens.member_rewards(obs, act)
     x = torch.cat([obs, act], -1)
     for m in range(3):
@@ -34,13 +35,14 @@ def test_vectorised_equals_independent_members(activation):
         torch.testing.assert_close(rewards[m], member(x).squeeze(-1))
 
 
+@pytest.mark.parametrize("rows", [10, 1030], ids=["unpadded", "padded"])
 @pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
 @pytest.mark.parametrize("output_activation", ["tanh", "sigmoid", "identity"])
-def test_analytic_input_gradient_equals_autograd(activation, output_activation):
+def test_analytic_input_gradient_equals_autograd(activation, output_activation, rows):
     ens = RewardModelEnsemble(
         4, 2, num_cells=[9, 7, 5], activation=activation, output_activation=output_activation, seed=2
     )
-    x = torch.randn(10, 6, requires_grad=True)
+    x = torch.randn(rows, 6, requires_grad=True)
     reward, grad = ens.reward_and_input_gradient(x)
     for m in range(3):
         member = ens.member_module(m)

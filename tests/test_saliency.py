@@ -73,7 +73,9 @@ def test_integrated_gradients_match_captum_and_completeness(ens, segments):
         torch.testing.assert_close(attr.sum(-1), gap, rtol=0, atol=2e-3)
 
 
-def test_saliency_is_differentiable_like_double_backward(ens, segments):
+@pytest.mark.parametrize("activation", ["tanh", "leaky_relu", "relu", "silu"])
+def test_saliency_is_differentiable_like_double_backward(segments, activation):
+    ens = RewardModelEnsemble(OBS, ACT, num_cells=[16, 16], activation=activation, seed=3)
     obs, act = segments
     xi = gradient_saliency(ens, obs, act)
     xi.sum().backward()

@@ -22,17 +22,27 @@ from torch import nn
 
 # Each activation with its backward: ``backward(g, z, y)`` = g · act'(z), where
 # z is the pre-activation and y = act(z). The fused ATen backward kernels do it
-# in one pass over memory and are themselves differentiable.
+# in one pass over memory and are themselves differentiable. For the piecewise-linear
+# activations act'' = 0, so z (or y) is detached: autograd then skips building
+# full-size zero gradients for it. ATen's silu_backward has no derivative itself,
+# so SiLU's is written out.
 _LEAKY_SLOPE = 0.01
+
+
+def _silu_derivative(z: torch.Tensor) -> torch.Tensor:
+    s = torch.sigmoid(z)
+    return s * (1 + z * (1 - s))
+
+
 ACTIVATIONS = {
     "leaky_relu": (
         lambda z: torch.nn.functional.leaky_relu(z, _LEAKY_SLOPE),
-        lambda g, z, y: torch.ops.aten.leaky_relu_backward(g, z, _LEAKY_SLOPE, False),
+        lambda g, z, y: torch.ops.aten.leaky_relu_backward(g, z.detach(), _LEAKY_SLOPE, False),
     ),
-    "relu": (torch.relu, lambda g, z, y: torch.ops.aten.threshold_backward(g, y, 0)),
+    "relu": (torch.relu, lambda g, z, y: torch.ops.aten.threshold_backward(g, y.detach(), 0)),
     "tanh": (torch.tanh, lambda g, z, y: torch.ops.aten.tanh_backward(g, y)),
     "sigmoid": (torch.sigmoid, lambda g, z, y: torch.ops.aten.sigmoid_backward(g, y)),
-    "silu": (torch.nn.functional.silu, lambda g, z, y: torch.ops.aten.silu_backward(g, z)),
+    "silu": (torch.nn.functional.silu, lambda g, z, y: g * _silu_derivative(z)),
     "identity": (lambda z: z, lambda g, z, y: g),
 }
 _TORCH_MODULES = {
@@ -43,11 +53,13 @@ _TORCH_MODULES = {
     "silu": nn.SiLU,
     "identity": nn.Identity,
 }
-# Matmuls whose output width is a multiple of the SIMD width run up to ~1.8x
-# faster on CPU (300 -> 304 measured in benchmarks/). Hidden layers are padded
-# at compute time with units whose in- and out-weights are constant zeros, so
-# the function and every gradient are unchanged.
+# Matmuls whose output width is a multiple of the SIMD width run 1.2-1.5x faster
+# on CPU for large row counts (300 -> 304, docs/benchmarks.md). Hidden layers are
+# padded at compute time with units whose in- and out-weights are constant zeros,
+# so the function and every gradient are unchanged. Below _PAD_MIN_ROWS rows the
+# cost of padding the weights outweighs the gain (one env step is one row).
 _PAD_TO = 16
+_PAD_MIN_ROWS = 1024
 
 
 def _activation(name: str, what: str):
@@ -185,7 +197,10 @@ class RewardModelEnsemble(TensorDictModuleBase):
     def _map(self, fn, x: torch.Tensor):
         """Runs ``fn`` for every member on the shared input ``x`` ``[*B, D]``."""
         batch_shape = x.shape[:-1]
-        weights, biases = self._padded_parameters()
+        if batch_shape.numel() >= _PAD_MIN_ROWS:
+            weights, biases = self._padded_parameters()
+        else:
+            weights, biases = list(self.weights), list(self.biases)
         out = torch.vmap(fn, in_dims=(0, 0, None))(weights, biases, x.reshape(-1, x.shape[-1]))
         if isinstance(out, tuple):
             return tuple(o.reshape(self.num_members, *batch_shape, *o.shape[2:]) for o in out)
