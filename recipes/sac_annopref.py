@@ -37,6 +37,7 @@ from utils import (
     evaluate,
     env_dims,
     make_env,
+    keep_freed_memory,
     make_explanation_oracle,
     make_teacher,
     make_replay_buffer,
@@ -94,6 +95,8 @@ def run(cfg: DictConfig) -> dict:
     resume = bool(cfg.resume) and checkpoint_path.exists()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    if cfg.keep_freed_memory:
+        keep_freed_memory()
     torch.manual_seed(cfg.seed)
 
     # Environments: the training env carries the learned reward; the eval env only the true one.

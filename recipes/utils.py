@@ -7,6 +7,7 @@ trains the very same SAC.
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import torch
@@ -49,6 +50,22 @@ METHODS = ("annopref", "pebble", "sac")
 
 
 # -- environments ----------------------------------------------------------------
+def keep_freed_memory() -> bool:
+    """Asks glibc's malloc to keep freed memory for reuse instead of unmapping it.
+
+    The annotated reward batch allocates ~190 MB intermediates; by default each is a
+    fresh ``mmap`` the kernel zero-fills page by page, which cost 1.3-1.5x the batch's
+    time on the project's CPU (docs/benchmarks.md). Peak RSS grows by a few GB.
+    Returns False (and changes nothing) where the C library is not glibc.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_max = -1, -4  # mallopt parameters from glibc's malloc.h
+    return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**30))
+
+
 def make_base_env(env_cfg) -> TransformedEnv:
     """The task with TorchRL's standard transforms: one float32 ``"observation"``, a step counter.
 
