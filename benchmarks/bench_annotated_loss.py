@@ -1,0 +1,553 @@
+#!/usr/bin/env python
+"""Cost of one annotated reward batch (AnnotatedPreferenceLoss, forward+backward).
+
+On the paper's reward model (3 members, 3x300, LeakyReLU, tanh output) and
+walker-walk sizes (obs 24, act 6), one batch of 32 pairs x 2 segments x 50
+steps, every pair annotated, SmoothGrad with K=16 samples at noise 0.01:
+
+- ours: ``AnnotatedPreferenceLoss`` (analytic input gradient through the
+  vmapped ensemble, trained through with first-order backward), against the
+  plain PEBBLE batch (both coefficients 0), against K=1 and
+  ``saliency="gradient"``;
+- a naive reference: the same loss with the saliency taken by autograd,
+  ``torch.autograd.grad(..., create_graph=True)`` and double backward, through
+  per-member ``nn.Sequential`` copies (``ensemble.member_module(i)``) in a
+  Python loop (the K noisy copies batched, as one would with captum's
+  NoiseTunnel); checked to give the same loss and gradients;
+- FLOPs of the annotated batch counted with
+  ``torch.utils.flop_counter.FlopCounterMode`` and the achieved rate compared
+  with a 4096x4096 float32 matmul timed in the same rounds;
+- a ``torch.profiler`` breakdown of one annotated batch: matmul vs
+  elementwise vs memory traffic;
+- a lead, not a library feature: the same batch as ``--chunks`` equal chunks
+  of pairs with gradient accumulation (same gradient up to the noise draws),
+  which keeps every intermediate small enough for the allocator to reuse;
+- ``--allocator-compare P``: only the main variant, in alternating child
+  processes with glibc's default malloc settings and with freed memory kept
+  for reuse (``MALLOC_MMAP_MAX_=0``), page faults and system time counted.
+
+All variants are timed interleaved (order rotated every round) and summarised
+by medians; ratios are medians of per-round ratios.
+
+Usage::
+
+    python benchmarks/bench_annotated_loss.py [--threads N] [--quick] [--rounds R]
+        [--pairs N] [--samples K] [--chunks C] [--pad-variant] [--compile] [--no-profile]
+    python benchmarks/bench_annotated_loss.py --allocator-compare P [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import statistics
+import time
+from collections import defaultdict
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch.utils.flop_counter import FlopCounterMode
+
+import torchrl_annopref.reward.ensemble as ensemble_module
+from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
+
+OBS_DIM, ACT_DIM, T = 24, 6, 50  # DMC walker-walk, the paper's segment length
+ALPHA1, ALPHA2, NOISE, SMOOTHING = 0.25, 0.1, 0.01, 0.1  # the loss's defaults (the paper's)
+
+
+# -- timing helpers (same protocol as bench_ensemble.py) ---------------------------
+def machine_line() -> str:
+    model = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return (
+        f"machine: nproc={os.cpu_count()}, CPU '{model}', torch {torch.__version__}, "
+        f"torch threads {torch.get_num_threads()}, python {platform.python_version()}, "
+        f"load average {os.getloadavg()[0]:.2f} (other jobs share the machine)"
+    )
+
+
+def interleaved(fns: dict, rounds: int, target_s: float = 0.5, warm: set = frozenset()) -> dict[str, list[float]]:
+    """Per-call seconds, measured in interleaved rounds with the order rotated each round.
+
+    Functions not in ``warm`` are called once first (warm-up, and to size an
+    inner repeat count so that one measurement lasts about ``target_s``).
+    """
+    inner = {}
+    for name, fn in fns.items():
+        if name in warm:
+            inner[name] = 1
+            continue
+        t0 = time.perf_counter()
+        fn()
+        inner[name] = max(1, math.ceil(target_s / max(time.perf_counter() - t0, 1e-9)))
+    names = list(fns)
+    times = {name: [] for name in names}
+    for r in range(rounds):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        for name in order:
+            fn, n = fns[name], inner[name]
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            times[name].append((time.perf_counter() - t0) / n)
+    return times
+
+
+def paired_ratio(times: dict, num: str, den: str) -> float:
+    return statistics.median(a / b for a, b in zip(times[num], times[den]))
+
+
+def summary(times: dict) -> None:
+    width = max(len(n) for n in times)
+    for name, ts in times.items():
+        print(
+            f"  {name:<{width}}  median {statistics.median(ts) * 1e3:10.1f} ms"
+            f"   (min {min(ts) * 1e3:.1f}, max {max(ts) * 1e3:.1f}, n={len(ts)})"
+        )
+
+
+# -- data and losses ---------------------------------------------------------------
+def make_batch(n_pairs: int, seed: int, mark_fraction: float = 0.1) -> TensorDict:
+    """A PreferenceBuffer-shaped batch: every pair annotated, ~10% of steps marked."""
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict(
+        {
+            "preference": torch.randint(0, 2, (n_pairs,), generator=g).float(),
+            "annotated": torch.ones(n_pairs, dtype=torch.bool),
+        },
+        batch_size=[n_pairs],
+    )
+    for seg in ("segment_0", "segment_1"):
+        td[seg, "observation"] = torch.randn(n_pairs, T, OBS_DIM, generator=g)
+        td[seg, "action"] = torch.rand(n_pairs, T, ACT_DIM, generator=g) * 2 - 1
+        td[seg, "explanation"] = torch.rand(n_pairs, T, generator=g) < mark_fraction
+    return td
+
+
+def ours_total(loss_module: AnnotatedPreferenceLoss, batch: TensorDict) -> torch.Tensor:
+    out = loss_module(batch)
+    return out["loss_preference"] + out["loss_annotation"] + out["loss_structural"]
+
+
+def _pair(batch, leaf):
+    return torch.stack([batch["segment_0", leaf], batch["segment_1", leaf]], dim=1)
+
+
+def naive_total(members, batch, *, saliency: str, samples: int, generator: torch.Generator | None) -> torch.Tensor:
+    """The same L_total, saliency by autograd with create_graph=True on nn.Sequential copies.
+
+    Noise is drawn exactly as ``smoothgrad_saliency`` draws it (same shape,
+    same generator), so with equally seeded generators the two losses agree.
+    """
+    x = torch.cat([_pair(batch, "observation"), _pair(batch, "action")], dim=-1)  # [N, 2, T, D]
+    pref = batch["preference"]
+    index = batch["annotated"].nonzero().squeeze(-1)
+    xa = x[index]
+    target = _pair(batch, "explanation")[index].float() * (1 - SMOOTHING) + SMOOTHING / 2
+    if saliency == "smoothgrad":
+        scale = NOISE * xa.std(dim=-2, keepdim=True, correction=0)
+        eps = torch.randn((samples, *xa.shape), generator=generator, dtype=xa.dtype)
+        xin = xa + eps * scale
+    else:
+        xin = xa.unsqueeze(0)
+    xin = xin.detach().requires_grad_(True)
+    total = 0.0
+    for member in members:
+        returns = member(x).squeeze(-1).sum(-1)  # [N, 2]
+        loss_pref = F.binary_cross_entropy_with_logits(returns[:, 1] - returns[:, 0], pref)
+        (grad,) = torch.autograd.grad(member(xin).sum(), xin, create_graph=True)
+        xi = grad.mean(0).abs().sum(-1)  # [Na, 2, T]
+        loss_ann = ALPHA1 * F.binary_cross_entropy_with_logits(xi, target, reduction="none").sum(-1).mean()
+        loss_struct = ALPHA2 * xi.sum(-1).mean()
+        total = total + loss_pref + loss_ann + loss_struct
+    return total / len(members)
+
+
+def check_against_naive(ens, members, batch, samples: int) -> None:
+    """Ours and the naive double-backward reference: same loss, same gradients."""
+    ours = AnnotatedPreferenceLoss(ens, smoothgrad_samples=samples, generator=torch.Generator().manual_seed(123))
+    ens.zero_grad(set_to_none=True)
+    lo = ours_total(ours, batch)
+    lo.backward()
+    for m in members:
+        m.zero_grad(set_to_none=True)
+    ln = naive_total(
+        members, batch, saliency="smoothgrad", samples=samples, generator=torch.Generator().manual_seed(123)
+    )
+    ln.backward()
+    err = 0.0
+    for m, member in enumerate(members):
+        linears = [layer for layer in member if isinstance(layer, torch.nn.Linear)]
+        for w, linear in zip(ens.weights, linears):
+            ref = linear.weight.grad.T
+            err = max(err, float((w.grad[m] - ref).abs().max() / ref.abs().max().clamp_min(1e-12)))
+    print(
+        f"check (K={samples}): L_total ours {lo.item():.6f} vs naive {ln.item():.6f}; "
+        f"max rel. weight-grad diff {err:.1e}"
+    )
+    if not (abs(lo.item() - ln.item()) < 1e-4 * max(1.0, abs(ln.item())) and err < 1e-3):
+        raise SystemExit("ours and the naive reference disagree: the comparison would be meaningless")
+
+
+class _GlobalOnly:
+    """Stands in for FlopCounterMode's module tracker: counts everything under "Global".
+
+    The tracker's tensor hooks refuse ``autograd.grad`` on a leaf input (the
+    naive reference does exactly that), and per-module counts are not needed.
+    """
+
+    parents = {"Global"}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def count_flops(fn) -> tuple[float, dict]:
+    counter = FlopCounterMode(display=False)
+    counter.mod_tracker = _GlobalOnly()
+    with counter:
+        fn()
+    by_op = {str(k): v for k, v in counter.get_flop_counts().get("Global", {}).items()}
+    return float(counter.get_total_flops()), by_op
+
+
+# -- profile -----------------------------------------------------------------------
+_MATMUL = {
+    "aten::bmm", "aten::mm", "aten::addmm", "aten::baddbmm", "aten::addbmm", "aten::matmul", "aten::linear",
+    "aten::dot",
+}
+_MEMORY = {
+    "aten::copy_", "aten::clone", "aten::contiguous", "aten::fill_", "aten::zero_", "aten::zeros", "aten::zeros_like",
+    "aten::constant_pad_nd", "aten::cat", "aten::stack", "aten::index", "aten::index_select", "aten::empty",
+    "aten::empty_like", "aten::empty_strided", "aten::new_zeros", "aten::_to_copy", "aten::expand", "aten::reshape",
+    "aten::view", "aten::as_strided", "aten::narrow", "aten::slice", "aten::select", "aten::transpose", "aten::permute",
+    "aten::squeeze", "aten::unsqueeze", "aten::t", "aten::detach", "aten::_unsafe_view", "aten::unbind",
+    "aten::ones_like",
+}
+_REDUCTION = {
+    "aten::sum", "aten::mean", "aten::std", "aten::var", "aten::std_mean", "aten::var_mean", "aten::max", "aten::any",
+}
+
+
+def profile_breakdown(step, label: str, top: int = 14) -> None:
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        step()
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    buckets = defaultdict(float)
+    for e in events:
+        name = e.key
+        if name in _MATMUL:
+            bucket = "matmul (bmm/mm/addmm)"
+        elif name in _MEMORY:
+            bucket = "memory (copy/fill/pad/cat/views)"
+        elif name in _REDUCTION:
+            bucket = "reductions (sum/mean/std)"
+        elif name.startswith("aten::"):
+            bucket = "elementwise (activations, their backward, mul/add/abs/sgn, BCE, randn...)"
+        else:
+            bucket = "autograd / Python frames"
+        buckets[bucket] += e.self_cpu_time_total
+    print(f"\n[profile] {label}: one batch under torch.profiler, self CPU time {total / 1e6:.2f} s")
+    for bucket, t in sorted(buckets.items(), key=lambda kv: -kv[1]):
+        print(f"  {100 * t / total:5.1f}%  {bucket}")
+    if top:
+        print("  top ops by self time:")
+    for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]:
+        print(f"    {100 * e.self_cpu_time_total / total:5.1f}%  {e.key:<34} calls {e.count:4d}")
+
+
+# -- main ------------------------------------------------------------------------
+def make_steps(ens, members, batch, K, gen, chunks):
+    """The timed variants, each a zero-arg forward+backward of one batch."""
+    losses = {
+        f"ours K={K}": AnnotatedPreferenceLoss(ens, smoothgrad_samples=K, generator=gen),
+        "plain (coefs 0)": AnnotatedPreferenceLoss(ens, annotation_coef=0.0, structural_coef=0.0),
+        "ours K=1": AnnotatedPreferenceLoss(ens, smoothgrad_samples=1, generator=gen),
+        "ours gradient": AnnotatedPreferenceLoss(ens, saliency="gradient"),
+    }
+
+    def ours_step(loss_module, n_chunks=1):
+        def step():
+            ens.zero_grad(set_to_none=True)
+            if n_chunks == 1:
+                ours_total(loss_module, batch).backward()
+                return
+            # Gradient accumulation over equal chunks of pairs: the same gradient
+            # as the whole batch (every term is a mean over pairs), other noise draws.
+            for part in batch.chunk(n_chunks):
+                (ours_total(loss_module, part) * (part.shape[0] / batch.shape[0])).backward()
+        return step
+
+    def naive_step(saliency, samples):
+        def step():
+            for m in members:
+                m.zero_grad(set_to_none=True)
+            naive_total(members, batch, saliency=saliency, samples=samples, generator=gen).backward()
+        return step
+
+    steps = {name: ours_step(loss) for name, loss in losses.items()}
+    if chunks > 1:
+        steps[f"ours K={K}, {chunks} chunks (grad. accum.)"] = ours_step(losses[f"ours K={K}"], chunks)
+    steps[f"naive K={K} (double backward)"] = naive_step("smoothgrad", K)
+    steps["naive gradient (double backward)"] = naive_step("gradient", 1)
+    return steps, losses
+
+
+def saliency_agreement(ens, batch, K: int, seed: int) -> None:
+    """How far SmoothGrad (K samples, noise 0.01) is from the plain gradient and from K=1, per step."""
+    from torchrl_annopref.saliency import gradient_saliency, smoothgrad_saliency
+
+    obs, act = _pair(batch, "observation"), _pair(batch, "action")
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        xi_k = smoothgrad_saliency(ens, obs, act, samples=K, noise=NOISE, generator=g)
+        xi_1 = smoothgrad_saliency(ens, obs, act, samples=1, noise=NOISE, generator=g)
+        xi_g = gradient_saliency(ens, obs, act)
+
+    def compare(a, b):
+        rel = float((a - b).abs().sum() / b.abs().sum())
+        corr = float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
+        return f"relative L1 difference {rel:.4f}, correlation {corr:.5f}"
+
+    print(f"\n[saliency] untrained ensemble (seeded init), noise {NOISE}, per-step xi over the batch:")
+    print(f"  SmoothGrad K={K} vs plain gradient: {compare(xi_k, xi_g)}")
+    print(f"  SmoothGrad K=1 vs K={K}:           {compare(xi_1, xi_k)}")
+
+
+# -- allocator comparison (opt-in, separate processes) ------------------------------
+# glibc serves allocations above its mmap threshold (at most 32 MB) with fresh
+# mmap()s, so every large intermediate of a batch is page-faulted in again and
+# zeroed by the kernel. These settings keep freed memory in the heap for reuse
+# instead (the process keeps its peak memory). Read at process start, hence the
+# alternating child processes.
+TUNED_MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(1 << 40)}
+
+
+def child_measure(n_pairs: int, K: int, seed: int, timed: int = 2) -> None:
+    """Child process: warm-up + ``timed`` batches of ours, then one 4096^2 matmul; prints one JSON line."""
+    import json
+    import resource
+
+    ens = RewardModelEnsemble(OBS_DIM, ACT_DIM, num_members=3, num_cells=300, depth=3, seed=seed)
+    batch = make_batch(n_pairs, seed + 1)
+    loss = AnnotatedPreferenceLoss(ens, smoothgrad_samples=K, generator=torch.Generator().manual_seed(seed + 2))
+
+    def step():
+        ens.zero_grad(set_to_none=True)
+        ours_total(loss, batch).backward()
+
+    step()  # warm-up: the first batch faults the memory in either way
+    rows = []
+    for _ in range(timed):
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
+        t0 = time.perf_counter()
+        step()
+        wall = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        rows.append({"wall": wall, "user": r1.ru_utime - r0.ru_utime, "sys": r1.ru_stime - r0.ru_stime,
+                     "faults": r1.ru_minflt - r0.ru_minflt})
+    a, b = torch.randn(4096, 4096), torch.randn(4096, 4096)
+    torch.mm(a, b)
+    t0 = time.perf_counter()
+    torch.mm(a, b)
+    mm = time.perf_counter() - t0
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"batches": rows, "matmul": mm, "maxrss_mb": peak_mb}))
+
+
+def allocator_compare(n_procs: int, n_pairs: int, K: int, seed: int, threads: int | None, flops: float) -> None:
+    import json
+    import subprocess
+    import sys
+
+    print(f"\n[allocator] {n_procs} child processes per setting, alternating; each: warm-up + 2 batches of ours K={K}")
+    print(f"  tuned = {' '.join(f'{k}={v}' for k, v in TUNED_MALLOC_ENV.items())}")
+    results = {"default": [], "tuned": []}
+    for i in range(n_procs):
+        for label in ("default", "tuned") if i % 2 == 0 else ("tuned", "default"):
+            env = {k: v for k, v in os.environ.items() if k not in TUNED_MALLOC_ENV}
+            if label == "tuned":
+                env.update(TUNED_MALLOC_ENV)
+            cmd = [sys.executable, os.path.abspath(__file__), "--child", "--pairs", str(n_pairs),
+                   "--samples", str(K), "--seed", str(seed)]
+            if threads is not None:
+                cmd += ["--threads", str(threads)]
+            done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            results[label].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    mm_flops = 2 * 4096**3
+    for label, runs in results.items():
+        batches = [b for r in runs for b in r["batches"]]
+        wall = statistics.median(b["wall"] for b in batches)
+        share = statistics.median((flops / b["wall"]) / (mm_flops / r["matmul"]) for r in runs for b in r["batches"])
+        print(f"  {label:<8} wall median {wall:6.2f} s; user {statistics.median(b['user'] for b in batches):.2f} s, "
+              f"sys {statistics.median(b['sys'] for b in batches):.2f} s, minor faults "
+              f"{statistics.median(b['faults'] for b in batches):,.0f} per batch; {flops / wall / 1e9:.1f} GFLOP/s "
+              f"= {100 * share:.0f}% of the matmul rate; peak RSS {max(r['maxrss_mb'] for r in runs):,.0f} MB")
+    per_pair = [
+        statistics.median(b["wall"] for b in d["batches"]) / statistics.median(b["wall"] for b in t["batches"])
+        for d, t in zip(results["default"], results["tuned"])
+    ]
+    print(f"  ratio default / tuned (median over process pairs): {statistics.median(per_pair):.2f}x")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--quick", action="store_true", help="8 pairs, 2 rounds")
+    parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 3, quick 2)")
+    parser.add_argument("--pairs", type=int, default=None, help="pairs per batch (default 32, quick 8)")
+    parser.add_argument("--samples", type=int, default=16, help="SmoothGrad samples K of the main variant")
+    parser.add_argument("--chunks", type=int, default=8, help="chunks of the chunked variant (1: no such variant)")
+    parser.add_argument("--pad-variant", action="store_true", help="also time ours with the width padding off")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile of our loss (slow to compile)")
+    parser.add_argument("--no-profile", action="store_true")
+    parser.add_argument("--allocator-compare", type=int, default=0, metavar="P",
+                        help="only compare glibc malloc settings, P child processes per setting")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    if args.child:
+        child_measure(args.pairs or 32, args.samples, args.seed)
+        return
+    rounds = args.rounds or (2 if args.quick else 3)
+    n_pairs = args.pairs or (8 if args.quick else 32)
+    K = args.samples
+    chunks = min(args.chunks, n_pairs)
+    print(machine_line())
+    print(f"mode: {'quick' if args.quick else 'default'}; {n_pairs} pairs x 2 x {T} steps, all annotated, "
+          f"SmoothGrad K={K} noise {NOISE}; {rounds} interleaved rounds")
+    torch.manual_seed(args.seed)
+    t_start = time.perf_counter()
+
+    ens = RewardModelEnsemble(OBS_DIM, ACT_DIM, num_members=3, num_cells=300, depth=3, seed=args.seed)
+    members = [ens.member_module(i) for i in range(ens.num_members)]
+    batch = make_batch(n_pairs, args.seed + 1)
+    gen = torch.Generator().manual_seed(args.seed + 2)
+    fns, losses = make_steps(ens, members, batch, K, gen, chunks)
+    main_name, naive_name = f"ours K={K}", f"naive K={K} (double backward)"
+    chunk_name = f"ours K={K}, {chunks} chunks (grad. accum.)"
+
+    # Correctness first (it also warms up both heavy variants).
+    if not args.allocator_compare:
+        check_against_naive(ens, members, batch, K)
+
+    # FLOPs are exactly linear in the number of pairs (every matmul has
+    # pairs x 2 x T (x K) rows and fixed weight shapes): count on 2 pairs, scale.
+    small_pairs = 2
+    small_fns, _ = make_steps(ens, members, make_batch(small_pairs, args.seed + 3), K, gen, 1)
+    scale = n_pairs / small_pairs
+    flops = {}
+    counted = (main_name, "plain (coefs 0)", "ours K=1", "ours gradient", naive_name,
+               "naive gradient (double backward)")
+    for name in counted:
+        flops[name], by_op = count_flops(small_fns[name])
+        flops[name] *= scale
+        if name == main_name:
+            main_by_op = {k: v * scale for k, v in by_op.items()}
+    ensemble_module._PAD_TO = 1
+    try:
+        flops_useful = count_flops(small_fns[main_name])[0] * scale
+    finally:
+        ensemble_module._PAD_TO = 16
+    flops_main = flops[main_name]
+    print("\nFLOPs (FlopCounterMode, matmuls only) of one batch:")
+    ops = ", ".join(f"{k} {v / 1e9:.1f}" for k, v in main_by_op.items())
+    print(f"  {main_name}: {flops_main / 1e9:.1f} GFLOP as executed ({ops}); "
+          f"{flops_useful / 1e9:.1f} GFLOP without the width padding (useful work)")
+    for name, f in flops.items():
+        if name != main_name:
+            print(f"  {name}: {f / 1e9:.2f} GFLOP")
+    if args.allocator_compare:
+        allocator_compare(args.allocator_compare, n_pairs, K, args.seed, args.threads, flops_main)
+        return
+
+    a = torch.randn(4096, 4096)
+    b = torch.randn(4096, 4096)
+    fns["matmul 4096x4096 fp32"] = lambda: torch.mm(a, b)
+    if args.pad_variant:
+        def nopad():
+            ensemble_module._PAD_TO = 1
+            try:
+                fns[main_name]()
+            finally:
+                ensemble_module._PAD_TO = 16
+        fns[f"{main_name}, no width padding"] = nopad
+    if args.compile:
+        compiled = torch.compile(ours_total)
+        main_loss = losses[main_name]
+
+        def compiled_step():
+            ens.zero_grad(set_to_none=True)
+            compiled(main_loss, batch).backward()
+        t0 = time.perf_counter()
+        compiled_step()
+        print(f"torch.compile: first call (compilation) {time.perf_counter() - t0:.1f} s")
+        fns[f"{main_name}, torch.compile"] = compiled_step
+
+    print("\ntimes per batch (forward+backward):")
+    # The chunked variant runs the same code as the main one, already warm.
+    times = interleaved(fns, rounds, warm={main_name, naive_name, chunk_name})
+    summary(times)
+
+    mm_flops = 2 * 4096**3
+    mm_times = times["matmul 4096x4096 fp32"]
+
+    def rate_share(name):
+        rate = statistics.median(flops_main / t for t in times[name]) / 1e9
+        share = statistics.median((flops_main / t) / (mm_flops / tm) for t, tm in zip(times[name], mm_times))
+        return rate, share
+
+    def ratio_line(label, num, den, fmt=".2f"):
+        print(f"  {label:<44} {paired_ratio(times, num, den):{fmt}}x")
+
+    print("\nratios (median of per-round ratios):")
+    ratio_line(f"{main_name} / plain batch", main_name, "plain (coefs 0)", ".1f")
+    ratio_line(f"naive K={K} / {main_name}", naive_name, main_name)
+    ratio_line("naive gradient / ours gradient", "naive gradient (double backward)", "ours gradient")
+    ratio_line(f"{main_name} / ours K=1", main_name, "ours K=1", ".1f")
+    ratio_line("ours K=1 / plain batch", "ours K=1", "plain (coefs 0)", ".1f")
+    ratio_line("ours gradient / plain batch", "ours gradient", "plain (coefs 0)", ".1f")
+    if chunks > 1:
+        ratio_line(f"{main_name} whole batch / {chunks} chunks", main_name, chunk_name)
+    if args.pad_variant:
+        ratio_line(f"{main_name} no padding / padded", f"{main_name}, no width padding", main_name)
+    if args.compile:
+        ratio_line(f"{main_name} eager / torch.compile", main_name, f"{main_name}, torch.compile")
+
+    mm_rate = statistics.median(mm_flops / t for t in mm_times) / 1e9
+    print(f"\nachieved arithmetic rate (4096^2 fp32 matmul in the same rounds: {mm_rate:.1f} GFLOP/s), goal >= 60%:")
+    for name in [main_name] + ([chunk_name] if chunks > 1 else []):
+        rate, share = rate_share(name)
+        print(f"  {name}: {rate:.1f} GFLOP/s as executed = {100 * share:.0f}% of the matmul rate "
+              f"({100 * share * flops_useful / flops_main:.0f}% counting only unpadded, useful FLOPs)")
+    naive_rate = statistics.median(flops[naive_name] / t for t in times[naive_name]) / 1e9
+    print(f"  {naive_name}: {naive_rate:.1f} GFLOP/s on {flops[naive_name] / 1e9:.1f} GFLOP")
+
+    saliency_agreement(ens, batch, K, args.seed + 4)
+    if not args.no_profile:
+        profile_breakdown(fns[main_name], main_name)
+        if chunks > 1:
+            profile_breakdown(fns[chunk_name], chunk_name, top=0)
+    print(f"\nload average at the end {os.getloadavg()[0]:.2f}; total wall time {time.perf_counter() - t_start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
