@@ -39,9 +39,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import math
 import os
-import platform
 import statistics
 import time
 from collections import defaultdict
@@ -51,6 +49,13 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
+from _common import (  # noqa: E402  (the scripts' own folder is on sys.path)
+    interleaved,
+    machine_line,
+    max_relative_weight_grad_difference,
+    paired_ratio,
+    summary,
+)
 import torchrl_annopref.reward.ensemble as ensemble_module
 from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
 
@@ -59,63 +64,6 @@ ALPHA1, ALPHA2, NOISE, SMOOTHING = 0.25, 0.1, 0.01, 0.1  # the loss's defaults (
 
 
 # -- timing helpers (same protocol as bench_ensemble.py) ---------------------------
-def machine_line() -> str:
-    model = "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return (
-        f"machine: nproc={os.cpu_count()}, CPU '{model}', torch {torch.__version__}, "
-        f"torch threads {torch.get_num_threads()}, python {platform.python_version()}, "
-        f"load average {os.getloadavg()[0]:.2f} (other jobs share the machine)"
-    )
-
-
-def interleaved(fns: dict, rounds: int, target_s: float = 0.5, warm: set = frozenset()) -> dict[str, list[float]]:
-    """Per-call seconds, measured in interleaved rounds with the order rotated each round.
-
-    Functions not in ``warm`` are called once first (warm-up, and to size an
-    inner repeat count so that one measurement lasts about ``target_s``).
-    """
-    inner = {}
-    for name, fn in fns.items():
-        if name in warm:
-            inner[name] = 1
-            continue
-        t0 = time.perf_counter()
-        fn()
-        inner[name] = max(1, math.ceil(target_s / max(time.perf_counter() - t0, 1e-9)))
-    names = list(fns)
-    times = {name: [] for name in names}
-    for r in range(rounds):
-        order = names[r % len(names) :] + names[: r % len(names)]
-        for name in order:
-            fn, n = fns[name], inner[name]
-            t0 = time.perf_counter()
-            for _ in range(n):
-                fn()
-            times[name].append((time.perf_counter() - t0) / n)
-    return times
-
-
-def paired_ratio(times: dict, num: str, den: str) -> float:
-    return statistics.median(a / b for a, b in zip(times[num], times[den]))
-
-
-def summary(times: dict) -> None:
-    width = max(len(n) for n in times)
-    for name, ts in times.items():
-        print(
-            f"  {name:<{width}}  median {statistics.median(ts) * 1e3:10.1f} ms"
-            f"   (min {min(ts) * 1e3:.1f}, max {max(ts) * 1e3:.1f}, n={len(ts)})"
-        )
-
-
 # -- data and losses ---------------------------------------------------------------
 def make_batch(n_pairs: int, seed: int, mark_fraction: float = 0.1) -> TensorDict:
     """A PreferenceBuffer-shaped batch: every pair annotated, ~10% of steps marked."""
@@ -185,12 +133,7 @@ def check_against_naive(ens, members, batch, samples: int) -> None:
         members, batch, saliency="smoothgrad", samples=samples, generator=torch.Generator().manual_seed(123)
     )
     ln.backward()
-    err = 0.0
-    for m, member in enumerate(members):
-        linears = [layer for layer in member if isinstance(layer, torch.nn.Linear)]
-        for w, linear in zip(ens.weights, linears):
-            ref = linear.weight.grad.T
-            err = max(err, float((w.grad[m] - ref).abs().max() / ref.abs().max().clamp_min(1e-12)))
+    err = max_relative_weight_grad_difference(ens, members)
     print(
         f"check (K={samples}): L_total ours {lo.item():.6f} vs naive {ln.item():.6f}; "
         f"max rel. weight-grad diff {err:.1e}"

@@ -33,9 +33,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import math
 import os
-import platform
 import statistics
 import time
 
@@ -44,6 +42,14 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
+from _common import (  # noqa: E402  (the scripts' own folder is on sys.path)
+    interleaved,
+    machine_line,
+    max_relative_weight_grad_difference,
+    paired_ratio,
+    ratio_line,
+    summary,
+)
 import torchrl_annopref.reward.ensemble as ensemble_module
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
@@ -57,70 +63,6 @@ OBS_DIM, ACT_DIM = 24, 6  # DMC walker-walk
 
 
 # -- timing helpers --------------------------------------------------------------
-def machine_line() -> str:
-    model = "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return (
-        f"machine: nproc={os.cpu_count()}, CPU '{model}', torch {torch.__version__}, "
-        f"torch threads {torch.get_num_threads()}, python {platform.python_version()}, "
-        f"load average {os.getloadavg()[0]:.2f} (other jobs share the machine)"
-    )
-
-
-def interleaved(fns: dict, rounds: int, target_s: float = 0.3, warmup: bool = True) -> dict[str, list[float]]:
-    """Per-call seconds of every function, measured in rotated interleaved rounds.
-
-    Each function is called once to warm up and to size its inner repeat count
-    (so one measurement lasts about ``target_s``); then every round times each
-    function once, in an order rotated by one each round. With ``warmup=False``
-    there is no such call and every function runs once per round.
-    """
-    inner = {}
-    for name, fn in fns.items():
-        if not warmup:
-            inner[name] = 1
-            continue
-        t0 = time.perf_counter()
-        fn()
-        inner[name] = max(1, math.ceil(target_s / max(time.perf_counter() - t0, 1e-9)))
-    names = list(fns)
-    times = {name: [] for name in names}
-    for r in range(rounds):
-        order = names[r % len(names) :] + names[: r % len(names)]
-        for name in order:
-            fn, n = fns[name], inner[name]
-            t0 = time.perf_counter()
-            for _ in range(n):
-                fn()
-            times[name].append((time.perf_counter() - t0) / n)
-    return times
-
-
-def paired_ratio(times: dict, num: str, den: str) -> float:
-    """Median over rounds of times[num][r] / times[den][r]."""
-    return statistics.median(a / b for a, b in zip(times[num], times[den]))
-
-
-def ratio_line(times: dict, label: str, num: str, den: str, indent: int = 2) -> None:
-    print(f"{' ' * indent}{label:<44} {paired_ratio(times, num, den):.2f}x")
-
-
-def summary(times: dict, unit: float = 1e3, suffix: str = "ms") -> None:
-    width = max(len(n) for n in times)
-    for name, ts in times.items():
-        print(
-            f"  {name:<{width}}  median {statistics.median(ts) * unit:9.2f} {suffix}"
-            f"   (min {min(ts) * unit:.2f}, max {max(ts) * unit:.2f}, n={len(ts)})"
-        )
-
-
 # -- the models -----------------------------------------------------------------
 def make_data(n_pairs: int, T: int, generator: torch.Generator):
     obs = torch.randn(n_pairs, 2, T, OBS_DIM, generator=generator)
@@ -164,12 +106,7 @@ def check_same_model(ens, members, obs, act, pref) -> None:
         m.zero_grad(set_to_none=True)
     ll = loop_loss(members, x, pref)
     ll.backward()
-    err = 0.0
-    for m, member in enumerate(members):
-        linears = [layer for layer in member if isinstance(layer, torch.nn.Linear)]
-        for w, linear in zip(ens.weights, linears):
-            ref = linear.weight.grad.T
-            err = max(err, float((w.grad[m] - ref).abs().max() / ref.abs().max().clamp_min(1e-12)))
+    err = max_relative_weight_grad_difference(ens, members)
     print(f"check: loss vectorised {lv.item():.6f} vs loop {ll.item():.6f}; max rel. weight-grad diff {err:.1e}")
     assert abs(lv.item() - ll.item()) < 1e-4 * max(1.0, abs(ll.item())) and err < 1e-3
 
@@ -274,7 +211,7 @@ def bench_epoch(ens, members, rounds, n_queries, batch_size, T, generator):
             "library (train_reward_model)": epoch_library,
         },
         rounds,
-        warmup=False,  # section [1] ran the same forward/backward code on the same shapes
+        warm={"B-Pref loop", "vectorised (tensors)", "library (train_reward_model)"},  # section [1] warmed them
     )
     summary(times, 1.0, "s")
     ratio_line(times, "ratio B-Pref loop / vectorised", "B-Pref loop", "vectorised (tensors)")

@@ -1,0 +1,86 @@
+"""Helpers shared by the benchmark scripts: interleaved timing rounds, paired ratios, the machine,
+and the check that the ensemble and its per-member copies got the same gradients."""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import statistics
+import time
+
+import torch
+
+
+def machine_line() -> str:
+    model = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return (
+        f"machine: nproc={os.cpu_count()}, CPU '{model}', torch {torch.__version__}, "
+        f"torch threads {torch.get_num_threads()}, python {platform.python_version()}, "
+        f"load average {os.getloadavg()[0]:.2f} (other jobs share the machine)"
+    )
+
+
+def interleaved(fns: dict, rounds: int, target_s: float = 0.5, warm: set = frozenset()) -> dict[str, list[float]]:
+    """Per-call seconds, measured in interleaved rounds with the order rotated each round.
+
+    Functions not in ``warm`` are called once first (warm-up, and to size an
+    inner repeat count so that one measurement lasts about ``target_s``).
+    """
+    inner = {}
+    for name, fn in fns.items():
+        if name in warm:
+            inner[name] = 1
+            continue
+        t0 = time.perf_counter()
+        fn()
+        inner[name] = max(1, math.ceil(target_s / max(time.perf_counter() - t0, 1e-9)))
+    names = list(fns)
+    times = {name: [] for name in names}
+    for r in range(rounds):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        for name in order:
+            fn, n = fns[name], inner[name]
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            times[name].append((time.perf_counter() - t0) / n)
+    return times
+
+
+def paired_ratio(times: dict, num: str, den: str) -> float:
+    """Median over rounds of times[num][r] / times[den][r]."""
+    return statistics.median(a / b for a, b in zip(times[num], times[den]))
+
+
+def ratio_line(times: dict, label: str, num: str, den: str, indent: int = 2) -> None:
+    print(f"{' ' * indent}{label:<44} {paired_ratio(times, num, den):.2f}x")
+
+
+def summary(times: dict, unit: float = 1e3, suffix: str = "ms") -> None:
+    width = max(len(n) for n in times)
+    for name, ts in times.items():
+        print(
+            f"  {name:<{width}}  median {statistics.median(ts) * unit:9.2f} {suffix}"
+            f"   (min {min(ts) * unit:.2f}, max {max(ts) * unit:.2f}, n={len(ts)})"
+        )
+
+
+def max_relative_weight_grad_difference(ensemble, members) -> float:
+    """Largest relative difference between the ensemble's weight gradients and those of its
+    per-member ``nn.Sequential`` copies (``ensemble.member_module(i)``) after both ran backward."""
+    err = 0.0
+    for m, member in enumerate(members):
+        linears = [layer for layer in member if isinstance(layer, torch.nn.Linear)]
+        for w, linear in zip(ensemble.weights, linears):
+            ref = linear.weight.grad.T
+            err = max(err, float((w.grad[m] - ref).abs().max() / ref.abs().max().clamp_min(1e-12)))
+    return err
