@@ -42,8 +42,9 @@ class AnnotatedPreferenceLoss(LossModule):
     N counts the annotated pairs of the batch; queries without explanations
     contribute to the preference term only, unless ``structural_scope="all"``,
     which puts every pair of the batch in the structural term (it needs no
-    marks: the structural-only control is ``annotation_coef=0`` with it). With both coefficients 0 no
-    saliency is computed and the loss is exactly the PEBBLE loss.
+    marks: the structural-only control is ``annotation_coef=0`` with it). With
+    both coefficients 0 no saliency is computed and the loss is exactly the
+    PEBBLE loss.
 
     Reads a batch ``[N]`` of :class:`~torchrl_annopref.PreferenceBuffer`
     queries: ``(segment_i, observation)`` ``[N, T, obs]``, ``(segment_i,
@@ -235,16 +236,16 @@ class AnnotatedPreferenceLoss(LossModule):
         if (annotate_saliency or self.structural_coef > 0) and scope.any():
             index = scope.nonzero().squeeze(-1)
             xi = self.saliency_map(observation[index], action[index])  # [E, Ns, 2, T]
-            marked = annotated[index]
+            marked, scope_marks = annotated[index], marks[index]
             if annotate_saliency and marked.any():
                 xi_marked = xi[:, marked]
                 explanation_logits = xi_marked if self.logits == "raw" else self._standardized(xi_marked)
                 out["loss_annotation"] = self.annotation_coef * self._mark_bce(
-                    explanation_logits, marks[index][marked]
+                    explanation_logits, scope_marks[marked]
                 )
             if self.structural_coef > 0:
                 out["loss_structural"] = self.structural_coef * xi.sum(-1).mean()
             with torch.no_grad():
                 out["saliency_mean"] = xi.mean()
-                out["saliency_marked_share"] = (xi * marks[index]).sum() / xi.sum().clamp_min(1e-12)
+                out["saliency_marked_share"] = (xi * scope_marks).sum() / xi.sum().clamp_min(1e-12)
         return TensorDict(out, batch_size=[])
