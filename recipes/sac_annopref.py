@@ -91,6 +91,8 @@ def run(cfg: DictConfig) -> dict:
     learned = cfg.method != "sac"
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    # The run's resolved config beside its metrics, so analysis needs nothing else (recipes/analyze.py).
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     checkpoint_path = run_dir / "checkpoint.pt"
     resume = bool(cfg.resume) and checkpoint_path.exists()
     if cfg.threads:
