@@ -1,0 +1,519 @@
+"""The reward-learning benchmark: is a label worth more with step marks, and do the marks matter?
+
+    python recipes/reward_benchmark.py                     # the default grid: <= 20 min on 2 CPU cores
+    python recipes/reward_benchmark.py --grid smoke        # a minute: one task, two seeds
+    python recipes/reward_benchmark.py --grid full         # paper-sized reward models, 10 seeds (hours)
+    python recipes/reward_benchmark.py --report-only       # tables and figure from an existing results.csv
+
+Each task has a fixed trajectory set (``recipes/data/reward_benchmark/TASK.pt``, every
+transition of a 10k-step SAC run on the true reward, made by ``recipes/reward_dataset.py``),
+so its returns span a random policy's to a partly trained one's. Its episodes are split
+alternately in two halves. A run (task, teacher, condition, seed) draws segment pairs of 50
+steps uniformly from the first half, has a B-Pref teacher label them and an explanation
+oracle mark steps, and adds them in rounds up to each label budget; after every round the
+reward model is trained as the recipe trains it (``train_reward_model``, not reset between
+rounds) and scored on the other half: **held-out preference accuracy** (2000 fixed pairs,
+against the true segment returns, exact ties left out) and the **per-step correlation**
+(Pearson) of the learned with the true reward over every held-out step. The same seed gives
+every condition the same queries, labels, marks' counts and initial weights, so differences
+between conditions are paired.
+
+Conditions: the PEBBLE loss, the two controls (structural-only; random marks, as many per
+segment as the oracle gives) and the explanation-loss variants, each with oracle marks and
+with random marks. Writes ``results.csv`` (one row per run and budget), ``results.md``
+(tables with stratified-bootstrap 95% intervals and plain verdicts) and
+``reward_benchmark.png`` (both scores against the number of labels) into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import multiprocessing
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from reward_dataset import load_trajectories
+from torchrl_annopref import (
+    AnnotatedPreferenceLoss,
+    PreferenceBuffer,
+    RewardModelEnsemble,
+    ScriptedTeacher,
+    TrajectoryBuffer,
+    make_reward_optimizer,
+    train_reward_model,
+)
+from torchrl_annopref.evaluation import bootstrap_ci
+from torchrl_annopref.teachers import (
+    GroundTruthOracle,
+    IntegratedGradientsOracle,
+    MarkRestrictions,
+    RandomMarks,
+    load_expert_critic,
+)
+
+DATA = Path(__file__).resolve().parent / "data" / "reward_benchmark"
+SEGMENT_LENGTH = 50
+TEST_PAIRS = 2000
+TEST_SEED = 12345  # the held-out pairs are the same for every run of a task
+
+
+# -- what is compared -------------------------------------------------------------------
+@dataclass(frozen=True)
+class Condition:
+    """A reward loss (options of AnnotatedPreferenceLoss on top of the grid's) and the marks it gets.
+
+    marks: ``none`` (no step is marked), ``oracle`` (the ground-truth oracle: the 10% of steps
+    whose true reward most separates the pair), ``random`` (the oracle's count per segment, at
+    random steps), ``humanlike`` (the oracle's choice as a person would mark it: at most two
+    contiguous spans, each chosen step missed with probability 0.2, a stray mark on 2% of the
+    others) or ``ig`` (Integrated Gradients of the task's expert critic).
+    """
+
+    loss: dict = field(default_factory=dict)
+    marks: str = "oracle"
+
+
+PEBBLE = {"annotation_coef": 0.0, "structural_coef": 0.0}
+STANDARDIZED = {"logits": "standardized"}
+CONTRIBUTION = {"explanation": "contribution", "structural_coef": 0.0}
+CONDITIONS = {
+    "pebble": Condition(PEBBLE, "none"),
+    "structural_only": Condition({"annotation_coef": 0.0, "structural_scope": "all"}, "none"),
+    "paper": Condition({}),
+    "paper+random": Condition({}, "random"),
+    "standardized": Condition(STANDARDIZED),
+    "standardized+random": Condition(STANDARDIZED, "random"),
+    "contribution": Condition(CONTRIBUTION),
+    "contribution+random": Condition(CONTRIBUTION, "random"),
+}
+ABLATIONS = {  # the costliest first
+    "paper smoothgrad K=16": Condition({"saliency": "smoothgrad", "smoothgrad_samples": 16}),
+    "paper integrated_gradients": Condition({"saliency": "integrated_gradients", "ig_steps": 8}),
+    "paper a1=0.1": Condition({"annotation_coef": 0.1}),
+    "paper a1=1": Condition({"annotation_coef": 1.0}),
+    "paper a2=0": Condition({"structural_coef": 0.0}),
+    "paper a2=0.5": Condition({"structural_coef": 0.5}),
+    "paper smoothgrad K=1": Condition({"saliency": "smoothgrad", "smoothgrad_samples": 1}),
+    "paper humanlike marks": Condition({}, "humanlike"),
+    "contribution humanlike marks": Condition(CONTRIBUTION, "humanlike"),
+    "paper ig-oracle marks": Condition({}, "ig"),
+    "standardized ig-oracle marks": Condition(STANDARDIZED, "ig"),
+    "contribution ig-oracle marks": Condition(CONTRIBUTION, "ig"),
+    "contribution a1=1": Condition({**CONTRIBUTION, "annotation_coef": 1.0}),
+    "contribution a2=0.1": Condition({**CONTRIBUTION, "structural_coef": 0.1}),
+}
+ALL_CONDITIONS = {**CONDITIONS, **ABLATIONS}
+TEACHERS = ("oracle", "noisy", "mistake", "skip", "equal", "myopic")
+TEACHER_CONDITIONS = ("pebble", "paper", "contribution")
+
+
+@dataclass
+class Grid:
+    """Which runs to make, and the reward model every run trains."""
+
+    tasks: list[str]
+    seeds: int
+    budgets: list[int]
+    conditions: list[str]
+    teachers: list[str] = field(default_factory=lambda: ["oracle"])
+    teacher_conditions: list[str] = field(default_factory=list)
+    teacher_seeds: int = 0
+    ablations: list[str] = field(default_factory=list)
+    ablation_task: str = "walker-walk"
+    ablation_budgets: list[int] = field(default_factory=list)
+    members: int = 1
+    hidden: int = 64
+    depth: int = 2
+    saliency: str = "gradient"
+    steps_per_round: int = 50
+
+
+TASKS = ["walker-walk", "cheetah-run", "cartpole-swingup"]
+BUDGETS = [25, 100, 300, 700]
+GRIDS = {
+    "smoke": Grid(tasks=["walker-walk"], seeds=2, budgets=[25, 50], conditions=["pebble", "structural_only", "paper", "contribution"]),
+    "default": Grid(
+        tasks=TASKS, seeds=5, budgets=BUDGETS, conditions=list(CONDITIONS),
+        teachers=list(TEACHERS[1:]), teacher_conditions=list(TEACHER_CONDITIONS), teacher_seeds=3,
+        ablations=list(ABLATIONS), ablation_budgets=[25, 100],
+    ),
+    "full": Grid(
+        tasks=TASKS, seeds=10, budgets=BUDGETS, conditions=list(CONDITIONS),
+        teachers=list(TEACHERS[1:]), teacher_conditions=list(TEACHER_CONDITIONS), teacher_seeds=10,
+        ablations=list(ABLATIONS), ablation_budgets=BUDGETS, members=3, hidden=300, depth=3,
+        saliency="smoothgrad",
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    teacher: str
+    condition: str
+    seed: int
+    budgets: tuple[int, ...]
+
+
+def jobs(grid: Grid) -> list[Job]:
+    """Every run of the grid: the ablations (the costliest first, so two workers finish together),
+    the conditions under the oracle teacher, then the other teachers."""
+    out = []
+    if grid.ablation_task in grid.tasks:
+        out += [Job(grid.ablation_task, "oracle", c, s, tuple(grid.ablation_budgets))
+                for c in grid.ablations for s in range(grid.seeds)]
+    out += [Job(t, "oracle", c, s, tuple(grid.budgets)) for t in grid.tasks for c in grid.conditions for s in range(grid.seeds)]
+    out += [
+        Job(t, teacher, c, s, tuple(grid.budgets))
+        for t in grid.tasks for teacher in grid.teachers if teacher != "oracle"
+        for c in grid.teacher_conditions for s in range(grid.teacher_seeds)
+    ]
+    return out
+
+
+# -- one task's data ---------------------------------------------------------------------
+@dataclass
+class TaskData:
+    """A task's trajectory set split in two: queries come from ``train``, scores from ``test``."""
+
+    env: dict
+    train: TensorDict  # transitions of the even episodes
+    test_pairs: TensorDict  # [TEST_PAIRS] segment pairs from the odd episodes
+    test_steps: TensorDict  # every step of the odd episodes
+    mean_episode_return: float  # of the training half: the teacher's margin
+
+    @classmethod
+    def load(cls, task: str) -> TaskData:
+        """The task's shipped trajectory set, ``DATA/TASK.pt``."""
+        path = DATA / f"{task}.pt"
+        if not path.exists():
+            raise FileNotFoundError(f"no trajectory set for {task!r}: {path} (make one with recipes/reward_dataset.py).")
+        return cls.from_transitions(*load_trajectories(path))
+
+    @classmethod
+    def from_transitions(cls, transitions: TensorDict, env: dict) -> TaskData:
+        """Splits ``transitions`` [N] (the layout of :func:`load_trajectories`) by alternate episodes."""
+        done = transitions["next", "done"].reshape(-1)
+        episode = torch.cumsum(done, 0) - done.long()  # the episode index of every step
+        train, test = transitions[episode % 2 == 0], transitions[episode % 2 == 1]
+        # Each held-out pair carries the indices of its steps, so scoring needs the model on the steps only.
+        test.set("step_index", torch.arange(test.batch_size[0]))
+        test_buffer = TrajectoryBuffer(1000, SEGMENT_LENGTH, seed=TEST_SEED, extra_keys=["step_index"])
+        test_buffer.extend(test)
+        train_buffer = TrajectoryBuffer(1000, SEGMENT_LENGTH)
+        train_buffer.extend(train)
+        return cls(env, train, test_buffer.sample(TEST_PAIRS), test, float(train_buffer.episode_returns().mean()))
+
+
+# -- one run ------------------------------------------------------------------------------
+def make_oracle(kind: str, task: TaskData, seed: int, obs_dim: int, act_dim: int):
+    """The explainer that writes the marks of a condition, or None for ``marks="none"``."""
+    restrictions = MarkRestrictions(fraction=0.1)
+    if kind == "humanlike":
+        restrictions = MarkRestrictions(fraction=0.1, num_spans=2, miss_prob=0.2, stray_prob=0.02)
+    if kind == "none":
+        return None
+    if kind == "ig":
+        critic = load_expert_critic(DATA / f"{task.env['name']}_expert.pt", observation_dim=obs_dim,
+                                    action_dim=act_dim, env_name=task.env["name"])
+        return IntegratedGradientsOracle(critic, restrictions, seed=seed)
+    oracle = GroundTruthOracle(restrictions, seed=seed)
+    return nn.Sequential(oracle, RandomMarks(seed=seed + 1)) if kind == "random" else oracle
+
+
+def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float]:
+    """(held-out preference accuracy, per-step Pearson correlation of learned and true reward)."""
+    pairs, steps = task.test_pairs, task.test_steps
+    with torch.no_grad():
+        r = ensemble.member_rewards(steps["observation"], steps["action"]).mean(0)  # [S]
+    true_steps = steps["next", "reward"].reshape(-1)
+    index = torch.stack([pairs["segment_0", "step_index"], pairs["segment_1", "step_index"]], 1)  # [P, 2, T]
+    learned, true = r[index].sum(-1), true_steps[index].sum(-1)  # [P, 2]
+    decisive = true[:, 0] != true[:, 1]
+    accuracy = ((learned[:, 1] > learned[:, 0]) == (true[:, 1] > true[:, 0]))[decisive].float().mean()
+    x = torch.stack([r, true_steps])
+    # A constant learned reward carries no information: correlation 0 rather than NaN.
+    correlation = 0.0 if x[0].std() == 0 else float(torch.corrcoef(x)[0, 1])
+    return float(accuracy), correlation
+
+
+def run_job(job: Job, grid: Grid, task: TaskData) -> list[dict]:
+    """Trains one reward model through the job's budgets; one row of scores per budget."""
+    condition = ALL_CONDITIONS[job.condition]
+    obs_dim, act_dim = task.train["observation"].shape[-1], task.train["action"].shape[-1]
+    queries = TrajectoryBuffer(1000, SEGMENT_LENGTH, seed=job.seed)
+    queries.extend(task.train)
+    teacher = ScriptedTeacher.from_preset(job.teacher, seed=job.seed)
+    episode_steps = math.ceil(1000 / task.env["frame_skip"])
+    teacher.update_thresholds(task.mean_episode_return, SEGMENT_LENGTH, episode_steps)
+    oracle = make_oracle(condition.marks, task, job.seed, obs_dim, act_dim)
+    buffer = PreferenceBuffer(max(job.budgets))
+    ensemble = RewardModelEnsemble(obs_dim, act_dim, num_members=grid.members, num_cells=grid.hidden,
+                                   depth=grid.depth, seed=job.seed)
+    generator = torch.Generator().manual_seed(job.seed)
+    loss = AnnotatedPreferenceLoss(ensemble, **{"saliency": grid.saliency, **condition.loss}, generator=generator)
+    optimizer = make_reward_optimizer(loss)
+    rows, start = [], time.perf_counter()
+    for budget in job.budgets:
+        for _ in range(100):  # the skip teacher drops some pairs: ask again until the budget is met
+            if len(buffer) >= budget:
+                break
+            labelled = teacher(queries.sample(budget - len(buffer)))
+            if oracle is not None and labelled.shape[0] > 0:
+                labelled = oracle(labelled)
+            if labelled.shape[0] > 0:
+                buffer.extend(labelled)
+        batches = math.ceil(len(buffer) / 32)
+        train_reward_model(loss, buffer, optimizer, max_epochs=math.ceil(grid.steps_per_round / batches),
+                           generator=generator)
+        accuracy, correlation = scores(ensemble, task)
+        rows.append({"task": job.task, "teacher": job.teacher, "condition": job.condition, "seed": job.seed,
+                     "labels": len(buffer), "accuracy": accuracy, "correlation": correlation,
+                     "seconds": time.perf_counter() - start})
+    return rows
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(grid: Grid) -> None:
+    torch.set_num_threads(1)  # one run per core: faster than two threads per run at these sizes
+    _WORKER["grid"], _WORKER["tasks"] = grid, {}
+
+
+def _run_in_worker(job: Job) -> list[dict]:
+    tasks = _WORKER["tasks"]
+    if job.task not in tasks:
+        tasks[job.task] = TaskData.load(job.task)
+    return run_job(job, _WORKER["grid"], tasks[job.task])
+
+
+FIELDS = ["task", "teacher", "condition", "seed", "labels", "accuracy", "correlation", "seconds"]
+
+
+def run_grid(grid: Grid, out: Path, workers: int) -> list[dict]:
+    """Runs every job (``workers`` processes), appending rows to ``out/results.csv`` as jobs finish."""
+    todo = jobs(grid)
+    for task in {j.task for j in todo}:
+        TaskData.load(task)  # fail before starting anything if a trajectory set is missing
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.csv"
+    rows = []
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        start = time.perf_counter()
+        with multiprocessing.get_context("spawn").Pool(workers, _init_worker, (grid,)) as pool:
+            for i, job_rows in enumerate(pool.imap_unordered(_run_in_worker, todo), 1):
+                writer.writerows(job_rows)
+                f.flush()
+                rows += job_rows
+                last = job_rows[-1]
+                print(f"[{i}/{len(todo)} {time.perf_counter() - start:6.0f}s] {last['task']} {last['teacher']} "
+                      f"{last['condition']} seed {last['seed']}: accuracy {last['accuracy']:.3f}, "
+                      f"correlation {last['correlation']:.3f} at {last['labels']} labels", flush=True)
+    return rows
+
+
+# -- report -------------------------------------------------------------------------------
+def read_rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        for key in ("seed", "labels"):
+            row[key] = int(row[key])
+        for key in ("accuracy", "correlation", "seconds"):
+            row[key] = float(row[key])
+    return rows
+
+
+def _by_seed(rows, metric, **where) -> dict[int, float]:
+    """{seed: the metric averaged over the matching rows} (over the budgets, unless ``labels`` is given)."""
+    out = {}
+    for r in rows:
+        if all(r[k] == v for k, v in where.items()):
+            out.setdefault(r["seed"], []).append(r[metric])
+    return {s: float(np.mean(v)) for s, v in out.items()}
+
+
+def _paired_differences(rows, metric, condition, baseline, **where) -> dict[int, float]:
+    """{seed: condition - baseline}, for the seeds both have."""
+    a = _by_seed(rows, metric, condition=condition, **where)
+    b = _by_seed(rows, metric, condition=baseline, **where)
+    return {s: a[s] - b[s] for s in sorted(set(a) & set(b))}
+
+
+def _mean_ci(values) -> tuple[float, float, float]:
+    """Mean over seeds with a 95% bootstrap interval (one task: the stratified bootstrap is the plain one)."""
+    values = np.asarray(values, dtype=float).reshape(-1, 1)
+    return bootstrap_ci(lambda x: float(x.mean()), values)
+
+
+def _fmt(estimate, low, high) -> str:
+    return f"{estimate:.3f} [{low:.3f}, {high:.3f}]"
+
+
+def _verdict(low: float, high: float) -> str:
+    if low > 0:
+        return "better"
+    if high < 0:
+        return "worse"
+    return "no difference shown"
+
+
+METRICS = {"accuracy": "held-out preference accuracy", "correlation": "per-step reward correlation"}
+
+
+def write_report(rows: list[dict], out: Path, command: str) -> None:
+    """``results.md`` and ``reward_benchmark.png`` from the rows of :func:`run_grid`."""
+    lines = [f"# Reward-learning benchmark\n\nMade by `{command}`; {len(rows)} rows of `results.csv`.",
+             "Intervals: 95% percentile bootstrap over seeds. Differences are paired by seed "
+             "(the same queries, labels and initial weights), averaged over the label budgets unless a budget is named.\n"]
+    oracle_rows = [r for r in rows if r["teacher"] == "oracle"]
+    main = [c for c in CONDITIONS if any(r["condition"] == c for r in oracle_rows)]
+    tasks = [t for t in TASKS if any(r["task"] == t for r in oracle_rows)] or sorted({r["task"] for r in rows})
+    for metric, title in METRICS.items():
+        budgets = sorted({r["labels"] for r in oracle_rows if r["condition"] in main})
+        lines.append(f"## {title} (oracle teacher)\n")
+        for task in tasks:
+            lines.append(f"**{task}**\n")
+            lines.append("| condition | " + " | ".join(f"{b} labels" for b in budgets) + " |")
+            lines.append("|---|" + "---|" * len(budgets))
+            for c in main:
+                cells = []
+                for b in budgets:
+                    values = list(_by_seed(oracle_rows, metric, task=task, condition=c, labels=b).values())
+                    cells.append(_fmt(*_mean_ci(values)) if values else "")
+                lines.append(f"| {c} | " + " | ".join(cells) + " |")
+            lines.append("")
+    lines.append("## Verdicts (oracle teacher, mean over budgets, paired by seed)\n")
+    lines.append("| task | metric | comparison | difference [95% CI] | verdict |")
+    lines.append("|---|---|---|---|---|")
+    for task in tasks:
+        for metric in METRICS:
+            for c in main:
+                baselines = ["pebble", "structural_only", f"{c}+random"]
+                for baseline in baselines[:1] if c == "structural_only" else baselines:
+                    d = _paired_differences(oracle_rows, metric, c, baseline, task=task)
+                    if c not in ("pebble", baseline) and not c.endswith("+random") and len(d) >= 2:
+                        ci = _mean_ci(list(d.values()))
+                        lines.append(f"| {task} | {metric} | {c} − {baseline} | {_fmt(*ci)} | {_verdict(ci[1], ci[2])} |")
+    lines.append("")
+    teachers = [t for t in TEACHERS if t != "oracle" and any(r["teacher"] == t for r in rows)]
+    if teachers:
+        lines.append("## Teachers: difference to PEBBLE (mean over tasks and budgets, paired by seed)\n")
+        lines.append("| teacher | condition | accuracy difference | correlation difference |")
+        lines.append("|---|---|---|---|")
+        for teacher in teachers:
+            for c in TEACHER_CONDITIONS[1:]:
+                cells = [_teacher_cell(rows, metric, tasks, teacher, c) for metric in METRICS]
+                lines.append(f"| {teacher} | {c} | " + " | ".join(cells) + " |")
+        lines.append("")
+    ablations = [c for c in ABLATIONS if any(r["condition"] == c for r in rows)]
+    if ablations:
+        task = next(r["task"] for r in rows if r["condition"] in ablations)
+        budgets = sorted({r["labels"] for r in rows if r["condition"] in ablations})
+        for metric, title in METRICS.items():
+            lines.append(f"## Ablations on {task}: {title}\n")
+            lines.append("| condition | " + " | ".join(f"{b} labels" for b in budgets) + " |")
+            lines.append("|---|" + "---|" * len(budgets))
+            for c in ["pebble", "structural_only", "paper", "standardized", "contribution", *ablations]:
+                values = [list(_by_seed(rows, metric, task=task, teacher="oracle", condition=c, labels=b).values())
+                          for b in budgets]
+                if any(values):
+                    lines.append(f"| {c} | " + " | ".join(_fmt(*_mean_ci(v)) if v else "" for v in values) + " |")
+            lines.append("")
+    (out / "results.md").write_text("\n".join(lines))
+    plot_labels_curves(oracle_rows, main, tasks, out / "reward_benchmark.png")
+
+
+def _teacher_cell(rows, metric, tasks, teacher, condition) -> str:
+    """Mean over tasks of the per-seed paired difference to PEBBLE; tasks are the bootstrap's strata."""
+    columns = [list(_paired_differences(rows, metric, condition, "pebble", task=t, teacher=teacher).values()) for t in tasks]
+    n = min(len(c) for c in columns)
+    if n < 2:
+        return ""
+    return _fmt(*bootstrap_ci(lambda x: float(x.mean()), np.array([c[:n] for c in columns]).T))
+
+
+def plot_labels_curves(rows, conditions, tasks, path: Path) -> None:
+    """Score against labels, one panel per task and metric, one line per condition with its 95% band."""
+    import matplotlib
+    import matplotlib.ticker
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 7), squeeze=False, sharex=True)
+    colours = plt.get_cmap("tab10")
+    for j, task in enumerate(tasks):
+        for i, (metric, title) in enumerate(METRICS.items()):
+            ax = axes[i, j]
+            for k, c in enumerate(conditions):
+                budgets = sorted({r["labels"] for r in rows if r["task"] == task and r["condition"] == c})
+                stats = [_mean_ci(list(_by_seed(rows, metric, task=task, condition=c, labels=b).values())) for b in budgets]
+                if not stats:
+                    continue
+                mean, low, high = np.array(stats).T
+                style = "--" if c.endswith("+random") else "-"
+                colour = colours(k // 2 + 1 if c not in ("pebble", "structural_only") else (0 if c == "pebble" else 7))
+                ax.plot(budgets, mean, style, color=colour, label=c, marker="o", markersize=3)
+                ax.fill_between(budgets, low, high, color=colour, alpha=0.12)
+            ax.set_xscale("log")
+            ax.set_xticks(sorted({r["labels"] for r in rows if r["task"] == task}))
+            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+            ax.set_title(f"{task}: {title}", fontsize=9)
+            ax.set_xlabel("labels (log scale)")
+            ax.grid(alpha=0.3)
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=min(len(names), 8), fontsize=8, frameon=False)
+    fig.suptitle("Reward learning from preferences: mean over seeds, 95% bootstrap band "
+                 "(dashed: the same loss with random marks)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--grid", choices=sorted(GRIDS), default="default")
+    parser.add_argument("--tasks", nargs="+", help="override the grid's tasks")
+    parser.add_argument("--seeds", type=int, help="override the grid's seeds")
+    parser.add_argument("--workers", type=int, default=2, help="parallel runs (one thread each). Default 2")
+    parser.add_argument("--out", type=Path, default=Path("results/reward_benchmark"))
+    parser.add_argument("--report-only", action="store_true", help="rewrite the report from OUT/results.csv")
+    args = parser.parse_args(argv)
+    grid = GRIDS[args.grid]
+    if args.tasks:
+        unknown = [t for t in args.tasks if not (DATA / f"{t}.pt").exists()]
+        if unknown:
+            parser.error(f"no trajectory set for {unknown} in {DATA}; available: {sorted(p.stem for p in DATA.glob('*-*.pt') if not p.stem.endswith('_expert'))}")
+        grid.tasks = args.tasks
+    if args.seeds:
+        grid.seeds = args.seeds
+    # The report names the command that made results.csv, also when it is rewritten with --report-only.
+    command_file = args.out / "command.txt"
+    if args.report_only:
+        rows = read_rows(args.out / "results.csv")
+        command = command_file.read_text() if command_file.exists() else "(unknown)"
+    else:
+        command = " ".join(["python recipes/reward_benchmark.py", *(argv if argv is not None else sys.argv[1:])])
+        args.out.mkdir(parents=True, exist_ok=True)
+        command_file.write_text(command)
+        rows = run_grid(grid, args.out, args.workers)
+    write_report(rows, args.out, command)
+    print(f"wrote {args.out / 'results.md'} and {args.out / 'reward_benchmark.png'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,178 @@
+"""The reward-learning benchmark: its data, its scores, paired runs and its report."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+import reward_benchmark as rb  # noqa: E402
+from reward_dataset import load_trajectories, save_trajectories  # noqa: E402
+
+from torchrl_annopref import RewardModelEnsemble  # noqa: E402
+
+EPISODES, LENGTH, OBS, ACT = 8, 60, 3, 2
+ENV = {"name": "toy", "frame_skip": 10}
+
+
+def toy_transitions(seed=0) -> TensorDict:
+    """Episodes of 60 steps whose true reward is the first observation feature."""
+    g = torch.Generator().manual_seed(seed)
+    n = EPISODES * LENGTH
+    obs = torch.randn(n, OBS, generator=g)
+    done = (torch.arange(n) % LENGTH == LENGTH - 1).unsqueeze(-1)
+    return TensorDict({
+        "observation": obs, "action": torch.randn(n, ACT, generator=g),
+        "next": {"reward": obs[:, :1].clone(), "done": done, "terminated": torch.zeros_like(done), "truncated": done},
+    }, batch_size=[n])
+
+
+@pytest.fixture(scope="module")
+def task():
+    return rb.TaskData.from_transitions(toy_transitions(), ENV)
+
+
+TINY = rb.Grid(tasks=["toy"], seeds=2, budgets=[4, 8], conditions=["pebble", "paper"], hidden=8, steps_per_round=3)
+
+
+def test_split_alternates_episodes_and_test_pairs_lie_in_held_out_episodes(task):
+    assert task.train.batch_size[0] == task.test_steps.batch_size[0] == EPISODES * LENGTH // 2
+    # Even episodes train, odd ones test: episode 0 starts the training half, episode 1 the held-out one.
+    full = toy_transitions()
+    assert torch.equal(task.train["observation"][:LENGTH], full["observation"][:LENGTH])
+    assert torch.equal(task.test_steps["observation"][:LENGTH], full["observation"][LENGTH:2 * LENGTH])
+    index = task.test_pairs["segment_0", "step_index"]
+    assert torch.equal(task.test_pairs["segment_0", "observation"], task.test_steps["observation"][index])
+    assert task.mean_episode_return == pytest.approx(float(task.train["next", "reward"].sum()) / (EPISODES // 2))
+
+
+def test_scores_match_an_independent_computation(task):
+    ensemble = RewardModelEnsemble(OBS, ACT, num_members=2, num_cells=8, depth=1, seed=3)
+    accuracy, correlation = rb.scores(ensemble, task)
+    members = [ensemble.member_module(i) for i in range(2)]
+
+    def reward(obs, act):  # the members as plain nn.Sequential, averaged
+        x = torch.cat([obs, act], -1)
+        return torch.stack([m(x).squeeze(-1) for m in members]).mean(0)
+
+    with torch.no_grad():
+        pairs = task.test_pairs
+        learned = [reward(pairs[s, "observation"], pairs[s, "action"]).sum(-1) for s in ("segment_0", "segment_1")]
+        true = [pairs[s, "env_reward"].sum(-1) for s in ("segment_0", "segment_1")]
+        steps = reward(task.test_steps["observation"], task.test_steps["action"]).numpy()
+    agree = [(l1 > l0) == (t1 > t0) for l0, l1, t0, t1 in zip(*learned, *true) if t0 != t1]
+    assert accuracy == pytest.approx(np.mean(agree), abs=1e-6)
+    expected = np.corrcoef(steps, task.test_steps["next", "reward"].reshape(-1).numpy())[0, 1]
+    assert correlation == pytest.approx(expected, abs=1e-5)
+
+
+def test_a_run_reaches_every_budget_and_is_reproducible(task):
+    job = rb.Job("toy", "skip", "paper", 0, (4, 8))  # the skip teacher drops pairs: asked again
+    rows = rb.run_job(job, TINY, task)
+    assert [r["labels"] for r in rows] == [4, 8]
+    again = rb.run_job(job, TINY, task)
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "seconds"} for r in rs]  # noqa: E731
+    assert strip(rows) == strip(again)
+
+
+def test_conditions_of_one_seed_see_the_same_labels(task, monkeypatch):
+    stored = {}
+    original = rb.PreferenceBuffer.extend
+
+    def spy(self, queries):
+        stored.setdefault(spy.condition, []).append(queries.clone())
+        return original(self, queries)
+
+    monkeypatch.setattr(rb.PreferenceBuffer, "extend", spy)
+    for condition in ("pebble", "paper", "paper+random"):
+        spy.condition = condition
+        rb.run_job(rb.Job("toy", "noisy", condition, 1, (4, 8)), TINY, task)
+    first = [torch.cat([q["segment_0", "observation"] for q in stored[c]]) for c in stored]
+    labels = [torch.cat([q["preference"] for q in stored[c]]) for c in stored]
+    assert all(torch.equal(first[0], f) for f in first) and all(torch.equal(labels[0], y) for y in labels)
+    marks = {c: torch.cat([q["segment_0", "explanation"] for q in stored[c]]) for c in ("paper", "paper+random")}
+    assert torch.equal(marks["paper"].sum(-1), marks["paper+random"].sum(-1))  # same counts
+    assert not torch.equal(marks["paper"], marks["paper+random"])  # other steps
+    assert "explanation" not in stored["pebble"][0]["segment_0"].keys()  # PEBBLE gets no marks
+
+
+def test_grid_jobs_cover_conditions_teachers_and_ablations():
+    grid = rb.Grid(tasks=["a", "b"], seeds=2, budgets=[5], conditions=["pebble", "paper"], teachers=["noisy"],
+                   teacher_conditions=["pebble"], teacher_seeds=1, ablations=["paper a1=1"], ablation_task="a",
+                   ablation_budgets=[3])
+    jobs = rb.jobs(grid)
+    assert len(jobs) == 2 * 2 * 2 + 2 * 1 * 1 * 1 + 1 * 2
+    assert len(set(jobs)) == len(jobs)
+    assert {j.budgets for j in jobs if j.condition == "paper a1=1"} == {(3,)}
+
+
+def rows_for(values: dict[str, list[float]], labels=(25, 100)) -> list[dict]:
+    return [
+        {"task": "walker-walk", "teacher": "oracle", "condition": c, "seed": s, "labels": b,
+         "accuracy": v + 0.01 * b, "correlation": v, "seconds": 1.0}
+        for c, per_seed in values.items() for s, v in enumerate(per_seed) for b in labels
+    ]
+
+
+def test_report_pairs_by_seed_and_says_the_verdict(tmp_path):
+    rows = rows_for({
+        "pebble": [0.5, 0.6, 0.7, 0.8],
+        "structural_only": [0.6, 0.7, 0.8, 0.9],  # +0.1 for every seed
+        "paper": [0.6, 0.7, 0.8, 0.9],
+        "paper+random": [0.6, 0.7, 0.8, 0.9],
+        "contribution": [0.4, 0.5, 0.6, 0.7],  # -0.1 for every seed
+    })
+    rb.write_report(rows, tmp_path, "python recipes/reward_benchmark.py --test")
+    text = (tmp_path / "results.md").read_text()
+    assert "| walker-walk | correlation | structural_only − pebble | 0.100 [0.100, 0.100] | better |" in text
+    assert "| walker-walk | correlation | paper − paper+random | 0.000 [0.000, 0.000] | no difference shown |" in text
+    assert "| walker-walk | accuracy | contribution − pebble | -0.100 [-0.100, -0.100] | worse |" in text
+    # The per-budget table: the mean over seeds at 25 labels is 0.65 + 0.25 for PEBBLE's accuracy.
+    assert "| pebble | 0.900 [" in text
+    assert (tmp_path / "reward_benchmark.png").stat().st_size > 10_000
+
+
+def test_dataset_round_trip_and_refusals(tmp_path):
+    transitions = toy_transitions()
+    run_dir = tmp_path / "run"
+    replay = ReplayBuffer(storage=LazyTensorStorage(1000))
+    replay.extend(transitions)
+    run_dir.mkdir()
+    replay.dumps(run_dir / "replay_buffer")
+    cfg = {"method": "sac", "seed": 0, "env": ENV, "replay_buffer": {"size": 1000}, "optim": {"batch_size": 4},
+           "collector": {"total_frames": len(transitions)}}
+    OmegaConf.save(cfg, run_dir / "config.yaml")
+    save_trajectories(run_dir, tmp_path / "toy.pt")
+    loaded, env = load_trajectories(tmp_path / "toy.pt")
+    assert env == ENV
+    assert (loaded == transitions.select(*loaded.keys(True, True))).all()
+    OmegaConf.save({**cfg, "method": "pebble"}, run_dir / "config.yaml")
+    with pytest.raises(ValueError, match="method=pebble run; the benchmark needs the true rewards"):
+        save_trajectories(run_dir, tmp_path / "x.pt")
+    with pytest.raises(FileNotFoundError, match="config.yaml is missing"):
+        save_trajectories(tmp_path, tmp_path / "x.pt")
+
+
+def test_cli_names_a_missing_trajectory_set(capsys):
+    with pytest.raises(SystemExit):
+        rb.main(["--tasks", "no-such-task"])
+    assert "no trajectory set for ['no-such-task']" in capsys.readouterr().err
+
+
+def test_shipped_trajectory_sets_load():
+    for path in sorted(rb.DATA.glob("*.pt")):
+        if path.stem.endswith("_expert"):
+            continue
+        task = rb.TaskData.load(path.stem)
+        assert task.test_pairs.batch_size[0] == rb.TEST_PAIRS
+        returns = task.train["next", "reward"].reshape(-1, 1000 // task.env["frame_skip"]).sum(-1)
+        assert returns.max() > 2 * returns.min() + 1  # the set spans stages of training
