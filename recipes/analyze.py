@@ -360,7 +360,9 @@ def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
             if i == nrows - 1:
                 ax.set_xlabel(step_label(grid) if x == "step" else "labels given (feedback/labels)")
     what = "against training steps" if x == "step" else "against the labels given (until the last label)"
-    fig.suptitle(f"Mean evaluation score over seeds {what} (band: 95% bootstrap CI over seeds)")
+    # Wrapped: a one-panel figure is narrower than the title.
+    fig.suptitle(f"Mean evaluation score over seeds {what}\n(band: 95% bootstrap CI over seeds)",
+                 fontsize=10 if ncols > 1 else 8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
