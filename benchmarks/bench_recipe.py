@@ -1,98 +1,342 @@
-"""Env steps/s of the recipe against a plain TorchRL SAC loop, side by side in one process.
+"""Env steps/s of the recipe against TorchRL's own SAC example, side by side.
 
-    python benchmarks/bench_recipe.py [--frames 3000] [--init 500]
+    python benchmarks/bench_recipe.py [--frames 4000] [--init 1000] [--rounds 3] [--loops example,sac,annopref]
 
-1. baseline: a plain TorchRL SAC loop (Collector, ReplayBuffer on
-   LazyTensorStorage, SACLoss, SoftUpdate) with the recipe's env, networks,
-   batch and update ratio (one update per env step);
-2. ``method=sac`` of ``recipes/sac_annopref.py``;
-3. ``method=annopref`` (state-entropy pre-training, feedback rounds with
-   SmoothGrad, relabelling) on the same schedule.
+Loops (``--loops``, comma-separated):
 
-All use the quick preset's sizes (256x2 nets, batch 256). Every run has the
-same random seed steps; the steps/s are over the whole run, start-up excluded.
+- ``example``: TorchRL's SAC example (``sota-implementations/sac/sac.py`` and
+  ``utils.py`` in TorchRL's repository; it is not in the pip package),
+  re-created here with its structure: a ``Collector`` over
+  ``ParallelEnv(1, serial_for_single=True)`` with the example's transforms
+  (``InitTracker``, ``StepCounter``, ``DoubleToFloat``, ``RewardSum``), its
+  actor and Q networks built as it builds them, ``SACLoss`` + ``SoftUpdate``,
+  its three Adams grouped by ``group_optimizers``, a ``TensorDictReplayBuffer``
+  on ``LazyTensorStorage`` with ``prefetch=3``, and its per-iteration loop
+  (collect ``frames_per_batch`` frames, extend, ``frames_per_batch x UTD``
+  updates each ``.clone()``-d into a losses TensorDict, the episode-reward and
+  loss metrics). Left out: logging backends, video, the eval env (its
+  evaluation every 25k frames never falls inside these runs) and ``timeit``'s
+  printing. The env is the recipe's (DMC walker-walk, ``env.frame_skip`` of
+  the quick preset), not the example's gym default.
+- ``example-compile``: the same with the example's ``compile.compile=True``
+  (``compile_with_warmup`` of the update and a compiled collector policy).
+- ``sac``, ``annopref``: ``recipes/sac_annopref.py preset=quick`` with ``method=sac`` /
+  ``method=annopref`` (state-entropy pre-training, feedback rounds with
+  SmoothGrad, relabelling, the learned reward on every step), as the preset
+  runs them: ``optim.fast_update`` and ``optim.compile`` on.
+- ``sac-eager``, ``annopref-eager``: the same with ``optim.compile=false``;
+  ``sac-slow``, ``annopref-slow``: with ``optim.fast_update=false`` too (the
+  update as SACLoss, SoftUpdate and for-loop Adam compute it, as before).
+
+``--updates`` instead times ``SACAgent.update`` alone, in one process, for the
+three update paths at the quick preset's sizes and at the paper's (1024x2 nets,
+batch 512), interleaved, in CPU time.
+
+All use the quick preset's sizes (256x2 nets, batch 256, UTD 1, replay
+capacity 100k, one env) and seed frames ``--init``. Every loop runs in its own
+fresh process with 1 torch thread; the loops are interleaved over ``--rounds``
+rounds (order rotated each round) and the ratios are medians of per-round
+ratios, so drifts in the load of the shared machine cancel.
+
+What is timed (start-up, the random seed frames and the end excluded):
+
+- recipe: from the step ``--init`` (the first SAC update) to the last logged
+  step before ``--frames`` (the final evaluation and checkpoint excluded), by
+  the wall clock at the recipe's own metrics rows (every 250 steps, one quick
+  episode). For ``annopref`` this window holds the state-entropy pre-training
+  (``--init`` steps), the feedback rounds (every 1500 steps from the end of
+  pre-training, as in the preset) and the learned reward on every step.
+- example: every iteration after its first update burst, i.e. iterations
+  2..N of ``frames_per_batch`` policy steps + as many updates each.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
+import os
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import torch
-
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
-
-from hydra import compose, initialize_config_dir  # noqa: E402
-from torchrl.collectors import Collector  # noqa: E402
-
-from sac_annopref import run  # noqa: E402
-from utils import SACAgent, env_dims, make_env, make_replay_buffer  # noqa: E402
+HERE = Path(__file__).resolve().parent
+RECIPES = HERE.parent / "recipes"
+LOOPS = ("example", "example-compile", "sac", "annopref", "sac-eager", "annopref-eager", "sac-slow", "annopref-slow")
+VARIANTS = {"": [], "eager": ["optim.compile=false"], "slow": ["optim.fast_update=false", "optim.compile=false"]}
+LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
 
 
-def config(frames: int, init: int, *overrides):
+def recipe_config(frames: int, init: int, *overrides):
+    from hydra import compose, initialize_config_dir
+
     with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
         return compose("config", overrides=[
             "preset=quick", f"collector.total_frames={frames}", f"collector.init_random_frames={init}",
-            f"collector.unsup_frames={init}", f"feedback.every={max(frames // 4, 1)}", f"eval.every={10 * frames}",
-            f"checkpoint.every={10 * frames}", "logger.backend=csv", "logger.progress_bar=false",
+            f"collector.unsup_frames={init}", f"eval.every={10 * frames}", f"checkpoint.every={10 * frames}",
+            "logger.backend=csv", "logger.progress_bar=false", f"logger.log_every={LOG_EVERY}",
             f"run_dir={tempfile.mkdtemp()}", *overrides,
         ])
 
 
-def plain_torchrl_sac(cfg) -> float:
-    """Steps/s of a plain TorchRL SAC loop with the recipe's networks, batch and UTD."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)  # as run() does
+def measure_recipe(method: str, frames: int, init: int, *overrides) -> dict:
+    """Runs the recipe; times the window between its metrics rows at ``init`` and the last one before ``frames``."""
+    import sac_annopref
+
+    cfg = recipe_config(frames, init, f"method={method}", *overrides)
+    marks = []
+    log_row = sac_annopref.MetricsLog.__call__
+
+    def timed_row(self, step, metrics):  # the recipe's own log call, with a clock reading beside it
+        marks.append((step, time.perf_counter(), time.process_time()))
+        log_row(self, step, metrics)
+
+    sac_annopref.MetricsLog.__call__ = timed_row
+    sac_annopref.run(cfg)
+    first = next(m for m in marks if m[0] >= init)
+    last = [m for m in marks if m[0] < frames][-1]
+    return {"steps": last[0] - first[0], "wall": last[1] - first[1], "cpu": last[2] - first[2]}
+
+
+def measure_example(frames: int, init: int, frames_per_batch: int, compile_update: bool) -> dict:
+    """TorchRL's SAC example loop (see the module docstring), timed after its first update burst."""
+    import numpy as np
+    import torch
+    from tensordict import TensorDict
+    from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+    from torch import nn
+    from torchrl._utils import compile_with_warmup
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.envs import (CatTensors, Compose, DMControlEnv, DoubleToFloat, EnvCreator, InitTracker, ParallelEnv,
+                              RewardSum, StepCounter, TransformedEnv)
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
+
+    from utils import max_episode_steps
+
+    cfg = recipe_config(frames, init, "method=sac")
     torch.manual_seed(cfg.seed)
-    obs_dim, act_dim = env_dims(cfg.env)
-    env = make_env(cfg.env, cfg.env.seed)
-    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
-    replay = make_replay_buffer(cfg)
-    collector = Collector(
-        env, agent.actor, frames_per_batch=cfg.collector.frames_per_batch,
-        total_frames=cfg.collector.total_frames, init_random_frames=cfg.collector.init_random_frames,
+    np.random.seed(cfg.seed)
+
+    # Env as the example makes it: DMC + CatTensors in a one-worker ParallelEnv (serial), then its transforms.
+    def env_maker(env_cfg):
+        domain, task = env_cfg.name.split("-", 1)
+        base = DMControlEnv(domain, task, frame_skip=env_cfg.frame_skip)
+        return TransformedEnv(base, CatTensors(in_keys=list(base.observation_spec.keys()), out_key="observation"))
+
+    parallel = ParallelEnv(1, EnvCreator(functools.partial(env_maker, cfg.env)), serial_for_single=True)
+    parallel.set_seed(cfg.env.seed)
+    env = TransformedEnv(parallel, Compose(InitTracker(), StepCounter(max_episode_steps(cfg.env)), DoubleToFloat(),
+                                           RewardSum()))
+
+    # Agent as the example's make_sac_agent: lazy MLPs initialised on a fake tensordict.
+    action_spec = env.action_spec_unbatched
+    actor_net = nn.Sequential(
+        MLP(num_cells=list(cfg.network.num_cells), out_features=2 * action_spec.shape[-1], activation_class=nn.ReLU),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1),
     )
-    start = time.perf_counter()
-    for batch in collector:
-        replay.extend(batch.reshape(-1))
-        if collector._frames > cfg.collector.init_random_frames:
-            for _ in range(batch.numel() * cfg.optim.utd_ratio):
-                agent.update(replay.sample())
-    elapsed = time.perf_counter() - start
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"], spec=action_spec, distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high, "tanh_loc": False},
+        default_interaction_type=InteractionType.RANDOM, return_log_prob=False,
+    )
+    qvalue = ValueOperator(MLP(num_cells=list(cfg.network.num_cells), out_features=1, activation_class=nn.ReLU),
+                           in_keys=["action", "observation"])
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        fake = env.fake_tensordict()
+        actor(fake)
+        qvalue(fake)
+
+    # Loss, target updater and optimisers as its make_loss_module / make_sac_optimizer.
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", delay_actor=False, delay_qvalue=True,
+                   alpha_init=cfg.optim.alpha_init)
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    target_updater = SoftUpdate(loss, eps=1 - cfg.optim.tau)
+    optimizer = group_optimizers(
+        torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=cfg.optim.lr, weight_decay=0.0,
+                         eps=1e-8),
+        torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=cfg.optim.lr, weight_decay=0.0,
+                         eps=1e-8),
+        torch.optim.Adam([loss.log_alpha], lr=3.0e-4),
+    )
+
+    def update(sampled):
+        loss_td = loss(sampled)
+        (loss_td["loss_actor"] + loss_td["loss_qvalue"] + loss_td["loss_alpha"]).sum().backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        target_updater.step()
+        return loss_td.detach()
+
+    compile_mode = "reduce-overhead" if compile_update else None  # the example's choice without cudagraphs
+    if compile_update:
+        update = compile_with_warmup(update, mode=compile_mode, warmup=1)
+    collector = Collector(
+        env, actor, init_random_frames=init, frames_per_batch=frames_per_batch, total_frames=frames,
+        device=torch.device("cpu"), compile_policy={"mode": compile_mode} if compile_mode else False,
+        cudagraph_policy=False,
+    )
+    collector.set_seed(cfg.env.seed)
+    replay = TensorDictReplayBuffer(pin_memory=False, prefetch=3, storage=LazyTensorStorage(cfg.replay_buffer.size),
+                                    batch_size=cfg.optim.batch_size)
+    num_updates = int(frames_per_batch * cfg.optim.utd_ratio)
+
+    collected = 0
+    start = None
+    collector_iter = iter(collector)
+    for _ in range(len(collector)):
+        tensordict = next(collector_iter)
+        collector.update_policy_weights_()
+        replay.extend(tensordict.reshape(-1))
+        collected += tensordict.numel()
+        updated = collected >= init
+        if updated:
+            losses = TensorDict(batch_size=[num_updates])
+            for i in range(num_updates):
+                sampled = replay.sample()
+                torch.compiler.cudagraph_mark_step_begin()
+                loss_td = update(sampled).clone()
+                losses[i] = loss_td.select("loss_actor", "loss_qvalue", "loss_alpha")
+        # The example's per-iteration metrics (it hands them to its logger).
+        done = tensordict["next", "done"]
+        episode_end = done if done.any() else tensordict["next", "truncated"]
+        metrics = {"train/reward": tensordict["next", "episode_reward"][episode_end]}
+        if updated:
+            losses = losses.mean()
+            metrics.update(q_loss=losses.get("loss_qvalue"), alpha=loss_td["alpha"], entropy=loss_td["entropy"])
+            if start is None:  # the window opens after the first update burst
+                start, start_cpu, start_frames = time.perf_counter(), time.process_time(), collected
+    end, end_cpu = time.perf_counter(), time.process_time()
     collector.shutdown()
-    return cfg.collector.total_frames / elapsed
+    return {"steps": collected - start_frames, "wall": end - start, "cpu": end_cpu - start_cpu}
 
 
-def recipe(cfg) -> float:
-    start = time.perf_counter()
-    run(cfg)
-    return cfg.collector.total_frames / (time.perf_counter() - start)
+def time_updates(rounds: int) -> None:
+    """CPU ms per ``SACAgent.update`` for slow / fast / fast+compile, quick and paper sizes, interleaved."""
+    import torch
+
+    sys.path.insert(0, str(RECIPES))
+    sys.path.insert(0, str(HERE))
+    from _common import machine_line
+    from utils import SACAgent, env_dims, make_env
+
+    torch.set_num_threads(1)
+    print(machine_line(), time.strftime("%Y-%m-%d %H:%M"))
+    paths = {"slow": ["optim.fast_update=false", "optim.compile=false"], "fast": ["optim.compile=false"],
+             "fast+compile": ["optim.compile=true"]}
+    for label, sizes in (("quick preset: 256x2, batch 256", ["preset=quick"]),
+                         ("paper: 1024x2, batch 512", ["preset=quick", "network.num_cells=[1024,1024]",
+                                                       "optim.batch_size=512"])):
+        cfg = recipe_config(2000, 1000, "method=sac", *sizes)
+        obs_dim, act_dim = env_dims(cfg.env)
+        env = make_env(cfg.env, cfg.env.seed)
+        data = env.rollout(2000, break_when_any_done=False).exclude("loc", "scale")
+        env_spec = env.action_spec
+        env.close()
+        batches = [data[torch.randint(0, 2000, (cfg.optim.batch_size,))] for _ in range(8)]
+        agents = {}
+        for name, overrides in paths.items():
+            torch.manual_seed(0)
+            agents[name] = SACAgent(obs_dim, act_dim, env_spec, recipe_config(2000, 1000, "method=sac", *sizes, *overrides))
+            for b in batches[:3]:  # warm-up (and compilation)
+                agents[name].update(b)
+        n = 40 if cfg.optim.batch_size <= 256 else 6
+        cpu = {name: [] for name in agents}
+        names = list(agents)
+        for r in range(rounds):
+            for name in names[r % len(names):] + names[: r % len(names)]:
+                c0 = time.process_time()
+                for i in range(n):
+                    agents[name].update(batches[i % len(batches)])
+                cpu[name].append((time.process_time() - c0) / n * 1e3)
+        print(f"\n{label} ({rounds} rounds of {n} updates, load {os.getloadavg()[0]:.2f}):")
+        for name in names:
+            ratio = statistics.median(a / b for a, b in zip(cpu["slow"], cpu[name]))
+            print(f"  {name:14s} {statistics.median(cpu[name]):7.1f} ms CPU per update   slow / this: x{ratio:.2f}")
+
+
+def child(args) -> None:
+    import torch
+
+    sys.path.insert(0, str(RECIPES))
+    torch.set_num_threads(1)
+    load_start = os.getloadavg()[0]
+    if args.child.startswith("example"):
+        result = measure_example(args.frames, args.init, args.example_frames_per_batch, args.child == "example-compile")
+    else:
+        method, _, variant = args.child.partition("-")
+        result = measure_recipe(method, args.frames, args.init, *VARIANTS[variant])
+    result.update(loop=args.child, load=[load_start, os.getloadavg()[0]], threads=torch.get_num_threads())
+    print("RESULT " + json.dumps(result), flush=True)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=3000)
-    parser.add_argument("--init", type=int, default=500)
+    parser.add_argument("--frames", type=int, default=4000)
+    parser.add_argument("--init", type=int, default=1000, help="random seed frames (and state-entropy frames)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--loops", default="example,sac,annopref")
+    parser.add_argument("--example-frames-per-batch", type=int, default=1000, help="the example's default: 1000")
+    parser.add_argument("--updates", action="store_true", help="time SACAgent.update alone (see above)")
+    parser.add_argument("--child", choices=LOOPS, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    runs = {
-        "plain TorchRL SAC loop": lambda: plain_torchrl_sac(config(args.frames, args.init, "method=sac")),
-        "recipe method=sac": lambda: recipe(config(args.frames, args.init, "method=sac")),
-        "recipe method=annopref": lambda: recipe(config(args.frames, args.init, "method=annopref")),
-    }
-    results = {}
-    for name, measure in runs.items():
-        results[name] = measure()
-        print(f"{name}: {results[name]:.1f} env steps/s", flush=True)
-    base = results["plain TorchRL SAC loop"]
-    print(f"\nwalker-walk (action repeat 4), 256x2 nets, batch 256, UTD 1, {args.frames} steps "
-          f"({args.init} random), torch threads {torch.get_num_threads()}")
-    for name, fps in results.items():
-        print(f"{name:26s} {fps:7.1f} env steps/s   x{fps / base:.2f} of the plain loop")
-    print(f"annopref / sac (extra cost of reward learning): x{results['recipe method=annopref'] / results['recipe method=sac']:.2f}")
+    if args.child:
+        return child(args)
+    if args.updates:
+        return time_updates(args.rounds)
+    loops = args.loops.split(",")
+    for loop in loops:
+        if loop not in LOOPS:
+            parser.error(f"unknown loop {loop!r}; choose from {LOOPS}")
+    sys.path.insert(0, str(HERE))
+    from _common import machine_line
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    print(machine_line().replace("torch threads", "torch threads here"), "; each loop: 1 thread, own process")
+    print(f"walker-walk, action repeat 4, 256x2 nets, batch 256, UTD 1, {args.frames} frames, {args.init} seed frames, "
+          f"{args.rounds} rounds, {time.strftime('%Y-%m-%d %H:%M')}\n", flush=True)
+    results: dict[str, list[dict]] = {loop: [] for loop in loops}
+    for r in range(args.rounds):
+        order = loops[r % len(loops):] + loops[: r % len(loops)]
+        for loop in order:
+            cmd = [sys.executable, __file__, "--child", loop, "--frames", str(args.frames), "--init", str(args.init),
+                   "--example-frames-per-batch", str(args.example_frames_per_batch)]
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+            if line is None:
+                sys.exit(f"{loop} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+            res = json.loads(line[len("RESULT "):])
+            results[loop].append(res)
+            print(f"round {r + 1} {loop:16s} {res['steps'] / res['wall']:6.1f} env steps/s   "
+                  f"{1e3 * res['cpu'] / res['steps']:6.1f} ms CPU/step   ({res['steps']} steps in {res['wall']:.0f} s, "
+                  f"load {res['load'][0]:.1f} -> {res['load'][1]:.1f})", flush=True)
+
+    def fps(loop, r):
+        return results[loop][r]["steps"] / results[loop][r]["wall"]
+
+    print("\nmedians over rounds:")
+    for loop in loops:
+        rates = [fps(loop, r) for r in range(args.rounds)]
+        cpu = [1e3 * x["cpu"] / x["steps"] for x in results[loop]]
+        print(f"  {loop:16s} {statistics.median(rates):6.1f} env steps/s (runs {min(rates):.1f}-{max(rates):.1f})   "
+              f"{statistics.median(cpu):6.1f} ms CPU/step")
+    print("ratios (median of per-round ratios of env steps/s):")
+    pairs = [(a, b) for a, b in [("sac", "example"), ("annopref", "example"), ("annopref", "sac"),
+                                 ("sac-eager", "example"), ("annopref-eager", "example"), ("sac", "sac-eager"),
+                                 ("sac", "sac-slow"), ("annopref", "annopref-slow"), ("sac-slow", "example"),
+                                 ("annopref-slow", "example"), ("example-compile", "example"),
+                                 ("annopref", "example-compile")]
+             if a in loops and b in loops]
+    for a, b in pairs:
+        ratios = [fps(a, r) / fps(b, r) for r in range(args.rounds)]
+        print(f"  {a} / {b}: x{statistics.median(ratios):.2f} (rounds {min(ratios):.2f}-{max(ratios):.2f})")
+    print(f"\nload average at the end: {os.getloadavg()}")
 
 
 if __name__ == "__main__":

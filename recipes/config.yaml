@@ -37,6 +37,8 @@ optim:
   alpha_init: 0.1         # PEBBLE's init_temperature
   gamma: 0.99
   tau: 0.005
+  fast_update: true       # SACLoss's maths without its TensorDict plumbing + fused Adam: same update, ~1.4x faster on CPU
+  compile: false          # fast_update under torch.compile (needs a C++ compiler on CPU): ~1.25x more; its own random stream
 
 replay_buffer:
   size: 1_000_000

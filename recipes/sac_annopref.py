@@ -26,10 +26,10 @@ import tqdm
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl._utils import logger as torchrl_logger
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from utils import (
     METHODS,
+    REPLAY_KEYS,
     FeedbackHook,
     SACAgent,
     StateEntropyReward,
@@ -161,6 +161,11 @@ def run(cfg: DictConfig) -> dict:
     last_eval: dict = {}
     start_time, start_step, next_log = time.time(), state["step"], state["step"] + cfg.logger.log_every
     at_episode_end = resume  # checkpoints are taken at episode ends: a resumed run starts at one
+    running_episode = []  # the running episode's transitions, for the query pool
+    # Read once: an attribute of a hydra config costs ~10 us, which adds up per env step.
+    total_frames, frames_per_batch = cfg.collector.total_frames, cfg.collector.frames_per_batch
+    init_random_frames, stop_frames = cfg.collector.init_random_frames, cfg.stop_after.frames
+    updates_per_batch = frames_per_batch * cfg.optim.utd_ratio
 
     while True:
         step = state["step"]
@@ -174,7 +179,7 @@ def run(cfg: DictConfig) -> dict:
                     agent.reset_critic()  # PEBBLE: the critic learnt on the intrinsic reward is dropped
                     state["critic_reset"] = True
                 state["next_checkpoint"] = step  # checkpoint the finished round now
-            if step >= state["next_eval"] or step >= cfg.collector.total_frames:
+            if step >= state["next_eval"] or step >= total_frames:
                 last_eval = evaluate(eval_env, agent.actor, cfg.eval.episodes, episode_steps, ensemble)
                 if cfg.env.score_max:
                     last_eval["eval/score"] = last_eval["eval/return"] / cfg.env.score_max
@@ -189,37 +194,40 @@ def run(cfg: DictConfig) -> dict:
             log(step, metrics)
             metrics = {}
             next_log = step + cfg.logger.log_every
-        if step >= cfg.collector.total_frames:
+        if step >= total_frames:
             break
 
         # Collect frames_per_batch steps: random during the seed steps, then the stochastic policy.
-        steps = []
-        for _ in range(cfg.collector.frames_per_batch):
-            if state["step"] < cfg.collector.init_random_frames:
+        done = False
+        for _ in range(frames_per_batch):
+            if state["step"] < init_random_frames:
                 td.set("action", env.action_spec.rand())
             else:
-                with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-                    agent.actor(td)
+                agent.act(td)
             transition, td = env.step_and_maybe_reset(td)
-            steps.append(transition.exclude("loc", "scale"))
+            replay_buffer.add(transition.select(*REPLAY_KEYS, strict=False))
+            if feedback is not None:
+                running_episode.append(transition.exclude("loc", "scale"))
             state["step"] += 1
             episode_return += transition[reward_key].item()
             episode_learned += transition["next", "reward"].item()
             if transition["next", "done"].item():
+                done = True
                 metrics.update({"train/return": episode_return, "train/learned_return": episode_learned})
                 episode_return = episode_learned = 0.0
-        batch = torch.stack(steps)
-        replay_buffer.extend(batch)
-        if feedback is not None:
-            feedback.episodes.extend(batch)
-        pbar.update(len(steps))
+        pbar.update(frames_per_batch)
         step = state["step"]
-        at_episode_end = bool(batch["next", "done"].any()) or step >= cfg.collector.total_frames
+        at_episode_end = done or step >= total_frames
+        if at_episode_end and running_episode:
+            # Queries are drawn only at episode ends, so the pool gets each episode whole when it ends:
+            # the same pool as step-by-step extends, for one stack and one extend per episode.
+            feedback.episodes.extend(torch.stack(running_episode))
+            running_episode = []
 
         # SAC updates: on the state-entropy reward during pre-training, then on ("next", "reward").
-        if step >= cfg.collector.init_random_frames:
+        if step >= init_random_frames:
             unsupervised = learned and step < pretrain_end
-            for _ in range(cfg.collector.frames_per_batch * cfg.optim.utd_ratio):
+            for _ in range(updates_per_batch):
                 sample = replay_buffer.sample()
                 if unsupervised:
                     all_obs = replay_buffer.storage[: len(replay_buffer)]["observation"]
@@ -227,8 +235,8 @@ def run(cfg: DictConfig) -> dict:
                 out = agent.update(sample)
             metrics.update({"loss/actor": out["loss_actor"].item(), "loss/qvalue": out["loss_qvalue"].item(),
                             "loss/alpha": out["loss_alpha"].item(), "alpha": out["alpha"].item()})
-        if cfg.stop_after.frames is not None and step >= cfg.stop_after.frames:
-            raise StopRun(f"stop_after.frames={cfg.stop_after.frames} reached")
+        if stop_frames is not None and step >= stop_frames:
+            raise StopRun(f"stop_after.frames={stop_frames} reached")
 
     pbar.close()
     save_checkpoint()

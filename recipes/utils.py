@@ -11,6 +11,7 @@ import ctypes
 import math
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -28,6 +29,7 @@ from torchrl.envs import (
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives.sac import compute_rsample_log_prob
 
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
@@ -149,6 +151,121 @@ def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec) -> tup
     return actor, qvalue
 
 
+class FusedSACLoss:
+    """``SACLoss.forward`` for the recipe's networks, computed straight on the loss's own parameters.
+
+    The same maths as TorchRL's ``SACLoss`` (v2: twin Q nets, learned temperature,
+    TD(0) targets from the target Q nets, L2 critic loss, mean reduction) and the
+    same random draws in the same order (the next-state action first, then the
+    actor's), so a seeded update gives SACLoss's losses and gradients to float
+    rounding (tests/test_recipe.py). What it drops is the per-call TensorDict and
+    vmap plumbing, which on a CPU costs about as much as the matmuls at 256x2 and
+    batch 256 (docs/benchmarks.md): the actor is called as a plain module, the
+    distribution is TorchRL's own ``TanhNormal``, and both Q nets run as one
+    batched matmul per layer on the stacked ``[2, ...]`` parameters SACLoss keeps.
+
+    ``compile=True`` runs it under ``torch.compile`` (Inductor; random draws left to
+    eager so they stay SACLoss's), with AOTAutograd's eager-like partitioner: the
+    default min-cut one saves ReLU masks as bool tensors, whose vectorised stores
+    Inductor's CPU code makes ~15x slower than eager's (docs/benchmarks.md).
+    """
+
+    def __init__(self, loss: SACLoss, actor, target_updater: SoftUpdate, compile: bool = False):
+        if loss._version != 2 or loss.loss_function != "l2" or loss.reduction != "mean" or loss.skip_done_states \
+                or loss.delay_actor or loss.min_log_alpha is not None or loss.max_log_alpha is not None:
+            raise ValueError("FusedSACLoss covers SACLoss v2 with an l2 critic loss, mean reduction and an "
+                             "unbounded temperature only (the recipe's SAC).")
+        self.loss = loss
+        self.keys = loss.tensor_keys
+        self.actor_net = actor.module[0].module  # MLP + NormalParamExtractor: observation -> (loc, scale)
+        self.obs_key = actor.module[0].in_keys[0]
+        prob = actor.module[1]
+        self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
+        self.q_in_keys = list(loss.qvalue_network.in_keys)
+        self.q_layers = list(loss.qvalue_network.module)
+        if sorted(self.q_in_keys) != sorted([self.obs_key, self.keys.action]) or not all(
+                isinstance(m, (nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Identity)) for m in self.q_layers):
+            raise ValueError("FusedSACLoss expects Q(observation, action) to be an MLP of Linear layers and activations.")
+        live, target = loss.qvalue_network_params, loss.target_qvalue_network_params
+
+        def linear_params(params):
+            return [(params["module", str(i), "weight"], params["module", str(i), "bias"])
+                    if isinstance(m, nn.Linear) else None for i, m in enumerate(self.q_layers)]
+
+        self.live, self.target = linear_params(live), linear_params(target)
+        self.num_q = loss.num_qvalue_nets
+        self.gamma = loss.value_estimator.gamma
+        self.target_entropy = loss.target_entropy
+        # SoftUpdate's step is p_target.lerp_(p_source, 1 - eps); one foreach call does all of them.
+        self.soft_sources = [w for pair in self.live if pair for w in pair]
+        self.soft_targets = [w for pair in self.target if pair for w in pair]
+        self.soft_weight = 1 - target_updater.eps
+        self._losses = self._plain_losses
+        if compile:
+            from torch._functorch.partitioners import default_partition
+            from torch._inductor.custom_graph_pass import CustomPartitionerFn
+
+            class EagerLikePartition(CustomPartitionerFn):
+                def __call__(self, gm, joint_inputs, **kwargs):
+                    kwargs.pop("compiler", None)
+                    return default_partition(gm, joint_inputs, **kwargs)
+
+                def uuid(self):
+                    return "default_partition"
+
+            self._losses = torch.compile(self._plain_losses, options={
+                "custom_partitioner_fn": EagerLikePartition(), "fallback_random": True})
+
+    def _policy(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, scale = self.actor_net(observation)
+        return compute_rsample_log_prob(self.dist_class(loc, scale, **self.dist_kwargs))
+
+    def _q(self, observation: torch.Tensor, action: torch.Tensor, params, detach: bool = False) -> torch.Tensor:
+        """Both Q nets on (observation, action): ``[num_q, B, 1]``."""
+        inputs = {self.obs_key: observation, self.keys.action: action}
+        x = torch.cat([inputs[k] for k in self.q_in_keys], -1)
+        h = x.expand(self.num_q, *x.shape)
+        for layer, pair in zip(self.q_layers, params):
+            if pair is None:
+                h = layer(h)
+                continue
+            w, b = (t.detach() for t in pair) if detach else pair
+            h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
+        return h
+
+    def _plain_losses(self, observation, action, next_observation, reward, terminated) -> dict[str, torch.Tensor]:
+        log_alpha = self.loss.log_alpha
+        alpha = log_alpha.detach().exp()
+        with torch.no_grad():  # the TD(0) target from the target Q nets
+            next_action, next_log_prob = self._policy(next_observation)
+            next_q = self._q(next_observation, next_action, self.target)
+            next_value = (next_q - alpha * next_log_prob.unsqueeze(-1)).min(0)[0]
+            target = (reward + self.gamma * (~terminated).int() * next_value).squeeze(-1)
+        q = self._q(observation, action, self.live).squeeze(-1)
+        loss_qvalue = F.mse_loss(q, target.expand_as(q), reduction="none").sum(0).mean()
+        new_action, log_prob = self._policy(observation)
+        q_pi = self._q(observation, new_action, self.live, detach=True).min(0)[0].squeeze(-1)  # no gradient into Q
+        loss_actor = (alpha * log_prob - q_pi).mean()
+        loss_alpha = (-log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        return {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha, "alpha": alpha,
+                "entropy": -log_prob.detach().mean()}
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        nxt = batch["next"]
+        return self._losses(batch[self.obs_key], batch[self.keys.action], nxt[self.obs_key], nxt[self.keys.reward],
+                            nxt[self.keys.terminated])
+
+    @torch.no_grad()
+    def sample_action(self, observation: torch.Tensor) -> torch.Tensor:
+        """The exploration action: what the ProbabilisticActor draws in RANDOM mode (``TanhNormal.rsample``)."""
+        loc, scale = self.actor_net(observation)
+        return self.dist_class(loc, scale, **self.dist_kwargs).rsample()
+
+    @torch.no_grad()
+    def update_targets(self) -> None:
+        torch._foreach_lerp_(self.soft_targets, self.soft_sources, self.soft_weight)
+
+
 class SACAgent:
     """SAC (TorchRL's ``SACLoss``, two Q nets, learned temperature) with its optimisers.
 
@@ -156,6 +273,12 @@ class SACAgent:
     critic's initial parameters are kept so :meth:`reset_critic` can restart it
     (PEBBLE resets the critic after unsupervised pre-training); they are a
     function of the seed, so a resumed run rebuilds the same ones.
+
+    ``cfg.optim.fast_update`` (default on) computes the update with
+    :class:`FusedSACLoss` (SACLoss's maths without its TensorDict plumbing),
+    fused Adam steps and one ``foreach`` soft update of the targets: the same
+    update to float rounding, ~1.5x faster on CPU. Off, it is ``SACLoss.forward``,
+    ``SoftUpdate.step`` and for-loop Adam, as TorchRL's SAC example runs them.
     """
 
     def __init__(self, obs_dim: int, act_dim: int, action_spec, cfg):
@@ -172,31 +295,48 @@ class SACAgent:
         self.loss.make_value_estimator(gamma=cfg.optim.gamma)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.optim.tau)
         self.cfg = cfg
+        self.fast = bool(cfg.optim.get("fast_update", False))
+        self.fused_loss = FusedSACLoss(self.loss, self.actor, self.target_updater,
+                                       compile=bool(cfg.optim.get("compile", False))) if self.fast else None
         self._critic_init = self.loss.qvalue_network_params.data.clone()
         self._make_optimizers()
 
+    def _adam(self, params, lr: float) -> torch.optim.Adam:
+        # fused=True: one kernel per parameter group instead of a Python loop over tensors (same Adam maths).
+        return torch.optim.Adam(params, lr=lr, fused=True if self.fast else None)
+
     def _make_optimizers(self) -> None:
         lr = self.cfg.optim.lr
-        self.optim_actor = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=lr)
-        self.optim_critic = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=lr)
-        self.optim_alpha = torch.optim.Adam([self.loss.log_alpha], lr=self.cfg.optim.alpha_lr)
+        self.optim_actor = self._adam(self.loss.actor_network_params.values(True, True), lr)
+        self.optim_critic = self._adam(self.loss.qvalue_network_params.values(True, True), lr)
+        self.optim_alpha = self._adam([self.loss.log_alpha], self.cfg.optim.alpha_lr)
         self.optimizers = (self.optim_actor, self.optim_critic, self.optim_alpha)
 
     def update(self, batch: TensorDictBase) -> TensorDict:
-        out = self.loss(batch)
+        out = self.loss(batch) if self.fused_loss is None else self.fused_loss(batch)
         # The actor loss reads detached Q params, so one backward trains each part on its own loss.
         (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
         for opt in self.optimizers:
             opt.step()
             opt.zero_grad(set_to_none=True)
-        self.target_updater.step()
-        return out.detach()
+        if self.fused_loss is None:
+            self.target_updater.step()
+            return out.detach()
+        self.fused_loss.update_targets()
+        return TensorDict({k: v.detach() for k, v in out.items()}, [])
+
+    def act(self, td: TensorDictBase) -> TensorDictBase:
+        """Writes the exploration policy's ``"action"`` into ``td``."""
+        if self.fused_loss is not None:  # the same draw without the TensorDict module plumbing
+            return td.set("action", self.fused_loss.sample_action(td[self.fused_loss.obs_key]))
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            return self.actor(td)
 
     def reset_critic(self) -> None:
         """Both Q nets and their targets back to their initial weights, with a fresh optimiser."""
         self.loss.qvalue_network_params.data.copy_(self._critic_init)
         self.loss.target_qvalue_network_params.data.copy_(self._critic_init)
-        self.optim_critic = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=self.cfg.optim.lr)
+        self.optim_critic = self._adam(self.loss.qvalue_network_params.values(True, True), self.cfg.optim.lr)
         self.optimizers = (self.optim_actor, self.optim_critic, self.optim_alpha)
 
     def state_dict(self) -> dict:
@@ -223,8 +363,16 @@ class SACAgent:
         return actor_mlp, critic
 
 
+# What the SAC update, PEBBLE's relabelling and its state-entropy reward read from a transition; the
+# rest the env writes (step counts, truncation, the flags at t) is not stored: less memory, less to copy.
+REPLAY_KEYS = (
+    "observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+    ("next", "terminated"), ("next", "env_reward"), ("next", "reward_std"),
+)
+
+
 def make_replay_buffer(cfg) -> ReplayBuffer:
-    """A uniform replay buffer on a CPU ``LazyTensorStorage``."""
+    """A uniform replay buffer on a CPU ``LazyTensorStorage`` (store transitions' ``REPLAY_KEYS``)."""
     return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size), batch_size=cfg.optim.batch_size)
 
 

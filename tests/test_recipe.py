@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
@@ -157,6 +157,50 @@ def test_same_seeds_same_run(tmp_path):
     assert pair_keys(PreferenceBuffer(12, path=tmp_path / "a" / "preferences")) == pair_keys(
         PreferenceBuffer(12, path=tmp_path / "b" / "preferences")
     )
+
+
+@pytest.mark.parametrize("compile", [False, True])
+def test_fast_update_is_the_sacloss_update(tmp_path, compile):
+    """optim.fast_update (FusedSACLoss, fused Adam, one foreach soft update) against SACLoss + SoftUpdate."""
+    cfg = tiny_cfg(tmp_path, f"optim.compile={compile}")
+    obs_dim, act_dim = env_dims(cfg.env)
+    env = make_env(cfg.env, 0)
+    data = env.rollout(120, break_when_any_done=False)
+    agents = []
+    for c in (cfg, tiny_cfg(tmp_path, "optim.fast_update=false")):
+        torch.manual_seed(0)
+        agents.append(SACAgent(obs_dim, act_dim, env.action_spec, c))
+    fast, reference = agents
+    # The same losses and gradients from the same random draws.
+    batch = data[:32]
+    grads = []
+    for agent in agents:
+        torch.manual_seed(1)
+        out = agent.fused_loss(batch) if agent.fused_loss else agent.loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        grads.append([p.grad.clone() for p in agent.loss.parameters()])
+        agent.loss.zero_grad()
+    for g, ref in zip(*grads):
+        torch.testing.assert_close(g, ref, rtol=1e-4, atol=1e-6)
+    # The same parameters after a few updates, seeded alike (a compiled backward redraws its noise, so
+    # the compiled path is seeded at every update).
+    for i in range(4):
+        outs = []
+        for agent in agents:
+            torch.manual_seed(10 + i)
+            outs.append(agent.update(data[i * 20: i * 20 + 32]))
+        for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
+            torch.testing.assert_close(outs[0][key], outs[1][key], rtol=1e-4, atol=1e-5)
+    for key, value in reference.loss.state_dict().items():
+        torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+    # Acting: the ProbabilisticActor's own draw in RANDOM mode.
+    td = data[:5].exclude("next", "action", "loc", "scale")
+    torch.manual_seed(2)
+    action = fast.act(td.clone())["action"]
+    torch.manual_seed(2)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        assert torch.equal(action, fast.actor(td.clone())["action"])
+    env.close()
 
 
 def test_expert_networks_have_the_checkpoint_layout(tmp_path):

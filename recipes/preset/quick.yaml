@@ -1,7 +1,8 @@
 # @package _global_
 # The short CPU demo: `python recipes/sac_annopref.py preset=quick`.
 # walker-walk with an action repeat of 4 (episodes of 250 agent steps), 10k agent steps,
-# 256x2 SAC nets, batch 256, UTD 1, a 3 x 2x128 reward ensemble, 100 labels, SmoothGrad K=4.
+# 256x2 SAC nets, batch 256, UTD 1, a 3 x 2x128 reward ensemble, 100 labels, SmoothGrad K=4;
+# the SAC update compiled (optim.compile).
 threads: 1
 env:
   frame_skip: 4
@@ -13,6 +14,7 @@ network:
   num_cells: [256, 256]
 optim:
   batch_size: 256
+  compile: true           # the update under torch.compile: ~1.25x faster here (docs/recipe.md, Speed)
 replay_buffer:
   size: 100000
 reward:

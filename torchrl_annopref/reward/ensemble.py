@@ -233,7 +233,18 @@ class RewardModelEnsemble(TensorDictModuleBase):
     def rewards_from_input(self, x: torch.Tensor) -> torch.Tensor:
         """Member rewards ``[E, *B]`` for inputs x ``[*B, D]``."""
         self._check_input(x)
+        if x.shape[:-1].numel() < _PAD_MIN_ROWS:
+            return self._stacked_rewards(x)
         return self._map(self._member_reward, x)
+
+    def _stacked_rewards(self, x: torch.Tensor) -> torch.Tensor:
+        # Small batches (one env step is one row): every member at once as one batched matmul per
+        # layer on the stacked parameters, the arithmetic vmap would run, without its per-call cost.
+        h = x.reshape(-1, x.shape[-1]).expand(self.num_members, -1, -1)
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            h = self._act(torch.baddbmm(b.unsqueeze(1), h, w))
+        r = self._out(torch.baddbmm(self.biases[-1].unsqueeze(1), h, self.weights[-1]))
+        return r.reshape(self.num_members, *x.shape[:-1])
 
     def member_rewards(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Member rewards r_m(s, a) ``[E, *B]`` (no trailing singleton)."""
