@@ -181,6 +181,14 @@ def jobs(grid: Grid) -> list[Job]:
 
 
 # -- one task's data ---------------------------------------------------------------------
+def trajectory_path(task: str) -> Path:
+    """``DATA/TASK.pt``; raises if the task has no trajectory set."""
+    path = DATA / f"{task}.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"no trajectory set for {task!r}: {path} (make one with recipes/reward_dataset.py).")
+    return path
+
+
 @dataclass
 class TaskData:
     """A task's trajectory set split in two: queries come from ``train``, scores from ``test``."""
@@ -194,10 +202,7 @@ class TaskData:
     @classmethod
     def load(cls, task: str) -> TaskData:
         """The task's shipped trajectory set, ``DATA/TASK.pt``."""
-        path = DATA / f"{task}.pt"
-        if not path.exists():
-            raise FileNotFoundError(f"no trajectory set for {task!r}: {path} (make one with recipes/reward_dataset.py).")
-        return cls.from_transitions(*load_trajectories(path))
+        return cls.from_transitions(*load_trajectories(trajectory_path(task)))
 
     @classmethod
     def from_transitions(cls, transitions: TensorDict, env: dict) -> TaskData:
@@ -304,7 +309,7 @@ def run_grid(grid: Grid, out: Path, workers: int) -> list[dict]:
     """Runs every job (``workers`` processes), appending rows to ``out/results.csv`` as jobs finish."""
     todo = jobs(grid)
     for task in {j.task for j in todo}:
-        TaskData.load(task)  # fail before starting anything if a trajectory set is missing
+        trajectory_path(task)  # fail before starting anything; the workers load the data themselves
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.csv"
     rows = []
