@@ -1,6 +1,6 @@
 """Env steps/s of the recipe against TorchRL's own SAC example, side by side.
 
-    python benchmarks/bench_recipe.py [--frames 4000] [--init 1000] [--rounds 3] [--loops example,sac,annopref]
+    python benchmarks/bench_recipe.py [--frames 10000] [--init 1000] [--rounds 2] [--loops example,sac,annopref]
 
 Loops (``--loops``, comma-separated):
 
@@ -20,10 +20,13 @@ Loops (``--loops``, comma-separated):
   the quick preset), not the example's gym default.
 - ``example-compile``: the same with the example's ``compile.compile=True``
   (``compile_with_warmup`` of the update and a compiled collector policy).
-- ``sac``, ``annopref``: ``recipes/sac_annopref.py preset=quick`` with ``method=sac`` /
-  ``method=annopref`` (state-entropy pre-training, feedback rounds with
-  SmoothGrad, relabelling, the learned reward on every step), as the preset
-  runs them: ``optim.fast_update`` and ``optim.compile`` on.
+- ``sac``, ``pebble``, ``annopref``: ``recipes/sac_annopref.py preset=quick`` with
+  that ``method`` (state-entropy pre-training, feedback rounds, relabelling, the
+  learned reward on every step), as the preset runs them: ``optim.fast_update``
+  and ``optim.compile`` on.
+- ``annopref-paperloss``: ``method=annopref`` with the paper's annotated loss
+  (SmoothGrad saliency at the preset's K, α1 0.25, α2 0.1) instead of the
+  preset's ``contribution`` loss.
 - ``sac-eager``, ``annopref-eager``: the same with ``optim.compile=false``;
   ``sac-slow``, ``annopref-slow``: with ``optim.fast_update=false`` too (the
   update as SACLoss, SoftUpdate and for-loop Adam compute it, as before).
@@ -33,19 +36,20 @@ three update paths at the quick preset's sizes and at the paper's (1024x2 nets,
 batch 512), interleaved, in CPU time.
 
 All use the quick preset's sizes (256x2 nets, batch 256, UTD 1, replay
-capacity 100k, one env) and seed frames ``--init``. Every loop runs in its own
-fresh process with 1 torch thread; the loops are interleaved over ``--rounds``
-rounds (order rotated each round) and the ratios are medians of per-round
-ratios, so drifts in the load of the shared machine cancel.
+capacity 100k, one env) and seed frames ``--init``; ``--frames 10000`` is the
+whole quick preset. Every loop runs in its own fresh process with 1 torch
+thread; the loops are interleaved over ``--rounds`` rounds (order rotated each
+round) and the ratios are medians of per-round ratios, so drifts in the load of
+the shared machine cancel.
 
 What is timed (start-up, the random seed frames and the end excluded):
 
 - recipe: from the step ``--init`` (the first SAC update) to the last logged
   step before ``--frames`` (the final evaluation and checkpoint excluded), by
   the wall clock at the recipe's own metrics rows (every 250 steps, one quick
-  episode). For ``annopref`` this window holds the state-entropy pre-training
-  (``--init`` steps), the feedback rounds (every 1500 steps from the end of
-  pre-training, as in the preset) and the learned reward on every step.
+  episode). For ``pebble`` and ``annopref`` this window holds the state-entropy
+  pre-training (``--init`` steps), every feedback round (every 1500 steps from
+  the end of pre-training, as in the preset) and the learned reward on every step.
 - example: every iteration after its first update burst, i.e. iterations
   2..N of ``frames_per_batch`` policy steps + as many updates each.
 """
@@ -65,8 +69,12 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 RECIPES = HERE.parent / "recipes"
-LOOPS = ("example", "example-compile", "sac", "annopref", "sac-eager", "annopref-eager", "sac-slow", "annopref-slow")
-VARIANTS = {"": [], "eager": ["optim.compile=false"], "slow": ["optim.fast_update=false", "optim.compile=false"]}
+# The paper's annotated loss (SmoothGrad saliency, alpha_1 0.25, alpha_2 0.1) at the quick preset's K = 4.
+PAPER_LOSS = ["reward.explanation=saliency", "reward.annotation_coef=0.25", "reward.structural_coef=0.1"]
+VARIANTS = {"": [], "eager": ["optim.compile=false"], "slow": ["optim.fast_update=false", "optim.compile=false"],
+            "paperloss": PAPER_LOSS}
+LOOPS = ("example", "example-compile", "sac", "pebble", "annopref", "sac-eager", "annopref-eager", "sac-slow",
+         "annopref-slow", "annopref-paperloss")
 LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
 
 
@@ -278,9 +286,9 @@ def child(args) -> None:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=4000)
+    parser.add_argument("--frames", type=int, default=10000)
     parser.add_argument("--init", type=int, default=1000, help="random seed frames (and state-entropy frames)")
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--loops", default="example,sac,annopref")
     parser.add_argument("--example-frames-per-batch", type=int, default=1000, help="the example's default: 1000")
     parser.add_argument("--updates", action="store_true", help="time SACAgent.update alone (see above)")
@@ -327,7 +335,8 @@ def main():
         print(f"  {loop:16s} {statistics.median(rates):6.1f} env steps/s (runs {min(rates):.1f}-{max(rates):.1f})   "
               f"{statistics.median(cpu):6.1f} ms CPU/step")
     print("ratios (median of per-round ratios of env steps/s):")
-    pairs = [(a, b) for a, b in [("sac", "example"), ("annopref", "example"), ("annopref", "sac"),
+    pairs = [(a, b) for a, b in [("sac", "example"), ("pebble", "example"), ("annopref", "example"),
+                                 ("annopref-paperloss", "example"), ("annopref", "sac"), ("annopref", "pebble"),
                                  ("sac-eager", "example"), ("annopref-eager", "example"), ("sac", "sac-eager"),
                                  ("sac", "sac-slow"), ("annopref", "annopref-slow"), ("sac-slow", "example"),
                                  ("annopref-slow", "example"), ("example-compile", "example"),

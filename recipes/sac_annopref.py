@@ -43,6 +43,7 @@ from utils import (
     make_replay_buffer,
     make_reward_learning,
     max_episode_steps,
+    random_policy_return,
 )
 from torchrl_annopref import PreferenceBuffer, TrajectoryBuffer
 
@@ -134,7 +135,7 @@ def run(cfg: DictConfig) -> dict:
 
     # Counters, restored with everything else on resume.
     state = {"step": 0, "next_feedback": pretrain_end, "next_eval": cfg.eval.every,
-             "next_checkpoint": cfg.checkpoint.every, "critic_reset": False}
+             "next_checkpoint": cfg.checkpoint.every, "critic_reset": False, "random_return": None}
     if resume:
         ckpt = torch.load(checkpoint_path, weights_only=False)
         state = ckpt["state"]
@@ -145,6 +146,10 @@ def run(cfg: DictConfig) -> dict:
             feedback.load_state_dict(ckpt["feedback"])
         torch.set_rng_state(ckpt["torch_rng"])
         torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
+    if state.get("random_return") is None:
+        state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps, cfg.seed)
+    torchrl_logger.info(f"a uniformly random policy's true return: {state['random_return']:.1f} "
+                        f"({cfg.eval.episodes} episodes, the reference for eval/return)")
 
     def save_checkpoint():
         replay_buffer.dumps(run_dir / "replay_buffer")
@@ -242,7 +247,7 @@ def run(cfg: DictConfig) -> dict:
     save_checkpoint()
     env.close()
     eval_env.close()
-    summary = {"step": state["step"], "start_step": start_step, **last_eval}
+    summary = {"step": state["step"], "start_step": start_step, **last_eval, "random/return": state["random_return"]}
     if feedback is not None:
         summary.update(labels=feedback.labels_counted, queries=feedback.queries_asked, rounds=feedback.rounds)
     torchrl_logger.info(f"done: {summary}")

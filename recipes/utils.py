@@ -600,6 +600,31 @@ class StopRun(RuntimeError):
 
 
 # -- evaluation --------------------------------------------------------------------
+class UniformRandomPolicy:
+    """Uniform actions in the env's bounds from its own generator (the global RNG stays untouched)."""
+
+    def __init__(self, action_spec, seed: int):
+        self.low, self.high = action_spec.space.low, action_spec.space.high
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        u = torch.rand(self.low.shape, generator=self.generator, dtype=self.low.dtype)
+        return td.set("action", self.low + (self.high - self.low) * u)
+
+
+def random_policy_return(env_cfg, num_episodes: int, max_steps: int, seed: int) -> float:
+    """The true return of a uniformly random policy, on its own env seeded like the eval env.
+
+    The reference a run's ``eval/return`` is read against; its own env and generator
+    leave the run's envs and random streams as they would be without it.
+    """
+    env = make_env(env_cfg, env_cfg.eval_seed)
+    try:
+        return evaluate(env, UniformRandomPolicy(env.action_spec, seed), num_episodes, max_steps)["eval/return"]
+    finally:
+        env.close()
+
+
 @torch.no_grad()
 def evaluate(env: EnvBase, actor, num_episodes: int, max_steps: int, ensemble=None) -> dict[str, float]:
     """Mean true return of the deterministic policy over ``num_episodes`` (and learned return)."""

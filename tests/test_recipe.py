@@ -15,7 +15,7 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 from sac_annopref import run  # noqa: E402
-from utils import SACAgent, env_dims, make_env, make_reward_learning  # noqa: E402
+from utils import SACAgent, env_dims, make_env, make_reward_learning, random_policy_return  # noqa: E402
 
 from torchrl_annopref import PreferenceBuffer  # noqa: E402
 
@@ -73,11 +73,38 @@ def test_envs_pass_check_env_specs(tmp_path):
     env.close()
 
 
+def test_random_policy_return(tmp_path):
+    """The run's random-policy reference: uniform actions from its own generator on an eval-seeded env."""
+    cfg = tiny_cfg(tmp_path)
+    torch.manual_seed(3)
+    rng_before = torch.get_rng_state()
+    measured = random_policy_return(cfg.env, num_episodes=2, max_steps=50, seed=0)
+    assert torch.equal(torch.get_rng_state(), rng_before)  # the run's own random stream is untouched
+    # Independently: step the env by hand with the same uniform draws.
+    env = make_env(cfg.env, cfg.env.eval_seed)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    generator = torch.Generator().manual_seed(0)
+    total = 0.0
+    for _ in range(2):
+        td = env.reset()
+        for _ in range(50):
+            td["action"] = low + (high - low) * torch.rand(low.shape, generator=generator, dtype=low.dtype)
+            td = env.step(td)
+            total += td["next", "reward"].item()
+            if td["next", "done"].item():
+                break
+            td = td["next"]
+    env.close()
+    assert measured == pytest.approx(total / 2, rel=1e-6)
+    assert measured != random_policy_return(cfg.env, num_episodes=2, max_steps=50, seed=1)
+
+
 @pytest.mark.parametrize("method", ["annopref", "pebble", "sac"])
 def test_tiny_run(tmp_path, method):
     summary = run(tiny_cfg(tmp_path, f"method={method}"))
     assert summary["step"] == 300
     assert torch.isfinite(torch.tensor(summary["eval/return"]))
+    assert summary["random/return"] == random_policy_return(tiny_cfg(tmp_path).env, 1, 50, seed=0)
     header, *rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert "eval/return" in header and len(rows) >= 3
     if method == "sac":
