@@ -198,17 +198,18 @@ def test_fast_update_is_the_sacloss_update(tmp_path, compile):
         torch.manual_seed(0)
         agents.append(SACAgent(obs_dim, act_dim, env.action_spec, c))
     fast, reference = agents
-    # The same losses and gradients from the same random draws.
-    batch = data[:32]
-    grads = []
-    for agent in agents:
-        torch.manual_seed(1)
-        out = agent.fused_loss(batch) if agent.fused_loss else agent.loss(batch)
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        grads.append([p.grad.clone() for p in agent.loss.parameters()])
-        agent.loss.zero_grad()
-    for g, ref in zip(*grads):
-        torch.testing.assert_close(g, ref, rtol=1e-4, atol=1e-6)
+    # The same losses and gradients from the same random draws, on the first call (where a compiled
+    # path compiles) and on a later one (its steady state).
+    for batch in (data[:32], data[40:72]):
+        grads = []
+        for agent in agents:
+            torch.manual_seed(1)
+            out = agent.fused_loss(batch) if agent.fused_loss else agent.loss(batch)
+            (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+            grads.append([p.grad.clone() for p in agent.loss.parameters()])
+            agent.loss.zero_grad()
+        for g, ref in zip(*grads):
+            torch.testing.assert_close(g, ref, rtol=1e-4, atol=1e-6)
     # The same parameters after a few updates, seeded alike (a compiled backward redraws its noise, so
     # the compiled path is seeded at every update).
     for i in range(4):
