@@ -36,8 +36,9 @@ three update paths at the quick preset's sizes and at the paper's (1024x2 nets,
 batch 512), interleaved, in CPU time.
 
 All use the quick preset's sizes (256x2 nets, batch 256, UTD 1, replay
-capacity 100k, one env) and seed frames ``--init``; ``--frames 10000`` is the
-whole quick preset. Every loop runs in its own fresh process with 1 torch
+capacity 100k, one env) and seed frames ``--init``; ``--frames 10000`` holds all
+five of the preset's feedback rounds (the preset's last 10k steps have none, so
+this window overstates what the learned reward costs over a whole preset run). Every loop runs in its own fresh process with 1 torch
 thread; the loops are interleaved over ``--rounds`` rounds (order rotated each
 round) and the ratios are medians of per-round ratios, so drifts in the load of
 the shared machine cancel.
