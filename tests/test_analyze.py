@@ -302,6 +302,8 @@ def test_paper_grid_is_the_paper_experiment():
     _, smoke = sweep_points("smoke")
     assert smoke.threads == 1 and smoke.logger.backend == "csv" and smoke.env.frame_skip == 4  # quick preset
     assert smoke.collector.total_frames < 5000
+    for grid_cfg in (cfg, smoke):  # both grids run the paper's loss, not the quick preset's contribution variant
+        assert grid_cfg.reward.explanation == "saliency" and grid_cfg.reward.structural_coef == 0.1
 
 
 def test_launchers_compose():

@@ -11,6 +11,9 @@ defaults:
 
 sweep_name: smoke
 
+reward:                    # the paper grid's loss, not the quick preset's contribution variant
+  explanation: saliency
+  structural_coef: 0.1
 collector:
   total_frames: 1500
   init_random_frames: 250
