@@ -38,10 +38,11 @@ batch 512), interleaved, in CPU time.
 All use the quick preset's sizes (256x2 nets, batch 256, UTD 1, replay
 capacity 100k, one env) and seed frames ``--init``; ``--frames 10000`` holds all
 five of the preset's feedback rounds (the preset's last 10k steps have none, so
-this window overstates what the learned reward costs over a whole preset run). Every loop runs in its own fresh process with 1 torch
-thread; the loops are interleaved over ``--rounds`` rounds (order rotated each
-round) and the ratios are medians of per-round ratios, so drifts in the load of
-the shared machine cancel.
+this window overstates what the learned reward costs over a whole preset run).
+Every loop runs in its own fresh process with 1 torch thread; the loops are
+interleaved over ``--rounds`` rounds (order rotated each round) and the ratios
+are medians of per-round ratios, so drifts in the load of the shared machine
+cancel (with 2 rounds the median is their mean: more rounds, steadier ratios).
 
 What is timed (start-up, the random seed frames and the end excluded):
 
@@ -70,7 +71,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 RECIPES = HERE.parent / "recipes"
-# The paper's annotated loss (SmoothGrad saliency, alpha_1 0.25, alpha_2 0.1) at the quick preset's K = 4.
+# The paper's annotated loss (SmoothGrad saliency, alpha_1 0.25, alpha_2 0.1) at the quick preset's K = 4
+# and standardised logits (the paper's raw logits do not learn at this scale, docs/recipe.md).
 PAPER_LOSS = ["reward.explanation=saliency", "reward.annotation_coef=0.25", "reward.structural_coef=0.1"]
 VARIANTS = {"": [], "eager": ["optim.compile=false"], "slow": ["optim.fast_update=false", "optim.compile=false"],
             "paperloss": PAPER_LOSS}

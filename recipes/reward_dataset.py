@@ -1,6 +1,7 @@
 """Turns a recipe run's replay buffer into a fixed trajectory set for the reward-learning benchmark.
 
-    python recipes/train_expert.py preset=quick collector.total_frames=10000 env.name=cheetah-run expert_out=experts/cheetah-run.pt
+    python recipes/train_expert.py preset=quick collector.total_frames=10000 optim.fast_update=false optim.compile=false \
+        env.name=cheetah-run expert_out=experts/cheetah-run.pt
     python recipes/reward_dataset.py runs/cheetah-run/sac/seed0 recipes/data/reward_benchmark/cheetah-run.pt
 
 Every transition the run collected is kept, in order: its first episodes are the

@@ -616,7 +616,7 @@ def random_policy_return(env_cfg, num_episodes: int, max_steps: int, seed: int) 
     """The true return of a uniformly random policy, on its own env seeded like the eval env.
 
     The reference a run's ``eval/return`` is read against; its own env and generator
-    leave the run's envs and random streams as they would be without it.
+    leave the run's envs and the global torch RNG as they would be without it.
     """
     env = make_env(env_cfg, env_cfg.eval_seed)
     try:

@@ -15,7 +15,9 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 from sac_annopref import run  # noqa: E402
-from utils import SACAgent, env_dims, make_env, make_reward_learning, random_policy_return  # noqa: E402
+from utils import (  # noqa: E402
+    SACAgent, env_dims, make_env, make_reward_learning, max_episode_steps, random_policy_return,
+)
 
 from torchrl_annopref import PreferenceBuffer  # noqa: E402
 
@@ -104,7 +106,9 @@ def test_tiny_run(tmp_path, method):
     summary = run(tiny_cfg(tmp_path, f"method={method}"))
     assert summary["step"] == 300
     assert torch.isfinite(torch.tensor(summary["eval/return"]))
-    assert summary["random/return"] == random_policy_return(tiny_cfg(tmp_path).env, 1, 50, seed=0)
+    cfg = tiny_cfg(tmp_path)
+    assert summary["random/return"] == random_policy_return(cfg.env, cfg.eval.episodes, max_episode_steps(cfg.env),
+                                                            seed=cfg.seed)
     header, *rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert "eval/return" in header and len(rows) >= 3
     if method == "sac":
@@ -121,10 +125,12 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path):
 
     with pytest.raises(StopRun):
         run(tiny_cfg(tmp_path, "stop_after.labels=8"))
-    saved_step = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["state"]["step"]
+    saved_state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["state"]
+    saved_step = saved_state["step"]
     assert len(PreferenceBuffer(12, path=tmp_path / "preferences")) == 8
     summary = run(tiny_cfg(tmp_path, "resume=true"))
     assert summary["start_step"] == saved_step > 0
+    assert summary["random/return"] == saved_state["random_return"] is not None  # kept, not re-measured
     assert summary["step"] == 300
     buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
     assert summary["labels"] == summary["queries"] == len(buffer) == 12  # as an uninterrupted run

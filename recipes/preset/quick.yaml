@@ -6,9 +6,9 @@
 #
 # The annotated loss here is the project's `contribution` variant (alpha_1 = 0.25, alpha_2 = 0):
 # the marks are read against each step's learned reward, not against its saliency. With the
-# paper's saliency loss this preset's annopref ended at or below a random policy (true eval
-# return 23 / 23 / 69 at 20k steps, seeds 0-2, random ~48); the contribution variant rises
-# above it on every seed (docs/recipe.md, docs/decisions.md). `reward.explanation=saliency
+# paper's saliency loss this preset's annopref stayed at a random policy's level on two seeds
+# of three (true eval return 23 / 24 / 69 at 20k steps, seeds 0-2, random ~50); the contribution
+# variant rises above it on every seed (docs/recipe.md, docs/decisions.md). `reward.explanation=saliency
 # reward.structural_coef=0.1` runs the paper's loss at this scale.
 threads: 1
 env:
@@ -21,7 +21,7 @@ network:
   num_cells: [256, 256]
 optim:
   batch_size: 256
-  compile: true           # the update under torch.compile: ~1.25x faster here (docs/recipe.md, Speed)
+  compile: true           # the update under torch.compile: ~1.23x faster here (docs/benchmarks.md)
 replay_buffer:
   size: 100000
 reward:

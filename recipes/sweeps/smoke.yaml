@@ -11,7 +11,8 @@ defaults:
 
 sweep_name: smoke
 
-reward:                    # the paper grid's loss, not the quick preset's contribution variant
+reward:                    # the saliency loss of the paper grid (at the quick preset's standardised logits
+                           # and K = 4), not the preset's contribution variant
   explanation: saliency
   structural_coef: 0.1
 collector:
