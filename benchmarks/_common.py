@@ -1,5 +1,5 @@
-"""Helpers shared by the benchmark scripts: interleaved timing rounds, paired ratios, the machine,
-and the check that the ensemble and its per-member copies got the same gradients."""
+"""Helpers shared by the benchmark scripts: the recipe's config, interleaved timing rounds, paired
+ratios, the machine, and the check that the ensemble and its per-member copies got the same gradients."""
 
 from __future__ import annotations
 
@@ -8,8 +8,19 @@ import os
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import torch
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def recipe_config(*overrides: str):
+    """``recipes/config.yaml`` composed by hydra with ``overrides``, as the recipe's command line would."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
 
 
 def machine_line() -> str:

@@ -15,7 +15,7 @@ storage is counted:
 2. the ``PreferenceBuffer`` with 70 / 350 / 700 labelled queries of 2 x 50 steps
    (the paper's 700 queries, explanations and true rewards kept);
 3. the ``TrajectoryBuffer`` the queries are drawn from (the paper's 100 episodes
-   of 1000 steps, collected one step at a time as the recipe does);
+   of 1000 steps, collected one step at a time, as the recipe did when this was written);
 4. the baseline process: the recipe's modules imported, the training and eval
    envs, the paper's SAC (1024x2 nets, their optimisers) and reward ensemble;
 5. the peak RSS of one paper-sized annotated reward batch (32 pairs x 2 x 50
@@ -54,10 +54,9 @@ def peak_rss() -> int:
 
 
 def config(*overrides):
-    from hydra import compose, initialize_config_dir
+    from _common import recipe_config
 
-    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
-        return compose("config", overrides=["method=annopref", "logger.backend=csv", *overrides])
+    return recipe_config("method=annopref", "logger.backend=csv", *overrides)
 
 
 def annopref_transition(cfg):
@@ -108,8 +107,6 @@ def measure_preferences(n: int) -> dict:
 
 
 def measure_episodes(n: int, steps: int = 1000) -> dict:
-    import torch
-
     from torchrl_annopref import TrajectoryBuffer
 
     cfg = config()
@@ -117,14 +114,13 @@ def measure_episodes(n: int, steps: int = 1000) -> dict:
     episode = step.expand(steps).clone()
     episode["next", "done"][-1] = True
     payload = sum(step[k].element_size() * step[k].numel() for k in ["observation", "action", ("next", "env_reward")])
-    batches = [episode[i:i + 1] for i in range(steps)]  # the recipe extends one step at a time
+    batches = [episode[i:i + 1] for i in range(steps)]  # one step at a time (the recipe now extends whole episodes)
     before = rss()
     buffer = TrajectoryBuffer(n, 50, reward_key=("next", "env_reward"), seed=0)
     for _ in range(n):
         for b in batches:
             buffer.extend(b)
-    return {"bytes": rss() - before, "count": n * steps, "payload_per_item": payload,
-            "episodes": len(buffer._finished) if hasattr(buffer, "_finished") else None, "torch": torch.__version__}
+    return {"bytes": rss() - before, "count": n * steps, "payload_per_item": payload}
 
 
 def measure_baseline() -> dict:

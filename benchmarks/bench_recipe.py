@@ -81,23 +81,23 @@ LOOPS = ("example", "example-compile", "sac", "pebble", "annopref", "sac-eager",
 LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
 
 
-def recipe_config(frames: int, init: int, *overrides):
-    from hydra import compose, initialize_config_dir
+def quick_config(frames: int, init: int, *overrides):
+    """The quick preset over ``frames`` steps, no evaluation or checkpoint inside them, a metrics row per episode."""
+    from _common import recipe_config
 
-    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
-        return compose("config", overrides=[
-            "preset=quick", f"collector.total_frames={frames}", f"collector.init_random_frames={init}",
-            f"collector.unsup_frames={init}", f"eval.every={10 * frames}", f"checkpoint.every={10 * frames}",
-            "logger.backend=csv", "logger.progress_bar=false", f"logger.log_every={LOG_EVERY}",
-            f"run_dir={tempfile.mkdtemp()}", *overrides,
-        ])
+    return recipe_config(
+        "preset=quick", f"collector.total_frames={frames}", f"collector.init_random_frames={init}",
+        f"collector.unsup_frames={init}", f"eval.every={10 * frames}", f"checkpoint.every={10 * frames}",
+        "logger.backend=csv", "logger.progress_bar=false", f"logger.log_every={LOG_EVERY}",
+        f"run_dir={tempfile.mkdtemp()}", *overrides,
+    )
 
 
 def measure_recipe(method: str, frames: int, init: int, *overrides) -> dict:
     """Runs the recipe; times the window between its metrics rows at ``init`` and the last one before ``frames``."""
     import sac_annopref
 
-    cfg = recipe_config(frames, init, f"method={method}", *overrides)
+    cfg = quick_config(frames, init, f"method={method}", *overrides)
     marks = []
     log_row = sac_annopref.MetricsLog.__call__
 
@@ -130,7 +130,7 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
 
     from utils import max_episode_steps
 
-    cfg = recipe_config(frames, init, "method=sac")
+    cfg = quick_config(frames, init, "method=sac")
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
 
@@ -244,7 +244,7 @@ def time_updates(rounds: int) -> None:
     for label, sizes in (("quick preset: 256x2, batch 256", ["preset=quick"]),
                          ("paper: 1024x2, batch 512", ["preset=quick", "network.num_cells=[1024,1024]",
                                                        "optim.batch_size=512"])):
-        cfg = recipe_config(2000, 1000, "method=sac", *sizes)
+        cfg = quick_config(2000, 1000, "method=sac", *sizes)
         obs_dim, act_dim = env_dims(cfg.env)
         env = make_env(cfg.env, cfg.env.seed)
         data = env.rollout(2000, break_when_any_done=False).exclude("loc", "scale")
@@ -254,7 +254,7 @@ def time_updates(rounds: int) -> None:
         agents = {}
         for name, overrides in paths.items():
             torch.manual_seed(0)
-            agents[name] = SACAgent(obs_dim, act_dim, env_spec, recipe_config(2000, 1000, "method=sac", *sizes, *overrides))
+            agents[name] = SACAgent(obs_dim, act_dim, env_spec, quick_config(2000, 1000, "method=sac", *sizes, *overrides))
             for b in batches[:3]:  # warm-up (and compilation)
                 agents[name].update(b)
         n = 40 if cfg.optim.batch_size <= 256 else 6

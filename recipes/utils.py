@@ -295,15 +295,15 @@ class SACAgent:
         self.loss.make_value_estimator(gamma=cfg.optim.gamma)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.optim.tau)
         self.cfg = cfg
-        self.fast = bool(cfg.optim.get("fast_update", False))
         self.fused_loss = FusedSACLoss(self.loss, self.actor, self.target_updater,
-                                       compile=bool(cfg.optim.get("compile", False))) if self.fast else None
+                                       compile=bool(cfg.optim.get("compile", False))) \
+            if cfg.optim.get("fast_update", False) else None
         self._critic_init = self.loss.qvalue_network_params.data.clone()
         self._make_optimizers()
 
     def _adam(self, params, lr: float) -> torch.optim.Adam:
         # fused=True: one kernel per parameter group instead of a Python loop over tensors (same Adam maths).
-        return torch.optim.Adam(params, lr=lr, fused=True if self.fast else None)
+        return torch.optim.Adam(params, lr=lr, fused=True if self.fused_loss is not None else None)
 
     def _make_optimizers(self) -> None:
         lr = self.cfg.optim.lr
