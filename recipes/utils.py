@@ -181,6 +181,15 @@ class FusedSACLoss:
         self.obs_key = actor.module[0].in_keys[0]
         prob = actor.module[1]
         self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
+        if self.dist_class is not TanhNormal or self.dist_kwargs.get("tanh_loc", False) \
+                or not self.dist_kwargs.get("safe_tanh", True):
+            raise ValueError("FusedSACLoss expects the actor's TanhNormal without tanh_loc and with safe_tanh.")
+        # TanhNormal's map from the normal draw to an action: the tanh clamped as SafeTanhTransform clamps it,
+        # then the affine map onto the action bounds when they are not [-1, 1].
+        low, high = (torch.as_tensor(self.dist_kwargs.get(k, v)) for k, v in (("low", -1.0), ("high", 1.0)))
+        self._tanh_limit = 1.0 - torch.finfo(torch.get_default_dtype()).resolution
+        self._action_bounds = None if bool((low == -1).all() and (high == 1).all()) else ((high + low) / 2,
+                                                                                          (high - low) / 2)
         self.q_in_keys = list(loss.qvalue_network.in_keys)
         self.q_layers = list(loss.qvalue_network.module)
         if sorted(self.q_in_keys) != sorted([self.obs_key, self.keys.action]) or not all(
@@ -230,7 +239,9 @@ class FusedSACLoss:
                 h = layer(h)
                 continue
             w, b = (t.detach() for t in pair) if detach else pair
-            h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
+            # bmm then a bias add, not baddbmm: baddbmm first copies the broadcast bias into its output (a slow
+            # strided copy on CPU), while the add fuses with the activation under torch.compile.
+            h = torch.bmm(h, w.transpose(-1, -2)) + b.unsqueeze(-2)
         return h
 
     def _plain_losses(self, observation, action, next_observation, reward, terminated) -> dict[str, torch.Tensor]:
@@ -257,9 +268,17 @@ class FusedSACLoss:
 
     @torch.no_grad()
     def sample_action(self, observation: torch.Tensor) -> torch.Tensor:
-        """The exploration action: what the ProbabilisticActor draws in RANDOM mode (``TanhNormal.rsample``)."""
+        """The exploration action: what the ProbabilisticActor draws in RANDOM mode (``TanhNormal.rsample``).
+
+        Drawn without building the TanhNormal, which for one observation costs more than the actor's
+        MLP: the same normal draw, tanh, clamp and affine map (tests/test_recipe.py checks the action).
+        """
         loc, scale = self.actor_net(observation)
-        return self.dist_class(loc, scale, **self.dist_kwargs).rsample()
+        action = (loc + torch.randn_like(loc) * scale).tanh().clamp(-self._tanh_limit, self._tanh_limit)
+        if self._action_bounds is None:
+            return action
+        mid, half_range = self._action_bounds
+        return mid + half_range * action
 
     @torch.no_grad()
     def update_targets(self) -> None:
@@ -299,26 +318,24 @@ class SACAgent:
                                        compile=bool(cfg.optim.get("compile", False))) \
             if cfg.optim.get("fast_update", False) else None
         self._critic_init = self.loss.qvalue_network_params.data.clone()
-        self._make_optimizers()
+        self._make_optimizer()
 
-    def _adam(self, params, lr: float) -> torch.optim.Adam:
-        # fused=True: one kernel per parameter group instead of a Python loop over tensors (same Adam maths).
-        return torch.optim.Adam(params, lr=lr, fused=True if self.fused_loss is not None else None)
-
-    def _make_optimizers(self) -> None:
+    def _make_optimizer(self) -> None:
+        # One Adam with a param group per part, as TorchRL's group_optimizers makes: one step call per update
+        # instead of three. fused=True: one kernel per group instead of a Python loop over tensors (same maths).
         lr = self.cfg.optim.lr
-        self.optim_actor = self._adam(self.loss.actor_network_params.values(True, True), lr)
-        self.optim_critic = self._adam(self.loss.qvalue_network_params.values(True, True), lr)
-        self.optim_alpha = self._adam([self.loss.log_alpha], self.cfg.optim.alpha_lr)
-        self.optimizers = (self.optim_actor, self.optim_critic, self.optim_alpha)
+        self.optimizer = torch.optim.Adam([
+            {"params": list(self.loss.actor_network_params.values(True, True)), "lr": lr},
+            {"params": list(self.loss.qvalue_network_params.values(True, True)), "lr": lr},
+            {"params": [self.loss.log_alpha], "lr": self.cfg.optim.alpha_lr},
+        ], fused=True if self.fused_loss is not None else None)
 
     def update(self, batch: TensorDictBase) -> TensorDict:
         out = self.loss(batch) if self.fused_loss is None else self.fused_loss(batch)
         # The actor loss reads detached Q params, so one backward trains each part on its own loss.
         (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        for opt in self.optimizers:
-            opt.step()
-            opt.zero_grad(set_to_none=True)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
         if self.fused_loss is None:
             self.target_updater.step()
             return out.detach()
@@ -336,16 +353,18 @@ class SACAgent:
         """Both Q nets and their targets back to their initial weights, with a fresh optimiser."""
         self.loss.qvalue_network_params.data.copy_(self._critic_init)
         self.loss.target_qvalue_network_params.data.copy_(self._critic_init)
-        self.optim_critic = self._adam(self.loss.qvalue_network_params.values(True, True), self.cfg.optim.lr)
-        self.optimizers = (self.optim_actor, self.optim_critic, self.optim_alpha)
+        for param in self.optimizer.param_groups[1]["params"]:  # the critic's Adam state, as a fresh Adam's
+            self.optimizer.state.pop(param, None)
 
     def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "optimizers": [o.state_dict() for o in self.optimizers]}
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
+        if "optimizer" not in state:
+            raise ValueError("this agent state has one Adam per part ('optimizers'): it was saved before the "
+                             "agent's optimisers became one Adam with a param group each; resume it with that version.")
         self.loss.load_state_dict(state["loss"])
-        for opt, opt_state in zip(self.optimizers, state["optimizers"]):
-            opt.load_state_dict(opt_state)
+        self.optimizer.load_state_dict(state["optimizer"])
 
     def expert_networks(self) -> tuple[nn.Module, nn.Module]:
         """The actor MLP and the first Q MLP, as :func:`save_expert_checkpoint` stores them."""

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 from hydra import compose, initialize_config_dir
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
@@ -234,6 +235,55 @@ def test_fast_update_is_the_sacloss_update(tmp_path, compile):
     torch.manual_seed(2)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         assert torch.equal(action, fast.actor(td.clone())["action"])
+    env.close()
+
+
+@pytest.mark.parametrize("bounds", [(-1.0, 1.0), (-2.0, 0.5)])
+def test_fast_exploration_action_is_the_tanh_normal_draw(tmp_path, bounds):
+    """FusedSACLoss.sample_action draws what TanhNormal.rsample draws, with unit and other action bounds."""
+    from torchrl.data import Bounded
+
+    obs_dim, act_dim = 5, 3
+    spec = Bounded(low=bounds[0], high=bounds[1], shape=(act_dim,))
+    agent = SACAgent(obs_dim, act_dim, spec, tiny_cfg(tmp_path))
+    # Large inputs push some pre-tanh values far out, where the safe tanh's clamp matters.
+    td = TensorDict({"observation": 30 * torch.randn(64, obs_dim)}, [64])
+    torch.manual_seed(3)
+    action = agent.act(td.clone())["action"]
+    torch.manual_seed(3)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        expected = agent.actor(td.clone())["action"]
+    assert torch.equal(action, expected)
+    assert action.min() >= bounds[0] and action.max() <= bounds[1]
+    assert len(action.unique()) > 64  # a real draw, not the bounds
+
+
+def test_reset_critic_restarts_the_critic_and_its_adam_only(tmp_path):
+    """PEBBLE's critic reset: initial Q weights and targets, a fresh Adam state for the critic, the actor's kept."""
+    cfg = tiny_cfg(tmp_path)
+    obs_dim, act_dim = env_dims(cfg.env)
+    env = make_env(cfg.env, 0)
+    data = env.rollout(64, break_when_any_done=False)
+    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
+    initial = agent.loss.qvalue_network_params.data.clone()
+    for i in range(3):
+        agent.update(data[i * 10: i * 10 + 32])
+    assert not torch.equal(agent.loss.qvalue_network_params.data["module", "0", "weight"], initial["module", "0", "weight"])
+    agent.reset_critic()
+    assert (agent.loss.qvalue_network_params.data == initial).all()
+    assert (agent.loss.target_qvalue_network_params.data == initial).all()
+    actor_group, critic_group, alpha_group = agent.optimizer.param_groups
+    assert all(p not in agent.optimizer.state for p in critic_group["params"])
+    agent.update(data[:32])
+    assert {int(agent.optimizer.state[p]["step"]) for p in critic_group["params"]} == {1}
+    assert {int(agent.optimizer.state[p]["step"]) for p in actor_group["params"] + alpha_group["params"]} == {4}
+    # The agent's state round-trips; one saved with one Adam per part is refused by name.
+    state = agent.state_dict()
+    twin = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
+    twin.load_state_dict(state)
+    assert twin.optimizer.state_dict()["state"].keys() == state["optimizer"]["state"].keys()
+    with pytest.raises(ValueError, match="one Adam per part"):
+        twin.load_state_dict({"loss": state["loss"], "optimizers": []})
     env.close()
 
 
