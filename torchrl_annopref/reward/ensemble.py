@@ -173,10 +173,12 @@ class RewardModelEnsemble(TensorDictModuleBase):
         return weights, biases
 
     def _member_reward(self, weights, biases, x):
+        # Serves one member's [D, H] weights under vmap and all members' stacked [E, D, H]
+        # weights alike: x [N, D] broadcasts against either, the bias against the rows.
         h = x
         for w, b in zip(weights[:-1], biases[:-1]):
-            h = self._act(torch.addmm(b, h, w))
-        return self._out(torch.addmm(biases[-1], h, weights[-1])).squeeze(-1)
+            h = self._act(h @ w + b.unsqueeze(-2))
+        return self._out(h @ weights[-1] + biases[-1].unsqueeze(-2)).squeeze(-1)
 
     def _member_reward_and_grad(self, weights, biases, x):
         pre, post = [], []
@@ -233,17 +235,11 @@ class RewardModelEnsemble(TensorDictModuleBase):
     def rewards_from_input(self, x: torch.Tensor) -> torch.Tensor:
         """Member rewards ``[E, *B]`` for inputs x ``[*B, D]``."""
         self._check_input(x)
-        if x.shape[:-1].numel() < _PAD_MIN_ROWS:
-            return self._stacked_rewards(x)
-        return self._map(self._member_reward, x)
-
-    def _stacked_rewards(self, x: torch.Tensor) -> torch.Tensor:
-        # Small batches (one env step is one row): every member at once as one batched matmul per
-        # layer on the stacked parameters, the arithmetic vmap would run, without its per-call cost.
-        h = x.reshape(-1, x.shape[-1]).expand(self.num_members, -1, -1)
-        for w, b in zip(self.weights[:-1], self.biases[:-1]):
-            h = self._act(torch.baddbmm(b.unsqueeze(1), h, w))
-        r = self._out(torch.baddbmm(self.biases[-1].unsqueeze(1), h, self.weights[-1]))
+        if x.shape[:-1].numel() >= _PAD_MIN_ROWS:
+            return self._map(self._member_reward, x)
+        # Small batches (one env step is one row): every member at once on the stacked parameters,
+        # the arithmetic vmap would run, without its per-call cost.
+        r = self._member_reward(list(self.weights), list(self.biases), x.reshape(-1, x.shape[-1]))
         return r.reshape(self.num_members, *x.shape[:-1])
 
     def member_rewards(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
