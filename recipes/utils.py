@@ -15,6 +15,8 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torch._functorch.partitioners import default_partition
+from torch._inductor.custom_graph_pass import CustomPartitionerFn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
     CatTensors,
@@ -151,6 +153,20 @@ def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec) -> tup
     return actor, qvalue
 
 
+class EagerLikePartition(CustomPartitionerFn):
+    """AOTAutograd's eager-like partitioner as an Inductor option (see :class:`FusedSACLoss`).
+
+    At module level so Inductor can pickle it into its cache key: a local class made it skip the cache.
+    """
+
+    def __call__(self, gm, joint_inputs, **kwargs):
+        kwargs.pop("compiler", None)
+        return default_partition(gm, joint_inputs, **kwargs)
+
+    def uuid(self):
+        return "default_partition"
+
+
 class FusedSACLoss:
     """``SACLoss.forward`` for the recipe's networks, computed straight on the loss's own parameters.
 
@@ -211,17 +227,6 @@ class FusedSACLoss:
         self.soft_weight = 1 - target_updater.eps
         self._losses = self._plain_losses
         if compile:
-            from torch._functorch.partitioners import default_partition
-            from torch._inductor.custom_graph_pass import CustomPartitionerFn
-
-            class EagerLikePartition(CustomPartitionerFn):
-                def __call__(self, gm, joint_inputs, **kwargs):
-                    kwargs.pop("compiler", None)
-                    return default_partition(gm, joint_inputs, **kwargs)
-
-                def uuid(self):
-                    return "default_partition"
-
             self._losses = torch.compile(self._plain_losses, options={
                 "custom_partitioner_fn": EagerLikePartition(), "fallback_random": True})
 
