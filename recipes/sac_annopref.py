@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import time
+import warnings
 from pathlib import Path
 
 import hydra
@@ -151,8 +152,17 @@ def run(cfg: DictConfig) -> dict:
     torchrl_logger.info(f"a uniformly random policy's true return: {state['random_return']:.1f} "
                         f"({cfg.eval.episodes} episodes, the reference for eval/return)")
 
+    replay_on_disk = resume  # the replay buffer as saved; re-saving an unchanged one is skipped
+
     def save_checkpoint():
-        replay_buffer.dumps(run_dir / "replay_buffer")
+        nonlocal replay_on_disk
+        if not replay_on_disk:
+            with warnings.catch_warnings():
+                # TorchRL's loads() does not restore the write cursor, and dumps() warns until the next add;
+                # the cursor only matters to save hooks, which this buffer has none of.
+                warnings.filterwarnings("ignore", message="last_cursor is None")
+                replay_buffer.dumps(run_dir / "replay_buffer")
+            replay_on_disk = True
         ckpt = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
                 "feedback": None if feedback is None else feedback.state_dict(), "torch_rng": torch.get_rng_state()}
         torch.save(ckpt, checkpoint_path.with_suffix(".tmp"))
@@ -179,6 +189,7 @@ def run(cfg: DictConfig) -> dict:
             if feedback is not None and not feedback.done and step >= state["next_feedback"]:
                 save_checkpoint()  # a crash during the round resumes here, with its labels kept
                 metrics.update(feedback(replay_buffer))
+                replay_on_disk = False  # relabelled by the new reward model
                 state["next_feedback"] = step + cfg.feedback.every
                 if not state["critic_reset"]:
                     agent.reset_critic()  # PEBBLE: the critic learnt on the intrinsic reward is dropped
@@ -221,6 +232,7 @@ def run(cfg: DictConfig) -> dict:
                 metrics.update({"train/return": episode_return, "train/learned_return": episode_learned})
                 episode_return = episode_learned = 0.0
         pbar.update(frames_per_batch)
+        replay_on_disk = False
         step = state["step"]
         at_episode_end = done or step >= total_frames
         if at_episode_end and running_episode:

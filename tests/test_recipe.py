@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -17,10 +18,10 @@ sys.path.insert(0, str(RECIPES))
 
 from sac_annopref import run  # noqa: E402
 from utils import (  # noqa: E402
-    SACAgent, env_dims, make_env, make_reward_learning, max_episode_steps, random_policy_return,
+    SACAgent, env_dims, make_env, make_replay_buffer, make_reward_learning, max_episode_steps, random_policy_return,
 )
 
-from torchrl_annopref import PreferenceBuffer  # noqa: E402
+from torchrl_annopref import PreferenceBuffer, RewardModelTransform  # noqa: E402
 
 # walker-walk with an action repeat of 20: episodes of 50 steps, so a few hundred steps hold several.
 TINY = [
@@ -129,7 +130,11 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path):
     saved_state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["state"]
     saved_step = saved_state["step"]
     assert len(PreferenceBuffer(12, path=tmp_path / "preferences")) == 8
-    summary = run(tiny_cfg(tmp_path, "resume=true"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = run(tiny_cfg(tmp_path, "resume=true"))
+    # The just-loaded replay buffer is not dumped again (TorchRL warns when one is).
+    assert not [w for w in caught if "last_cursor" in str(w.message)]
     assert summary["start_step"] == saved_step > 0
     assert summary["random/return"] == saved_state["random_return"] is not None  # kept, not re-measured
     assert summary["step"] == 300
@@ -137,6 +142,18 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path):
     assert summary["labels"] == summary["queries"] == len(buffer) == 12  # as an uninterrupted run
     keys = pair_keys(buffer)
     assert len(set(keys)) == len(keys)  # no query asked twice
+    # The saved replay buffer holds every step, labelled by the final reward model (relabelled, then saved).
+    cfg = tiny_cfg(tmp_path)
+    replay_buffer = make_replay_buffer(cfg)
+    replay_buffer.loads(tmp_path / "replay_buffer")
+    assert len(replay_buffer) == 300
+    ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
+    ensemble.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["feedback"]["ensemble"])
+    stored = replay_buffer.storage[:300].clone()
+    copy = make_replay_buffer(cfg)
+    copy.extend(stored)
+    RewardModelTransform(ensemble).relabel_replay_buffer(copy)
+    torch.testing.assert_close(copy.storage[:300]["next", "reward"], stored["next", "reward"])
 
 
 def test_cfg_job_prints_the_paper_config():
