@@ -46,7 +46,6 @@ from _common import (  # noqa: E402  (the scripts' own folder is on sys.path)
     interleaved,
     machine_line,
     max_relative_weight_grad_difference,
-    paired_ratio,
     ratio_line,
     summary,
 )

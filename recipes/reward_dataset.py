@@ -22,7 +22,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from utils import make_replay_buffer
+from utils import load_replay_buffer
 
 KEYS = ["observation", "action", ("next", "reward"), ("next", "done"), ("next", "terminated"), ("next", "truncated")]
 
@@ -36,8 +36,7 @@ def save_trajectories(run_dir: Path, out: Path) -> TensorDict:
     if cfg.method != "sac":
         # Under a learned reward the stored ("next", "reward") is the model's, not the task's.
         raise ValueError(f"{run_dir} is a method={cfg.method} run; the benchmark needs the true rewards of method=sac.")
-    replay_buffer = make_replay_buffer(cfg)
-    replay_buffer.loads(run_dir / "replay_buffer")
+    replay_buffer = load_replay_buffer(cfg, run_dir, torch.load(run_dir / "checkpoint.pt", weights_only=False))
     transitions = replay_buffer.storage[: len(replay_buffer)].select(*KEYS).clone()  # a copy: a view would save the whole storage
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"transitions": transitions.to_dict(), "env": OmegaConf.to_container(cfg.env, resolve=True),

@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import csv
 import time
-import warnings
 from pathlib import Path
 
 import hydra
 import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict
 from torchrl._utils import logger as torchrl_logger
 
 from utils import (
@@ -35,16 +33,19 @@ from utils import (
     SACAgent,
     StateEntropyReward,
     StopRun,
-    evaluate,
     env_dims,
-    make_env,
+    evaluate,
     keep_freed_memory,
+    load_replay_buffer,
+    make_env,
     make_explanation_oracle,
-    make_teacher,
     make_replay_buffer,
     make_reward_learning,
+    make_teacher,
     max_episode_steps,
     random_policy_return,
+    remove_replay_buffers_except,
+    save_replay_buffer,
 )
 from torchrl_annopref import PreferenceBuffer, TrajectoryBuffer
 
@@ -142,7 +143,7 @@ def run(cfg: DictConfig) -> dict:
         state = ckpt["state"]
         agent.load_state_dict(ckpt["agent"])
         entropy_reward.load_state_dict(ckpt["entropy_reward"])
-        replay_buffer.loads(run_dir / "replay_buffer")
+        replay_buffer = load_replay_buffer(cfg, run_dir, ckpt)
         if feedback is not None:
             feedback.load_state_dict(ckpt["feedback"])
         torch.set_rng_state(ckpt["torch_rng"])
@@ -152,21 +153,19 @@ def run(cfg: DictConfig) -> dict:
     torchrl_logger.info(f"a uniformly random policy's true return: {state['random_return']:.1f} "
                         f"({cfg.eval.episodes} episodes, the reference for eval/return)")
 
-    replay_on_disk = resume  # the replay buffer as saved; re-saving an unchanged one is skipped
+    saved_replay = ckpt["replay_buffer"] if resume else None  # the replay folder the checkpoint names
+    replay_changed = not resume  # since saved_replay was written; an unchanged buffer is not saved again
 
     def save_checkpoint():
-        nonlocal replay_on_disk
-        if not replay_on_disk:
-            with warnings.catch_warnings():
-                # TorchRL's loads() does not restore the write cursor, and dumps() warns until the next add;
-                # the cursor only matters to save hooks, which this buffer has none of.
-                warnings.filterwarnings("ignore", message="last_cursor is None")
-                replay_buffer.dumps(run_dir / "replay_buffer")
-            replay_on_disk = True
+        nonlocal saved_replay, replay_changed
+        if replay_changed:
+            saved_replay, replay_changed = save_replay_buffer(replay_buffer, run_dir), False
         ckpt = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
-                "feedback": None if feedback is None else feedback.state_dict(), "torch_rng": torch.get_rng_state()}
+                "feedback": None if feedback is None else feedback.state_dict(), "torch_rng": torch.get_rng_state(),
+                "replay_buffer": saved_replay}
         torch.save(ckpt, checkpoint_path.with_suffix(".tmp"))
-        checkpoint_path.with_suffix(".tmp").replace(checkpoint_path)  # atomic: never a half-written checkpoint
+        checkpoint_path.with_suffix(".tmp").replace(checkpoint_path)  # atomic: commits it with its replay folder
+        remove_replay_buffers_except(run_dir, saved_replay)
 
     log = MetricsLog(cfg, run_dir, resume)
     pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
@@ -189,7 +188,7 @@ def run(cfg: DictConfig) -> dict:
             if feedback is not None and not feedback.done and step >= state["next_feedback"]:
                 save_checkpoint()  # a crash during the round resumes here, with its labels kept
                 metrics.update(feedback(replay_buffer))
-                replay_on_disk = False  # relabelled by the new reward model
+                replay_changed = True  # relabelled by the new reward model
                 state["next_feedback"] = step + cfg.feedback.every
                 if not state["critic_reset"]:
                     agent.reset_critic()  # PEBBLE: the critic learnt on the intrinsic reward is dropped
@@ -232,7 +231,7 @@ def run(cfg: DictConfig) -> dict:
                 metrics.update({"train/return": episode_return, "train/learned_return": episode_learned})
                 episode_return = episode_learned = 0.0
         pbar.update(frames_per_batch)
-        replay_on_disk = False
+        replay_changed = True
         step = state["step"]
         at_episode_end = done or step >= total_frames
         if at_episode_end and running_episode:

@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import ctypes
 import math
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -398,6 +402,44 @@ REPLAY_KEYS = (
 def make_replay_buffer(cfg) -> ReplayBuffer:
     """A uniform replay buffer on a CPU ``LazyTensorStorage`` (store transitions' ``REPLAY_KEYS``)."""
     return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size), batch_size=cfg.optim.batch_size)
+
+
+# A run's replay buffer is saved to a new folder under run_dir/replay_buffer each time, and the
+# checkpoint names the folder: replacing the checkpoint commits the pair, so a run killed while
+# saving resumes from the previous checkpoint and its intact buffer.
+def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> str:
+    """Writes ``replay_buffer`` to a new folder under ``run_dir/replay_buffer``; returns its name."""
+    root = Path(run_dir) / "replay_buffer"
+    root.mkdir(parents=True, exist_ok=True)
+    folder = Path(tempfile.mkdtemp(prefix="save-", dir=root))
+    with warnings.catch_warnings():
+        # TorchRL's loads() does not restore the write cursor, and dumps() warns until the next add;
+        # the cursor only matters to save hooks, which this buffer has none of.
+        warnings.filterwarnings("ignore", message="last_cursor is None")
+        replay_buffer.dumps(folder)
+    return folder.name
+
+
+def remove_replay_buffers_except(run_dir: Path, keep: str) -> None:
+    """Deletes the saved replay buffers of ``run_dir`` other than ``keep`` (older ones, or a crash's)."""
+    for folder in (Path(run_dir) / "replay_buffer").iterdir():
+        if folder.name == keep:
+            continue
+        if folder.is_dir():
+            shutil.rmtree(folder)
+        else:
+            folder.unlink()
+
+
+def load_replay_buffer(cfg, run_dir: Path, checkpoint: dict) -> ReplayBuffer:
+    """The replay buffer saved with ``checkpoint`` (a ``run_dir/checkpoint.pt`` of the recipe)."""
+    folder = checkpoint.get("replay_buffer")
+    if folder is None:
+        raise ValueError(f"the checkpoint of {run_dir} names no replay buffer: it predates saved replay folders "
+                         "(the recipe's checkpoint format changed; start the run again).")
+    replay_buffer = make_replay_buffer(cfg)
+    replay_buffer.loads(Path(run_dir) / "replay_buffer" / folder)
+    return replay_buffer
 
 
 # -- PEBBLE's unsupervised pre-training ----------------------------------------------

@@ -1,6 +1,5 @@
 import pytest
 import torch
-from tensordict import TensorDict
 
 from conftest import make_queries
 from torchrl_annopref import PreferenceBuffer

@@ -18,7 +18,7 @@ sys.path.insert(0, str(RECIPES))
 
 from sac_annopref import run  # noqa: E402
 from utils import (  # noqa: E402
-    SACAgent, env_dims, make_env, make_replay_buffer, make_reward_learning, max_episode_steps, random_policy_return,
+    SACAgent, env_dims, load_replay_buffer, make_env, make_replay_buffer, make_reward_learning, max_episode_steps, random_policy_return,
 )
 
 from torchrl_annopref import PreferenceBuffer, RewardModelTransform  # noqa: E402
@@ -144,16 +144,45 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path):
     assert len(set(keys)) == len(keys)  # no query asked twice
     # The saved replay buffer holds every step, labelled by the final reward model (relabelled, then saved).
     cfg = tiny_cfg(tmp_path)
-    replay_buffer = make_replay_buffer(cfg)
-    replay_buffer.loads(tmp_path / "replay_buffer")
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    replay_buffer = load_replay_buffer(cfg, tmp_path, checkpoint)
     assert len(replay_buffer) == 300
+    assert [p.name for p in (tmp_path / "replay_buffer").iterdir()] == [checkpoint["replay_buffer"]]  # no stale saves
     ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
-    ensemble.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["feedback"]["ensemble"])
+    ensemble.load_state_dict(checkpoint["feedback"]["ensemble"])
     stored = replay_buffer.storage[:300].clone()
     copy = make_replay_buffer(cfg)
     copy.extend(stored)
     RewardModelTransform(ensemble).relabel_replay_buffer(copy)
     torch.testing.assert_close(copy.storage[:300]["next", "reward"], stored["next", "reward"])
+
+
+def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monkeypatch):
+    import sac_annopref
+
+    class Killed(Exception):
+        pass
+
+    save = sac_annopref.save_replay_buffer
+    saves = []
+
+    def killed_at_the_second_save(replay_buffer, run_dir):
+        saves.append(save(replay_buffer, run_dir))
+        if len(saves) == 2:
+            raise Killed  # the buffer is written, the checkpoint naming it is not
+        return saves[-1]
+
+    monkeypatch.setattr(sac_annopref, "save_replay_buffer", killed_at_the_second_save)
+    with pytest.raises(Killed):
+        run(tiny_cfg(tmp_path))
+    monkeypatch.undo()
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert checkpoint["replay_buffer"] == saves[0]
+    summary = run(tiny_cfg(tmp_path, "resume=true"))
+    assert summary["start_step"] == checkpoint["state"]["step"] > 0
+    assert summary["step"] == 300
+    final = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["replay_buffer"]
+    assert [p.name for p in (tmp_path / "replay_buffer").iterdir()] == [final]  # the orphan save is gone
 
 
 def test_cfg_job_prints_the_paper_config():

@@ -17,6 +17,7 @@ sys.path.insert(0, str(RECIPES))
 
 import reward_benchmark as rb  # noqa: E402
 from reward_dataset import load_trajectories, save_trajectories  # noqa: E402
+from utils import save_replay_buffer  # noqa: E402
 
 from torchrl_annopref import RewardModelEnsemble  # noqa: E402
 
@@ -147,7 +148,7 @@ def test_dataset_round_trip_and_refusals(tmp_path):
     replay = ReplayBuffer(storage=LazyTensorStorage(1000))
     replay.extend(transitions)
     run_dir.mkdir()
-    replay.dumps(run_dir / "replay_buffer")
+    torch.save({"replay_buffer": save_replay_buffer(replay, run_dir)}, run_dir / "checkpoint.pt")
     cfg = {"method": "sac", "seed": 0, "env": ENV, "replay_buffer": {"size": 1000}, "optim": {"batch_size": 4},
            "collector": {"total_frames": len(transitions)}}
     OmegaConf.save(cfg, run_dir / "config.yaml")
