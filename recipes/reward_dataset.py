@@ -8,7 +8,7 @@ Every transition the run collected is kept, in order: its first episodes are the
 random seed steps, its last ones the trained policy's, so the set's returns
 span the stages of one SAC run. The file (``torch.save``) holds ``"transitions"``
 (a dict of tensors, batch ``[N]``: ``observation``, ``action`` and, under
-``"next"``, the true ``reward``, ``done``, ``terminated`` and ``truncated``) and
+``"next"``, the true ``reward``, ``done`` and ``terminated``) and
 ``"env"``: the run's ``env`` config (name, frame_skip, ...), plus ``"source"``.
 Read it back with :func:`load_trajectories`.
 """
@@ -24,7 +24,8 @@ from tensordict import TensorDict
 
 from utils import load_replay_buffer
 
-KEYS = ["observation", "action", ("next", "reward"), ("next", "done"), ("next", "terminated"), ("next", "truncated")]
+# The recipe's replay buffer stores these (utils.REPLAY_KEYS); "done" marks every episode end, truncations included.
+KEYS = ["observation", "action", ("next", "reward"), ("next", "done"), ("next", "terminated")]
 
 
 def save_trajectories(run_dir: Path, out: Path) -> TensorDict:
@@ -36,7 +37,10 @@ def save_trajectories(run_dir: Path, out: Path) -> TensorDict:
     if cfg.method != "sac":
         # Under a learned reward the stored ("next", "reward") is the model's, not the task's.
         raise ValueError(f"{run_dir} is a method={cfg.method} run; the benchmark needs the true rewards of method=sac.")
-    replay_buffer = load_replay_buffer(cfg, run_dir, torch.load(run_dir / "checkpoint.pt", weights_only=False))
+    checkpoint_path = run_dir / "checkpoint.pt"
+    if not checkpoint_path.exists():
+        raise FileNotFoundError(f"{checkpoint_path} is missing: the run saved no replay buffer (no checkpoint yet).")
+    replay_buffer = load_replay_buffer(cfg, run_dir, torch.load(checkpoint_path, weights_only=False))
     transitions = replay_buffer.storage[: len(replay_buffer)].select(*KEYS).clone()  # a copy: a view would save the whole storage
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"transitions": transitions.to_dict(), "env": OmegaConf.to_container(cfg.env, resolve=True),

@@ -10,7 +10,7 @@ from __future__ import annotations
 import ctypes
 import math
 import shutil
-import tempfile
+import uuid
 import warnings
 from pathlib import Path
 
@@ -207,7 +207,6 @@ class FusedSACLoss:
         # TanhNormal's map from the normal draw to an action: the tanh clamped as SafeTanhTransform clamps it,
         # then the affine map onto the action bounds when they are not [-1, 1].
         low, high = (torch.as_tensor(self.dist_kwargs.get(k, v)) for k, v in (("low", -1.0), ("high", 1.0)))
-        self._tanh_limit = 1.0 - torch.finfo(torch.get_default_dtype()).resolution
         self._action_bounds = None if bool((low == -1).all() and (high == 1).all()) else ((high + low) / 2,
                                                                                           (high - low) / 2)
         self.q_in_keys = list(loss.qvalue_network.in_keys)
@@ -283,7 +282,8 @@ class FusedSACLoss:
         MLP: the same normal draw, tanh, clamp and affine map (tests/test_recipe.py checks the action).
         """
         loc, scale = self.actor_net(observation)
-        action = (loc + torch.randn_like(loc) * scale).tanh().clamp(-self._tanh_limit, self._tanh_limit)
+        limit = 1.0 - torch.finfo(loc.dtype).resolution  # SafeTanhTransform's, for the draw's dtype
+        action = (loc + torch.randn_like(loc) * scale).tanh().clamp(-limit, limit)
         if self._action_bounds is None:
             return action
         mid, half_range = self._action_bounds
@@ -359,7 +359,7 @@ class SACAgent:
             return self.actor(td)
 
     def reset_critic(self) -> None:
-        """Both Q nets and their targets back to their initial weights, with a fresh optimiser."""
+        """Both Q nets and their targets back to their initial weights; the critic's Adam state is cleared."""
         self.loss.qvalue_network_params.data.copy_(self._critic_init)
         self.loss.target_qvalue_network_params.data.copy_(self._critic_init)
         for param in self.optimizer.param_groups[1]["params"]:  # the critic's Adam state, as a fresh Adam's
@@ -411,7 +411,8 @@ def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> str:
     """Writes ``replay_buffer`` to a new folder under ``run_dir/replay_buffer``; returns its name."""
     root = Path(run_dir) / "replay_buffer"
     root.mkdir(parents=True, exist_ok=True)
-    folder = Path(tempfile.mkdtemp(prefix="save-", dir=root))
+    folder = root / f"save-{uuid.uuid4().hex[:12]}"
+    folder.mkdir()  # with the user's umask, unlike mkdtemp's private 0700
     with warnings.catch_warnings():
         # TorchRL's loads() does not restore the write cursor, and dumps() warns until the next add;
         # the cursor only matters to save hooks, which this buffer has none of.
@@ -435,8 +436,8 @@ def load_replay_buffer(cfg, run_dir: Path, checkpoint: dict) -> ReplayBuffer:
     """The replay buffer saved with ``checkpoint`` (a ``run_dir/checkpoint.pt`` of the recipe)."""
     folder = checkpoint.get("replay_buffer")
     if folder is None:
-        raise ValueError(f"the checkpoint of {run_dir} names no replay buffer: it predates saved replay folders "
-                         "(the recipe's checkpoint format changed; start the run again).")
+        raise ValueError(f"the checkpoint of {run_dir} names no replay buffer: it was written before checkpoints "
+                         "named their replay folder, so the run can be neither resumed nor exported.")
     replay_buffer = make_replay_buffer(cfg)
     replay_buffer.loads(Path(run_dir) / "replay_buffer" / folder)
     return replay_buffer

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 import warnings
@@ -121,8 +122,9 @@ def test_tiny_run(tmp_path, method):
     assert buffer.num_annotated == (12 if method == "annopref" else 0)
 
 
-def test_resume_after_crash_loses_and_repeats_no_label(tmp_path):
+def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     # Crash right after the second round's labels are written, before its reward update and checkpoint.
+    import sac_annopref
     from utils import StopRun
 
     with pytest.raises(StopRun):
@@ -130,10 +132,16 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path):
     saved_state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["state"]
     saved_step = saved_state["step"]
     assert len(PreferenceBuffer(12, path=tmp_path / "preferences")) == 8
+    save = sac_annopref.save_replay_buffer
+    saved_sizes = []
+    monkeypatch.setattr(sac_annopref, "save_replay_buffer",
+                        lambda rb, run_dir: saved_sizes.append(len(rb)) or save(rb, run_dir))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         summary = run(tiny_cfg(tmp_path, "resume=true"))
-    # The just-loaded replay buffer is not dumped again (TorchRL warns when one is).
+    # At the resumed step only the relabelled buffer is saved, not the just-loaded one again (an
+    # uninterrupted run saves twice there), and TorchRL's warning about the loaded cursor stays hidden.
+    assert saved_sizes.count(saved_step) == 1
     assert not [w for w in caught if "last_cursor" in str(w.message)]
     assert summary["start_step"] == saved_step > 0
     assert summary["random/return"] == saved_state["random_return"] is not None  # kept, not re-measured
@@ -183,6 +191,18 @@ def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monk
     assert summary["step"] == 300
     final = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["replay_buffer"]
     assert [p.name for p in (tmp_path / "replay_buffer").iterdir()] == [final]  # the orphan save is gone
+
+
+def test_a_sac_run_exports_its_trajectory_set(tmp_path):
+    from reward_dataset import load_trajectories, save_trajectories
+
+    run(tiny_cfg(tmp_path / "run", "method=sac"))
+    transitions = save_trajectories(tmp_path / "run", tmp_path / "set.pt")
+    assert len(transitions) == 300  # every step the run took, from the replay buffer its checkpoint names
+    loaded, env = load_trajectories(tmp_path / "set.pt")
+    assert env["name"] == tiny_cfg(tmp_path).env.name
+    assert (loaded == transitions).all()
+    assert transitions["next", "done"].sum() == 300 // max_episode_steps(tiny_cfg(tmp_path).env)
 
 
 def test_cfg_job_prints_the_paper_config():
@@ -292,6 +312,7 @@ def test_fast_exploration_action_is_the_tanh_normal_draw(tmp_path, bounds):
     obs_dim, act_dim = 5, 3
     spec = Bounded(low=bounds[0], high=bounds[1], shape=(act_dim,))
     agent = SACAgent(obs_dim, act_dim, spec, tiny_cfg(tmp_path))
+    assert agent.fused_loss is not None  # the fast path is the one under test
     # Large inputs push some pre-tanh values far out, where the safe tanh's clamp matters.
     td = TensorDict({"observation": 30 * torch.randn(64, obs_dim)}, [64])
     torch.manual_seed(3)
@@ -302,6 +323,9 @@ def test_fast_exploration_action_is_the_tanh_normal_draw(tmp_path, bounds):
     assert torch.equal(action, expected)
     assert action.min() >= bounds[0] and action.max() <= bounds[1]
     assert len(action.unique()) > 64  # a real draw, not the bounds
+    limit = 1.0 - torch.finfo(action.dtype).resolution
+    mid, half_range = (bounds[1] + bounds[0]) / 2, (bounds[1] - bounds[0]) / 2
+    assert ((action - mid) / half_range).abs().max() >= limit - 1e-6  # some draws reached the clamp
 
 
 def test_reset_critic_restarts_the_critic_and_its_adam_only(tmp_path):
@@ -324,10 +348,14 @@ def test_reset_critic_restarts_the_critic_and_its_adam_only(tmp_path):
     assert {int(agent.optimizer.state[p]["step"]) for p in critic_group["params"]} == {1}
     assert {int(agent.optimizer.state[p]["step"]) for p in actor_group["params"] + alpha_group["params"]} == {4}
     # The agent's state round-trips; one saved with one Adam per part is refused by name.
-    state = agent.state_dict()
+    state = copy.deepcopy(agent.state_dict())  # as from disk: Adam's load_state_dict keeps the tensors it is given
     twin = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
     twin.load_state_dict(state)
-    assert twin.optimizer.state_dict()["state"].keys() == state["optimizer"]["state"].keys()
+    torch.manual_seed(5)
+    agent.update(data[32:64])
+    torch.manual_seed(5)
+    twin.update(data[32:64])  # the same Adam moments and step counts give the same next update
+    torch.testing.assert_close(twin.loss.state_dict(), agent.loss.state_dict(), rtol=0, atol=0)
     with pytest.raises(ValueError, match="one Adam per part"):
         twin.load_state_dict({"loss": state["loss"], "optimizers": []})
     env.close()
