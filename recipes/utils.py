@@ -19,7 +19,6 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torch._functorch.partitioners import default_partition
 from torch._inductor.custom_graph_pass import CustomPartitionerFn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
@@ -164,6 +163,8 @@ class EagerLikePartition(CustomPartitionerFn):
     """
 
     def __call__(self, gm, joint_inputs, **kwargs):
+        from torch._functorch.partitioners import default_partition  # imported here: ~0.2 s, needed only to compile
+
         kwargs.pop("compiler", None)
         return default_partition(gm, joint_inputs, **kwargs)
 
