@@ -159,10 +159,10 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
     ensemble.load_state_dict(checkpoint["feedback"]["ensemble"])
     stored = replay_buffer.storage[:300].clone()
-    copy = make_replay_buffer(cfg)
-    copy.extend(stored)
-    RewardModelTransform(ensemble).relabel_replay_buffer(copy)
-    torch.testing.assert_close(copy.storage[:300]["next", "reward"], stored["next", "reward"])
+    relabelled = make_replay_buffer(cfg)
+    relabelled.extend(stored)
+    RewardModelTransform(ensemble).relabel_replay_buffer(relabelled)
+    torch.testing.assert_close(relabelled.storage[:300]["next", "reward"], stored["next", "reward"])
 
 
 def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monkeypatch):
