@@ -1,9 +1,10 @@
 """torchrl-annopref: preference-based RL with step-level explanations, on TorchRL."""
 
 from torchrl_annopref.data import PreferenceBuffer, TrajectoryBuffer
+from torchrl_annopref.hooks import PreferenceFeedback
 from torchrl_annopref.objectives import AnnotatedPreferenceLoss
 from torchrl_annopref.queries import sample_queries, select_queries
-from torchrl_annopref.reward import RewardModelEnsemble, RewardModelTransform
+from torchrl_annopref.reward import RewardModelEnsemble, RewardModelTransform, StateEntropyReward
 from torchrl_annopref.teachers import (
     GroundTruthOracle,
     IntegratedGradientsOracle,
@@ -20,9 +21,11 @@ __all__ = [
     "IntegratedGradientsOracle",
     "MarkRestrictions",
     "PreferenceBuffer",
+    "PreferenceFeedback",
     "RewardModelEnsemble",
     "RewardModelTransform",
     "ScriptedTeacher",
+    "StateEntropyReward",
     "TrajectoryBuffer",
     "make_reward_optimizer",
     "sample_queries",

@@ -18,3 +18,9 @@ def make_generator(generator: torch.Generator | None = None, seed: int | None = 
     else:
         generator.manual_seed(seed)
     return generator
+
+
+def check_positive_int(name: str, value) -> None:
+    """Refuses anything but an int >= 1 (bools included), naming the argument."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}.")

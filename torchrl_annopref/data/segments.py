@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 
-from torchrl_annopref._utils import make_generator
+from torchrl_annopref._utils import check_positive_int, make_generator
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
 
 __all__ = ["TrajectoryBuffer"]
@@ -86,7 +86,7 @@ class TrajectoryBuffer:
         seed: int | None = None,
     ):
         for name, value in (("max_episodes", max_episodes), ("segment_length", segment_length)):
-            _check_positive_int(name, value)
+            check_positive_int(name, value)
         if not done_keys:
             raise ValueError("done_keys must name at least one done flag.")
         self.max_episodes = max_episodes
@@ -198,7 +198,7 @@ class TrajectoryBuffer:
 
     def mean_episode_return(self, last: int = 10) -> float:
         """Mean true return of the ``last`` finished episodes (B-Pref's margin uses 10)."""
-        _check_positive_int("last", last)
+        check_positive_int("last", last)
         returns = self.episode_returns()
         if returns.numel() == 0:
             raise RuntimeError("no finished episode yet.")
@@ -229,9 +229,9 @@ class TrajectoryBuffer:
             ``("segment_i", "action")`` ``[N, T, act_dim]`` and
             ``("segment_i", "env_reward")`` ``[N, T]``.
         """
-        _check_positive_int("num_pairs", num_pairs)
+        check_positive_int("num_pairs", num_pairs)
         T = self.segment_length if segment_length is None else segment_length
-        _check_positive_int("segment_length", T)
+        check_positive_int("segment_length", T)
         storage, offsets, windows = self._windows(T)
         # A uniform draw over all windows, mapped to (episode, start).
         window = torch.randint(int(windows.sum()), (2, num_pairs), generator=self.generator)
@@ -266,11 +266,6 @@ class TrajectoryBuffer:
             f"{type(self).__name__}(episodes={len(self)}, max_episodes={self.max_episodes}, "
             f"segment_length={self.segment_length})"
         )
-
-
-def _check_positive_int(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}.")
 
 
 def _keys(td: TensorDictBase) -> list[str]:

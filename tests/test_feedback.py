@@ -1,0 +1,250 @@
+"""PreferenceFeedback: the schedule, one round end to end, batch shapes, callbacks, resume, the Trainer hook."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+import torchrl_annopref.hooks.feedback as feedback_module
+from torchrl_annopref import (
+    AnnotatedPreferenceLoss,
+    GroundTruthOracle,
+    PreferenceBuffer,
+    PreferenceFeedback,
+    RewardModelEnsemble,
+    ScriptedTeacher,
+    TrajectoryBuffer,
+)
+
+OBS, ACT, T, EPISODE = 3, 2, 8, 20
+
+
+def collector_batch(start: int, frames: int, *, num_envs: int | None = None, seed: int = 0, episode: int = EPISODE):
+    """A batch as a collector yields it: ``[frames]`` or ``[num_envs, frames]``, episodes of ``episode`` steps
+    (env ``i`` of a batched env shifted by ``3 i`` steps, so resets are partial), reward a function of the state."""
+    g = torch.Generator().manual_seed(seed * 1000 + start)
+    shape = (frames,) if num_envs is None else (num_envs, frames)
+    step = torch.arange(start, start + frames)
+    if num_envs is not None:
+        step = step + 3 * torch.arange(num_envs).unsqueeze(-1)
+    obs = torch.randn(*shape, OBS, generator=g)
+    return TensorDict({
+        "observation": obs, "action": torch.rand(*shape, ACT, generator=g) * 2 - 1,
+        "next": {"reward": obs[..., :1], "done": (step % episode == episode - 1).unsqueeze(-1)},
+    }, shape)
+
+
+def make_feedback(tmp_path=None, *, seed=0, replay_buffer=None, teacher=None, **kwargs) -> PreferenceFeedback:
+    ensemble = RewardModelEnsemble(OBS, ACT, num_members=2, num_cells=16, depth=1, seed=seed)
+    loss = AnnotatedPreferenceLoss(ensemble, explanation="contribution", structural_coef=0.0)
+    options = {"start_frames": 40, "every": 30, "max_queries": 25, "per_round": 10, "max_epochs": 3, **kwargs}
+    return PreferenceFeedback(
+        TrajectoryBuffer(10, segment_length=T, seed=seed),
+        loss,
+        PreferenceBuffer(options["max_queries"], path=None if tmp_path is None else tmp_path / "labels"),
+        ScriptedTeacher.from_preset("oracle", seed=seed) if teacher is None else teacher,
+        oracle=GroundTruthOracle(seed=seed), replay_buffer=replay_buffer, seed=seed, **options,
+    )
+
+
+def feed(feedback, total, frames=10, **batch_kwargs):
+    """Hands ``total`` frames to ``feedback`` in batches; returns the frames at which rounds ran and their metrics."""
+    rounds = []
+    for start in range(0, total, frames):
+        out = feedback(collector_batch(start, frames, **batch_kwargs))
+        if out is not None:
+            rounds.append((feedback.frames, out))
+    return rounds
+
+
+def test_rounds_start_after_pretraining_come_every_and_stop_at_the_budget():
+    feedback = make_feedback()
+    rounds = feed(feedback, 200)
+    # First at 40 frames, then 30 frames after each round; 25 queries: 10 + 10 + 5.
+    assert [f for f, _ in rounds] == [40, 70, 100]
+    assert [m["feedback/queries"] for _, m in rounds] == [10, 20, 25]
+    assert [m["feedback/labels"] for _, m in rounds] == [10, 20, 25]  # the oracle teacher skips nothing
+    assert feedback.done and not feedback.round_due
+    with pytest.raises(RuntimeError, match="budget is spent: 25 of 25"):
+        feedback.run_round()
+
+
+def test_first_round_is_uniform_then_the_selection(monkeypatch):
+    methods = []
+    real = feedback_module.sample_queries
+
+    def spy(pool, ensemble, num, method, **kwargs):
+        methods.append(method)
+        return real(pool, ensemble, num, method, **kwargs)
+
+    monkeypatch.setattr(feedback_module, "sample_queries", spy)
+    feed(make_feedback(selection="entropy"), 200)
+    assert methods == ["uniform", "entropy", "entropy"]
+
+
+def test_a_round_stores_marked_labels_trains_the_reward_and_relabels_the_replay_buffer():
+    replay = ReplayBuffer(storage=LazyTensorStorage(1000))
+    feedback = make_feedback(replay_buffer=replay, max_epochs=20)
+    before = {k: v.clone() for k, v in feedback.reward_model.state_dict().items()}
+    for start in range(0, 40, 10):
+        batch = collector_batch(start, 10)
+        replay.extend(batch)
+        metrics = feedback(batch)
+    assert metrics["feedback/labels"] == 10 and metrics["feedback/annotated"] == 10
+    assert feedback.preference_buffer[:]["segment_0", "explanation"].any()
+    assert any(not torch.equal(before[k], v) for k, v in feedback.reward_model.state_dict().items())
+    assert 0.0 <= metrics["reward/preference_accuracy"] <= 1.0 and metrics["reward/epoch"] >= 0
+    stored = replay[:]
+    expected = feedback.reward_model.member_rewards(stored["observation"], stored["action"]).mean(0).unsqueeze(-1)
+    torch.testing.assert_close(stored["next", "reward"], expected)
+    torch.testing.assert_close(stored["next", "env_reward"], stored["observation"][..., :1])  # the true reward kept
+
+
+def test_batched_envs_with_partial_resets_and_the_collector_mask():
+    feedback = make_feedback(start_frames=120)
+    rounds = feed(feedback, 60, frames=15, num_envs=3)
+    # 3 envs x 15 steps = 45 frames a batch: the first round is due at 120 (run at 135), the next at 165 (run at 180).
+    assert [f for f, _ in rounds] == [135, 180]
+    assert feedback.frames == 180
+    episodes = feedback.query_pool.episodes()
+    lengths = sorted(len(ep) for ep in episodes)
+    assert all(length <= EPISODE for length in lengths) and lengths.count(EPISODE) >= 6  # 3 envs, 2+ full each
+    masked = collector_batch(60, 10, num_envs=3)
+    masked.set(("collector", "mask"), (torch.arange(10) < 4).expand(3, 10))
+    feedback.extend(masked)
+    assert feedback.frames == 192
+
+
+def test_callbacks_run_before_training_and_after_the_round():
+    feedback = make_feedback()
+    seen = []
+
+    def labelled(fb, metrics):
+        seen.append(("labelled", fb.rounds, "reward/loss" in metrics, {k: v.clone() for k, v in
+                                                                       fb.reward_model.state_dict().items()}))
+
+    def round_end(fb, metrics):
+        seen.append(("round_end", fb.rounds, "reward/loss" in metrics, None))
+
+    feedback.register_callback("labelled", labelled)
+    feedback.register_callback("round_end", round_end)
+    initial = {k: v.clone() for k, v in feedback.reward_model.state_dict().items()}
+    feed(feedback, 40)
+    assert [s[:3] for s in seen] == [("labelled", 1, False), ("round_end", 1, True)]
+    assert all(torch.equal(initial[k], v) for k, v in seen[0][3].items())  # labelled: not trained yet
+    with pytest.raises(ValueError, match="event must be one of"):
+        feedback.register_callback("before_round", labelled)
+
+
+def test_a_resumed_component_draws_exactly_what_the_uninterrupted_one_draws(tmp_path):
+    whole = make_feedback(tmp_path / "whole")
+    feed(whole, 200)
+
+    first = make_feedback(tmp_path / "resumed")
+    feed(first, 50)  # one round
+    torch.save(first.state_dict(), tmp_path / "feedback.pt")
+    resumed = make_feedback(tmp_path / "resumed")  # fresh objects over the same stored labels
+    assert len(resumed.preference_buffer) == 10
+    resumed.load_state_dict(torch.load(tmp_path / "feedback.pt", weights_only=False))
+    for start in range(50, 200, 10):
+        resumed(collector_batch(start, 10))
+    assert (resumed.rounds, resumed.queries_asked, resumed.frames) == (whole.rounds, whole.queries_asked, whole.frames)
+    a, b = whole.preference_buffer[:], resumed.preference_buffer[:]
+    assert (a == b).all()
+    for key, value in whole.reward_model.state_dict().items():
+        torch.testing.assert_close(resumed.reward_model.state_dict()[key], value)
+
+
+def test_labels_stored_before_a_crash_are_used_not_asked_again(tmp_path):
+    feedback = make_feedback(tmp_path)
+    feed(feedback, 40)  # round 1
+    saved = feedback.state_dict()
+
+    def crash(fb, metrics):
+        raise KeyboardInterrupt("killed after storing the labels")
+
+    feedback.register_callback("labelled", crash)
+    with pytest.raises(KeyboardInterrupt):
+        feed(feedback, 40)  # round 2 stores 10 labels, then dies before training
+    asked = []
+    teacher = ScriptedTeacher.from_preset("oracle", seed=0)
+    resumed = make_feedback(tmp_path, teacher=lambda q: asked.append(q) or teacher(q))
+    resumed.load_state_dict(saved)
+    assert len(resumed.preference_buffer) == 20
+    metrics = resumed.run_round()
+    assert asked == [] and metrics["feedback/labels"] == 20 and metrics["feedback/queries"] == 20
+
+
+def test_a_teacher_that_stores_its_labels_is_not_stored_twice():
+    class StoringTeacher:
+        def __init__(self):
+            self.oracle = ScriptedTeacher.from_preset("oracle", seed=0)
+            self.buffer = None
+
+        def __call__(self, queries):
+            labelled = self.oracle(queries)
+            self.buffer.extend(GroundTruthOracle(seed=0)(labelled))
+            return labelled
+
+    teacher = StoringTeacher()
+    feedback = make_feedback(teacher=teacher)
+    feedback.oracle = None
+    teacher.buffer = feedback.preference_buffer
+    feed(feedback, 40)
+    assert len(feedback.preference_buffer) == 10
+
+
+def test_load_state_dict_refuses_a_state_of_another_buffer():
+    feedback = make_feedback()
+    feed(feedback, 40)
+    with pytest.raises(ValueError, match="counted 10 stored labels but the preference buffer holds 0"):
+        make_feedback().load_state_dict(feedback.state_dict())
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"every": 0}, "every must be a positive int"),
+    ({"per_round": 2.5}, "per_round must be a positive int"),
+    ({"start_frames": -1}, "start_frames must be an int >= 0"),
+    ({"selection": "disagrement"}, "selection must be one of"),
+    ({"target_accuracy": 0.0}, "target_accuracy must be in"),
+])
+def test_bad_arguments_are_refused_by_name(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_feedback(**kwargs)
+
+
+def test_registered_in_a_torchrl_trainer_it_runs_rounds_on_the_collected_batches():
+    from torchrl.collectors import Collector
+    from torchrl.envs import DoubleToFloat, GymEnv, StepCounter, TransformedEnv
+    from torchrl.trainers import ReplayBufferTrainer, Trainer
+
+    env = TransformedEnv(GymEnv("Pendulum-v1"), DoubleToFloat())
+    env.append_transform(StepCounter(max_steps=25))
+    env.set_seed(0)
+    obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+    ensemble = RewardModelEnsemble(obs_dim, act_dim, num_members=2, num_cells=16, depth=1, seed=0)
+    feedback = PreferenceFeedback(
+        TrajectoryBuffer(10, segment_length=T, seed=0), AnnotatedPreferenceLoss(ensemble, explanation="contribution"),
+        PreferenceBuffer(30), ScriptedTeacher.from_preset("oracle", seed=0), oracle=GroundTruthOracle(seed=0),
+        start_frames=50, every=50, max_queries=30, per_round=15, max_epochs=2, seed=0,
+    )
+    # A trainer needs a loss and an optimiser; a tiny linear "loss" keeps the test on the hook.
+    probe = torch.nn.Linear(1, 1)
+
+    class ProbeLoss(torch.nn.Module):
+        def forward(self, batch):
+            return TensorDict({"loss_probe": probe(batch["next", "reward"]).pow(2).mean()}, [])
+
+    collector = Collector(env, None, frames_per_batch=25, total_frames=150)
+    trainer = Trainer(collector=collector, total_frames=150, frame_skip=1, optim_steps_per_batch=1,
+                      loss_module=ProbeLoss(), optimizer=torch.optim.SGD(probe.parameters(), lr=0.0),
+                      progress_bar=False)
+    replay = ReplayBuffer(storage=LazyTensorStorage(500), batch_size=8)
+    ReplayBufferTrainer(replay, batch_size=8).register(trainer)
+    feedback.replay_buffer = replay
+    feedback.register(trainer)
+    assert trainer.state_dict()["preference_feedback"]["frames"] == 0  # saved with the trainer's checkpoints
+    trainer.train()
+    assert (feedback.frames, feedback.rounds, len(feedback.preference_buffer)) == (150, 2, 30)

@@ -1,0 +1,299 @@
+"""PEBBLE's feedback round as a component any TorchRL loop can drive."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.data import ReplayBuffer
+from torchrl.trainers import Trainer, TrainerHookBase
+
+from torchrl_annopref._utils import check_positive_int, make_generator
+from torchrl_annopref.data import PreferenceBuffer, TrajectoryBuffer
+from torchrl_annopref.objectives import AnnotatedPreferenceLoss
+from torchrl_annopref.queries import SELECTION_METHODS, sample_queries
+from torchrl_annopref.reward import RewardModelTransform
+from torchrl_annopref.training import make_reward_optimizer, train_reward_model
+
+__all__ = ["PreferenceFeedback"]
+
+EVENTS = ("labelled", "round_end")
+
+
+class PreferenceFeedback(TrainerHookBase):
+    """Feedback rounds of (annotated) PEBBLE, driven by the batches of any TorchRL loop.
+
+    Hand it every collector batch with :meth:`extend` (or call it: ``feedback(batch)``
+    extends and runs a round when one is due). Batches may have any batch shape a
+    collector yields: ``[T]`` for one env, ``[num_envs, T]`` for batched envs (time
+    last), with partial resets and episodes cut across batches; they go into
+    ``query_pool``, and their frames are counted (``("collector", "mask")`` is
+    honoured, as TorchRL's ``CountFramesLog`` does).
+
+    A round is due once ``start_frames`` frames are collected (PEBBLE: after the
+    seed and state-entropy pre-training steps), then ``every`` frames after the
+    previous round, until ``max_queries`` queries have been asked. A round
+    (:meth:`run_round`):
+
+    1. draws ``per_round`` queries from the pool: ``first_selection`` in the first
+       round (the ensemble knows nothing yet), ``selection`` after
+       (see :func:`~torchrl_annopref.sample_queries`);
+    2. labels them with ``teacher`` (its skip/equal thresholds updated first from the
+       pool's last 10 finished episodes, as B-Pref does) and, if given, marks steps
+       with ``oracle``;
+    3. stores them in the durable ``preference_buffer`` (a teacher whose ``buffer``
+       is this preference buffer, such as a
+       :class:`~torchrl_annopref.human.HumanTeacher`, stores them itself);
+    4. trains the reward model with :func:`~torchrl_annopref.train_reward_model`;
+    5. relabels ``replay_buffer`` in place with the new reward model.
+
+    Labels stored by a run that died after step 3 and before its state was saved are
+    used by the resumed run's next round instead of being asked again. Callbacks
+    registered for ``"labelled"`` run after step 3, those for ``"round_end"`` after
+    step 5; each is called as ``fn(feedback, metrics)`` (PEBBLE resets the critic at
+    the end of the first round: ``feedback.rounds == 1``).
+
+    Args:
+        query_pool: the recent episodes queries are drawn from.
+        loss: the reward loss; its ``reward_model`` is the ensemble trained and used
+            for selection and relabelling.
+        preference_buffer: where labels are stored.
+        teacher: labels queries: a :class:`~torchrl_annopref.ScriptedTeacher`, a
+            :class:`~torchrl_annopref.human.HumanTeacher`, or any callable
+            ``queries -> labelled queries``.
+
+    Keyword Args:
+        oracle: marks steps of labelled queries (e.g.
+            :class:`~torchrl_annopref.GroundTruthOracle`); ``None``: preferences only.
+        optimizer: of the reward model. Default: :func:`~torchrl_annopref.make_reward_optimizer`.
+        replay_buffer: relabelled after each reward update (any TorchRL storage
+            :meth:`~torchrl_annopref.RewardModelTransform.relabel_replay_buffer` accepts).
+        reward_transform: the transform that relabels; default one with the standard keys
+            over ``loss.reward_model``.
+        start_frames (int): frames before the first round. Default 0.
+        every (int): frames between rounds. Default 20,000 (the paper).
+        max_queries (int): queries asked in all (B-Pref's total feedback). Default 700.
+        per_round (int): queries per round. Default 70.
+        selection / first_selection (str): query selection methods. Defaults
+            ``"disagreement"`` / ``"uniform"``.
+        large_batch (int): candidates scored per query kept. Default 10 (B-Pref).
+        max_episode_steps (int, optional): the env's episode length, for the teacher's
+            thresholds; default: the longest episode in the pool.
+        batch_size, max_epochs, target_accuracy: of :func:`~torchrl_annopref.train_reward_model`.
+            Defaults 32, 50, 0.97.
+        generator (torch.Generator, optional) / seed (int, optional): the minibatch order
+            of reward training.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref import (AnnotatedPreferenceLoss, GroundTruthOracle, PreferenceBuffer,
+        ...     PreferenceFeedback, RewardModelEnsemble, ScriptedTeacher, TrajectoryBuffer)
+        >>> ensemble = RewardModelEnsemble(3, 1, num_cells=16, depth=1, seed=0)
+        >>> feedback = PreferenceFeedback(
+        ...     TrajectoryBuffer(20, segment_length=10, seed=0),
+        ...     AnnotatedPreferenceLoss(ensemble, explanation="contribution"),
+        ...     PreferenceBuffer(40), ScriptedTeacher.from_preset("oracle", seed=0),
+        ...     oracle=GroundTruthOracle(seed=0), every=100, max_queries=40, per_round=20, seed=0)
+        >>> def batch(t):  # 50 steps of one env, an episode ending every 25 steps
+        ...     done = (torch.arange(t, t + 50) % 25 == 24).unsqueeze(-1)
+        ...     return TensorDict({"observation": torch.randn(50, 3), "action": torch.rand(50, 1),
+        ...         "next": {"reward": torch.randn(50, 1), "done": done}}, [50])
+        >>> metrics = [feedback(batch(t)) for t in range(0, 300, 50)]
+        >>> [m["feedback/labels"] for m in metrics if m is not None]
+        [20, 40]
+    """
+
+    def __init__(
+        self,
+        query_pool: TrajectoryBuffer,
+        loss: AnnotatedPreferenceLoss,
+        preference_buffer: PreferenceBuffer,
+        teacher: Callable[[TensorDictBase], TensorDictBase],
+        *,
+        oracle: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        optimizer: torch.optim.Optimizer | None = None,
+        replay_buffer: ReplayBuffer | None = None,
+        reward_transform: RewardModelTransform | None = None,
+        start_frames: int = 0,
+        every: int = 20_000,
+        max_queries: int = 700,
+        per_round: int = 70,
+        selection: str = "disagreement",
+        first_selection: str = "uniform",
+        large_batch: int = 10,
+        max_episode_steps: int | None = None,
+        batch_size: int = 32,
+        max_epochs: int = 50,
+        target_accuracy: float = 0.97,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+    ):
+        for name, value in (("every", every), ("max_queries", max_queries), ("per_round", per_round),
+                            ("large_batch", large_batch), ("batch_size", batch_size), ("max_epochs", max_epochs)):
+            check_positive_int(name, value)
+        if isinstance(start_frames, bool) or not isinstance(start_frames, int) or start_frames < 0:
+            raise ValueError(f"start_frames must be an int >= 0, got {start_frames!r}.")
+        if max_episode_steps is not None:
+            check_positive_int("max_episode_steps", max_episode_steps)
+        for name, value in (("selection", selection), ("first_selection", first_selection)):
+            if value not in SELECTION_METHODS:
+                raise ValueError(f"{name} must be one of {SELECTION_METHODS}, got {value!r}.")
+        if not 0 < target_accuracy <= 1:
+            raise ValueError(f"target_accuracy must be in (0, 1], got {target_accuracy!r}.")
+        self.query_pool, self.loss, self.preference_buffer = query_pool, loss, preference_buffer
+        self.teacher, self.oracle = teacher, oracle
+        self.optimizer = make_reward_optimizer(loss) if optimizer is None else optimizer
+        self.replay_buffer = replay_buffer
+        self.reward_transform = RewardModelTransform(loss.reward_model) if reward_transform is None else reward_transform
+        self.every, self.max_queries, self.per_round = every, max_queries, per_round
+        self.selection, self.first_selection, self.large_batch = selection, first_selection, large_batch
+        self.max_episode_steps = max_episode_steps
+        self.train_options = {"batch_size": batch_size, "max_epochs": max_epochs, "target_accuracy": target_accuracy}
+        self.generator = make_generator(generator, seed)
+        self.callbacks: dict[str, list[Callable]] = {event: [] for event in EVENTS}
+        # Counters, all in state_dict.
+        self.frames = 0
+        self.next_round = start_frames
+        self.rounds = 0
+        self.queries_asked = 0
+        self.labels_counted = 0  # labels in the preference buffer after the last round
+
+    # -- what a loop calls ---------------------------------------------------------
+    @property
+    def reward_model(self) -> nn.Module:
+        return self.loss.reward_model
+
+    @property
+    def done(self) -> bool:
+        """Every query of the budget has been asked."""
+        return self.queries_asked >= self.max_queries
+
+    @property
+    def round_due(self) -> bool:
+        return not self.done and self.frames >= self.next_round
+
+    def extend(self, batch: TensorDictBase) -> None:
+        """Adds a collector batch (``[T]`` or ``[num_envs, T]``) to the query pool and counts its frames."""
+        self.query_pool.extend(batch)
+        mask = batch.get(("collector", "mask"), None)
+        self.frames += batch.numel() if mask is None else int(mask.sum())
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, float] | None:
+        """:meth:`extend`, then :meth:`run_round` if one is due; returns its metrics, else ``None``."""
+        self.extend(batch)
+        return self.run_round() if self.round_due else None
+
+    def register_callback(self, event: str, fn: Callable[[PreferenceFeedback, dict], None]) -> None:
+        """Calls ``fn(feedback, metrics)`` at ``event``: ``"labelled"`` or ``"round_end"``."""
+        if event not in EVENTS:
+            raise ValueError(f"event must be one of {EVENTS}, got {event!r}.")
+        self.callbacks[event].append(fn)
+
+    def register(self, trainer: Trainer, name: str = "preference_feedback") -> None:
+        """Runs in a TorchRL :class:`~torchrl.trainers.Trainer` on every collected batch.
+
+        Registered at ``"pre_steps_log"``: after ``"batch_process"`` (where
+        :class:`~torchrl.trainers.ReplayBufferTrainer` extends the replay buffer), before
+        the optimisation steps; a round's metrics go to the trainer's logger. Saved and
+        loaded with the trainer's own checkpoints.
+        """
+        trainer.register_module(name, self)
+        trainer.register_op("pre_steps_log", self)
+
+    # -- the round -----------------------------------------------------------------
+    def run_round(self) -> dict[str, float]:
+        """One feedback round now, due or not; returns its metrics (``feedback/*``, ``reward/*``)."""
+        if self.done:
+            raise RuntimeError(f"the feedback budget is spent: {self.queries_asked} of {self.max_queries} queries asked.")
+        stored_unseen = len(self.preference_buffer) - self.labels_counted
+        if stored_unseen > 0:
+            asked = stored_unseen  # labels a run stored and died before saving this round: use them
+        else:
+            asked = min(self.per_round, self.max_queries - self.queries_asked)
+            labelled = self._label(asked)
+            if labelled.numel() and getattr(self.teacher, "buffer", None) is not self.preference_buffer:
+                self.preference_buffer.extend(labelled)
+        self.queries_asked += asked
+        self.labels_counted = len(self.preference_buffer)
+        self.rounds += 1
+        self.next_round = self.frames + self.every
+        metrics = {"feedback/labels": self.labels_counted, "feedback/queries": self.queries_asked,
+                   "feedback/annotated": self.preference_buffer.num_annotated, "feedback/rounds": self.rounds}
+        self._run_callbacks("labelled", metrics)
+        if len(self.preference_buffer):  # a human teacher may not have answered yet
+            history = train_reward_model(self.loss, self.preference_buffer, self.optimizer,
+                                         generator=self.generator, **self.train_options)
+            metrics.update({f"reward/{k}": v for k, v in history[-1].items()})
+            if self.replay_buffer is not None:
+                self.reward_transform.relabel_replay_buffer(self.replay_buffer)
+        self._run_callbacks("round_end", metrics)
+        return metrics
+
+    def _label(self, num_queries: int) -> TensorDictBase:
+        if hasattr(self.teacher, "update_thresholds") and self.query_pool.episode_returns().numel():
+            episode_steps = self.max_episode_steps or max(len(ep) for ep in self.query_pool.episodes())
+            self.teacher.update_thresholds(
+                self.query_pool.mean_episode_return(last=10), self.query_pool.segment_length, episode_steps
+            )
+        method = self.first_selection if self.rounds == 0 else self.selection
+        queries = sample_queries(self.query_pool, self.reward_model, num_queries, method, large_batch=self.large_batch)
+        labelled = self.teacher(queries)
+        return labelled if self.oracle is None or not labelled.numel() else self.oracle(labelled)
+
+    def _run_callbacks(self, event: str, metrics: dict) -> None:
+        for fn in self.callbacks[event]:
+            fn(self, metrics)
+
+    # -- checkpointing ---------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Counters, the query pool, the reward model and its optimiser, and every random
+        generator (this component's, the loss's, the teacher's and the oracle's). The labels
+        themselves live in the durable preference buffer."""
+        return {
+            "frames": self.frames, "next_round": self.next_round, "rounds": self.rounds,
+            "queries_asked": self.queries_asked, "labels_counted": self.labels_counted,
+            "generator": self.generator.get_state(),
+            "query_pool": self.query_pool.state(),
+            "reward_model": self.reward_model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "loss_generators": [g.get_state() for g in _generators(self.loss)],
+            "teacher": self.teacher.state() if hasattr(self.teacher, "state") else None,
+            "oracle_generators": [g.get_state() for g in _generators(self.oracle)],
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Restores :meth:`state_dict`; a later round then draws what the saved run would have."""
+        for key in ("frames", "next_round", "rounds", "queries_asked", "labels_counted"):
+            setattr(self, key, state_dict[key])
+        if self.labels_counted > len(self.preference_buffer):
+            raise ValueError(
+                f"this state counted {self.labels_counted} stored labels but the preference buffer holds "
+                f"{len(self.preference_buffer)}: it belongs to another preference buffer."
+            )
+        self.generator.set_state(state_dict["generator"])
+        self.query_pool.load_state(state_dict["query_pool"])
+        self.reward_model.load_state_dict(state_dict["reward_model"])
+        self.optimizer.load_state_dict(state_dict["optimizer"])
+        if hasattr(self.teacher, "load_state"):
+            self.teacher.load_state(state_dict["teacher"])
+        for part, states in (("loss", state_dict["loss_generators"]), ("oracle", state_dict["oracle_generators"])):
+            generators = _generators(self.loss if part == "loss" else self.oracle)
+            if len(generators) != len(states):
+                raise ValueError(f"the saved {part} had {len(states)} random generator(s), this one has {len(generators)}.")
+            for generator, saved in zip(generators, states):
+                generator.set_state(saved)
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(frames={self.frames}, rounds={self.rounds}, queries_asked={self.queries_asked}"
+                f"/{self.max_queries}, labels={self.labels_counted}, next_round={self.next_round})")
+
+
+def _generators(module) -> list[torch.Generator]:
+    """The random generators held by ``module`` and its submodules, in module order."""
+    if not isinstance(module, nn.Module):
+        return []
+    found = [getattr(m, "generator", None) for m in module.modules()]
+    return [g for g in found if isinstance(g, torch.Generator)]
