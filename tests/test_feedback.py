@@ -248,3 +248,50 @@ def test_registered_in_a_torchrl_trainer_it_runs_rounds_on_the_collected_batches
     assert trainer.state_dict()["preference_feedback"]["frames"] == 0  # saved with the trainer's checkpoints
     trainer.train()
     assert (feedback.frames, feedback.rounds, len(feedback.preference_buffer)) == (150, 2, 30)
+
+
+def test_reset_critic_restores_q_and_targets_and_clears_their_adam_state_after_the_first_round_only():
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torch import nn
+    from torchrl.data import Bounded
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.objectives import SACLoss
+
+    from torchrl_annopref import ResetCritic
+
+    net = nn.Sequential(MLP(in_features=OBS, out_features=2 * ACT, num_cells=[8]), NormalParamExtractor())
+    actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]), ["loc", "scale"],
+                               spec=Bounded(-1.0, 1.0, (ACT,)), distribution_class=TanhNormal)
+    sac = SACLoss(actor, ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[8]),
+                                       ["observation", "action"]), delay_qvalue=True)
+    optimizer = torch.optim.Adam(sac.parameters())
+    reset = ResetCritic(sac, optimizer)
+    initial = sac.qvalue_network_params.data.clone()
+
+    def train_a_step():
+        batch = collector_batch(0, 16)
+        batch["next", "observation"] = batch["observation"]
+        batch["next", "terminated"] = batch["next", "done"]
+        out = sac(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        sac.target_qvalue_network_params.data.add_(0.5)  # targets moved too
+
+    feedback = make_feedback()
+    feedback.register_callback("round_end", reset)
+    feedback.extend(collector_batch(0, 40))
+    train_a_step()
+    actor_before = sac.actor_network_params.data.clone()
+    metrics = feedback.run_round()  # round 1: reset
+    assert metrics["feedback/critic_reset"] == 1.0
+    assert (sac.qvalue_network_params.data == initial).all() and (sac.target_qvalue_network_params.data == initial).all()
+    assert (sac.actor_network_params.data == actor_before).all()  # the actor is kept
+    critic_params = set(map(id, sac.qvalue_network_params.values(True, True)))
+    assert not any(id(p) in critic_params for p in optimizer.state) and optimizer.state  # actor's Adam state kept
+    train_a_step()
+    moved = sac.qvalue_network_params.data.clone()
+    assert "feedback/critic_reset" not in feedback.run_round()  # round 2: no reset
+    assert (sac.qvalue_network_params.data == moved).all()
+    with pytest.raises(AttributeError, match="has no 'value_params'"):
+        ResetCritic(sac, params_key="value_params")
