@@ -14,8 +14,8 @@ The paper's round: 700 labelled queries of 2 x 50 steps (walker-walk sizes: obs 
 Prints seconds per epoch, each variant's ratio to the PEBBLE epoch, and the achieved GFLOP/s of the
 paper's K=16 epoch (FLOPs counted with ``FlopCounterMode`` on one minibatch) against a 4096x4096
 float32 matmul timed in the same run. glibc is asked to keep freed memory, as the recipe does
-(``keep_freed_memory``). DESIGN.md puts B-Pref's own plain epoch (3 x 256 x 3, a Python loop over
-members) at ~1.3 s on this machine.
+(``keep_freed_memory``). For comparison, B-Pref's reference reward model (3 x 256 x 3, a Python loop over
+members) takes ~1.3 s for a plain epoch of 700 queries x 50 steps on this machine (docs/benchmarks.md).
 
     python benchmarks/bench_reward_round.py [--threads 1] [--rounds 2] [--queries 700]
 """
@@ -103,7 +103,7 @@ def main() -> None:
     print("epoch time / PEBBLE epoch (median of per-round ratios):")
     for name in VARIANTS:
         print(f"  {name:<16} {statistics.median(times[name]):7.2f} s   {paired_ratio(times, name, 'pebble'):6.1f}x")
-    print(f"(B-Pref's plain epoch, DESIGN.md: ~1.3 s; total {time.perf_counter() - start:.0f} s)")
+    print(f"(B-Pref's reference plain epoch, 3 x 256 x 3, this CPU: ~1.3 s; total {time.perf_counter() - start:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-# Annotated PEBBLE on TorchRL SAC. The defaults are the paper's experiment (DESIGN.md, "The experiment").
+# Annotated PEBBLE on TorchRL SAC. The defaults are the paper's experiment (docs/reproducing.md lists them).
 # `python recipes/sac_annopref.py preset=quick` is the 10-minute CPU demo (recipes/preset/quick.yaml).
 defaults:
   - _self_

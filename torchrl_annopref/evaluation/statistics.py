@@ -6,7 +6,8 @@ edge of the statistical precipice": point estimates pool all runs and tasks; int
 a *stratified* bootstrap that resamples runs with replacement independently within each task;
 the interval is the percentile interval of the bootstrap distribution.
 
-rliable itself does not work under numpy 2 (DESIGN), so this is a small numpy implementation
+rliable 1.2.0 does not work under numpy 2 (its arch dependency fails to import or rejects its
+random_state argument), so this is a small numpy implementation
 of the same estimators, tested against closed forms and a brute-force bootstrap.
 """
 
