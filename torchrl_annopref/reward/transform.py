@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import weakref
+from collections.abc import Iterator
+
 import torch
-from tensordict import NestedKey, TensorDictBase
-from torchrl.data import Composite, ReplayBuffer, Unbounded
+from tensordict import NestedKey, TensorDict, TensorDictBase, is_tensor_collection, lazy_stack
+from torchrl.data import Composite, ListStorage, ReplayBuffer, TensorStorage, Unbounded
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
@@ -32,12 +37,44 @@ class RewardModelTransform(Transform):
     the whole chain, so transforms that change action values should come
     before it only if the reward is meant to see the base env's action.
 
+    Episode returns: a :class:`~torchrl.envs.transforms.RewardSum` appended
+    *before* this transform sums the true reward (its ``episode_reward`` is the
+    task's return); appended *after* it, it sums the learned reward.
+
+    Evaluation envs: TorchRL's examples build an eval env from
+    ``train_env.transform.clone()``, which would copy this transform and make
+    the eval returns learned ones. A clone therefore raises at its first reset
+    or step when it sits on another base env than the transform it was cloned
+    from. Build the eval env before appending this transform to the training
+    env, or clone what comes before it (``train_env.transform[:-1].clone()``).
+    TorchRL's own clones (when computing the parent env of a later transform,
+    or when a :class:`~torchrl.envs.TransformedEnv` wraps the training env)
+    stay on the same base env and work.
+
     Args:
         reward_model: the ensemble.
 
     Keyword Args:
         observation_key, action_key: inputs read at time t (root of the step tensordict).
         reward_key, env_reward_key, reward_std_key: entries written under ``"next"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
+        >>> from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), DoubleToFloat())
+        >>> obs_dim = env.observation_spec["observation"].shape[-1]
+        >>> act_dim = env.action_spec.shape[-1]
+        >>> ensemble = RewardModelEnsemble(obs_dim, act_dim, num_cells=16, depth=1)
+        >>> env = env.append_transform(RewardModelTransform(ensemble))
+        >>> rollout = env.rollout(5)
+        >>> sorted(rollout["next"].keys())
+        ['done', 'env_reward', 'observation', 'reward', 'reward_std', 'terminated', 'truncated']
+        >>> rollout["next", "reward"].shape, rollout["next", "env_reward"].shape
+        (torch.Size([5, 1]), torch.Size([5, 1]))
+        >>> learned = ensemble.member_rewards(rollout["observation"], rollout["action"]).mean(0)
+        >>> torch.allclose(rollout["next", "reward"], learned.unsqueeze(-1))
+        True
     """
 
     def __init__(
@@ -55,6 +92,8 @@ class RewardModelTransform(Transform):
             out_keys=[reward_key, env_reward_key, reward_std_key],
         )
         self.reward_model = reward_model
+        # Set on clones only: a weak reference to the base env of the transform cloned from.
+        self._cloned_on = None
 
     @property
     def _reward_key(self):
@@ -68,21 +107,53 @@ class RewardModelTransform(Transform):
     def _reward_std_key(self):
         return self.out_keys[2]
 
+    def _base_env(self) -> EnvBase | None:
+        """The env under the TransformedEnv holding this transform; None outside an env."""
+        try:
+            env = self.container
+        except ValueError:  # TorchRL raises this for a transform held by a replay buffer
+            return None
+        return None if env is None else env.base_env
+
+    def clone(self) -> RewardModelTransform:
+        """A transform sharing the ensemble, usable only on this transform's base env (see the class doc)."""
+        clone = super().clone()
+        base_env = self._base_env()
+        clone._cloned_on = weakref.ref(base_env) if base_env is not None else None
+        return clone
+
+    def _check_not_cloned_from_another_env(self) -> None:
+        if self._cloned_on is None:
+            return
+        if self._cloned_on() is not self._base_env():
+            raise RuntimeError(
+                f"{type(self).__name__} was cloned from the transforms of another env (as in "
+                "`eval_env = TransformedEnv(make_env(), train_env.transform.clone())`): this env "
+                "would report the learned reward instead of the true one. Build the eval env before "
+                "appending the RewardModelTransform to the training env, or clone only the transforms "
+                "before it (`train_env.transform[:-1].clone()`). To learn the reward in a second env on "
+                "purpose, append a new RewardModelTransform(reward_model) to it."
+            )
+        self._cloned_on = None  # same base env (a TorchRL-internal clone): checked once
+
     @torch.no_grad()
     def learned_reward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Ensemble mean and std of the reward, each ``[*B, 1]``."""
         rewards = self.reward_model.member_rewards(observation, action)  # [E, *B]
         return rewards.mean(0).unsqueeze(-1), rewards.std(0, correction=0).unsqueeze(-1)
 
+    def _move_true_reward(self, next_step: TensorDictBase) -> None:
+        true_reward = next_step.get(self._reward_key, None)
+        if true_reward is None:
+            raise KeyError(
+                f"{type(self).__name__}: neither {('next', self._reward_key)} nor "
+                f"{('next', self._env_reward_key)} is present to keep the true reward."
+            )
+        next_step.set(self._env_reward_key, true_reward)
+
     def _relabel(self, step: TensorDictBase, next_step: TensorDictBase, keep_true_reward: bool) -> None:
         if keep_true_reward:
-            true_reward = next_step.get(self._reward_key, None)
-            if true_reward is None:
-                raise KeyError(
-                    f"{type(self).__name__}: neither {('next', self._reward_key)} nor "
-                    f"{('next', self._env_reward_key)} is present to keep the true reward."
-                )
-            next_step.set(self._env_reward_key, true_reward)
+            self._move_true_reward(next_step)
         mean, std = self.learned_reward(step.get(self.in_keys[0]), step.get(self.in_keys[1]))
         next_step.set(self._reward_key, mean.to(next_step.get(self._env_reward_key).dtype))
         next_step.set(self._reward_std_key, std)
@@ -91,10 +162,12 @@ class RewardModelTransform(Transform):
         return self._env_reward_key in next_step.keys(include_nested=True)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_not_cloned_from_another_env()
         self._relabel(tensordict, next_tensordict, keep_true_reward=True)
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._check_not_cloned_from_another_env()
         zero = self.parent.full_reward_spec[self._reward_key].zero()
         tensordict_reset.set(self._env_reward_key, zero)
         tensordict_reset.set(self._reward_std_key, zero.to(torch.float32))
@@ -126,19 +199,120 @@ class RewardModelTransform(Transform):
     def relabel_replay_buffer(self, replay_buffer: ReplayBuffer, batch_size: int = 65536) -> int:
         """Relabels every stored transition of ``replay_buffer`` in place; returns how many.
 
-        Works on TensorDict storages (e.g. :class:`~torchrl.data.LazyTensorStorage`,
-        :class:`~torchrl.data.LazyMemmapStorage`) by chunks of ``batch_size``
-        transitions, so memory stays bounded for a 1M-transition buffer.
+        Works on :class:`~torchrl.data.ReplayBuffer` and its TensorDict variants
+        (prioritized included) over these storages, by chunks of ``batch_size``
+        transitions so memory stays bounded for a 1M-transition buffer:
+
+        - :class:`~torchrl.data.LazyTensorStorage` and :class:`~torchrl.data.LazyMemmapStorage`,
+          any ``ndim`` (``ndim=2`` storages from batched envs hold ``[time, env]``;
+          only the filled rows are read). The true reward is moved to
+          ``env_reward`` once for the whole storage, on the first relabel of a
+          storage that lacks it; later relabels keep it. So extend such a
+          storage with transitions that carry ``env_reward`` (from an env that
+          ends with this transform) once it has been relabelled. A memmap
+          storage cannot gain entries after its first write: fill it from such
+          an env, or relabelling it raises.
+        - :class:`~torchrl.data.ListStorage` (the default storage of
+          ``ReplayBuffer()``) and its subclasses, when they hold TensorDicts;
+          the true reward is moved per transition, where it has not been yet.
+
+        The writer's cursor and the buffer's length are unchanged. Batches that a
+        ``prefetch=k`` buffer sampled ahead carry the old rewards: they are
+        dropped, and the next :meth:`~torchrl.data.ReplayBuffer.sample` draws fresh ones
+        (a sampler without replacement skips their transitions for the rest of its epoch).
         """
         storage = replay_buffer.storage
-        count = len(storage)
-        if count == 0:
+        if isinstance(storage, TensorStorage):
+            relabel = self._relabel_tensor_storage
+        elif isinstance(storage, ListStorage):
+            relabel = self._relabel_list_storage
+        else:
+            raise TypeError(
+                f"{type(self).__name__}.relabel_replay_buffer cannot relabel a {type(storage).__name__}: "
+                "use a LazyTensorStorage, LazyMemmapStorage or ListStorage, or relabel sampled batches "
+                "by appending the transform to the replay buffer (replay_buffer.append_transform(transform))."
+            )
+        if len(storage) == 0:
             return 0
-        # Decided once: after the first chunk the storage holds env_reward for every row.
-        keep_true_reward = not self._has_true_reward(storage.get(torch.arange(1))["next"])
-        for start in range(0, count, batch_size):
-            index = torch.arange(start, min(start + batch_size, count))
+        with _prefetch_dropped(replay_buffer):
+            return relabel(storage, batch_size)
+
+    def _relabel_tensor_storage(self, storage: TensorStorage, batch_size: int) -> int:
+        first = storage.get(slice(0, 1))
+        if not is_tensor_collection(first):
+            raise TypeError(
+                f"{type(self).__name__}.relabel_replay_buffer needs TensorDict transitions; this "
+                f"{type(storage).__name__} holds {type(first).__name__}."
+            )
+        first_next = first.get("next")
+        keep_true_reward = not self._has_true_reward(first_next)
+        new_entries = {}
+        if keep_true_reward:
+            new_entries[self._env_reward_key] = first_next.get(self._reward_key)
+        if self._reward_std_key not in first_next.keys(include_nested=True):
+            new_entries[self._reward_std_key] = torch.zeros_like(first_next.get(self._reward_key), dtype=torch.float32)
+        if new_entries:
+            self._write_new_entries(storage, TensorDict(new_entries, batch_size=first_next.batch_size))
+        # storage.shape is the filled part, [rows, *per_row] (per_row = num_envs for ndim=2).
+        rows, *per_row = storage.shape
+        row_numel = torch.Size(per_row).numel()
+        rows_per_chunk = max(1, batch_size // row_numel)
+        for start in range(0, rows, rows_per_chunk):
+            index = slice(start, min(start + rows_per_chunk, rows))
             chunk = storage.get(index)
-            self._relabel(chunk, chunk.get("next"), keep_true_reward)
-            storage.set(index, chunk, set_cursor=False)
+            # Only the reward entries are written back (a memmap storage rewrites no observation),
+            # copied: as views of the storage, env_reward would alias the reward being overwritten.
+            next_step = chunk.get("next").select(self._reward_key, self._env_reward_key, strict=False).clone()
+            self._relabel(chunk, next_step, keep_true_reward)
+            storage.set(index, TensorDict(next=next_step, batch_size=chunk.batch_size), set_cursor=False)
+        return rows * row_numel
+
+    def _write_new_entries(self, storage: TensorStorage, first_row: TensorDictBase) -> None:
+        # A locked storage (memmap) silently drops entries it does not hold, which would lose
+        # the true reward: write them for row 0 (the values the relabel writes there anyway)
+        # and read them back before any reward is overwritten.
+        storage.set(slice(0, 1), TensorDict(next=first_row, batch_size=first_row.batch_size), set_cursor=False)
+        stored = storage.get(slice(0, 1)).get("next").keys(include_nested=True)
+        missing = [("next", key) for key in first_row.keys(include_nested=True) if key not in stored]
+        if missing:
+            raise RuntimeError(
+                f"{type(self).__name__}.relabel_replay_buffer: this {type(storage).__name__} cannot take "
+                f"the new entries {missing} (its entries are fixed at the first write), so relabelling "
+                "would overwrite the true reward without keeping it. Fill the buffer from an env whose "
+                "last transform is this RewardModelTransform (its transitions carry them), or use a "
+                "LazyTensorStorage."
+            )
+
+    def _relabel_list_storage(self, storage: ListStorage, batch_size: int) -> int:
+        count = len(storage)
+        for start in range(0, count, batch_size):
+            index = list(range(start, min(start + batch_size, count)))
+            items = storage.get(index)  # a list, or a lazy stack for LazyStackStorage
+            if not all(is_tensor_collection(item) for item in items):
+                raise TypeError(
+                    f"{type(self).__name__}.relabel_replay_buffer needs TensorDict transitions; this "
+                    f"{type(storage).__name__} holds {sorted({type(item).__name__ for item in items})}."
+                )
+            # Shallow copies: the stored objects may be the caller's own TensorDicts (rb.add).
+            items = [item.copy() for item in items]
+            for item in items:  # items may differ: some added after an earlier relabel
+                if not self._has_true_reward(item.get("next")):
+                    self._move_true_reward(item.get("next"))
+            chunk = lazy_stack(items)
+            self._relabel(chunk, chunk.get("next"), keep_true_reward=False)
+            storage.set(index, items, set_cursor=False)
         return count
+
+
+@contextlib.contextmanager
+def _prefetch_dropped(replay_buffer: ReplayBuffer) -> Iterator[None]:
+    """Drops the batches a ``prefetch=k`` buffer sampled ahead, and holds off new ones meanwhile.
+
+    TorchRL 0.14 has no public call for this (``synchronize()`` keeps the queue): its own
+    ``load_state_dict`` and ``loads`` drop the queue with these private members, under this
+    lock. Holding the lock while relabelling keeps ``sample()`` from prefetching rows that
+    are half relabelled; the next ``sample()`` draws fresh batches and prefetches again.
+    """
+    with replay_buffer._futures_lock:
+        replay_buffer._clear_prefetch_queue_locked()
+        yield
