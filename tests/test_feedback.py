@@ -295,3 +295,13 @@ def test_reset_critic_restores_q_and_targets_and_clears_their_adam_state_after_t
     assert (sac.qvalue_network_params.data == moved).all()
     with pytest.raises(AttributeError, match="has no 'value_params'"):
         ResetCritic(sac, params_key="value_params")
+
+
+def test_a_round_whose_teacher_skips_every_query_stores_nothing_and_trains_nothing():
+    feedback = make_feedback(teacher=lambda queries: queries[:0])
+    feedback.oracle = lambda labelled: pytest.fail("the oracle was called on no label")
+    feedback.extend(collector_batch(0, 40))
+    feedback.extend(collector_batch(40, 0))  # an empty batch counts no frame
+    assert feedback.frames == 40
+    metrics = feedback.run_round()
+    assert (metrics["feedback/labels"], metrics["feedback/queries"]) == (0, 10) and "reward/loss" not in metrics

@@ -179,7 +179,7 @@ class PreferenceFeedback(TrainerHookBase):
         """Adds a collector batch (``[T]`` or ``[num_envs, T]``) to the query pool and counts its frames."""
         self.query_pool.extend(batch)
         mask = batch.get(("collector", "mask"), None)
-        self.frames += batch.numel() if mask is None else int(mask.sum())
+        self.frames += batch.batch_size.numel() if mask is None else int(mask.sum())  # TensorDict.numel() is >= 1
 
     def __call__(self, batch: TensorDictBase) -> dict[str, float] | None:
         """:meth:`extend`, then :meth:`run_round` if one is due; returns its metrics, else ``None``."""
@@ -214,7 +214,7 @@ class PreferenceFeedback(TrainerHookBase):
         else:
             asked = min(self.per_round, self.max_queries - self.queries_asked)
             labelled = self._label(asked)
-            if labelled.numel() and getattr(self.teacher, "buffer", None) is not self.preference_buffer:
+            if len(labelled) and getattr(self.teacher, "buffer", None) is not self.preference_buffer:
                 self.preference_buffer.extend(labelled)
         self.queries_asked += asked
         self.labels_counted = len(self.preference_buffer)
@@ -241,7 +241,7 @@ class PreferenceFeedback(TrainerHookBase):
         method = self.first_selection if self.rounds == 0 else self.selection
         queries = sample_queries(self.query_pool, self.reward_model, num_queries, method, large_batch=self.large_batch)
         labelled = self.teacher(queries)
-        return labelled if self.oracle is None or not labelled.numel() else self.oracle(labelled)
+        return labelled if self.oracle is None or not len(labelled) else self.oracle(labelled)
 
     def _run_callbacks(self, event: str, metrics: dict) -> None:
         for fn in self.callbacks[event]:
