@@ -305,3 +305,20 @@ def test_a_round_whose_teacher_skips_every_query_stores_nothing_and_trains_nothi
     assert feedback.frames == 40
     metrics = feedback.run_round()
     assert (metrics["feedback/labels"], metrics["feedback/queries"]) == (0, 10) and "reward/loss" not in metrics
+
+
+def test_batches_reach_the_pool_as_they_would_one_by_one_and_the_same_td_twice_is_refused():
+    direct = TrajectoryBuffer(10, segment_length=T, seed=0)
+    feedback = make_feedback()
+    for start in range(0, 95, 5):
+        batch = collector_batch(start, 5)
+        direct.extend(batch)
+        feedback.extend(batch)
+    episodes = feedback.query_pool.episodes()
+    assert len(episodes) == len(direct.episodes()) and all((a == b).all() for a, b in zip(episodes, direct.episodes()))
+    batch = collector_batch(95, 5)
+    feedback.extend(batch)
+    with pytest.raises(ValueError, match="same TensorDict twice"):
+        feedback.extend(batch)
+    with pytest.raises(ValueError, match="filled from 1 stream"):
+        feedback.extend(collector_batch(100, 5, num_envs=2))

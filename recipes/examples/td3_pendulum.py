@@ -3,10 +3,11 @@
     python recipes/examples/td3_pendulum.py
 
 Nothing from the recipe is used: the reward ensemble goes into the env as a
-transform, a collector feeds a TrajectoryBuffer, and every few batches a B-Pref
-teacher with ground-truth marks labels queries, the ensemble is retrained with
-the annotated loss and the replay buffer relabelled. About five minutes on a 2-core CPU
-(measured while the machine was shared: 11k frames in 8 minutes).
+transform, and a ``PreferenceFeedback`` takes every collected batch; every
+2,000 frames a B-Pref teacher with ground-truth marks labels queries, the
+ensemble is retrained with the annotated loss and the replay buffer relabelled.
+About two minutes on a 2-core CPU with one thread (``OMP_NUM_THREADS=1``, 2026-12-16: 6k frames,
+three rounds of 40 labels, the true return from about -1500 to about -120).
 """
 
 import torch
@@ -18,8 +19,8 @@ from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperat
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from torchrl_annopref import (
-    AnnotatedPreferenceLoss, GroundTruthOracle, PreferenceBuffer, RewardModelEnsemble, RewardModelTransform,
-    ScriptedTeacher, TrajectoryBuffer, make_reward_optimizer, sample_queries, train_reward_model,
+    AnnotatedPreferenceLoss, GroundTruthOracle, PreferenceBuffer, PreferenceFeedback, RewardModelEnsemble,
+    RewardModelTransform, ScriptedTeacher, TrajectoryBuffer,
 )
 
 torch.manual_seed(0)
@@ -41,29 +42,28 @@ optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
 
 collector = Collector(env, exploration, frames_per_batch=200, total_frames=6_000, init_random_frames=1_000)
 replay = ReplayBuffer(storage=LazyTensorStorage(20_000), batch_size=128)
-episodes = TrajectoryBuffer(50, segment_length=25, reward_key=("next", "env_reward"), seed=0)
-labels = PreferenceBuffer(200)
-teacher, marks = ScriptedTeacher.from_preset("oracle", seed=0), GroundTruthOracle(seed=0)
-reward_loss = AnnotatedPreferenceLoss(ensemble, smoothgrad_samples=4)
-reward_optim = make_reward_optimizer(reward_loss)
+feedback = PreferenceFeedback(
+    TrajectoryBuffer(50, segment_length=25, reward_key=("next", "env_reward"), seed=0),
+    AnnotatedPreferenceLoss(ensemble, explanation="contribution", structural_coef=0.0),
+    PreferenceBuffer(200), ScriptedTeacher.from_preset("oracle", seed=0), oracle=GroundTruthOracle(seed=0),
+    replay_buffer=replay, start_frames=1_000, every=2_000, max_queries=200, per_round=40, max_epochs=30,
+    max_episode_steps=200, seed=0,
+)
 
-for i, batch in enumerate(collector):
+for batch in collector:
     replay.extend(batch)
-    episodes.extend(batch)
-    if i % 10 == 4 and len(labels) < labels.capacity:  # a feedback round
-        teacher.update_thresholds(episodes.mean_episode_return(), 25, 200)
-        method = "uniform" if len(labels) == 0 else "disagreement"
-        labels.extend(marks(teacher(sample_queries(episodes, ensemble, 40, method))))
-        accuracy = train_reward_model(reward_loss, labels, reward_optim, max_epochs=30)[-1]["preference_accuracy"]
-        env.transform[-1].relabel_replay_buffer(replay)
-        print(f"frames {collector._frames}: {len(labels)} labels, reward accuracy {accuracy:.2f}")
-    if collector._frames > 1_000:
+    feedback.extend(batch)
+    if feedback.round_due:
+        metrics = feedback.run_round()
+        print(f"frames {feedback.frames}: {metrics['feedback/labels']} labels, "
+              f"reward accuracy {metrics['reward/preference_accuracy']:.2f}")
+    if feedback.frames > 1_000:
         for _ in range(batch.numel()):
             out = loss(replay.sample())
             (out["loss_actor"] + out["loss_qvalue"]).backward()
             optim.step()
             optim.zero_grad()
             updater.step()
-    if i % 5 == 4:  # a batch is one 200-step episode
-        print(f"frames {collector._frames}: true return {batch['next', 'env_reward'].sum():.0f}")
+    if batch["next", "done"].any():  # a batch is one 200-step episode
+        print(f"frames {feedback.frames}: true return {batch['next', 'env_reward'].sum():.0f}")
 collector.shutdown()

@@ -30,7 +30,12 @@ class PreferenceFeedback(TrainerHookBase):
     collector yields: ``[T]`` for one env, ``[num_envs, T]`` for batched envs (time
     last), with partial resets and episodes cut across batches; they go into
     ``query_pool``, and their frames are counted (``("collector", "mask")`` is
-    honoured, as TorchRL's ``CountFramesLog`` does).
+    honoured, as TorchRL's ``CountFramesLog`` does). Batches are held as handed
+    over and moved into the pool in one concatenation when it is next read (a
+    round, :meth:`state_dict`, ``feedback.query_pool``), which costs far less than
+    one pool update per batch of one step; a collector built with
+    ``return_same_td=True`` hands the same TensorDict every time, which is refused:
+    pass ``batch.clone()``.
 
     A round is due once ``start_frames`` frames are collected (PEBBLE: after the
     seed and state-entropy pre-training steps), then ``every`` frames after the
@@ -143,7 +148,8 @@ class PreferenceFeedback(TrainerHookBase):
                 raise ValueError(f"{name} must be one of {SELECTION_METHODS}, got {value!r}.")
         if not 0 < target_accuracy <= 1:
             raise ValueError(f"target_accuracy must be in (0, 1], got {target_accuracy!r}.")
-        self.query_pool, self.loss, self.preference_buffer = query_pool, loss, preference_buffer
+        self._query_pool, self._pending = query_pool, []  # batches not moved into the pool yet
+        self.loss, self.preference_buffer = loss, preference_buffer
         self.teacher, self.oracle = teacher, oracle
         self.optimizer = make_reward_optimizer(loss) if optimizer is None else optimizer
         self.replay_buffer = replay_buffer
@@ -167,6 +173,17 @@ class PreferenceFeedback(TrainerHookBase):
         return self.loss.reward_model
 
     @property
+    def query_pool(self) -> TrajectoryBuffer:
+        """The query pool, with every batch handed over so far."""
+        self._move_pending()
+        return self._query_pool
+
+    def _move_pending(self) -> None:
+        if self._pending:
+            batches, self._pending = self._pending, []
+            self._query_pool.extend(torch.cat(batches, dim=-1))  # time is the last batch dim
+
+    @property
     def done(self) -> bool:
         """Every query of the budget has been asked."""
         return self.queries_asked >= self.max_queries
@@ -177,7 +194,16 @@ class PreferenceFeedback(TrainerHookBase):
 
     def extend(self, batch: TensorDictBase) -> None:
         """Adds a collector batch (``[T]`` or ``[num_envs, T]``) to the query pool and counts its frames."""
-        self.query_pool.extend(batch)
+        if self._pending and batch is self._pending[-1]:
+            raise ValueError("PreferenceFeedback.extend got the same TensorDict twice (a collector with "
+                             "return_same_td=True?): pass batch.clone().")
+        if self._pending and batch.batch_size[:-1] != self._pending[-1].batch_size[:-1]:
+            self._move_pending()  # another number of envs: not concatenated, the pool refuses it by name
+            self._query_pool.extend(batch)
+        else:
+            self._pending.append(batch)
+            if len(self._pending) >= 1024:  # bounds the concatenation's cost and what is held
+                self._move_pending()
         mask = batch.get(("collector", "mask"), None)
         self.frames += batch.batch_size.numel() if mask is None else int(mask.sum())  # TensorDict.numel() is >= 1
 
@@ -274,7 +300,8 @@ class PreferenceFeedback(TrainerHookBase):
                 f"{len(self.preference_buffer)}: it belongs to another preference buffer."
             )
         self.generator.set_state(state_dict["generator"])
-        self.query_pool.load_state(state_dict["query_pool"])
+        self._pending = []  # batches of the run before the load
+        self._query_pool.load_state(state_dict["query_pool"])
         self.reward_model.load_state_dict(state_dict["reward_model"])
         self.optimizer.load_state_dict(state_dict["optimizer"])
         if hasattr(self.teacher, "load_state"):
