@@ -125,7 +125,8 @@ def measure_episodes(n: int, steps: int = 1000) -> dict:
 
 def measure_baseline() -> dict:
     import torch
-    from utils import SACAgent, env_dims, make_env, make_reward_learning
+    from sac_agent import SACAgent
+    from utils import env_dims, make_env, make_reward_learning
 
     cfg = config()  # the paper's config: 1024x2 SAC nets, the 3 x 300 x 3 ensemble
     obs_dim, act_dim = env_dims(cfg.env)

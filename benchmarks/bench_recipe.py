@@ -235,7 +235,8 @@ def time_updates(rounds: int) -> None:
     sys.path.insert(0, str(RECIPES))
     sys.path.insert(0, str(HERE))
     from _common import machine_line
-    from utils import SACAgent, env_dims, make_env
+    from sac_agent import SACAgent
+    from utils import env_dims, make_env
 
     torch.set_num_threads(1)
     print(machine_line(), time.strftime("%Y-%m-%d %H:%M"))

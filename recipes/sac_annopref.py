@@ -26,11 +26,11 @@ import tqdm
 from omegaconf import DictConfig, OmegaConf
 from torchrl._utils import logger as torchrl_logger
 
+from sac_agent import SACAgent
 from utils import (
     METHODS,
     REPLAY_KEYS,
     FeedbackHook,
-    SACAgent,
     StateEntropyReward,
     StopRun,
     env_dims,

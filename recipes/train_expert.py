@@ -18,7 +18,8 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl._utils import logger as torchrl_logger
 
 from sac_annopref import run
-from utils import SACAgent, env_dims, make_env
+from sac_agent import SACAgent
+from utils import env_dims, make_env
 from torchrl_annopref.teachers import save_expert_checkpoint
 
 

@@ -1,8 +1,7 @@
-"""Builders for the annotated-PEBBLE recipe: environments, SAC, reward learning, feedback.
+"""Builders for the annotated-PEBBLE recipe: environments, replay, reward learning, feedback.
 
 ``sac_annopref.py`` reads top to bottom and calls these; ``train_expert.py`` and
-``benchmarks/bench_recipe.py`` reuse the same builders so that every script
-trains the very same SAC.
+``benchmarks/bench_recipe.py`` reuse the same builders. The SAC agent is in ``sac_agent.py``.
 """
 
 from __future__ import annotations
@@ -15,11 +14,8 @@ import warnings
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDictBase
 from torch import nn
-from torch._inductor.custom_graph_pass import CustomPartitionerFn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
     CatTensors,
@@ -32,9 +28,6 @@ from torchrl.envs import (
     TransformedEnv,
 )
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SACLoss, SoftUpdate
-from torchrl.objectives.sac import compute_rsample_log_prob
 
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
@@ -127,269 +120,6 @@ def max_episode_steps(env_cfg) -> int:
     import gymnasium
 
     return math.ceil(gymnasium.spec(env_cfg.name).max_episode_steps / env_cfg.frame_skip)
-
-
-# -- SAC ---------------------------------------------------------------------------
-def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec) -> tuple[ProbabilisticActor, ValueOperator]:
-    """TorchRL's SAC actor (tanh-normal) and one Q network, ReLU MLPs.
-
-    The MLPs have the layout of :func:`torchrl_annopref.teachers.build_expert_networks`,
-    so an expert checkpoint is their state dicts.
-    """
-    actor_mlp = MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=list(num_cells), activation_class=nn.ReLU)
-    actor_module = TensorDictModule(
-        nn.Sequential(actor_mlp, NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1)),
-        in_keys=["observation"],
-        out_keys=["loc", "scale"],
-    )
-    actor = ProbabilisticActor(
-        actor_module,
-        in_keys=["loc", "scale"],
-        spec=action_spec,
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-        default_interaction_type=ExplorationType.RANDOM,
-        return_log_prob=False,
-    )
-    q_mlp = MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(num_cells), activation_class=nn.ReLU)
-    qvalue = ValueOperator(q_mlp, in_keys=["observation", "action"])
-    return actor, qvalue
-
-
-class EagerLikePartition(CustomPartitionerFn):
-    """AOTAutograd's eager-like partitioner as an Inductor option (see :class:`FusedSACLoss`).
-
-    At module level so Inductor can pickle it into its cache key: a local class made it skip the cache.
-    """
-
-    def __call__(self, gm, joint_inputs, **kwargs):
-        from torch._functorch.partitioners import default_partition  # imported here: ~0.2 s, needed only to compile
-
-        kwargs.pop("compiler", None)
-        return default_partition(gm, joint_inputs, **kwargs)
-
-    def uuid(self):
-        return "default_partition"
-
-
-class FusedSACLoss:
-    """``SACLoss.forward`` for the recipe's networks, computed straight on the loss's own parameters.
-
-    The same maths as TorchRL's ``SACLoss`` (v2: twin Q nets, learned temperature,
-    TD(0) targets from the target Q nets, L2 critic loss, mean reduction) and the
-    same random draws in the same order (the next-state action first, then the
-    actor's), so a seeded update gives SACLoss's losses and gradients to float
-    rounding (tests/test_recipe.py). What it drops is the per-call TensorDict and
-    vmap plumbing, which on a CPU costs about as much as the matmuls at 256x2 and
-    batch 256 (docs/benchmarks.md): the actor is called as a plain module, the
-    distribution is TorchRL's own ``TanhNormal``, and both Q nets run as one
-    batched matmul per layer on the stacked ``[2, ...]`` parameters SACLoss keeps.
-
-    ``compile=True`` runs it under ``torch.compile`` (Inductor; random draws left to
-    eager so they stay SACLoss's), with AOTAutograd's eager-like partitioner: the
-    default min-cut one saves ReLU masks as bool tensors, whose vectorised stores
-    Inductor's CPU code makes ~15x slower than eager's (docs/benchmarks.md).
-    """
-
-    def __init__(self, loss: SACLoss, actor, target_updater: SoftUpdate, compile: bool = False):
-        if loss._version != 2 or loss.loss_function != "l2" or loss.reduction != "mean" or loss.skip_done_states \
-                or loss.delay_actor or loss.min_log_alpha is not None or loss.max_log_alpha is not None:
-            raise ValueError("FusedSACLoss covers SACLoss v2 with an l2 critic loss, mean reduction and an "
-                             "unbounded temperature only (the recipe's SAC).")
-        self.loss = loss
-        self.keys = loss.tensor_keys
-        self.actor_net = actor.module[0].module  # MLP + NormalParamExtractor: observation -> (loc, scale)
-        self.obs_key = actor.module[0].in_keys[0]
-        prob = actor.module[1]
-        self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
-        if self.dist_class is not TanhNormal or self.dist_kwargs.get("tanh_loc", False) \
-                or not self.dist_kwargs.get("safe_tanh", True):
-            raise ValueError("FusedSACLoss expects the actor's TanhNormal without tanh_loc and with safe_tanh.")
-        # TanhNormal's map from the normal draw to an action: the tanh clamped as SafeTanhTransform clamps it,
-        # then the affine map onto the action bounds when they are not [-1, 1].
-        low, high = (torch.as_tensor(self.dist_kwargs.get(k, v)) for k, v in (("low", -1.0), ("high", 1.0)))
-        self._action_bounds = None if bool((low == -1).all() and (high == 1).all()) else ((high + low) / 2,
-                                                                                          (high - low) / 2)
-        self.q_in_keys = list(loss.qvalue_network.in_keys)
-        self.q_layers = list(loss.qvalue_network.module)
-        if sorted(self.q_in_keys) != sorted([self.obs_key, self.keys.action]) or not all(
-                isinstance(m, (nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Identity)) for m in self.q_layers):
-            raise ValueError("FusedSACLoss expects Q(observation, action) to be an MLP of Linear layers and activations.")
-        live, target = loss.qvalue_network_params, loss.target_qvalue_network_params
-
-        def linear_params(params):
-            return [(params["module", str(i), "weight"], params["module", str(i), "bias"])
-                    if isinstance(m, nn.Linear) else None for i, m in enumerate(self.q_layers)]
-
-        self.live, self.target = linear_params(live), linear_params(target)
-        self.num_q = loss.num_qvalue_nets
-        self.gamma = loss.value_estimator.gamma
-        self.target_entropy = loss.target_entropy
-        # SoftUpdate's step is p_target.lerp_(p_source, 1 - eps); one foreach call does all of them.
-        self.soft_sources = [w for pair in self.live if pair for w in pair]
-        self.soft_targets = [w for pair in self.target if pair for w in pair]
-        self.soft_weight = 1 - target_updater.eps
-        self._losses = self._plain_losses
-        if compile:
-            self._losses = torch.compile(self._plain_losses, options={
-                "custom_partitioner_fn": EagerLikePartition(), "fallback_random": True})
-
-    def _policy(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc, scale = self.actor_net(observation)
-        return compute_rsample_log_prob(self.dist_class(loc, scale, **self.dist_kwargs))
-
-    def _q(self, observation: torch.Tensor, action: torch.Tensor, params, detach: bool = False) -> torch.Tensor:
-        """Both Q nets on (observation, action): ``[num_q, B, 1]``."""
-        inputs = {self.obs_key: observation, self.keys.action: action}
-        x = torch.cat([inputs[k] for k in self.q_in_keys], -1)
-        h = x.expand(self.num_q, *x.shape)
-        for layer, pair in zip(self.q_layers, params):
-            if pair is None:
-                h = layer(h)
-                continue
-            w, b = (t.detach() for t in pair) if detach else pair
-            # bmm then a bias add, not baddbmm: baddbmm first copies the broadcast bias into its output (a slow
-            # strided copy on CPU), while the add fuses with the activation under torch.compile.
-            h = torch.bmm(h, w.transpose(-1, -2)) + b.unsqueeze(-2)
-        return h
-
-    def _plain_losses(self, observation, action, next_observation, reward, terminated) -> dict[str, torch.Tensor]:
-        log_alpha = self.loss.log_alpha
-        alpha = log_alpha.detach().exp()
-        with torch.no_grad():  # the TD(0) target from the target Q nets
-            next_action, next_log_prob = self._policy(next_observation)
-            next_q = self._q(next_observation, next_action, self.target)
-            next_value = (next_q - alpha * next_log_prob.unsqueeze(-1)).min(0)[0]
-            target = (reward + self.gamma * (~terminated).int() * next_value).squeeze(-1)
-        q = self._q(observation, action, self.live).squeeze(-1)
-        loss_qvalue = F.mse_loss(q, target.expand_as(q), reduction="none").sum(0).mean()
-        new_action, log_prob = self._policy(observation)
-        q_pi = self._q(observation, new_action, self.live, detach=True).min(0)[0].squeeze(-1)  # no gradient into Q
-        loss_actor = (alpha * log_prob - q_pi).mean()
-        loss_alpha = (-log_alpha * (log_prob.detach() + self.target_entropy)).mean()
-        return {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha, "alpha": alpha,
-                "entropy": -log_prob.detach().mean()}
-
-    def __call__(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-        nxt = batch["next"]
-        return self._losses(batch[self.obs_key], batch[self.keys.action], nxt[self.obs_key], nxt[self.keys.reward],
-                            nxt[self.keys.terminated])
-
-    @torch.no_grad()
-    def sample_action(self, observation: torch.Tensor) -> torch.Tensor:
-        """The exploration action: what the ProbabilisticActor draws in RANDOM mode (``TanhNormal.rsample``).
-
-        Drawn without building the TanhNormal, which for one observation costs more than the actor's
-        MLP: the same normal draw, tanh, clamp and affine map (tests/test_recipe.py checks the action).
-        """
-        loc, scale = self.actor_net(observation)
-        limit = 1.0 - torch.finfo(loc.dtype).resolution  # SafeTanhTransform's, for the draw's dtype
-        action = (loc + torch.randn_like(loc) * scale).tanh().clamp(-limit, limit)
-        if self._action_bounds is None:
-            return action
-        mid, half_range = self._action_bounds
-        return mid + half_range * action
-
-    @torch.no_grad()
-    def update_targets(self) -> None:
-        torch._foreach_lerp_(self.soft_targets, self.soft_sources, self.soft_weight)
-
-
-class SACAgent:
-    """SAC (TorchRL's ``SACLoss``, two Q nets, learned temperature) with its optimisers.
-
-    One :meth:`update` is one gradient step on a replay-buffer batch. The
-    critic's initial parameters are kept so :meth:`reset_critic` can restart it
-    (PEBBLE resets the critic after unsupervised pre-training); they are a
-    function of the seed, so a resumed run rebuilds the same ones.
-
-    ``cfg.optim.fast_update`` (default on) computes the update with
-    :class:`FusedSACLoss` (SACLoss's maths without its TensorDict plumbing),
-    fused Adam steps and one ``foreach`` soft update of the targets: the same
-    update to float rounding, ~1.5x faster on CPU. Off, it is ``SACLoss.forward``,
-    ``SoftUpdate.step`` and for-loop Adam, as TorchRL's SAC example runs them.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, action_spec, cfg):
-        self.actor, qvalue = make_sac_networks(obs_dim, act_dim, cfg.network.num_cells, action_spec)
-        self.loss = SACLoss(
-            self.actor,
-            qvalue,
-            num_qvalue_nets=2,
-            loss_function="l2",
-            alpha_init=cfg.optim.alpha_init,
-            delay_actor=False,
-            delay_qvalue=True,
-        )
-        self.loss.make_value_estimator(gamma=cfg.optim.gamma)
-        self.target_updater = SoftUpdate(self.loss, tau=cfg.optim.tau)
-        self.cfg = cfg
-        self.fused_loss = FusedSACLoss(self.loss, self.actor, self.target_updater,
-                                       compile=bool(cfg.optim.get("compile", False))) \
-            if cfg.optim.get("fast_update", False) else None
-        self._critic_init = self.loss.qvalue_network_params.data.clone()
-        self._make_optimizer()
-
-    def _make_optimizer(self) -> None:
-        # One Adam with a param group per part, as TorchRL's group_optimizers makes: one step call per update
-        # instead of three. fused=True: one kernel per group instead of a Python loop over tensors (same maths).
-        lr = self.cfg.optim.lr
-        self.optimizer = torch.optim.Adam([
-            {"params": list(self.loss.actor_network_params.values(True, True)), "lr": lr},
-            {"params": list(self.loss.qvalue_network_params.values(True, True)), "lr": lr},
-            {"params": [self.loss.log_alpha], "lr": self.cfg.optim.alpha_lr},
-        ], fused=True if self.fused_loss is not None else None)
-
-    def update(self, batch: TensorDictBase) -> TensorDict:
-        out = self.loss(batch) if self.fused_loss is None else self.fused_loss(batch)
-        # The actor loss reads detached Q params, so one backward trains each part on its own loss.
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-        if self.fused_loss is None:
-            self.target_updater.step()
-            return out.detach()
-        self.fused_loss.update_targets()
-        return TensorDict({k: v.detach() for k, v in out.items()}, [])
-
-    def act(self, td: TensorDictBase) -> TensorDictBase:
-        """Writes the exploration policy's ``"action"`` into ``td``."""
-        if self.fused_loss is not None:  # the same draw without the TensorDict module plumbing
-            return td.set("action", self.fused_loss.sample_action(td[self.fused_loss.obs_key]))
-        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-            return self.actor(td)
-
-    def reset_critic(self) -> None:
-        """Both Q nets and their targets back to their initial weights; the critic's Adam state is cleared."""
-        self.loss.qvalue_network_params.data.copy_(self._critic_init)
-        self.loss.target_qvalue_network_params.data.copy_(self._critic_init)
-        for param in self.optimizer.param_groups[1]["params"]:  # the critic's Adam state, as a fresh Adam's
-            self.optimizer.state.pop(param, None)
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        if "optimizer" not in state:
-            raise ValueError("this agent state has one Adam per part ('optimizers'): it was saved before the "
-                             "agent's optimisers became one Adam with a param group each; resume it with that version.")
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-
-    def expert_networks(self) -> tuple[nn.Module, nn.Module]:
-        """The actor MLP and the first Q MLP, as :func:`save_expert_checkpoint` stores them."""
-        actor_mlp = self.actor.module[0].module[0]
-        qvalue = self.loss.qvalue_network
-        with self.loss.qvalue_network_params[0].data.to_module(qvalue):
-            critic_state = {k: v.clone() for k, v in qvalue.module.state_dict().items()}
-        critic = MLP(
-            in_features=qvalue.module[0].in_features,
-            out_features=1,
-            num_cells=list(self.cfg.network.num_cells),
-            activation_class=nn.ReLU,
-        )
-        critic.load_state_dict(critic_state)
-        return actor_mlp, critic
 
 
 # What the SAC update, PEBBLE's relabelling and its state-entropy reward read from a transition; the

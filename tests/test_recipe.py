@@ -17,9 +17,10 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
+from sac_agent import SACAgent  # noqa: E402
 from sac_annopref import run  # noqa: E402
 from utils import (  # noqa: E402
-    SACAgent, env_dims, load_replay_buffer, make_env, make_replay_buffer, make_reward_learning, max_episode_steps, random_policy_return,
+    env_dims, load_replay_buffer, make_env, make_replay_buffer, make_reward_learning, max_episode_steps, random_policy_return,
 )
 
 from torchrl_annopref import PreferenceBuffer, RewardModelTransform  # noqa: E402
@@ -261,7 +262,7 @@ def test_same_seeds_same_run(tmp_path):
 
 @pytest.mark.parametrize("compile", [False, True])
 def test_fast_update_is_the_sacloss_update(tmp_path, compile):
-    """optim.fast_update (FusedSACLoss, fused Adam, one foreach soft update) against SACLoss + SoftUpdate."""
+    """optim.fast_update (FusedSACLoss, fused Adam, lerp_ soft update) against SACLoss + SoftUpdate."""
     cfg = tiny_cfg(tmp_path, f"optim.compile={compile}")
     obs_dim, act_dim = env_dims(cfg.env)
     env = make_env(cfg.env, 0)
@@ -367,11 +368,44 @@ def test_expert_networks_have_the_checkpoint_layout(tmp_path):
     cfg = tiny_cfg(tmp_path)
     obs_dim, act_dim = env_dims(cfg.env)
     env = make_env(cfg.env, 0)
-    actor, critic = SACAgent(obs_dim, act_dim, env.action_spec, cfg).expert_networks()
+    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
+    actor, critic = agent.expert_networks()
     ref_actor, ref_critic = build_expert_networks(obs_dim, act_dim, {"num_cells": list(cfg.network.num_cells)})
     assert actor.state_dict().keys() == ref_actor.state_dict().keys()
     assert critic.state_dict().keys() == ref_critic.state_dict().keys()
+    # The first Q net's weights and the live actor's.
+    td = env.rollout(8, break_when_any_done=False)
+    loc = agent.actor(td.exclude("loc", "scale"))["loc"]
+    torch.testing.assert_close(actor(td["observation"]).chunk(2, -1)[0], loc, rtol=0, atol=0)
+    with agent.loss.qvalue_network_params[0].data.to_module(agent.loss.qvalue_network):
+        expected_q = agent.loss.qvalue_network(td.clone())["state_action_value"]
+    torch.testing.assert_close(critic(torch.cat([td["observation"], td["action"]], -1)), expected_q)
     env.close()
+
+
+def test_sac_agent_uses_public_apis_only():
+    """recipes/sac_agent.py imports no private module or name of torch, torchrl or tensordict, reads no
+    private attribute but its own (``self._x``), and imports from torchrl/tensordict only names in ``__all__``."""
+    import ast
+    import importlib
+
+    tree = ast.parse((RECIPES / "sac_agent.py").read_text())
+    libraries = ("torch", "torchrl", "tensordict")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                assert not any(part.startswith("_") for part in alias.name.split(".")), alias.name
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in libraries:
+            assert not any(part.startswith("_") for part in node.module.split(".")), node.module
+            module = importlib.import_module(node.module)
+            for alias in node.names:
+                assert not alias.name.startswith("_"), (node.module, alias.name)
+                if node.module.split(".")[0] != "torch":
+                    assert alias.name in getattr(module, "__all__", ()), f"{alias.name} is not in {node.module}.__all__"
+        elif isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+            owner = node.value
+            assert isinstance(owner, ast.Name) and owner.id == "self", \
+                f"line {node.lineno}: private attribute {node.attr!r} read on {ast.unparse(owner)}"
 
 
 def test_human_teacher_labels_arrive_through_the_queue(tmp_path):
