@@ -165,3 +165,20 @@ def test_no_file_refers_outside_the_repository():
         "these lines cite a document outside the repository; say what the reader needs here, "
         "or link a page under docs/:\n" + "\n".join(offending)
     )
+
+
+LIBRARY_MODULES = sorted(
+    ".".join(path.relative_to(ROOT).with_suffix("").parts)
+    for path in (ROOT / "torchrl_annopref").rglob("*.py") if path.name != "__main__.py"
+)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.parametrize("module", LIBRARY_MODULES)
+def test_docstring_examples_run(module, one_thread):
+    """Every ``Examples:`` block of the library runs as written (``doctest``; lines marked SKIP are not run)."""
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.NORMALIZE_WHITESPACE | doctest.ELLIPSIS)
+    assert result.failed == 0, f"{result.failed} of {result.attempted} docstring examples of {module} failed"

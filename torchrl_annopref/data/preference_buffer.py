@@ -55,11 +55,20 @@ class PreferenceBuffer:
             An existing buffer at ``path`` is loaded.
 
     Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref import PreferenceBuffer
+        >>> segment = {"observation": torch.randn(40, 50, 3), "action": torch.randn(40, 50, 1),
+        ...            "explanation": torch.rand(40, 50) < 0.1}
+        >>> queries = TensorDict({"segment_0": segment, "segment_1": segment, "annotated": torch.ones(40, dtype=torch.bool),
+        ...                       "preference": torch.ones(40)}, [40])
         >>> buf = PreferenceBuffer(100)
-        >>> buf.extend(queries)                      # TensorDict [N] with the keys above
-        >>> batch = buf.sample(32, generator=torch.Generator().manual_seed(0))
-        >>> for minibatch in buf.iterate(32):        # one shuffled epoch
-        ...     ...
+        >>> buf.extend(queries).shape                # the stored rows
+        torch.Size([40])
+        >>> buf.sample(32, generator=torch.Generator().manual_seed(0))["segment_0", "observation"].shape
+        torch.Size([32, 50, 3])
+        >>> [len(minibatch) for minibatch in buf.iterate(32)]  # one shuffled epoch
+        [32, 8]
     """
 
     def __init__(self, capacity: int, *, path: str | os.PathLike | None = None):

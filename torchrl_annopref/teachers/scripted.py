@@ -99,6 +99,9 @@ class ScriptedTeacher(TensorDictModuleBase):
         preference_key (NestedKey): output key. Default ``"preference"``.
 
     Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref import ScriptedTeacher
         >>> teacher = ScriptedTeacher.from_preset("mistake", seed=0)
         >>> queries = TensorDict(
         ...     {"segment_0": {"env_reward": torch.zeros(4, 50)},
