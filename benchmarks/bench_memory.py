@@ -61,7 +61,8 @@ def config(*overrides):
 
 def annopref_transition(cfg):
     """One transition as the recipe's annopref loop stores it (learned reward on the env)."""
-    from utils import env_dims, make_env, make_reward_learning
+    from envs import env_dims, make_env
+    from reward_learning import make_reward_learning
 
     obs_dim, act_dim = env_dims(cfg.env)
     ensemble, _, _ = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
@@ -73,7 +74,7 @@ def annopref_transition(cfg):
 
 
 def measure_replay(n: int) -> dict:
-    from utils import REPLAY_KEYS, make_replay_buffer
+    from checkpoint import REPLAY_KEYS, make_replay_buffer
 
     cfg = config(f"replay_buffer.size={n}")
     chunk = annopref_transition(cfg).select(*REPLAY_KEYS).expand(min(n, 10_000)).clone()
@@ -126,7 +127,8 @@ def measure_episodes(n: int, steps: int = 1000) -> dict:
 def measure_baseline() -> dict:
     import torch
     from sac_agent import SACAgent
-    from utils import env_dims, make_env, make_reward_learning
+    from envs import env_dims, make_env
+    from reward_learning import make_reward_learning
 
     cfg = config()  # the paper's config: 1024x2 SAC nets, the 3 x 300 x 3 ensemble
     obs_dim, act_dim = env_dims(cfg.env)
@@ -144,7 +146,7 @@ def measure_baseline() -> dict:
 def measure_reward_batch() -> dict:
     import torch
     from tensordict import TensorDict
-    from utils import keep_freed_memory
+    from reward_learning import keep_freed_memory
 
     from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
 

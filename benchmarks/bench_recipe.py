@@ -128,7 +128,7 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
     from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
     from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 
-    from utils import max_episode_steps
+    from envs import max_episode_steps
 
     cfg = quick_config(frames, init, "method=sac")
     torch.manual_seed(cfg.seed)
@@ -236,7 +236,7 @@ def time_updates(rounds: int) -> None:
     sys.path.insert(0, str(HERE))
     from _common import machine_line
     from sac_agent import SACAgent
-    from utils import env_dims, make_env
+    from envs import env_dims, make_env
 
     torch.set_num_threads(1)
     print(machine_line(), time.strftime("%Y-%m-%d %H:%M"))

@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import interleaved, machine_line, paired_ratio, summary  # noqa: E402
-from utils import keep_freed_memory  # noqa: E402
+from reward_learning import keep_freed_memory  # noqa: E402
 
 from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, train_reward_model  # noqa: E402
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS  # noqa: E402

@@ -9,14 +9,18 @@ One loop for the three methods; the method only switches pieces on and off:
 - ``annopref``: PEBBLE whose teacher also marks the steps that mattered, and whose
   reward loss adds the annotation and structural terms.
 
-Feedback rounds, evaluations and checkpoints happen at episode ends, so a
-resumed run restarts from a fresh episode exactly as the killed one would
-have. ``resume=true`` continues the run in ``run_dir``.
+The loop is TorchRL's: a ``Collector`` over the training env (whose outermost
+transform writes the learned reward), a replay buffer, SAC updates; the feedback
+rounds are the library's ``PreferenceFeedback``. Feedback rounds, evaluations and
+checkpoints happen at episode ends, so a resumed run restarts from a fresh episode
+exactly as the killed one would have. ``resume=true`` continues the run in ``run_dir``.
+The builders live beside this file: ``envs.py`` (environments, evaluation),
+``sac_agent.py`` (SAC), ``reward_learning.py`` (reward model, teachers, feedback),
+``checkpoint.py`` (replay buffer, checkpoints), ``metrics.py`` (CSV and wandb).
 """
 
 from __future__ import annotations
 
-import csv
 import time
 from pathlib import Path
 
@@ -25,66 +29,14 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 from torchrl._utils import logger as torchrl_logger
+from torchrl.collectors import Collector
 
+from checkpoint import REPLAY_KEYS, Checkpointer, StopRun, make_replay_buffer
+from envs import env_dims, evaluate, make_env, max_episode_steps, random_policy_return
+from metrics import MetricsLog
+from reward_learning import METHODS, keep_freed_memory, make_feedback, make_reward_learning
 from sac_agent import SACAgent
-from utils import (
-    METHODS,
-    REPLAY_KEYS,
-    FeedbackHook,
-    StateEntropyReward,
-    StopRun,
-    env_dims,
-    evaluate,
-    keep_freed_memory,
-    load_replay_buffer,
-    make_env,
-    make_explanation_oracle,
-    make_replay_buffer,
-    make_reward_learning,
-    make_teacher,
-    max_episode_steps,
-    random_policy_return,
-    remove_replay_buffers_except,
-    save_replay_buffer,
-)
-from torchrl_annopref import PreferenceBuffer, TrajectoryBuffer
-
-CSV_FIELDS = [
-    "step", "time", "fps", "train/return", "train/learned_return", "eval/return", "eval/score",
-    "eval/learned_return", "loss/actor", "loss/qvalue", "loss/alpha", "alpha", "reward/loss_preference",
-    "reward/loss_annotation", "reward/loss_structural", "reward/preference_accuracy", "reward/epoch",
-    "feedback/labels", "feedback/queries", "feedback/annotated", "feedback/rounds",
-]
-
-
-class MetricsLog:
-    """The run's metrics: one CSV row per record in ``run_dir/metrics.csv``, and wandb when enabled."""
-
-    def __init__(self, cfg: DictConfig, run_dir: Path, resume: bool):
-        self.path = run_dir / "metrics.csv"
-        if not (resume and self.path.exists()):
-            with self.path.open("w", newline="") as f:
-                csv.DictWriter(f, CSV_FIELDS).writeheader()
-        self.wandb = None
-        if cfg.logger.backend == "wandb":
-            from torchrl.record.loggers.wandb import WandbLogger
-
-            id_file = run_dir / "wandb_id"
-            run_id = id_file.read_text() if resume and id_file.exists() else None
-            self.wandb = WandbLogger(
-                exp_name=run_dir.as_posix().replace("/", "-"), offline=cfg.logger.mode == "offline",
-                save_dir=str(run_dir), project=cfg.logger.project, id=run_id, resume="allow",
-                config=OmegaConf.to_container(cfg, resolve=True),
-            )
-            id_file.write_text(self.wandb.experiment.id)
-
-    def __call__(self, step: int, metrics: dict) -> None:
-        row = {k: v for k, v in metrics.items() if k in CSV_FIELDS}
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, CSV_FIELDS).writerow({"step": step, **row})
-        if self.wandb is not None:
-            for key, value in metrics.items():
-                self.wandb.log_scalar(key, value, step=step)
+from torchrl_annopref import ResetCritic, StateEntropyReward
 
 
 def run(cfg: DictConfig) -> dict:
@@ -96,8 +48,8 @@ def run(cfg: DictConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     # The run's resolved config beside its metrics, so analysis needs nothing else (recipes/analyze.py).
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    checkpoint_path = run_dir / "checkpoint.pt"
-    resume = bool(cfg.resume) and checkpoint_path.exists()
+    checkpointer = Checkpointer(run_dir)
+    resume = bool(cfg.resume) and checkpointer.exists()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.keep_freed_memory:
@@ -110,150 +62,88 @@ def run(cfg: DictConfig) -> dict:
     ensemble = loss_reward = optim_reward = None
     if learned:
         ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
-    human = learned and cfg.feedback.teacher == "human"
-    env = make_env(cfg.env, cfg.env.seed, ensemble, record_physics=human)
+    env = make_env(cfg.env, cfg.env.seed, ensemble, record_physics=learned and cfg.feedback.teacher == "human")
     eval_env = make_env(cfg.env, cfg.env.eval_seed)
     reward_key = ("next", "env_reward") if learned else ("next", "reward")
 
     # Agent, replay buffer, and the PEBBLE pieces.
     agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
     replay_buffer = make_replay_buffer(cfg)
-    entropy_reward = StateEntropyReward(k=cfg.pebble.knn_k)
+    entropy_reward = StateEntropyReward(replay_buffer, k=cfg.pebble.knn_k)
     feedback = None
     if learned:
-        episodes = TrajectoryBuffer(
-            cfg.feedback.max_episodes, cfg.feedback.segment_length, reward_key=reward_key, seed=cfg.seed,
-            extra_keys=["physics"] if human else (),
-        )
-        preferences = PreferenceBuffer(cfg.feedback.max, path=run_dir / "preferences")
-        feedback = FeedbackHook(
-            cfg, episodes, ensemble, loss_reward, optim_reward, preferences,
-            make_teacher(cfg, run_dir, preferences),
-            None if human else make_explanation_oracle(cfg, obs_dim, act_dim, cfg.seed),  # people mark steps
-            env.transform[-1], episode_steps, cfg.seed,
-        )
-        feedback.stop_after_labels = cfg.stop_after.labels
+        feedback = make_feedback(cfg, run_dir, loss_reward, optim_reward, replay_buffer, env.transform[-1],
+                                 episode_steps, obs_dim, act_dim)
+        feedback.register_callback("round_end", ResetCritic(agent.loss, agent.optimizer))  # PEBBLE, after round 1
+        if cfg.stop_after.labels is not None:
+            feedback.register_callback("labelled", stop_after_labels(cfg.stop_after.labels))
     pretrain_end = cfg.collector.init_random_frames + (cfg.collector.unsup_frames if learned else 0)
 
-    # Counters, restored with everything else on resume.
-    state = {"step": 0, "next_feedback": pretrain_end, "next_eval": cfg.eval.every,
-             "next_checkpoint": cfg.checkpoint.every, "critic_reset": False, "random_return": None}
+    state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
     if resume:
-        ckpt = torch.load(checkpoint_path, weights_only=False)
-        state = ckpt["state"]
-        agent.load_state_dict(ckpt["agent"])
-        entropy_reward.load_state_dict(ckpt["entropy_reward"])
-        replay_buffer = load_replay_buffer(cfg, run_dir, ckpt)
+        state, replay_buffer = checkpointer.load(cfg, agent, entropy_reward, feedback)
+        entropy_reward.reference = replay_buffer
         if feedback is not None:
-            feedback.load_state_dict(ckpt["feedback"])
-        torch.set_rng_state(ckpt["torch_rng"])
+            feedback.replay_buffer = replay_buffer
         torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
-    if state.get("random_return") is None:
+    if state["random_return"] is None:
         state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps, cfg.seed)
     torchrl_logger.info(f"a uniformly random policy's true return: {state['random_return']:.1f} "
                         f"({cfg.eval.episodes} episodes, the reference for eval/return)")
 
-    saved_replay = ckpt["replay_buffer"] if resume else None  # the replay folder the checkpoint names
-    replay_changed = not resume  # since saved_replay was written; an unchanged buffer is not saved again
-
     def save_checkpoint():
-        nonlocal saved_replay, replay_changed
-        if replay_changed:
-            saved_replay, replay_changed = save_replay_buffer(replay_buffer, run_dir), False
-        ckpt = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
-                "feedback": None if feedback is None else feedback.state_dict(), "torch_rng": torch.get_rng_state(),
-                "replay_buffer": saved_replay}
-        torch.save(ckpt, checkpoint_path.with_suffix(".tmp"))
-        checkpoint_path.with_suffix(".tmp").replace(checkpoint_path)  # atomic: commits it with its replay folder
-        remove_replay_buffers_except(run_dir, saved_replay)
+        checkpointer.save(state, agent, entropy_reward, feedback, replay_buffer)
+
+    def between_episodes(step: int) -> dict:
+        """Feedback round, evaluation and checkpoint, each when due: they happen at episode ends."""
+        nonlocal last_eval
+        metrics = {}
+        if feedback is not None and feedback.round_due:
+            save_checkpoint()  # a crash during the round resumes here, with its labels kept
+            metrics.update(feedback.run_round())
+            state["next_checkpoint"] = step  # checkpoint the finished round now
+        if step >= state["next_eval"] or step >= total_frames:
+            last_eval = evaluate(eval_env, agent.actor, cfg.eval.episodes, episode_steps, ensemble, cfg.env.score_max)
+            metrics.update(last_eval)
+            state["next_eval"] = step + cfg.eval.every
+        if step >= state["next_checkpoint"]:
+            state["next_checkpoint"] = step + cfg.checkpoint.every
+            save_checkpoint()
+        return metrics
 
     log = MetricsLog(cfg, run_dir, resume)
-    pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
-    td = env.reset()
-    episode_return = episode_learned = 0.0
-    metrics: dict = {}
-    last_eval: dict = {}
+    total_frames, init_frames, stop_frames = cfg.collector.total_frames, cfg.collector.init_random_frames, cfg.stop_after.frames
+    collector = Collector(env, agent.act, frames_per_batch=cfg.collector.frames_per_batch,
+                          total_frames=total_frames - state["step"], init_random_frames=max(0, init_frames - state["step"]),
+                          trust_policy=True, track_traj_ids=False)
+    updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
+    pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
+    episode = EpisodeReturns(reward_key)
+    last_eval, out = {}, None
     start_time, start_step, next_log = time.time(), state["step"], state["step"] + cfg.logger.log_every
-    at_episode_end = resume  # checkpoints are taken at episode ends: a resumed run starts at one
-    running_episode = []  # the running episode's transitions, for the query pool
-    # Read once: an attribute of a hydra config costs ~10 us, which adds up per env step.
-    total_frames, frames_per_batch = cfg.collector.total_frames, cfg.collector.frames_per_batch
-    init_random_frames, stop_frames = cfg.collector.init_random_frames, cfg.stop_after.frames
-    updates_per_batch = frames_per_batch * cfg.optim.utd_ratio
+    metrics = between_episodes(state["step"]) if resume else {}  # a checkpoint is taken at an episode end
 
-    while True:
-        step = state["step"]
-        if at_episode_end:
-            # Feedback, evaluation and checkpoints happen between episodes.
-            if feedback is not None and not feedback.done and step >= state["next_feedback"]:
-                save_checkpoint()  # a crash during the round resumes here, with its labels kept
-                metrics.update(feedback(replay_buffer))
-                replay_changed = True  # relabelled by the new reward model
-                state["next_feedback"] = step + cfg.feedback.every
-                if not state["critic_reset"]:
-                    agent.reset_critic()  # PEBBLE: the critic learnt on the intrinsic reward is dropped
-                    state["critic_reset"] = True
-                state["next_checkpoint"] = step  # checkpoint the finished round now
-            if step >= state["next_eval"] or step >= total_frames:
-                last_eval = evaluate(eval_env, agent.actor, cfg.eval.episodes, episode_steps, ensemble)
-                if cfg.env.score_max:
-                    last_eval["eval/score"] = last_eval["eval/return"] / cfg.env.score_max
-                metrics.update(last_eval)
-                state["next_eval"] = step + cfg.eval.every
-                pbar.set_postfix(ret=f"{last_eval['eval/return']:.1f}", labels=feedback.labels_counted if feedback else 0)
-            if step >= state["next_checkpoint"]:
-                state["next_checkpoint"] = step + cfg.checkpoint.every
-                save_checkpoint()
-        if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
-            metrics.update(fps=(step - start_step) / (time.time() - start_time), time=time.time() - start_time)
-            log(step, metrics)
-            metrics = {}
-            next_log = step + cfg.logger.log_every
-        if step >= total_frames:
-            break
-
-        # Collect frames_per_batch steps: random during the seed steps, then the stochastic policy.
-        done = False
-        for _ in range(frames_per_batch):
-            if state["step"] < init_random_frames:
-                td.set("action", env.action_spec.rand())
-            else:
-                agent.act(td)
-            transition, td = env.step_and_maybe_reset(td)
-            replay_buffer.add(transition.select(*REPLAY_KEYS, strict=False))
-            if feedback is not None:
-                running_episode.append(transition.exclude("loc", "scale"))
-            state["step"] += 1
-            episode_return += transition[reward_key].item()
-            episode_learned += transition["next", "reward"].item()
-            if transition["next", "done"].item():
-                done = True
-                metrics.update({"train/return": episode_return, "train/learned_return": episode_learned})
-                episode_return = episode_learned = 0.0
-        pbar.update(frames_per_batch)
-        replay_changed = True
-        step = state["step"]
-        at_episode_end = done or step >= total_frames
-        if at_episode_end and running_episode:
-            # Queries are drawn only at episode ends, so the pool gets each episode whole when it ends:
-            # the same pool as step-by-step extends, for one stack and one extend per episode.
-            feedback.episodes.extend(torch.stack(running_episode))
-            running_episode = []
-
-        # SAC updates: on the state-entropy reward during pre-training, then on ("next", "reward").
-        if step >= init_random_frames:
-            unsupervised = learned and step < pretrain_end
+    for batch in collector:
+        replay_buffer.extend(batch.select(*REPLAY_KEYS, strict=False))
+        if feedback is not None:
+            feedback.extend(batch)
+        state["step"] = step = state["step"] + batch.numel()
+        pbar.update(batch.numel())
+        metrics.update(episode.add(batch))
+        if batch["next", "done"][-1].item() or step >= total_frames:
+            metrics.update(between_episodes(step))
+        if step >= init_frames:  # SAC: on the state-entropy reward during pre-training, then the learned one
             for _ in range(updates_per_batch):
                 sample = replay_buffer.sample()
-                if unsupervised:
-                    all_obs = replay_buffer.storage[: len(replay_buffer)]["observation"]
-                    sample.set(("next", "reward"), entropy_reward(sample["observation"], all_obs))
-                out = agent.update(sample)
-            metrics.update({"loss/actor": out["loss_actor"].item(), "loss/qvalue": out["loss_qvalue"].item(),
-                            "loss/alpha": out["loss_alpha"].item(), "alpha": out["alpha"].item()})
+                out = agent.update(entropy_reward(sample) if learned and step < pretrain_end else sample)
+        if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
+            log(step, {**metrics, **loss_metrics(out), "fps": (step - start_step) / (time.time() - start_time),
+                       "time": time.time() - start_time})
+            metrics, next_log = {}, step + cfg.logger.log_every
         if stop_frames is not None and step >= stop_frames:
             raise StopRun(f"stop_after.frames={stop_frames} reached")
 
+    collector.shutdown(close_env=False)
     pbar.close()
     save_checkpoint()
     env.close()
@@ -263,6 +153,42 @@ def run(cfg: DictConfig) -> dict:
         summary.update(labels=feedback.labels_counted, queries=feedback.queries_asked, rounds=feedback.rounds)
     torchrl_logger.info(f"done: {summary}")
     return summary
+
+
+class EpisodeReturns:
+    """The running episode's true and learned returns; each finished episode's, as train metrics."""
+
+    def __init__(self, reward_key):
+        self.reward_key, self.true, self.learned = reward_key, 0.0, 0.0
+
+    def add(self, batch) -> dict:
+        """Adds a one-env batch ``[T]``; returns the metrics of the last episode that ended in it."""
+        out = {}
+        for true, learned, done in zip(batch[self.reward_key].flatten().tolist(),
+                                       batch["next", "reward"].flatten().tolist(), batch["next", "done"].flatten().tolist()):
+            self.true, self.learned = self.true + true, self.learned + learned
+            if done:
+                out = {"train/return": self.true, "train/learned_return": self.learned}
+                self.true = self.learned = 0.0
+        return out
+
+
+def loss_metrics(out) -> dict:
+    """The last SAC update's losses and temperature, read at log time only."""
+    if out is None:
+        return {}
+    return {"loss/actor": out["loss_actor"].item(), "loss/qvalue": out["loss_qvalue"].item(),
+            "loss/alpha": out["loss_alpha"].item(), "alpha": out["alpha"].item()}
+
+
+def stop_after_labels(count: int):
+    """A test hook: a feedback callback that raises once ``count`` labels are stored, before the reward update."""
+
+    def stop(feedback, metrics):
+        if feedback.labels_counted >= count:
+            raise StopRun(f"stop_after.labels={count} reached")
+
+    return stop
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")

@@ -19,7 +19,7 @@ from torchrl._utils import logger as torchrl_logger
 
 from sac_annopref import run
 from sac_agent import SACAgent
-from utils import env_dims, make_env
+from envs import env_dims, make_env
 from torchrl_annopref.teachers import save_expert_checkpoint
 
 

@@ -17,16 +17,17 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
+from checkpoint import StopRun, load_replay_buffer, make_replay_buffer  # noqa: E402
+from envs import env_dims, make_env, max_episode_steps, random_policy_return  # noqa: E402
+from reward_learning import make_reward_learning  # noqa: E402
 from sac_agent import SACAgent  # noqa: E402
 from sac_annopref import run  # noqa: E402
-from utils import (  # noqa: E402
-    env_dims, load_replay_buffer, make_env, make_replay_buffer, make_reward_learning, max_episode_steps, random_policy_return,
-)
 
-from torchrl_annopref import PreferenceBuffer, RewardModelTransform  # noqa: E402
+from torchrl_annopref import PreferenceBuffer, ResetCritic, RewardModelTransform  # noqa: E402
 
 # walker-walk with an action repeat of 20: episodes of 50 steps, so a few hundred steps hold several.
 TINY = [
+    "threads=1",  # one torch thread: a second one on a shared 2-core machine slows these tiny nets several times
     "env.frame_skip=20",
     "collector.total_frames=300",
     "collector.init_random_frames=50",
@@ -125,17 +126,16 @@ def test_tiny_run(tmp_path, method):
 
 def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     # Crash right after the second round's labels are written, before its reward update and checkpoint.
-    import sac_annopref
-    from utils import StopRun
+    import checkpoint as recipe_checkpoint
 
     with pytest.raises(StopRun):
         run(tiny_cfg(tmp_path, "stop_after.labels=8"))
     saved_state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["state"]
     saved_step = saved_state["step"]
     assert len(PreferenceBuffer(12, path=tmp_path / "preferences")) == 8
-    save = sac_annopref.save_replay_buffer
+    save = recipe_checkpoint.save_replay_buffer
     saved_sizes = []
-    monkeypatch.setattr(sac_annopref, "save_replay_buffer",
+    monkeypatch.setattr(recipe_checkpoint, "save_replay_buffer",
                         lambda rb, run_dir: saved_sizes.append(len(rb)) or save(rb, run_dir))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -158,7 +158,7 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     assert len(replay_buffer) == 300
     assert [p.name for p in (tmp_path / "replay_buffer").iterdir()] == [checkpoint["replay_buffer"]]  # no stale saves
     ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
-    ensemble.load_state_dict(checkpoint["feedback"]["ensemble"])
+    ensemble.load_state_dict(checkpoint["feedback"]["reward_model"])
     stored = replay_buffer.storage[:300].clone()
     relabelled = make_replay_buffer(cfg)
     relabelled.extend(stored)
@@ -167,12 +167,12 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
 
 
 def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monkeypatch):
-    import sac_annopref
+    import checkpoint as recipe_checkpoint
 
     class Killed(Exception):
         pass
 
-    save = sac_annopref.save_replay_buffer
+    save = recipe_checkpoint.save_replay_buffer
     saves = []
 
     def killed_at_the_second_save(replay_buffer, run_dir):
@@ -181,7 +181,7 @@ def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monk
             raise Killed  # the buffer is written, the checkpoint naming it is not
         return saves[-1]
 
-    monkeypatch.setattr(sac_annopref, "save_replay_buffer", killed_at_the_second_save)
+    monkeypatch.setattr(recipe_checkpoint, "save_replay_buffer", killed_at_the_second_save)
     with pytest.raises(Killed):
         run(tiny_cfg(tmp_path))
     monkeypatch.undo()
@@ -336,11 +336,12 @@ def test_reset_critic_restarts_the_critic_and_its_adam_only(tmp_path):
     env = make_env(cfg.env, 0)
     data = env.rollout(64, break_when_any_done=False)
     agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
+    reset_critic = ResetCritic(agent.loss, agent.optimizer)  # what the recipe registers after the first round
     initial = agent.loss.qvalue_network_params.data.clone()
     for i in range(3):
         agent.update(data[i * 10: i * 10 + 32])
     assert not torch.equal(agent.loss.qvalue_network_params.data["module", "0", "weight"], initial["module", "0", "weight"])
-    agent.reset_critic()
+    reset_critic.reset()
     assert (agent.loss.qvalue_network_params.data == initial).all()
     assert (agent.loss.target_qvalue_network_params.data == initial).all()
     actor_group, critic_group, alpha_group = agent.optimizer.param_groups

@@ -17,7 +17,7 @@ sys.path.insert(0, str(RECIPES))
 
 import reward_benchmark as rb  # noqa: E402
 from reward_dataset import load_trajectories, save_trajectories  # noqa: E402
-from utils import save_replay_buffer  # noqa: E402
+from checkpoint import save_replay_buffer  # noqa: E402
 
 from torchrl_annopref import RewardModelEnsemble  # noqa: E402
 

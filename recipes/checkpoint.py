@@ -1,0 +1,116 @@
+"""The recipe's replay buffer and checkpoints: what is stored, how a run is saved and resumed."""
+
+from __future__ import annotations
+
+import shutil
+import uuid
+import warnings
+from pathlib import Path
+
+import torch
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+
+# What the SAC update, PEBBLE's relabelling and its state-entropy reward read from a transition; the
+# rest the env writes (step counts, truncation, the flags at t) is not stored: less memory, less to copy.
+REPLAY_KEYS = (
+    "observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+    ("next", "terminated"), ("next", "env_reward"), ("next", "reward_std"),
+)
+
+
+def make_replay_buffer(cfg) -> ReplayBuffer:
+    """A uniform replay buffer on a CPU ``LazyTensorStorage`` (store transitions' ``REPLAY_KEYS``)."""
+    return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size), batch_size=cfg.optim.batch_size)
+
+
+# A run's replay buffer is saved to a new folder under run_dir/replay_buffer each time, and the
+# checkpoint names the folder: replacing the checkpoint commits the pair, so a run killed while
+# saving resumes from the previous checkpoint and its intact buffer.
+def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> str:
+    """Writes ``replay_buffer`` to a new folder under ``run_dir/replay_buffer``; returns its name."""
+    root = Path(run_dir) / "replay_buffer"
+    root.mkdir(parents=True, exist_ok=True)
+    folder = root / f"save-{uuid.uuid4().hex[:12]}"
+    folder.mkdir()  # with the user's umask, unlike mkdtemp's private 0700
+    with warnings.catch_warnings():
+        # TorchRL's loads() does not restore the write cursor, and dumps() warns until the next add;
+        # the cursor only matters to save hooks, which this buffer has none of.
+        warnings.filterwarnings("ignore", message="last_cursor is None")
+        replay_buffer.dumps(folder)
+    return folder.name
+
+
+def remove_replay_buffers_except(run_dir: Path, keep: str) -> None:
+    """Deletes the saved replay buffers of ``run_dir`` other than ``keep`` (older ones, or a crash's)."""
+    for folder in (Path(run_dir) / "replay_buffer").iterdir():
+        if folder.name == keep:
+            continue
+        if folder.is_dir():
+            shutil.rmtree(folder)
+        else:
+            folder.unlink()
+
+
+def load_replay_buffer(cfg, run_dir: Path, checkpoint: dict) -> ReplayBuffer:
+    """The replay buffer saved with ``checkpoint`` (a ``run_dir/checkpoint.pt`` of the recipe)."""
+    folder = checkpoint.get("replay_buffer")
+    if folder is None:
+        raise ValueError(f"the checkpoint of {run_dir} names no replay buffer: it was written before checkpoints "
+                         "named their replay folder, so the run can be neither resumed nor exported.")
+    replay_buffer = make_replay_buffer(cfg)
+    replay_buffer.loads(Path(run_dir) / "replay_buffer" / folder)
+    return replay_buffer
+
+
+class StopRun(RuntimeError):
+    """Raised by the ``stop_after`` test hooks to simulate a crash."""
+
+
+class Checkpointer:
+    """Saves a run to ``run_dir/checkpoint.pt`` and restores it.
+
+    A checkpoint holds the loop's counters (``state``), the agent, the state-entropy
+    statistics, the feedback component (counters, query pool, reward model, every
+    generator), the global torch RNG and the name of its replay-buffer folder. The
+    checkpoint file is replaced atomically after its replay folder is complete, so a
+    run killed while saving resumes from the previous checkpoint and its intact buffer.
+    A replay buffer unchanged since the last save (same step, same number of feedback
+    rounds) is not written again.
+    """
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / "checkpoint.pt"
+        self.saved_replay: str | None = None
+        self._saved_at = None  # (step, feedback rounds) of the replay folder last written
+
+    def exists(self) -> bool:
+        return self.path.exists()
+
+    def save(self, state: dict, agent, entropy_reward, feedback, replay_buffer: ReplayBuffer) -> None:
+        saved_at = (state["step"], feedback.rounds if feedback is not None else 0)
+        if saved_at != self._saved_at:
+            self.saved_replay, self._saved_at = save_replay_buffer(replay_buffer, self.run_dir), saved_at
+        checkpoint = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
+                      "feedback": None if feedback is None else feedback.state_dict(),
+                      "torch_rng": torch.get_rng_state(), "replay_buffer": self.saved_replay}
+        torch.save(checkpoint, self.path.with_suffix(".tmp"))
+        self.path.with_suffix(".tmp").replace(self.path)  # atomic: commits it with its replay folder
+        remove_replay_buffers_except(self.run_dir, self.saved_replay)
+
+    def load(self, cfg, agent, entropy_reward, feedback) -> tuple[dict, ReplayBuffer]:
+        """Restores the parts in place; returns the counters and the replay buffer."""
+        checkpoint = torch.load(self.path, weights_only=False)
+        if "feedback" in checkpoint and checkpoint["feedback"] is not None and "next_round" not in checkpoint["feedback"]:
+            raise ValueError(f"{self.path} was written before the recipe ran on PreferenceFeedback: resume it with "
+                             "that version, or start the run again in a new run_dir.")
+        agent.load_state_dict(checkpoint["agent"])
+        entropy_reward.load_state_dict(checkpoint["entropy_reward"])
+        if feedback is not None:
+            feedback.load_state_dict(checkpoint["feedback"])
+        torch.set_rng_state(checkpoint["torch_rng"])
+        replay_buffer = load_replay_buffer(cfg, self.run_dir, checkpoint)
+        self.saved_replay, self._saved_at = checkpoint["replay_buffer"], (checkpoint["state"]["step"],
+                                                                          feedback.rounds if feedback else 0)
+        return checkpoint["state"], replay_buffer

@@ -1,0 +1,134 @@
+"""The recipe's reward learning from its config: ensemble, loss, teacher, explanation oracle, feedback rounds."""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from torchrl_annopref import (
+    AnnotatedPreferenceLoss,
+    GroundTruthOracle,
+    IntegratedGradientsOracle,
+    MarkRestrictions,
+    PreferenceBuffer,
+    PreferenceFeedback,
+    RewardModelEnsemble,
+    ScriptedTeacher,
+    TrajectoryBuffer,
+    make_reward_optimizer,
+)
+from torchrl_annopref.human import HumanTeacher
+from torchrl_annopref.teachers import RandomMarks, load_expert_critic
+
+METHODS = ("annopref", "pebble", "sac")
+
+
+def keep_freed_memory() -> bool:
+    """Asks glibc's malloc to keep freed memory for reuse instead of unmapping it.
+
+    The annotated reward batch allocates ~190 MB intermediates; by default each is a
+    fresh ``mmap`` the kernel zero-fills page by page, which cost 1.3-1.5x the batch's
+    time on the project's CPU (docs/benchmarks.md). Peak RSS grows by a few GB.
+    Returns False (and changes nothing) where the C library is not glibc.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_max = -1, -4  # mallopt parameters from glibc's malloc.h
+    return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**30))
+
+
+def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int):
+    """The ensemble, its loss (the PEBBLE loss for ``method=pebble``) and its optimiser."""
+    rcfg = cfg.reward
+    ensemble = RewardModelEnsemble(
+        obs_dim, act_dim, num_members=rcfg.num_members, num_cells=rcfg.num_cells, depth=rcfg.depth, seed=seed
+    )
+    annotated = cfg.method == "annopref"
+    loss = AnnotatedPreferenceLoss(
+        ensemble,
+        annotation_coef=rcfg.annotation_coef if annotated else 0.0,
+        structural_coef=rcfg.structural_coef if annotated else 0.0,
+        smoothgrad_samples=rcfg.smoothgrad_samples,
+        smoothgrad_noise=rcfg.smoothgrad_noise,
+        label_smoothing=rcfg.label_smoothing,
+        saliency=rcfg.saliency,
+        logits=rcfg.logits,
+        explanation=rcfg.explanation,
+        structural_scope=rcfg.structural_scope,
+        generator=torch.Generator().manual_seed(seed + 1),
+    )
+    optimizer = make_reward_optimizer(loss, lr=rcfg.lr, betas=tuple(rcfg.betas), weight_decay=rcfg.weight_decay)
+    return ensemble, loss, optimizer
+
+
+def make_explanation_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
+    """The simulated explainer of ``method=annopref``: a callable on labelled queries, or None.
+
+    ``feedback.oracle``: ``auto`` (``ig`` when ``feedback.expert_path`` is set, else
+    ``ground_truth``), ``ground_truth``, ``ig``, ``random`` (ground-truth counts at
+    random steps: the random-marks control) or ``none``.
+    """
+    fcfg = cfg.feedback
+    kind = fcfg.oracle
+    if cfg.method != "annopref" or kind == "none":
+        return None
+    if kind == "auto":
+        kind = "ig" if fcfg.expert_path else "ground_truth"
+    restrictions = MarkRestrictions(
+        fraction=fcfg.marks.fraction, max_marks=fcfg.marks.max_marks, num_spans=fcfg.marks.num_spans,
+        miss_prob=fcfg.marks.miss_prob, stray_prob=fcfg.marks.stray_prob,
+    )
+    if kind == "ig":
+        if not fcfg.expert_path:
+            raise ValueError("feedback.oracle=ig needs feedback.expert_path (train one with recipes/train_expert.py).")
+        critic = load_expert_critic(fcfg.expert_path, observation_dim=obs_dim, action_dim=act_dim, env_name=cfg.env.name)
+        return IntegratedGradientsOracle(critic, restrictions, seed=seed)
+    if kind in ("ground_truth", "random"):
+        oracle = GroundTruthOracle(restrictions, seed=seed)
+        if kind == "random":
+            return nn.Sequential(oracle, RandomMarks(seed=seed + 1))
+        return oracle
+    raise ValueError(f"feedback.oracle must be auto, ground_truth, ig, random or none; got {kind!r}.")
+
+
+def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer):
+    """A B-Pref :class:`~torchrl_annopref.ScriptedTeacher` by preset name, or, for
+    ``feedback.teacher=human``, a :class:`~torchrl_annopref.human.HumanTeacher` serving
+    ``run_dir`` to ``python -m torchrl_annopref.human RUN_DIR``; its labels go into
+    ``preference_buffer`` in the same transaction that takes them off the queue."""
+    fcfg = cfg.feedback
+    if fcfg.teacher == "human":
+        return HumanTeacher(
+            run_dir, env_name=cfg.env.name, wait=fcfg.human.wait, timeout=fcfg.human.timeout,
+            min_labels=fcfg.human.min_labels, poll_interval=fcfg.human.poll_interval, buffer=preference_buffer,
+        )
+    return ScriptedTeacher.from_preset(fcfg.teacher, seed=cfg.seed)
+
+
+def make_feedback(cfg, run_dir, loss: AnnotatedPreferenceLoss, optimizer, replay_buffer, reward_transform,
+                  episode_steps: int, obs_dim: int, act_dim: int) -> PreferenceFeedback:
+    """PEBBLE's feedback rounds as ``cfg.feedback`` sets them: a :class:`~torchrl_annopref.PreferenceFeedback`.
+
+    The first round is due after the seed and state-entropy steps; the labels are kept in
+    ``run_dir/preferences``; ``feedback.teacher=human`` serves the queries to the labelling app,
+    whose clips need the physics states the pool then keeps, and whose people mark steps themselves.
+    """
+    fcfg, human = cfg.feedback, cfg.feedback.teacher == "human"
+    preferences = PreferenceBuffer(fcfg.max, path=Path(run_dir) / "preferences")
+    pool = TrajectoryBuffer(fcfg.max_episodes, fcfg.segment_length, reward_key=("next", "env_reward"), seed=cfg.seed,
+                            extra_keys=["physics"] if human else ())
+    return PreferenceFeedback(
+        pool, loss, preferences, make_teacher(cfg, run_dir, preferences),
+        oracle=None if human else make_explanation_oracle(cfg, obs_dim, act_dim, cfg.seed),
+        optimizer=optimizer, replay_buffer=replay_buffer, reward_transform=reward_transform,
+        start_frames=cfg.collector.init_random_frames + cfg.collector.unsup_frames, every=fcfg.every,
+        max_queries=fcfg.max, per_round=fcfg.per_round, selection=fcfg.selection,
+        first_selection=fcfg.first_selection, large_batch=fcfg.large_batch, max_episode_steps=episode_steps,
+        batch_size=cfg.reward.batch_size, max_epochs=cfg.reward.max_epochs,
+        target_accuracy=cfg.reward.target_accuracy, seed=cfg.seed,
+    )
