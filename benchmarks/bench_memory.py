@@ -7,7 +7,7 @@ does not hide the next one's), read from ``/proc/self/statm`` before and after
 the buffer is filled; the data written is built first, so only the buffer's own
 storage is counted:
 
-1. the replay buffer of ``recipes/utils.make_replay_buffer`` (a ``LazyTensorStorage``
+1. the replay buffer of ``recipes/checkpoint.make_replay_buffer`` (a ``LazyTensorStorage``
    of capacity N, filled with N copies of a real ``method=annopref`` walker-walk
    transition, the ``REPLAY_KEYS`` the recipe stores: observation and next
    observation (24), action (6), the learned and the true reward, its spread,

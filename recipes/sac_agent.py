@@ -209,10 +209,10 @@ class FusedSACLoss:
 class SACAgent:
     """SAC (TorchRL's ``SACLoss``, two Q nets, learned temperature) with its optimisers.
 
-    One :meth:`update` is one gradient step on a replay-buffer batch. The
-    critic's initial parameters are kept so :meth:`reset_critic` can restart it
-    (PEBBLE resets the critic after unsupervised pre-training); they are a
-    function of the seed, so a resumed run rebuilds the same ones.
+    One :meth:`update` is one gradient step on a replay-buffer batch. PEBBLE's
+    critic reset is the library's :class:`~torchrl_annopref.ResetCritic` on
+    ``agent.loss`` and ``agent.optimizer``; the initial critic is a function of
+    the seed, so a resumed run rebuilds the same one.
 
     ``cfg.optim.fast_update`` (default on) computes the update with
     :class:`FusedSACLoss` (SACLoss's maths without its TensorDict plumbing),
@@ -240,7 +240,6 @@ class SACAgent:
         self.fused_loss = FusedSACLoss(self.loss, self.networks, self.target_updater,
                                        compile=bool(cfg.optim.get("compile", False))) \
             if cfg.optim.get("fast_update", False) else None
-        self._critic_init = self.loss.qvalue_network_params.data.clone()
         self._make_optimizer()
 
     def _make_optimizer(self) -> None:
@@ -271,13 +270,6 @@ class SACAgent:
             return td.set("action", self.fused_loss.sample_action(td[self.fused_loss.obs_key]))
         with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
             return self.actor(td)
-
-    def reset_critic(self) -> None:
-        """Both Q nets and their targets back to their initial weights; the critic's Adam state is cleared."""
-        self.loss.qvalue_network_params.data.copy_(self._critic_init)
-        self.loss.target_qvalue_network_params.data.copy_(self._critic_init)
-        for param in self.optimizer.param_groups[1]["params"]:  # the critic's Adam state, as a fresh Adam's
-            self.optimizer.state.pop(param, None)
 
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}

@@ -16,6 +16,6 @@ hydra:
     timeout_min: 1440       # per job; a 2M-step run takes longer on CPU and is requeued
     max_num_timeout: 20
     array_parallelism: 120  # jobs of the array running at once
-    # The recipe imports recipes/utils.py as `utils`: a job's fresh Python must find it (launch from the repo root).
+    # The recipe imports its helper modules from recipes/ (envs, sac_agent, ...): a job's fresh Python must find them (launch from the repo root).
     setup:
       - export PYTHONPATH=${hydra.runtime.cwd}/recipes:$PYTHONPATH
