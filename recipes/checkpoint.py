@@ -52,13 +52,14 @@ def remove_replay_buffers_except(run_dir: Path, keep: str) -> None:
             folder.unlink()
 
 
-def load_replay_buffer(cfg, run_dir: Path, checkpoint: dict) -> ReplayBuffer:
-    """The replay buffer saved with ``checkpoint`` (a ``run_dir/checkpoint.pt`` of the recipe)."""
+def load_replay_buffer(cfg, run_dir: Path, checkpoint: dict, replay_buffer: ReplayBuffer | None = None) -> ReplayBuffer:
+    """The replay buffer saved with ``checkpoint`` (a ``run_dir/checkpoint.pt`` of the recipe), loaded into
+    ``replay_buffer`` (default: a new one from ``cfg``)."""
     folder = checkpoint.get("replay_buffer")
     if folder is None:
         raise ValueError(f"the checkpoint of {run_dir} names no replay buffer: it was written before checkpoints "
                          "named their replay folder, so the run can be neither resumed nor exported.")
-    replay_buffer = make_replay_buffer(cfg)
+    replay_buffer = make_replay_buffer(cfg) if replay_buffer is None else replay_buffer
     replay_buffer.loads(Path(run_dir) / "replay_buffer" / folder)
     return replay_buffer
 
@@ -99,10 +100,10 @@ class Checkpointer:
         self.path.with_suffix(".tmp").replace(self.path)  # atomic: commits it with its replay folder
         remove_replay_buffers_except(self.run_dir, self.saved_replay)
 
-    def load(self, cfg, agent, entropy_reward, feedback) -> tuple[dict, ReplayBuffer]:
-        """Restores the parts in place; returns the counters and the replay buffer."""
+    def load(self, cfg, agent, entropy_reward, feedback, replay_buffer: ReplayBuffer) -> dict:
+        """Restores the parts and the replay buffer in place; returns the loop's counters."""
         checkpoint = torch.load(self.path, weights_only=False)
-        if "feedback" in checkpoint and checkpoint["feedback"] is not None and "next_round" not in checkpoint["feedback"]:
+        if "critic_reset" in checkpoint["state"]:  # a counter of the loop before PreferenceFeedback held them
             raise ValueError(f"{self.path} was written before the recipe ran on PreferenceFeedback: resume it with "
                              "that version, or start the run again in a new run_dir.")
         agent.load_state_dict(checkpoint["agent"])
@@ -110,7 +111,7 @@ class Checkpointer:
         if feedback is not None:
             feedback.load_state_dict(checkpoint["feedback"])
         torch.set_rng_state(checkpoint["torch_rng"])
-        replay_buffer = load_replay_buffer(cfg, self.run_dir, checkpoint)
+        load_replay_buffer(cfg, self.run_dir, checkpoint, replay_buffer)
         self.saved_replay, self._saved_at = checkpoint["replay_buffer"], (checkpoint["state"]["step"],
                                                                           feedback.rounds if feedback else 0)
-        return checkpoint["state"], replay_buffer
+        return checkpoint["state"]

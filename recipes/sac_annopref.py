@@ -81,10 +81,7 @@ def run(cfg: DictConfig) -> dict:
 
     state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
     if resume:
-        state, replay_buffer = checkpointer.load(cfg, agent, entropy_reward, feedback)
-        entropy_reward.reference = replay_buffer
-        if feedback is not None:
-            feedback.replay_buffer = replay_buffer
+        state = checkpointer.load(cfg, agent, entropy_reward, feedback, replay_buffer)
         torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
     if state["random_return"] is None:
         state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps, cfg.seed)

@@ -441,3 +441,12 @@ def test_human_teacher_labels_arrive_through_the_queue(tmp_path):
     assert data["annotated"].all()
     assert data["segment_0", "explanation"].sum(-1).eq(1).all() and data["segment_0", "explanation"][:, 3].all()
     assert sorted(data["preference"].tolist()) == [0.0] * 6 + [1.0] * 6
+
+
+def test_a_checkpoint_of_the_recipe_before_the_feedback_component_is_refused_by_name(tmp_path):
+    run(tiny_cfg(tmp_path, "method=sac", "collector.total_frames=100"))
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    checkpoint["state"]["critic_reset"] = False  # what every checkpoint of the earlier loop held
+    torch.save(checkpoint, tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="written before the recipe ran on PreferenceFeedback"):
+        run(tiny_cfg(tmp_path, "method=sac", "resume=true"))
