@@ -19,7 +19,7 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 import analyze  # noqa: E402
-from sac_annopref import CSV_FIELDS  # noqa: E402
+from metrics import CSV_FIELDS  # noqa: E402
 
 REPS = 200  # bootstrap replicates: enough to check the intervals' shape, fast
 TASKS = ("walker-walk", "hopper-hop")
