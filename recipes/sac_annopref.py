@@ -12,8 +12,10 @@ One loop for the three methods; the method only switches pieces on and off:
 The loop is TorchRL's: a ``Collector`` over the training env (whose outermost
 transform writes the learned reward), a replay buffer, SAC updates; the feedback
 rounds are the library's ``PreferenceFeedback``. Feedback rounds, evaluations and
-checkpoints happen at episode ends, so a resumed run restarts from a fresh episode
-exactly as the killed one would have. ``resume=true`` continues the run in ``run_dir``.
+checkpoints happen at episode ends, so a resumed run starts at an episode boundary, as
+the killed one was (its env is seeded anew, so the episodes after it are not the
+killed run's). ``resume=true`` continues the run in ``run_dir``; without it a
+``run_dir`` that holds a run is refused, so no run adopts another's labels.
 The builders live beside this file: ``envs.py`` (environments, evaluation),
 ``sac_agent.py`` (SAC), ``reward_learning.py`` (reward model, teachers, feedback),
 ``checkpoint.py`` (replay buffer, checkpoints), ``metrics.py`` (CSV and wandb).
@@ -50,6 +52,13 @@ def run(cfg: DictConfig) -> dict:
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     checkpointer = Checkpointer(run_dir)
     resume = bool(cfg.resume) and checkpointer.exists()
+    if not cfg.resume and (checkpointer.exists() or (run_dir / "preferences").exists()):
+        raise ValueError(f"run_dir {run_dir} holds a run (a checkpoint or stored labels): continue it with "
+                         "resume=true, or give another run_dir.")
+    episode_steps = max_episode_steps(cfg.env)
+    if episode_steps % cfg.collector.frames_per_batch:
+        raise ValueError(f"collector.frames_per_batch={cfg.collector.frames_per_batch} must divide the episode length "
+                         f"({episode_steps} steps): rounds, evaluations and checkpoints happen at batch ends that end an episode.")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.keep_freed_memory:
@@ -58,7 +67,6 @@ def run(cfg: DictConfig) -> dict:
 
     # Environments: the training env carries the learned reward; the eval env only the true one.
     obs_dim, act_dim = env_dims(cfg.env)
-    episode_steps = max_episode_steps(cfg.env)
     ensemble = loss_reward = optim_reward = None
     if learned:
         ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
@@ -77,7 +85,6 @@ def run(cfg: DictConfig) -> dict:
         feedback.register_callback("round_end", ResetCritic(agent.loss, agent.optimizer))  # PEBBLE, after round 1
         if cfg.stop_after.labels is not None:
             feedback.register_callback("labelled", stop_after_labels(cfg.stop_after.labels))
-    pretrain_end = cfg.collector.init_random_frames + (cfg.collector.unsup_frames if learned else 0)
 
     state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
     if resume:
@@ -87,6 +94,9 @@ def run(cfg: DictConfig) -> dict:
         state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps, cfg.seed)
     torchrl_logger.info(f"a uniformly random policy's true return: {state['random_return']:.1f} "
                         f"({cfg.eval.episodes} episodes, the reference for eval/return)")
+
+    total_frames, init_frames, stop_frames = cfg.collector.total_frames, cfg.collector.init_random_frames, cfg.stop_after.frames
+    last_eval, out = {}, None
 
     def save_checkpoint():
         checkpointer.save(state, agent, entropy_reward, feedback, replay_buffer)
@@ -109,14 +119,12 @@ def run(cfg: DictConfig) -> dict:
         return metrics
 
     log = MetricsLog(cfg, run_dir, resume)
-    total_frames, init_frames, stop_frames = cfg.collector.total_frames, cfg.collector.init_random_frames, cfg.stop_after.frames
     collector = Collector(env, agent.act, frames_per_batch=cfg.collector.frames_per_batch,
                           total_frames=total_frames - state["step"], init_random_frames=max(0, init_frames - state["step"]),
                           trust_policy=True, track_traj_ids=False)
     updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
     pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
     episode = EpisodeReturns(reward_key)
-    last_eval, out = {}, None
     start_time, start_step, next_log = time.time(), state["step"], state["step"] + cfg.logger.log_every
     metrics = between_episodes(state["step"]) if resume else {}  # a checkpoint is taken at an episode end
 
@@ -129,10 +137,10 @@ def run(cfg: DictConfig) -> dict:
         metrics.update(episode.add(batch))
         if batch["next", "done"][-1].item() or step >= total_frames:
             metrics.update(between_episodes(step))
-        if step >= init_frames:  # SAC: on the state-entropy reward during pre-training, then the learned one
+        if step >= init_frames:  # SAC: on the state-entropy reward until the first learned one, then on that
             for _ in range(updates_per_batch):
                 sample = replay_buffer.sample()
-                out = agent.update(entropy_reward(sample) if learned and step < pretrain_end else sample)
+                out = agent.update(entropy_reward(sample) if learned and feedback.reward_updates == 0 else sample)
         if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
             log(step, {**metrics, **loss_metrics(out), "fps": (step - start_step) / (time.time() - start_time),
                        "time": time.time() - start_time})

@@ -102,7 +102,7 @@ def test_a_round_stores_marked_labels_trains_the_reward_and_relabels_the_replay_
     torch.testing.assert_close(stored["next", "env_reward"], stored["observation"][..., :1])  # the true reward kept
 
 
-def test_batched_envs_with_partial_resets_and_the_collector_mask():
+def test_batched_envs_with_partial_resets():
     feedback = make_feedback(start_frames=120)
     rounds = feed(feedback, 60, frames=15, num_envs=3)
     # 3 envs x 15 steps = 45 frames a batch: the first round is due at 120 (run at 135), the next at 165 (run at 180).
@@ -111,10 +111,10 @@ def test_batched_envs_with_partial_resets_and_the_collector_mask():
     episodes = feedback.query_pool.episodes()
     lengths = sorted(len(ep) for ep in episodes)
     assert all(length <= EPISODE for length in lengths) and lengths.count(EPISODE) >= 6  # 3 envs, 2+ full each
-    masked = collector_batch(60, 10, num_envs=3)
-    masked.set(("collector", "mask"), (torch.arange(10) < 4).expand(3, 10))
-    feedback.extend(masked)
-    assert feedback.frames == 192
+    unpadded = collector_batch(60, 10, num_envs=3)
+    unpadded.set(("collector", "mask"), torch.ones(3, 10, dtype=torch.bool))  # a mask without padding is fine
+    feedback.extend(unpadded)
+    assert feedback.frames == 210
 
 
 def test_callbacks_run_before_training_and_after_the_round():
@@ -322,3 +322,51 @@ def test_batches_reach_the_pool_as_they_would_one_by_one_and_the_same_td_twice_i
         feedback.extend(batch)
     with pytest.raises(ValueError, match="filled from 1 stream"):
         feedback.extend(collector_batch(100, 5, num_envs=2))
+
+
+def test_labels_stored_before_the_component_are_trained_on_and_not_counted_as_queries(tmp_path):
+    first = make_feedback(tmp_path)
+    feed(first, 40)  # 10 labels stored under tmp_path
+    again = make_feedback(tmp_path)  # a new run over the same stored labels, no state loaded
+    assert again.labels_counted == 10 and again.queries_asked == 0
+    metrics = feed(again, 40)[0][1]
+    assert (metrics["feedback/labels"], metrics["feedback/queries"]) == (20, 10)  # 10 new queries asked
+
+
+def test_padded_batches_and_a_bad_first_batch_are_refused_at_once():
+    feedback = make_feedback()
+    padded = collector_batch(0, 10)
+    padded.set(("collector", "mask"), torch.arange(10) < 4)
+    with pytest.raises(ValueError, match="unpadded batches"):
+        feedback.extend(padded)
+    with pytest.raises(KeyError, match="lack"):
+        feedback.extend(collector_batch(0, 10).exclude("action"))
+    assert feedback.frames == 0
+
+
+def test_a_failed_load_leaves_the_component_as_it_was():
+    feedback = make_feedback()
+    feed(feedback, 40)
+    fresh = make_feedback()
+    with pytest.raises(ValueError):
+        fresh.load_state_dict(feedback.state_dict())
+    assert (fresh.frames, fresh.rounds, fresh.queries_asked, fresh.labels_counted) == (0, 0, 0, 0)
+
+
+def test_reset_critic_waits_for_the_first_round_that_trains_the_reward():
+    from types import SimpleNamespace
+
+    from torchrl_annopref import ResetCritic
+
+    critic = SimpleNamespace(qvalue_network_params=TensorDict({"weight": torch.zeros(3)}, []),
+                             target_qvalue_network_params=TensorDict({"weight": torch.zeros(3)}, []))
+    answers = iter([0, 10, 10])  # a human teacher who answers nothing in the first round
+    teacher = ScriptedTeacher.from_preset("oracle", seed=0)
+    feedback = make_feedback(teacher=lambda queries: teacher(queries)[: next(answers)])
+    feedback.register_callback("round_end", ResetCritic(critic))
+    weights = []
+    for start in range(0, 200, 10):
+        critic.qvalue_network_params["weight"] += 1.0  # training moves the critic
+        if feedback(collector_batch(start, 10)) is not None:
+            weights.append((feedback.reward_updates, critic.qvalue_network_params["weight"][0].item()))
+    assert weights == [(0, 4.0), (1, 0.0), (2, 3.0)]  # reset at the first trained round (frames 70), not after

@@ -450,3 +450,11 @@ def test_a_checkpoint_of_the_recipe_before_the_feedback_component_is_refused_by_
     torch.save(checkpoint, tmp_path / "checkpoint.pt")
     with pytest.raises(ValueError, match="written before the recipe ran on PreferenceFeedback"):
         run(tiny_cfg(tmp_path, "method=sac", "resume=true"))
+
+
+def test_a_run_dir_holding_a_run_is_refused_without_resume_and_a_batch_must_divide_an_episode(tmp_path):
+    run(tiny_cfg(tmp_path, "collector.total_frames=100", "method=sac"))
+    with pytest.raises(ValueError, match="holds a run .* resume=true"):
+        run(tiny_cfg(tmp_path, "method=sac"))
+    with pytest.raises(ValueError, match="frames_per_batch=3 must divide the episode length \\(50 steps\\)"):
+        run(tiny_cfg(tmp_path / "other", "collector.frames_per_batch=3"))

@@ -113,9 +113,10 @@ def train(cfg) -> dict:
     replay_buffer = make_replay_buffer(cfg)
     collector = make_collector(cfg, train_env, model[0])
     entropy_reward = StateEntropyReward(replay_buffer)  # annopref
-    feedback = PreferenceFeedback(TrajectoryBuffer(100, cfg.feedback.segment_length, reward_key=("next", "env_reward")),  # annopref
+    feedback = PreferenceFeedback(TrajectoryBuffer(100, cfg.feedback.segment_length, reward_key=("next", "env_reward"), seed=cfg.env.seed),  # annopref
         AnnotatedPreferenceLoss(ensemble, explanation="contribution", structural_coef=0.0), PreferenceBuffer(cfg.feedback.max, path=cfg.feedback.labels),  # annopref
-        ScriptedTeacher.from_preset("oracle"), oracle=GroundTruthOracle(), replay_buffer=replay_buffer, start_frames=cfg.feedback.start, every=cfg.feedback.every, max_queries=cfg.feedback.max, per_round=cfg.feedback.per_round)  # annopref
+        ScriptedTeacher.from_preset("oracle", seed=cfg.env.seed), oracle=GroundTruthOracle(seed=cfg.env.seed), replay_buffer=replay_buffer,  # annopref
+        start_frames=cfg.feedback.start, every=cfg.feedback.every, max_queries=cfg.feedback.max, per_round=cfg.feedback.per_round, seed=cfg.env.seed)  # annopref
     feedback.register_callback("round_end", ResetCritic(loss_module, optimizer))  # annopref
 
     num_updates = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
@@ -130,7 +131,7 @@ def train(cfg) -> dict:
             losses = TensorDict(batch_size=[num_updates])
             for i in range(num_updates):
                 sampled = replay_buffer.sample()
-                if feedback.rounds == 0: sampled = entropy_reward(sampled)  # annopref
+                if feedback.reward_updates == 0: sampled = entropy_reward(sampled)  # annopref: PEBBLE's pre-training
                 loss_td = loss_module(sampled)
                 (loss_td["loss_actor"] + loss_td["loss_qvalue"] + loss_td["loss_alpha"]).backward()
                 optimizer.step()

@@ -14,7 +14,8 @@ class ResetCritic:
     PEBBLE drops the critic learnt on the state-entropy reward once the first
     learned reward is in: registered as ``feedback.register_callback("round_end",
     ResetCritic(loss, optimizer))`` on a :class:`~torchrl_annopref.PreferenceFeedback`,
-    it resets at the end of the first round (``feedback.rounds == 1``) and never again.
+    it resets at the end of the first round that trained the reward model
+    (``feedback.reward_updates == 1``; a human teacher's first round may bring no label) and never again.
     :meth:`reset` does it at once.
 
     The initial weights are copied when it is built, so build it with the loss, before
@@ -24,9 +25,9 @@ class ResetCritic:
     Args:
         loss_module: a loss holding ``params_key`` and ``target_params_key``, e.g.
             :class:`~torchrl.objectives.SACLoss` or :class:`~torchrl.objectives.TD3Loss`.
+        optimizer (torch.optim.Optimizer, optional): the optimiser over the critic's parameters.
 
     Keyword Args:
-        optimizer (torch.optim.Optimizer, optional): the optimiser over the critic's parameters.
         params_key (str): default ``"qvalue_network_params"``.
         target_params_key (str): default ``"target_qvalue_network_params"``; ``None`` for a loss
             without target networks.
@@ -74,7 +75,7 @@ class ResetCritic:
                 self.optimizer.state.pop(param, None)
 
     def __call__(self, feedback, metrics: dict) -> None:
-        if feedback.rounds == 1:
+        if feedback.reward_updates == 1 and "reward/loss" in metrics:  # this round trained the first learned reward
             self.reset()
             metrics["feedback/critic_reset"] = 1.0
 

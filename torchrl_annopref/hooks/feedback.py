@@ -29,8 +29,9 @@ class PreferenceFeedback(TrainerHookBase):
     extends and runs a round when one is due). Batches may have any batch shape a
     collector yields: ``[T]`` for one env, ``[num_envs, T]`` for batched envs (time
     last), with partial resets and episodes cut across batches; they go into
-    ``query_pool``, and their frames are counted (``("collector", "mask")`` is
-    honoured, as TorchRL's ``CountFramesLog`` does). Batches are held as handed
+    ``query_pool``, and their frames are counted. Padded batches (a collector's
+    ``split_trajs`` or ``trajs_per_batch``, with a ``("collector", "mask")`` holding
+    False) are refused: the pool needs every step. Batches are held as handed
     over and moved into the pool in one concatenation when it is next read (a
     round, :meth:`state_dict`, ``feedback.query_pool``), which costs far less than
     one pool update per batch of one step; a collector built with
@@ -58,7 +59,9 @@ class PreferenceFeedback(TrainerHookBase):
     used by the resumed run's next round instead of being asked again. Callbacks
     registered for ``"labelled"`` run after step 3, those for ``"round_end"`` after
     step 5; each is called as ``fn(feedback, metrics)`` (PEBBLE resets the critic at
-    the end of the first round: ``feedback.rounds == 1``).
+    the end of the first round that trains the reward: ``feedback.reward_updates == 1``).
+    Labels already in ``preference_buffer`` when the component is built are earlier
+    labels: trained on from the first round, not counted as queries of this run.
 
     Args:
         query_pool: the recent episodes queries are drawn from.
@@ -165,7 +168,10 @@ class PreferenceFeedback(TrainerHookBase):
         self.next_round = start_frames
         self.rounds = 0
         self.queries_asked = 0
-        self.labels_counted = 0  # labels in the preference buffer after the last round
+        self.reward_updates = 0  # rounds that trained the reward model
+        # Labels already stored are earlier data, trained on, not queries of this run; after load_state_dict, labels
+        # stored beyond the saved count are those of a round that died before its state was saved.
+        self.labels_counted = len(preference_buffer)
 
     # -- what a loop calls ---------------------------------------------------------
     @property
@@ -180,8 +186,8 @@ class PreferenceFeedback(TrainerHookBase):
 
     def _move_pending(self) -> None:
         if self._pending:
-            batches, self._pending = self._pending, []
-            self._query_pool.extend(torch.cat(batches, dim=-1))  # time is the last batch dim
+            self._query_pool.extend(torch.cat(self._pending, dim=-1))  # time is the last batch dim
+            self._pending = []
 
     @property
     def done(self) -> bool:
@@ -197,15 +203,19 @@ class PreferenceFeedback(TrainerHookBase):
         if self._pending and batch is self._pending[-1]:
             raise ValueError("PreferenceFeedback.extend got the same TensorDict twice (a collector with "
                              "return_same_td=True?): pass batch.clone().")
-        if self._pending and batch.batch_size[:-1] != self._pending[-1].batch_size[:-1]:
-            self._move_pending()  # another number of envs: not concatenated, the pool refuses it by name
+        mask = batch.get(("collector", "mask"), None)
+        if mask is not None and not bool(mask.all()):
+            raise ValueError("PreferenceFeedback takes unpadded batches: this one has a ('collector', 'mask') with "
+                             "padding (split_trajs or trajs_per_batch); build the collector without them.")
+        if not len(self._query_pool) or (self._pending and batch.batch_size[:-1] != self._pending[-1].batch_size[:-1]):
+            # The first batch, or another number of envs: straight into the pool, which refuses a bad one by name.
+            self._move_pending()
             self._query_pool.extend(batch)
         else:
             self._pending.append(batch)
             if len(self._pending) >= 1024:  # bounds the concatenation's cost and what is held
                 self._move_pending()
-        mask = batch.get(("collector", "mask"), None)
-        self.frames += batch.batch_size.numel() if mask is None else int(mask.sum())  # TensorDict.numel() is >= 1
+        self.frames += batch.batch_size.numel()  # not batch.numel(): a TensorDict's is at least 1
 
     def __call__(self, batch: TensorDictBase) -> dict[str, float] | None:
         """:meth:`extend`, then :meth:`run_round` if one is due; returns its metrics, else ``None``."""
@@ -234,11 +244,8 @@ class PreferenceFeedback(TrainerHookBase):
         """One feedback round now, due or not; returns its metrics (``feedback/*``, ``reward/*``)."""
         if self.done:
             raise RuntimeError(f"the feedback budget is spent: {self.queries_asked} of {self.max_queries} queries asked.")
-        stored_unseen = len(self.preference_buffer) - self.labels_counted
-        if stored_unseen > 0:
-            asked = stored_unseen  # labels a run stored and died before saving this round: use them
-        else:
-            asked = min(self.per_round, self.max_queries - self.queries_asked)
+        asked = min(self.per_round, self.max_queries - self.queries_asked)
+        if len(self.preference_buffer) == self.labels_counted:  # else: a run stored this round and died; use its labels
             labelled = self._label(asked)
             if len(labelled) and getattr(self.teacher, "buffer", None) is not self.preference_buffer:
                 self.preference_buffer.extend(labelled)
@@ -253,6 +260,7 @@ class PreferenceFeedback(TrainerHookBase):
             history = train_reward_model(self.loss, self.preference_buffer, self.optimizer,
                                          generator=self.generator, **self.train_options)
             metrics.update({f"reward/{k}": v for k, v in history[-1].items()})
+            self.reward_updates += 1
             if self.replay_buffer is not None:
                 self.reward_transform.relabel_replay_buffer(self.replay_buffer)
         self._run_callbacks("round_end", metrics)
@@ -281,6 +289,7 @@ class PreferenceFeedback(TrainerHookBase):
         return {
             "frames": self.frames, "next_round": self.next_round, "rounds": self.rounds,
             "queries_asked": self.queries_asked, "labels_counted": self.labels_counted,
+            "reward_updates": self.reward_updates,
             "generator": self.generator.get_state(),
             "query_pool": self.query_pool.state(),
             "reward_model": self.reward_model.state_dict(),
@@ -292,13 +301,13 @@ class PreferenceFeedback(TrainerHookBase):
 
     def load_state_dict(self, state_dict: dict) -> None:
         """Restores :meth:`state_dict`; a later round then draws what the saved run would have."""
-        for key in ("frames", "next_round", "rounds", "queries_asked", "labels_counted"):
-            setattr(self, key, state_dict[key])
-        if self.labels_counted > len(self.preference_buffer):
+        if state_dict["labels_counted"] > len(self.preference_buffer):
             raise ValueError(
-                f"this state counted {self.labels_counted} stored labels but the preference buffer holds "
+                f"this state counted {state_dict['labels_counted']} stored labels but the preference buffer holds "
                 f"{len(self.preference_buffer)}: it belongs to another preference buffer."
             )
+        for key in ("frames", "next_round", "rounds", "queries_asked", "labels_counted", "reward_updates"):
+            setattr(self, key, state_dict[key])
         self.generator.set_state(state_dict["generator"])
         self._pending = []  # batches of the run before the load
         self._query_pool.load_state(state_dict["query_pool"])
