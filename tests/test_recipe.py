@@ -207,17 +207,24 @@ def test_a_sac_run_exports_its_trajectory_set(tmp_path):
 
 
 def test_cfg_job_prints_the_paper_config():
+    from omegaconf import OmegaConf
+
     out = subprocess.run(
         [sys.executable, str(RECIPES / "sac_annopref.py"), "--cfg", "job"],
         capture_output=True, text=True, check=True,
     ).stdout
-    for line in ("lr: 0.0003", "batch_size: 512", "size: 1000000", "tau: 0.005", "gamma: 0.99",
-                 "num_members: 3", "num_cells: 300", "lr: 0.0005", "batch_size: 32",
-                 "annotation_coef: 0.25", "structural_coef: 0.1", "smoothgrad_samples: 16",
-                 "smoothgrad_noise: 0.01", "every: 20000", "per_round: 70", "max: 700",
-                 "segment_length: 50", "selection: disagreement", "total_frames: 2000000",
-                 "every: 10000", "episodes: 5"):
-        assert line in out, line
+    cfg = OmegaConf.create(out)  # compared by key: "lr: 0.0003" must not be satisfied by alpha_lr
+    expected = {
+        "optim.lr": 3e-4, "optim.batch_size": 512, "optim.tau": 0.005, "optim.gamma": 0.99,
+        "replay_buffer.size": 1_000_000, "reward.num_members": 3, "reward.num_cells": 300, "reward.depth": 3,
+        "reward.lr": 5e-4, "reward.batch_size": 32, "reward.betas": [0.9, 0.9], "reward.weight_decay": 0.05,
+        "reward.annotation_coef": 0.25, "reward.structural_coef": 0.1, "reward.smoothgrad_samples": 16,
+        "reward.smoothgrad_noise": 0.01, "feedback.every": 20000, "feedback.per_round": 70, "feedback.max": 700,
+        "feedback.segment_length": 50, "feedback.selection": "disagreement", "collector.total_frames": 2_000_000,
+        "eval.every": 10000, "eval.episodes": 5,
+    }
+    for key, value in expected.items():
+        assert OmegaConf.select(cfg, key) == value, key
 
 
 @pytest.mark.slow
