@@ -125,3 +125,15 @@ def test_full_buffer_refuses_instead_of_overwriting():
 def test_empty_buffer_sampling_is_an_error():
     with pytest.raises(RuntimeError, match="empty"):
         PreferenceBuffer(3).sample(2)
+
+
+def test_sample_draws_every_row_uniformly():
+    """Row counts over many draws against the uniform distribution (a sampler stuck on one row would fail)."""
+    buffer = PreferenceBuffer(10)
+    queries = make_queries(10)
+    buffer.extend(queries)
+    draws = buffer.sample(5000, generator=torch.Generator().manual_seed(0))
+    rows = [int(torch.nonzero((queries["segment_0", "observation"] == obs).all(-1).all(-1))[0])
+            for obs in draws["segment_0", "observation"][:5000]]
+    counts = torch.bincount(torch.tensor(rows), minlength=10)
+    assert counts.min() > 400 and counts.max() < 600  # 500 expected per row; 4+ sigma away otherwise

@@ -243,3 +243,14 @@ def test_accepts_trailing_singleton_rewards():
         batch_size=[2],
     )
     assert ScriptedTeacher()(queries)["preference"].tolist() == [1.0, 1.0]
+
+
+@pytest.mark.parametrize("beta", [0.25, 3.0])
+def test_a_stochastic_teacher_prefers_with_probability_sigmoid_of_beta_times_the_return_gap(beta):
+    """The label frequency against sigmoid(beta (G1 - G0)), for a beta other than 1 (beta ignored would fail)."""
+    n, gap = 20_000, 0.5
+    queries = TensorDict({"segment_0": {"env_reward": torch.zeros(n, 5)},
+                          "segment_1": {"env_reward": torch.full((n, 5), gap / 5)}}, [n])
+    labels = ScriptedTeacher(beta=beta, seed=0)(queries)["preference"]
+    expected = 1 / (1 + math.exp(-beta * gap))
+    assert abs(labels.mean().item() - expected) < 4 * math.sqrt(expected * (1 - expected) / n)
