@@ -315,8 +315,8 @@ class PreferenceFeedback(TrainerHookBase):
         self.optimizer.load_state_dict(state_dict["optimizer"])
         if hasattr(self.teacher, "load_state"):
             self.teacher.load_state(state_dict["teacher"])
-        for part, states in (("loss", state_dict["loss_generators"]), ("oracle", state_dict["oracle_generators"])):
-            generators = _generators(self.loss if part == "loss" else self.oracle)
+        for part, module in (("loss", self.loss), ("oracle", self.oracle)):
+            generators, states = _generators(module), state_dict[f"{part}_generators"]
             if len(generators) != len(states):
                 raise ValueError(f"the saved {part} had {len(states)} random generator(s), this one has {len(generators)}.")
             for generator, saved in zip(generators, states):
