@@ -9,7 +9,7 @@ seed: 0                   # network, replay and label seed
 threads: null             # torch CPU threads; null: torch's default (1 helps on a shared 2-core CPU)
 keep_freed_memory: true   # glibc keeps freed memory for reuse: annotated reward batches 1.3-1.5x faster
 run_dir: runs/${env.name}/${method}/seed${seed}
-resume: false             # continue the run in run_dir from its last checkpoint
+resume: false             # true: continue the run in run_dir from its checkpoint; auto: continue if there is one
 expert_out: ${run_dir}/expert.pt  # where recipes/train_expert.py writes the expert
 
 env:

@@ -24,6 +24,8 @@ from torchrl_annopref.human import HumanTeacher
 from torchrl_annopref.teachers import RandomMarks, load_expert_critic
 
 METHODS = ("annopref", "pebble", "sac")
+#: ``feedback.oracle``: who marks the steps of a scripted teacher's labels (make_explanation_oracle).
+ORACLES = ("auto", "ground_truth", "ig", "random", "none")
 
 
 def keep_freed_memory() -> bool:
@@ -93,7 +95,7 @@ def make_explanation_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
         if kind == "random":
             return nn.Sequential(oracle, RandomMarks(seed=seed + 1))
         return oracle
-    raise ValueError(f"feedback.oracle must be auto, ground_truth, ig, random or none; got {kind!r}.")
+    raise ValueError(f"feedback.oracle must be one of {ORACLES}; got {kind!r}.")
 
 
 def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer):

@@ -14,7 +14,8 @@ transform writes the learned reward), a replay buffer, SAC updates; the feedback
 rounds are the library's ``PreferenceFeedback``. Feedback rounds, evaluations and
 checkpoints happen at episode ends, so a resumed run starts at an episode boundary, as
 the killed one was (its env is seeded anew, so the episodes after it are not the
-killed run's). ``resume=true`` continues the run in ``run_dir``; without it a
+killed run's). The config is checked before anything is built (``config_schema.py``);
+``resume=true`` continues the run in ``run_dir`` (``auto``: if it holds one); without it a
 ``run_dir`` that holds a run is refused, so no run adopts another's labels.
 The builders live beside this file: ``envs.py`` (environments, evaluation),
 ``sac_agent.py`` (SAC), ``reward_learning.py`` (reward model, teachers, feedback),
@@ -34,31 +35,24 @@ from torchrl._utils import logger as torchrl_logger
 from torchrl.collectors import Collector
 
 from checkpoint import REPLAY_KEYS, Checkpointer, StopRun, make_replay_buffer
-from envs import env_dims, evaluate, make_env, max_episode_steps, random_policy_return
+from config_schema import check_run_dir, validate_config
+from envs import env_dims, evaluate, make_env, random_policy_return
 from metrics import MetricsLog
-from reward_learning import METHODS, keep_freed_memory, make_feedback, make_reward_learning
+from reward_learning import keep_freed_memory, make_feedback, make_reward_learning
 from sac_agent import SACAgent
 from torchrl_annopref import ResetCritic, StateEntropyReward
 
 
 def run(cfg: DictConfig) -> dict:
     """Trains one run; returns its final counters and last evaluation."""
-    if cfg.method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {cfg.method!r}.")
+    episode_steps = validate_config(cfg)  # before anything is built or written
+    resume = check_run_dir(cfg)
     learned = cfg.method != "sac"
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     # The run's resolved config beside its metrics, so analysis needs nothing else (recipes/analyze.py).
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     checkpointer = Checkpointer(run_dir)
-    resume = bool(cfg.resume) and checkpointer.exists()
-    if not cfg.resume and (checkpointer.exists() or (run_dir / "preferences").exists()):
-        raise ValueError(f"run_dir {run_dir} holds a run (a checkpoint or stored labels): continue it with "
-                         "resume=true, or give another run_dir.")
-    episode_steps = max_episode_steps(cfg.env)
-    if episode_steps % cfg.collector.frames_per_batch:
-        raise ValueError(f"collector.frames_per_batch={cfg.collector.frames_per_batch} must divide the episode length "
-                         f"({episode_steps} steps): rounds, evaluations and checkpoints happen at batch ends that end an episode.")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.keep_freed_memory:

@@ -463,5 +463,5 @@ def test_a_run_dir_holding_a_run_is_refused_without_resume_and_a_batch_must_divi
     run(tiny_cfg(tmp_path, "collector.total_frames=100", "method=sac"))
     with pytest.raises(ValueError, match="holds a run .* resume=true"):
         run(tiny_cfg(tmp_path, "method=sac"))
-    with pytest.raises(ValueError, match="frames_per_batch=3 must divide the episode length \\(50 steps\\)"):
+    with pytest.raises(ValueError, match="frames_per_batch: 3 must divide the episode length \\(50 steps\\)"):
         run(tiny_cfg(tmp_path / "other", "collector.frames_per_batch=3"))

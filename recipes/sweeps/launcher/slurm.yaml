@@ -1,13 +1,13 @@
 # @package _global_
 # Run a sweep as a SLURM job array (hydra-submitit-launcher), one run per job:
 #   python recipes/sac_annopref.py -m +sweeps=paper_grid +sweeps/launcher=slurm hydra.launcher.partition=cpu
-# A job that reaches its time limit is requeued (up to max_num_timeout times) and, with resume=true,
+# A job that reaches its time limit is requeued (up to max_num_timeout times) and, with resume=auto,
 # continues from its last checkpoint; a run without a checkpoint starts from scratch.
 defaults:
   - override /hydra/launcher: submitit_slurm
 
 threads: 4                  # = cpus_per_task
-resume: true
+resume: auto
 
 hydra:
   launcher:
