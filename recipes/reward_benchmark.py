@@ -1,6 +1,6 @@
 """The reward-learning benchmark: is a label worth more with step marks, and do the marks matter?
 
-    python recipes/reward_benchmark.py                     # the default grid: <= 20 min on 2 CPU cores
+    python recipes/reward_benchmark.py                     # the default grid: 8.5 min on 2 quiet CPU cores
     python recipes/reward_benchmark.py --grid smoke        # a minute: one task, two seeds
     python recipes/reward_benchmark.py --grid full         # paper-sized reward models, 10 seeds (hours)
     python recipes/reward_benchmark.py --report-only       # tables and figure from an existing results.csv

@@ -1,5 +1,5 @@
 # @package _global_
-# A tiny grid that runs on a 2-core CPU in about 20 minutes, one run at a time: walker-walk,
+# A tiny grid that runs on a 2-core CPU in about 30 minutes, one run at a time (29 min measured, docs/reproducing.md): walker-walk,
 # the 6 B-Pref teachers, both methods, 2 seeds; the quick preset's sizes (action repeat 4,
 # 256x2 SAC nets, a 3 x 2x128 reward ensemble) at 1500 agent steps, 40 labels, an eval every 250 steps.
 #   python recipes/sac_annopref.py -m +sweeps=smoke hydra/launcher=joblib hydra.launcher.n_jobs=1
