@@ -242,6 +242,9 @@ def test_label_endpoint(client, published):
     ({"preference": 0.3}, 400, "preference"),
     ({"preference": 2}, 400, "preference"),
     ({"preference": "LEFT"}, 400, "preference"),
+    ({"preference": True}, 422, "preference: Value error, must be 'left', 'right', 'equal', 'skip', 0, 0.5 or 1, "
+                                "not the JSON boolean true"),
+    ({"preference": False}, 422, "not the JSON boolean false"),
     ({"preference": "left", "explanation_0": [True] * 5}, 422, "T=6"),
     ({"preference": "left", "explanation_1": [False] * 7}, 422, "T=6"),
     ({"preference": "left", "explanation_0": ["yes"] * 6}, 422, "explanation_0"),
@@ -282,15 +285,15 @@ def test_label_unknown_query_and_bad_json_and_body_limit(client, published):
 
 def test_undo_endpoint(client, published):
     _, qids = published
-    assert client.post("/api/undo").status_code == 404
+    assert client.post("/api/undo", json={}).status_code == 404
     client.post(f"/api/queries/{qids[0]}/label", json={"preference": "left", "explanation_0": mask(0)})
     client.post(f"/api/queries/{qids[1]}/label", json={"preference": "right"}, headers={"X-Labeller": "tab-b"})
-    r = client.post("/api/undo")
+    r = client.post("/api/undo", json={})
     assert r.status_code == 200 and r.json()["undone"]["query_id"] == qids[0]
     assert r.json()["undone"]["explanation_0"] == mask(0) and r.json()["status"]["labelled"] == 1
-    assert client.post("/api/undo").status_code == 404           # tab-a has nothing left
+    assert client.post("/api/undo", json={}).status_code == 404           # tab-a has nothing left
     client.app.state.queue.consume()
-    r = client.post("/api/undo", headers={"X-Labeller": "tab-b"})
+    r = client.post("/api/undo", json={}, headers={"X-Labeller": "tab-b"})
     assert r.status_code == 409 and "consumed" in error_of(r)
     assert client.get("/api/next").json()["query"]["id"] == qids[0]  # pending again
 
@@ -324,7 +327,7 @@ def test_token_and_host_checks(published):
         assert c.get("/api/status", headers={"Authorization": "Bearer wrong"}).status_code == 401
         assert c.get("/api/status", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.get("/api/status?token=s3cret").status_code == 200
-        assert c.post("/api/undo").status_code == 401
+        assert c.post("/api/undo", json={}).status_code == 401
         assert c.post(f"/api/queries/{qids[0]}/label", json={"preference": "left"}).status_code == 401
         assert c.post(f"/api/queries/{qids[0]}/label?token=s3cret", json={"preference": "left"}).status_code == 201
     local = create_app(queue, renderer=FakeRenderer(), prerender=0)

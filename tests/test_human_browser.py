@@ -95,7 +95,7 @@ def test_label_a_pair_in_chromium(server):
             expect(page.locator("#timeline-1 .cell:not(.missing)")).to_have_count(T)  # all frames loaded
             # playback moves the frame
             page.click("#play")
-            page.wait_for_function("window.annopref.t >= 3")
+            page.wait_for_function("() => window.annopref.t >= 3")
             page.click("#play")
             # a click marks one step in the left clip ...
             page.click("#timeline-0 .cell[data-t='2']")

@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import os
+import resource
 import secrets
+import socket
 import sys
+
+_WILDCARDS = ("0.0.0.0", "::", "")
 
 
 def _is_loopback(host: str) -> bool:
@@ -18,16 +22,63 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"must be an integer in 1-65535, or 0 for any free port (got {text!r})")
+    return port
+
+
+def _host_name(host: str) -> str:
+    """``host`` as it appears in a Host header and a URL (IPv6 addresses in brackets)."""
+    return f"[{host}]" if ":" in host else host
+
+
+def _machine_names() -> list[str]:
+    """This machine's host names and the addresses they resolve to: what a wildcard bind is reached by."""
+    names = {socket.gethostname(), socket.getfqdn()}
+    for name in list(names):
+        try:
+            names.update(info[4][0] for info in socket.getaddrinfo(name, None, type=socket.SOCK_STREAM))
+        except OSError:
+            pass
+    return sorted(_host_name(n) for n in names if n)
+
+
+def _raise_fd_limit() -> int:
+    """Raises the soft file-descriptor limit to the hard one (each open connection holds one)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != hard:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+            soft = hard
+        except (ValueError, OSError):
+            pass
+    return soft
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m torchrl_annopref.human", description=__doc__)
     p.add_argument("run_dir", help="the training run's directory (queries are in RUN_DIR/human/)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 or :: for every address)")
+    p.add_argument("--port", type=_port, default=8765, help="1-65535, or 0 for any free port (default 8765)")
     p.add_argument("--token", default=os.environ.get("ANNOPREF_TOKEN"),
                    help="access token every request must carry (env ANNOPREF_TOKEN); "
                         "'auto' makes a random one. Required when --host is not a loopback address.")
     p.add_argument("--allow-no-token", action="store_true",
                    help="serve a non-loopback address without a token (not recommended)")
+    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                   help="also accept this Host name (repeatable; '*' accepts any, which turns the guard "
+                        "against DNS rebinding off). Default: localhost names, the bound address, and for "
+                        "0.0.0.0/:: this machine's names and addresses.")
+    p.add_argument("--request-timeout", type=float, default=10.0,
+                   help="seconds a connection has to send a complete request (default 10)")
+    p.add_argument("--max-connections", type=int, default=None,
+                   help="open connections at most (default 2048, fewer under a low file-descriptor limit)")
     p.add_argument("--width", type=int, default=240)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--camera", default="0", help="MuJoCo camera id or name (default 0)")
@@ -40,15 +91,26 @@ def main(argv=None) -> int:
         p.error(f"{args.run_dir} is not a directory")
     if args.token == "auto":
         args.token = secrets.token_urlsafe(16)
-    if not _is_loopback(args.host) and not args.token and not args.allow_no_token:
-        p.error("binding a non-loopback address needs --token (or --allow-no-token)")
+    if args.request_timeout <= 0:
+        p.error(f"--request-timeout must be > 0 seconds (got {args.request_timeout})")
+    if args.max_connections is not None and args.max_connections < 1:
+        p.error(f"--max-connections must be >= 1 (got {args.max_connections})")
+    wildcard = args.host in _WILDCARDS
+    if not _is_loopback(args.host) and not args.token:
+        if not args.allow_no_token:
+            p.error("binding a non-loopback address needs --token (or --allow-no-token)")
+        print(f"WARNING: serving {args.host or 'every address'} without a token (--allow-no-token): anyone who "
+              f"can reach it can see the queries and answer or undo labels.", file=sys.stderr, flush=True)
+    if "*" in args.allowed_host:
+        print("WARNING: --allowed-host '*': any Host header is accepted (no guard against DNS rebinding).",
+              file=sys.stderr, flush=True)
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     if os.environ["MUJOCO_GL"] == "osmesa":
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
     import uvicorn
 
-    from torchrl_annopref.human.app import create_app
+    from torchrl_annopref.human.app import LOCAL_HOSTS, create_app, server_config
     from torchrl_annopref.human.render import DMCRenderer
 
     if args.renderer == "dmc":
@@ -59,12 +121,24 @@ def main(argv=None) -> int:
 
         module, _, name = args.renderer.partition(":")
         renderer = getattr(importlib.import_module(module), name)()
+    allowed = list(LOCAL_HOSTS)
+    allowed += _machine_names() if wildcard else [_host_name(args.host)]
+    allowed += args.allowed_host
     app = create_app(args.run_dir, renderer=renderer, token=args.token, prerender=args.prerender,
-                     allowed_hosts=None if _is_loopback(args.host) else ["*"])
-    shown = "localhost" if _is_loopback(args.host) else args.host
-    url = f"http://{shown}:{args.port}/" + (f"?token={args.token}" if args.token else "")
-    print(f"labelling {args.run_dir} at {url}", file=sys.stderr, flush=True)
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+                     allowed_hosts=sorted(set(allowed)))
+    _raise_fd_limit()
+    config = server_config(app, host=args.host, port=args.port, request_timeout=args.request_timeout,
+                           max_connections=args.max_connections)
+    sock = config.bind_socket()  # bound here, so a --port 0 URL names the real port
+    port = sock.getsockname()[1]
+    query = f"?token={args.token}" if args.token else ""
+    if wildcard:
+        where = (f"http://{_host_name(socket.gethostname())}:{port}/{query} (listening on every address; "
+                 f"on this machine http://localhost:{port}/{query})")
+    else:
+        where = f"http://{'localhost' if _is_loopback(args.host) else _host_name(args.host)}:{port}/{query}"
+    print(f"labelling {args.run_dir} at {where}", file=sys.stderr, flush=True)
+    uvicorn.Server(config).run(sockets=[sock])
     return 0
 
 

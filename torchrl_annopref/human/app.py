@@ -14,40 +14,75 @@ POST     ``/api/undo``                               withdraw this labeller's la
 
 Requests carry ``X-Labeller: <id>`` (the page makes one per browser tab) so
 undo only touches the caller's own answers, and, when the app has a token,
-``Authorization: Bearer <token>`` or ``?token=<token>``.
+``Authorization: Bearer <token>`` or ``?token=<token>``. A state-changing request
+(any method but GET/HEAD/OPTIONS) must be ``Content-Type: application/json`` (else 415)
+and, when it carries ``Origin`` (or, without one, ``Referer``), come from the app's own
+host (else 403): a form or a script on another site cannot label or undo.
+
+:func:`server_config` is the uvicorn configuration to serve the app with: every
+connection must deliver a complete request within ``request_timeout`` seconds,
+at most ``max_connections`` are open at a time (the one idle longest is closed
+to make room), and the server's log is rate-limited (:class:`RateLimitFilter`).
 """
 
 from __future__ import annotations
 
+import copy
 import hmac
+import logging
 import re
+import resource
+import threading
+import time
 from contextlib import asynccontextmanager
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
-from pydantic import BaseModel, ConfigDict, StrictBool
+from pydantic import BaseModel, ConfigDict, StrictBool, StrictFloat, StrictStr, field_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from torchrl_annopref.human.queue import QUERY_ID_RE, QueryConflict, QueryQueue, parse_preference
 from torchrl_annopref.human.render import FrameCache, Renderer
 
-__all__ = ["create_app", "LabelIn"]
+__all__ = ["create_app", "LabelIn", "server_config", "RateLimitFilter", "LOCAL_HOSTS"]
 
 _LABELLER_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STATIC = {"app.js": "text/javascript", "app.css": "text/css"}
+LOCAL_HOSTS = ["127.0.0.1", "localhost", "[::1]", "testserver"]  # Host names accepted by default
+_SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
+# On every response. The page is plain files from static/ (no inline script or style), its
+# frames and API calls are same-origin: nothing else may load, frame it or read its frames.
+SECURITY_HEADERS = [
+    (b"content-security-policy", b"default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; "
+                                 b"connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"),
+    (b"x-frame-options", b"DENY"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"same-origin"),
+    (b"cross-origin-resource-policy", b"same-origin"),
+    (b"cross-origin-opener-policy", b"same-origin"),
+]
 
 
 class LabelIn(BaseModel):
     """Body of ``POST /api/queries/{id}/label``."""
 
     model_config = ConfigDict(extra="forbid")
-    preference: str | float
+    preference: StrictStr | StrictFloat  # strict: a JSON true must not become 1.0
     explanation_0: list[StrictBool] | None = None
     explanation_1: list[StrictBool] | None = None
     annotated: StrictBool | None = None
+
+    @field_validator("preference", mode="before")
+    @classmethod
+    def _not_a_boolean(cls, value):
+        if isinstance(value, bool):
+            raise ValueError(f"must be 'left', 'right', 'equal', 'skip', 0, 0.5 or 1, not the JSON boolean "
+                             f"{str(value).lower()}")
+        return value
 
 
 class ApiError(Exception):
@@ -60,7 +95,8 @@ def _error(status: int, message: str) -> JSONResponse:
 
 
 class _Guard:
-    """ASGI middleware: access token and request body size, before any route runs."""
+    """ASGI middleware, before any route runs: security headers on every response, the access token,
+    same-origin JSON for state-changing requests, and the request body size."""
 
     def __init__(self, app, *, token: str | None, max_body: int):
         self.app, self.token, self.max_body = app, token, max_body
@@ -68,6 +104,17 @@ class _Guard:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+
+        async def send_secured(message):
+            if message["type"] == "http.response.start":
+                present = {k.lower() for k, _ in message.get("headers", [])}
+                extra = [(k, v) for k, v in SECURITY_HEADERS if k not in present]
+                message = {**message, "headers": [*message.get("headers", []), *extra]}
+            await send(message)
+
+        await self._guarded(scope, receive, send_secured)
+
+    async def _guarded(self, scope, receive, send):
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         # The page shell and its script/style are the same for everyone and hold no data;
         # everything under /api/ (queries, frames, labels) needs the token.
@@ -81,8 +128,11 @@ class _Guard:
                 return await _error(400, "invalid Content-Length.")(scope, receive, send)
             if int(declared) > self.max_body:
                 return await _error(413, f"request body over {self.max_body} bytes.")(scope, receive, send)
-        if scope["method"] in ("GET", "HEAD", "OPTIONS"):
+        if scope["method"] in _SAFE_METHODS:
             return await self.app(scope, receive, send)
+        refusal = _cross_site_refusal(headers)
+        if refusal is not None:
+            return await _error(*refusal)(scope, receive, send)
         # Bodies are small: read all of it (at most max_body + 1 bytes) before the app sees any.
         body, more = b"", True
         while more:
@@ -109,10 +159,33 @@ class _Guard:
         auth = headers.get("authorization", "")
         if auth.lower().startswith("bearer "):
             offered.append(auth[7:].strip())
-        from urllib.parse import parse_qs
-
         offered += parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token", [])
         return any(hmac.compare_digest(o.encode(), self.token.encode()) for o in offered)
+
+
+def _cross_site_refusal(headers: dict) -> tuple[int, str] | None:
+    """Why a state-changing request is refused as possibly cross-site, or None.
+
+    A plain HTML form can only send form or text bodies and no custom header; a script on
+    another origin that sends JSON triggers a CORS preflight, which this app never grants.
+    Browsers send ``Origin`` with every POST; ``Referer`` is the fallback when a privacy
+    setting drops it. A request with neither (curl, scripts) is not from a web page.
+    """
+    host = headers.get("host", "").lower()
+    for name in ("origin", "referer"):
+        value = headers.get(name)
+        if value is None:
+            continue
+        parts = urlsplit(value)
+        if parts.scheme not in ("http", "https") or parts.netloc.lower() != host:
+            return 403, (f"cross-origin request refused: {name.capitalize()} {value!r} is not this app "
+                         f"(Host {host!r}).")
+        break  # Origin present and right: Referer is not consulted
+    ctype = headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype != "application/json":
+        return 415, (f"state-changing requests must have Content-Type: application/json "
+                     f"(got {ctype or 'none'!r}).")
+    return None
 
 
 def create_app(
@@ -135,8 +208,8 @@ def create_app(
         renderer: frames from a query (default :class:`~torchrl_annopref.human.DMCRenderer`).
         token: if set, every request must carry it.
         max_body: request bodies over this many bytes get 413.
-        allowed_hosts: ``Host`` headers accepted (against DNS rebinding); default: localhost names
-            only, or any when a token is set.
+        allowed_hosts: ``Host`` names accepted (against DNS rebinding); default :data:`LOCAL_HOSTS`
+            (localhost names), token or not; ``["*"]`` accepts any.
         prerender: pending queries rendered ahead in the background.
         frame_timeout: seconds a frame request waits for the renderer before 503.
         start_renderer: start the background render thread with the app (tests may defer it).
@@ -162,7 +235,7 @@ def create_app(
     app.state.queue, app.state.frames = queue, frames
 
     if allowed_hosts is None:
-        allowed_hosts = ["*"] if token else ["127.0.0.1", "localhost", "[::1]", "testserver"]
+        allowed_hosts = LOCAL_HOSTS
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts)
     app.add_middleware(_Guard, token=token, max_body=max_body)
 
@@ -297,3 +370,181 @@ def create_app(
 
 def _static_text(name: str) -> str:
     return (Path(__file__).parent / "static" / name).read_text(encoding="utf-8")
+
+
+class RateLimitFilter(logging.Filter):
+    """Lets at most ``max_records`` log records through per ``interval`` seconds and drops the rest.
+
+    A flood of clients must not fill the disk with log: 21,000 half-open connections once wrote
+    113 MB in 30 s. The first record let through after a drop ends with how many were dropped;
+    ``dropped`` counts them all. Thread-safe (the app logs from its worker threads too).
+
+    Examples:
+        >>> import logging
+        >>> clock = [0.0]
+        >>> limit = RateLimitFilter(max_records=2, interval=10.0, clock=lambda: clock[0])
+        >>> records = [logging.LogRecord("x", logging.WARNING, "", 0, "event %d", (i,), None) for i in range(5)]
+        >>> [limit.filter(r) for r in records]
+        [True, True, False, False, False]
+        >>> clock[0] = 10.0
+        >>> later = logging.LogRecord("x", logging.WARNING, "", 0, "event later", None, None)
+        >>> limit.filter(later), later.getMessage(), limit.dropped
+        (True, 'event later [3 earlier log records dropped by the rate limit]', 3)
+    """
+
+    def __init__(self, max_records: int = 20, interval: float = 10.0, clock=time.monotonic):
+        super().__init__()
+        if max_records < 1 or interval <= 0:
+            raise ValueError(f"need max_records >= 1 and interval > 0, got {max_records} and {interval}.")
+        self.max_records, self.interval, self.clock = max_records, interval, clock
+        self.dropped = 0
+        self._window_start, self._passed, self._unreported = clock(), 0, 0
+        self._lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        with self._lock:
+            now = self.clock()
+            if now - self._window_start >= self.interval:
+                self._window_start, self._passed = now, 0
+            if self._passed >= self.max_records:
+                self.dropped += 1
+                self._unreported += 1
+                return False
+            self._passed += 1
+            unreported, self._unreported = self._unreported, 0
+        if unreported:
+            record.msg = f"{record.getMessage()} [{unreported} earlier log records dropped by the rate limit]"
+            record.args = None
+        return True
+
+
+_log = logging.getLogger("uvicorn.error")
+
+
+def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
+    """uvicorn's h11 protocol, plus a deadline for each request and a cap on open connections.
+
+    uvicorn 0.57 bounds neither a connection that sends nothing nor one that sends a partial
+    request: ``timeout_keep_alive`` starts only after a response, and ``limit_concurrency``
+    answers 503 to *every* request once that many connections are open, idle ones included
+    (measured: 200 idle connections with ``limit_concurrency=100`` turned every label into a
+    503). So: a request (head and body) must be complete ``request_timeout`` seconds after the
+    connection opened or its previous response ended, or the connection is closed; and when a
+    connection beyond ``max_connections`` arrives, the one that has waited longest for its request
+    is closed (a connection busy with a request is never closed), so a flood of idle connections
+    cannot lock real clients out nor run the process out of file descriptors.
+    """
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    waiting: dict = {}  # protocol -> deadline timer, oldest first; connections still owing a request
+
+    class LimitedH11Protocol(H11Protocol):
+        def connection_made(self, transport):
+            super().connection_made(transport)
+            if len(self.connections) > max_connections:
+                victim = next(iter(waiting), None)
+                if victim is None:  # every open connection is busy with a request: refuse this one
+                    self.connections.discard(self)
+                    transport.abort()
+                    _log.warning("connection limit (%d) reached, all busy: refused a connection", max_connections)
+                    return
+                _log.warning("connection limit (%d) reached: closed the connection idle longest", max_connections)
+                victim._close()
+            self._arm()
+
+        def _arm(self):
+            self._disarm()
+            waiting[self] = self.loop.call_later(request_timeout, self._timed_out)
+
+        def _disarm(self):
+            timer = waiting.pop(self, None)
+            if timer is not None:
+                timer.cancel()
+
+        def _close(self):
+            self._disarm()
+            self.connections.discard(self)  # counted out now, not when the loop calls connection_lost
+            self.transport.abort()
+
+        def _timed_out(self):
+            waiting.pop(self, None)
+            _log.info("closed a connection that sent no complete request in %.3g s", request_timeout)
+            self._close()
+
+        def data_received(self, data):
+            super().data_received(data)
+            if self.conn.their_state is h11.DONE:  # the whole request is in: the app has it now
+                self._disarm()
+
+        def on_response_complete(self):
+            super().on_response_complete()
+            if not self.transport.is_closing() and self.conn.their_state is not h11.DONE:
+                self._arm()  # waiting for the next request on a kept-alive connection
+
+        def connection_lost(self, exc):
+            self._disarm()
+            super().connection_lost(exc)
+
+    return LimitedH11Protocol
+
+
+def server_config(
+    app,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    *,
+    request_timeout: float = 10.0,
+    timeout_keep_alive: int = 5,
+    max_connections: int | None = None,
+    max_header_bytes: int = 16 * 1024,
+    log_records: tuple[int, float] = (20, 10.0),
+    log_level: str = "warning",
+):
+    """The ``uvicorn.Config`` to serve the labelling app with, bounded against hostile clients.
+
+    Args:
+        app: the ASGI app (:func:`create_app`).
+        host, port: where to listen (when uvicorn binds the socket itself).
+
+    Keyword Args:
+        request_timeout: seconds a connection has to deliver a complete request (head and body),
+            from when it opens or its previous response ends; then it is closed. uvicorn itself
+            has no such timeout (see ``docs/human.md``, "Under load").
+        timeout_keep_alive: seconds an idle kept-alive connection is held after a response (uvicorn's).
+        max_connections: open connections at most; beyond it the connection idle longest is closed.
+            Default: 2048, or fewer when the file-descriptor soft limit is low (256 kept for the
+            app's own files: SQLite, frames).
+        max_header_bytes: a request head larger than this gets 400 (h11's incomplete-event limit).
+        log_records: ``(n, seconds)``: at most n log records per that many seconds
+            (:class:`RateLimitFilter`), for uvicorn's and asyncio's loggers.
+        log_level: uvicorn's log level.
+
+    Examples:
+        >>> from torchrl_annopref.human.app import server_config
+        >>> config = server_config(object(), port=0, request_timeout=5.0, max_connections=100)
+        >>> config.timeout_keep_alive, config.h11_max_incomplete_event_size, config.http.__name__
+        (5, 16384, 'LimitedH11Protocol')
+    """
+    import uvicorn
+    from uvicorn.config import LOGGING_CONFIG
+
+    if request_timeout <= 0:
+        raise ValueError(f"request_timeout must be > 0 seconds, got {request_timeout}.")
+    if max_connections is None:
+        soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+        max_connections = 2048 if soft == resource.RLIM_INFINITY else max(16, min(2048, soft - 256))
+    if max_connections < 1:
+        raise ValueError(f"max_connections must be >= 1, got {max_connections}.")
+    log_config = copy.deepcopy(LOGGING_CONFIG)
+    log_config["filters"] = {"rate_limit": {"()": RateLimitFilter, "max_records": log_records[0],
+                                            "interval": log_records[1]}}
+    for handler in log_config["handlers"].values():
+        handler["filters"] = ["rate_limit"]
+    # asyncio reports accept() failures (out of file descriptors) once per try: thousands a second.
+    log_config["loggers"]["asyncio"] = {"handlers": ["default"], "level": "WARNING", "propagate": False}
+    return uvicorn.Config(
+        app, host=host, port=port, http=_limited_h11_protocol(request_timeout, max_connections), ws="none",
+        timeout_keep_alive=timeout_keep_alive, h11_max_incomplete_event_size=max_header_bytes,
+        log_config=log_config, log_level=log_level,
+    )

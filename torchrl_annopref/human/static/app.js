@@ -17,9 +17,12 @@
   function withToken(url) {
     return token ? url + (url.includes("?") ? "&" : "?") + "token=" + encodeURIComponent(token) : url;
   }
+  // A state-changing request must be JSON (the app answers 415 otherwise): a form on another
+  // site cannot send that, and a script there cannot without a CORS preflight the app never grants.
   async function api(method, url, body) {
     const headers = { "X-Labeller": labeller };
     if (token) headers["Authorization"] = "Bearer " + token;
+    if (method !== "GET" && body === undefined) body = {};
     if (body !== undefined) headers["Content-Type"] = "application/json";
     const r = await fetch(url, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
     let data = null;
