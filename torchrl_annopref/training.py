@@ -6,6 +6,7 @@ import math
 
 import torch
 
+from torchrl_annopref._utils import check_positive_int
 from torchrl_annopref.data.preference_buffer import PreferenceBuffer
 from torchrl_annopref.objectives.annotated_preference import AnnotatedPreferenceLoss
 
@@ -28,27 +29,56 @@ def train_reward_model(
     *,
     batch_size: int = 32,
     max_epochs: int = 200,
-    target_accuracy: float = 0.97,
+    target_accuracy: float | None = 0.97,
+    max_updates: int | None = None,
     generator: torch.Generator | None = None,
 ) -> list[dict[str, float]]:
     """Trains for shuffled epochs until the epoch's training accuracy reaches ``target_accuracy``.
 
     B-Pref's rule: stop after the first epoch whose preference accuracy over
-    the non-tied labels is ≥ 97 %, or after ``max_epochs``.
+    the non-tied labels is ≥ 97 %, or after ``max_epochs``. ``target_accuracy=None``
+    never stops early; ``max_updates`` stops after that many minibatch updates in all
+    (within an epoch if need be), which gives every round the same amount of training.
 
     Returns one dict per epoch: every scalar of the loss output averaged over
     the epoch's minibatches (weighted by their size; ``preference_accuracy``
-    weighted by their non-tied labels), plus ``loss`` (the total) and ``epoch``.
+    weighted by their non-tied labels), plus ``loss`` (the total), ``epoch`` and
+    ``updates`` (minibatch updates so far).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref import (AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble,
+        ...                               train_reward_model)
+        >>> def segment():  # 40 segments of 5 steps, 3-d observations, 2-d actions, no marks
+        ...     return {"observation": torch.randn(40, 5, 3), "action": torch.randn(40, 5, 2),
+        ...             "explanation": torch.zeros(40, 5, dtype=torch.bool)}
+        >>> buffer = PreferenceBuffer(64)
+        >>> _ = buffer.extend(TensorDict({"segment_0": segment(), "segment_1": segment(),
+        ...                               "preference": torch.randint(2, (40,)).float(),
+        ...                               "annotated": torch.zeros(40, dtype=torch.bool)}, [40]))
+        >>> loss = AnnotatedPreferenceLoss(RewardModelEnsemble(3, 2, num_cells=8, depth=1, seed=0))
+        >>> history = train_reward_model(loss, buffer, batch_size=16, target_accuracy=None, max_updates=5)
+        >>> [(h["epoch"], h["updates"]) for h in history]  # 3 minibatches an epoch, stopped after 5
+        [(0, 3), (1, 5)]
     """
     if len(buffer) == 0:
         raise ValueError("the PreferenceBuffer is empty: label some queries first.")
+    check_positive_int("max_epochs", max_epochs)
+    if max_updates is not None:
+        check_positive_int("max_updates", max_updates)
+    if target_accuracy is not None and not 0 < target_accuracy <= 1:
+        raise ValueError(f"target_accuracy must be in (0, 1] or None, got {target_accuracy!r}.")
     if optimizer is None:
         optimizer = make_reward_optimizer(loss_module)
-    history = []
+    history, updates = [], 0
     for epoch in range(max_epochs):
         sums: dict[str, float] = {}
         weights: dict[str, float] = {}
         for batch in buffer.iterate(batch_size, generator=generator):
+            if updates == max_updates:
+                break
+            updates += 1
             losses = loss_module(batch)
             total = sum(value for key, value in losses.items() if key.startswith("loss_"))
             optimizer.zero_grad(set_to_none=True)
@@ -64,8 +94,10 @@ def train_reward_model(
                 sums[key] = sums.get(key, 0.0) + value * weight
                 weights[key] = weights.get(key, 0.0) + weight
         metrics = {key: sums[key] / weights[key] for key in sums}
-        metrics["epoch"] = epoch
+        metrics["epoch"], metrics["updates"] = epoch, updates
         history.append(metrics)
-        if metrics.get("preference_accuracy", 0.0) >= target_accuracy:
+        if updates == max_updates:
+            break
+        if target_accuracy is not None and metrics.get("preference_accuracy", 0.0) >= target_accuracy:
             break
     return history
