@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import shutil
 import uuid
 import warnings
@@ -9,6 +10,8 @@ from pathlib import Path
 
 import torch
 from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from torchrl_annopref.data.durable import atomic_write, fsync_folder, fsync_tree
 
 
 # What the SAC update, PEBBLE's relabelling and its state-entropy reward read from a transition; the
@@ -26,7 +29,9 @@ def make_replay_buffer(cfg) -> ReplayBuffer:
 
 # A run's replay buffer is saved to a new folder under run_dir/replay_buffer each time, and the
 # checkpoint names the folder: replacing the checkpoint commits the pair, so a run killed while
-# saving resumes from the previous checkpoint and its intact buffer.
+# saving resumes from the previous checkpoint and its intact buffer. Both are fsynced before the
+# checkpoint is replaced, so a power cut cannot leave a checkpoint naming bytes that never reached
+# the disk (tests/test_fault_injection.py kills the save at each of its file operations).
 def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> str:
     """Writes ``replay_buffer`` to a new folder under ``run_dir/replay_buffer``; returns its name."""
     root = Path(run_dir) / "replay_buffer"
@@ -38,6 +43,8 @@ def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> str:
         # the cursor only matters to save hooks, which this buffer has none of.
         warnings.filterwarnings("ignore", message="last_cursor is None")
         replay_buffer.dumps(folder)
+    fsync_tree(folder)
+    fsync_folder(root)
     return folder.name
 
 
@@ -96,8 +103,9 @@ class Checkpointer:
         checkpoint = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
                       "feedback": None if feedback is None else feedback.state_dict(),
                       "torch_rng": torch.get_rng_state(), "replay_buffer": self.saved_replay}
-        torch.save(checkpoint, self.path.with_suffix(".tmp"))
-        self.path.with_suffix(".tmp").replace(self.path)  # atomic: commits it with its replay folder
+        data = io.BytesIO()
+        torch.save(checkpoint, data)
+        atomic_write(self.path, data.getbuffer())  # commits it with its replay folder
         remove_replay_buffers_except(self.run_dir, self.saved_replay)
 
     def load(self, cfg, agent, entropy_reward, feedback, replay_buffer: ReplayBuffer) -> dict:

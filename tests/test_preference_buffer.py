@@ -1,8 +1,30 @@
+import functools
+import json
+import re
+import tempfile
+from pathlib import Path
+
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from conftest import make_queries
 from torchrl_annopref import PreferenceBuffer
+
+
+def write_format_1(path: Path, queries, capacity: int) -> None:
+    """A store as format 1 wrote it: TorchRL's ReplayBuffer.dumps() layout beside a meta file without checksums."""
+    replay_buffer = ReplayBuffer(storage=LazyTensorStorage(capacity))
+    replay_buffer.extend(queries)
+    path.mkdir(parents=True)
+    replay_buffer.dumps(path / "replay_buffer")
+    T, obs_dim = queries["segment_0", "observation"].shape[1:]
+    schema = {"segment_length": T, "observation_dim": obs_dim, "action_dim": queries["segment_0", "action"].shape[-1],
+              "env_reward": ("segment_0", "env_reward") in queries.keys(True)}
+    meta = {"format": 1, "capacity": capacity, "schema": schema, "length": len(queries)}
+    (path / "preference_buffer.json").write_text(json.dumps(meta, indent=1))
 
 
 def _equal(a, b):
@@ -137,3 +159,334 @@ def test_sample_draws_every_row_uniformly():
             for obs in draws["segment_0", "observation"][:5000]]
     counts = torch.bincount(torch.tensor(rows), minlength=10)
     assert counts.min() > 400 and counts.max() < 600  # 500 expected per row; 4+ sigma away otherwise
+
+
+# -- the stored folder: ids, format 1, crashes, damage ------------------------------------------------
+def snapshot(folder: Path) -> dict:
+    """Every file under ``folder`` (and beside it, for format 1's copies) with its bytes."""
+    return {str(p.relative_to(folder.parent)): p.read_bytes() for p in sorted(folder.parent.rglob("*")) if p.is_file()}
+
+
+def test_query_ids_are_stored_with_their_rows_and_never_twice(tmp_path):
+    buf = PreferenceBuffer(10, path=tmp_path / "b")
+    buf.extend(make_queries(2), query_ids=["a", "b"])
+    buf.extend(make_queries(1, seed=1))
+    assert PreferenceBuffer(10, path=tmp_path / "b").query_ids == ["a", "b", None]
+    before = snapshot(tmp_path / "b")
+    for ids, error, message in [
+        (["b", "c"], ValueError, r"\['b'\] are already stored"),
+        (["c", "c"], ValueError, r"query_ids repeat \['c'\]"),
+        (["c"], ValueError, r"one id per query \(2\), got 1"),
+        (["c", 3], TypeError, "non-empty strings, got 3"),
+        (["c", ""], TypeError, "non-empty strings, got ''"),
+        ("cd", TypeError, "one string"),
+    ]:
+        with pytest.raises(error, match=message):
+            buf.extend(make_queries(2, seed=2), query_ids=ids)
+    assert len(buf) == 3 and snapshot(tmp_path / "b") == before
+
+
+def test_a_format_1_store_is_read_and_upgraded_by_the_next_save(tmp_path):
+    old = make_queries(5, env_reward=True)
+    write_format_1(tmp_path / "labels", old, 10)
+    buf = PreferenceBuffer(10, path=tmp_path / "labels")
+    assert _equal(buf[:], old) and buf.query_ids == [None] * 5
+    assert _equal(PreferenceBuffer.load(tmp_path / "labels")[:], old)
+    new = make_queries(2, seed=1, env_reward=True)
+    buf.extend(new, query_ids=["x", "y"])
+    assert sorted(p.name for p in (tmp_path / "labels").iterdir()) == ["labels-00000001.pt", "preference_buffer.json"]
+    assert json.loads((tmp_path / "labels" / "preference_buffer.json").read_text())["format"] == 2
+    again = PreferenceBuffer(10, path=tmp_path / "labels")
+    assert _equal(again[:], torch.cat([old, new])) and again.query_ids == [None] * 5 + ["x", "y"]
+
+
+def test_a_format_1_save_killed_between_its_renames_is_recovered(tmp_path):
+    # Format 1 saved by renaming PATH to .PATH.old, then its temporary copy to PATH: killed in between,
+    # only .labels.old (complete) and the temporary folder are left.
+    old = make_queries(4)
+    write_format_1(tmp_path / ".labels.old", old, 10)
+    write_format_1(tmp_path / ".labels.k3x_9qzt", make_queries(6, seed=1), 10)
+    buf = PreferenceBuffer(10, path=tmp_path / "labels")
+    assert _equal(buf[:], old)
+    buf.extend(make_queries(1, seed=2))
+    assert [p.name for p in tmp_path.iterdir()] == ["labels"]  # the old copies went once the new one was in place
+    assert _equal(PreferenceBuffer(10, path=tmp_path / "labels")[:], torch.cat([old, make_queries(1, seed=2)]))
+
+
+def test_a_failed_write_changes_nothing_on_disk_or_in_memory(tmp_path, monkeypatch):
+    import torchrl_annopref.data.preference_buffer as module
+
+    buf = PreferenceBuffer(10, path=tmp_path / "b")
+    buf.extend(make_queries(2), query_ids=["a", "b"])
+    before = snapshot(tmp_path / "b")
+
+    def disk_full(path, data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(module, "write_file", disk_full)
+    with pytest.raises(OSError, match="No space"):
+        buf.extend(make_queries(2, seed=1), query_ids=["c", "d"])
+    assert len(buf) == 2 and buf.query_ids == ["a", "b"] and snapshot(tmp_path / "b") == before
+    monkeypatch.undo()
+    buf.extend(make_queries(2, seed=1), query_ids=["c", "d"])  # and "c", "d" are not taken
+    assert len(PreferenceBuffer(10, path=tmp_path / "b")) == 4
+
+
+def test_save_refuses_a_folder_that_holds_something_else(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    buf = PreferenceBuffer(5)
+    buf.extend(make_queries(1))
+    with pytest.raises(ValueError, match="holds no PreferenceBuffer.*refusing to write over it"):
+        buf.save(tmp_path / "mine")
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
+    (tmp_path / "empty").mkdir()
+    buf.save(tmp_path / "empty")  # an empty folder is no store yet
+    assert _equal(PreferenceBuffer.load(tmp_path / "empty")[:], buf[:])
+    assert len(PreferenceBuffer(5, path=tmp_path / "new")) == 0 and not (tmp_path / "new").exists()
+    with pytest.raises(FileNotFoundError, match="no PreferenceBuffer at"):
+        PreferenceBuffer.load(tmp_path / "new")
+
+
+def _index(path: Path) -> dict:
+    return json.loads((path / "preference_buffer.json").read_text())
+
+
+def _rewrite_index(path: Path, meta: dict) -> None:
+    """Writes ``meta`` with its own checksum recomputed as docs/label_store.md defines it."""
+    import hashlib
+
+    content = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    meta = {**content, "meta_sha256": hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()}
+    (path / "preference_buffer.json").write_text(json.dumps(meta))
+
+
+def _rewrite_data(path: Path, mutate) -> None:
+    """Rewrites the data file with ``mutate(content)`` applied and the index's checksums made to match:
+    damage that only the value checks can catch."""
+    import hashlib
+    import io
+
+    meta = _index(path)
+    file = path / meta["data"]
+    content = torch.load(file, weights_only=True)
+    mutate(content)
+    data = io.BytesIO()
+    torch.save(content, data)
+    file.write_bytes(data.getvalue())
+    _rewrite_index(path, {**meta, "data_bytes": len(data.getvalue()), "data_sha256": hashlib.sha256(data.getvalue()).hexdigest()})
+
+
+def _data(path: Path) -> Path:
+    return path / _index(path)["data"]
+
+
+def _set_tensor(key, value):
+    return lambda content: content["tensors"].__setitem__(key, value)
+
+
+DAMAGED = [  # (what is damaged, how, the error's file, its message)
+    ("index missing", lambda p: (p / "preference_buffer.json").unlink(), "preference_buffer.json",
+     r"is missing, but .* holds \['labels-00000001.pt'\]: the store's index is gone"),
+    ("index not JSON", lambda p: (p / "preference_buffer.json").write_bytes(b'{"format": 2, "capac'),
+     "preference_buffer.json", r"is not valid JSON \(Unterminated string"),
+    ("index random bytes", lambda p: (p / "preference_buffer.json").write_bytes(bytes(range(200, 256))),
+     "preference_buffer.json", "is not valid JSON"),
+    ("index a list", lambda p: (p / "preference_buffer.json").write_text("[2]"), "preference_buffer.json",
+     "holds a JSON list, not an object"),
+    ("index edited", lambda p: (p / "preference_buffer.json").write_text(
+        json.dumps({**_index(p), "length": 2})), "preference_buffer.json", r"does not match its own sha256"),
+    ("index of a newer format", lambda p: _rewrite_index(p, {**_index(p), "format": 3}), "preference_buffer.json",
+     "has format 3; this version of torchrl-annopref reads formats 1 and 2"),
+    ("index lacks a key", lambda p: _rewrite_index(p, {k: v for k, v in _index(p).items() if k != "capacity"}),
+     "preference_buffer.json", "lacks 'capacity'"),
+    ("index length over capacity", lambda p: _rewrite_index(p, {**_index(p), "length": 11}), "preference_buffer.json",
+     "records length 11 and capacity 10"),
+    ("index names another file", lambda p: _rewrite_index(p, {**_index(p), "data": "../elsewhere.pt"}),
+     "preference_buffer.json", r"names the data file '../elsewhere.pt' for 3 rows"),
+    ("data missing", lambda p: _data(p).unlink(), "labels-00000001.pt", r"is missing \(preference_buffer.json names it\)"),
+    ("data truncated to 0 bytes", lambda p: _data(p).write_bytes(b""), "labels-00000001.pt",
+     r"is 0 bytes, preference_buffer.json records \d+ \(truncated or overwritten\)"),
+    ("data truncated to half", lambda p: _data(p).write_bytes(_data(p).read_bytes()[: _data(p).stat().st_size // 2]),
+     "labels-00000001.pt", r"is \d+ bytes, preference_buffer.json records"),
+    ("data random bytes", lambda p: _data(p).write_bytes(torch.randint(256, (_data(p).stat().st_size,),
+     generator=torch.Generator().manual_seed(0), dtype=torch.uint8).numpy().tobytes()),
+     "labels-00000001.pt", "does not match the sha256 in preference_buffer.json"),
+    ("data one bit flipped", lambda p: _data(p).write_bytes(bytes([b ^ (i == 700) for i, b in enumerate(_data(p).read_bytes())])),
+     "labels-00000001.pt", "does not match the sha256"),
+    ("data not a torch file", lambda p: (_data(p).write_bytes(b"x" * 64), _rewrite_index(p, {
+        **_index(p), "data_bytes": 64, "data_sha256": __import__("hashlib").sha256(b"x" * 64).hexdigest()})),
+     "labels-00000001.pt", r"cannot be read by torch.load"),
+    ("preference 1e25", lambda p: _rewrite_data(p, _set_tensor("preference", torch.tensor([0.0, 1e25, 1.0]))),
+     "labels-00000001.pt", r"holds values a PreferenceBuffer refuses: 'preference' must be 0, 0.5 or 1.*e\+24"),
+    ("observation inf", lambda p: _rewrite_data(p, lambda c: c["tensors"]["segment_1/observation"].__setitem__((2, 1, 0), float("inf"))),
+     "labels-00000001.pt", r"'segment_1', 'observation'.*NaN or inf"),
+    ("observation NaN", lambda p: _rewrite_data(p, lambda c: c["tensors"]["segment_0/observation"].__setitem__((0, 0, 0), float("nan"))),
+     "labels-00000001.pt", r"'segment_0', 'observation'.*NaN or inf"),
+    ("mask not bool", lambda p: _rewrite_data(p, _set_tensor("segment_0/explanation", torch.zeros(3, 6, dtype=torch.uint8))),
+     "labels-00000001.pt", r"holds 'segment_0/explanation' as torch.uint8, expected torch.bool"),
+    ("preference float64", lambda p: _rewrite_data(p, _set_tensor("preference", torch.zeros(3, dtype=torch.float64))),
+     "labels-00000001.pt", r"holds 'preference' as torch.float64, expected torch.float32"),
+    ("rows fewer than the index", lambda p: _rewrite_data(p, lambda c: c["tensors"].update(
+        {k: v[:2] for k, v in c["tensors"].items()})), "labels-00000001.pt", r"with shape \(2,.*records 3 rows"),
+    ("a segment's steps changed", lambda p: _rewrite_data(p, lambda c: c["tensors"].update(
+        {k: v[:, :5] for k, v in c["tensors"].items() if v.ndim > 1})), "labels-00000001.pt",
+     r"do not match the buffer's schema.*'segment_length': \(6, 5\)"),
+    ("an entry missing", lambda p: _rewrite_data(p, lambda c: c["tensors"].pop("annotated")), "labels-00000001.pt",
+     r"holds the entries \[.*\], expected \[.*'annotated'"),
+    ("a query id twice", lambda p: _rewrite_data(p, lambda c: c.__setitem__("query_ids", ["a", "a", None])),
+     "labels-00000001.pt", "holds a query id twice"),
+    ("query ids not strings", lambda p: _rewrite_data(p, lambda c: c.__setitem__("query_ids", [1, 2, 3])),
+     "labels-00000001.pt", "holds query ids that are not 3 strings or None"),
+    ("store is a file", lambda p: (shutil_rmtree(p), p.write_bytes(b"labels")), "b", "is a file, not a PreferenceBuffer folder"),
+]
+
+
+def shutil_rmtree(path):
+    import shutil
+
+    shutil.rmtree(path)
+
+
+@pytest.mark.parametrize("damage, file, message", [c[1:] for c in DAMAGED], ids=[c[0] for c in DAMAGED])
+def test_a_damaged_store_is_a_clear_error_and_is_left_as_it_is(tmp_path, damage, file, message):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    path = tmp_path / "b"
+    PreferenceBuffer(10, path=path).extend(make_queries(3), query_ids=["a", "b", "c"])
+    damage(path)
+    before = snapshot(path)
+    for opening in (lambda: PreferenceBuffer(10, path=path), lambda: PreferenceBuffer.load(path)):
+        with pytest.raises(PreferenceStoreError, match=message) as raised:
+            opening()
+        assert str(raised.value).startswith(str(path / file) if file != "b" else str(path))
+        assert "nothing was changed" in str(raised.value) or file == "b"
+    assert snapshot(path) == before
+
+
+DAMAGED_FORMAT_1 = [
+    ("preferences truncated to 0 bytes", lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(b""),
+     "replay_buffer/storage/preference.memmap", r"is 0 bytes, expected 40 \(torch.float32 \[10\]\): truncated"),
+    ("observations missing", lambda p: (p / "replay_buffer/storage/segment_1/observation.memmap").unlink(),
+     "replay_buffer/storage/segment_1/observation.memmap", "is missing"),
+    ("preferences random bytes", lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(
+        torch.tensor([0.5, 1e25, 3.0] + [0.0] * 7).numpy().tobytes()),
+     "replay_buffer/storage", r"'preference' must be 0, 0.5 or 1.*e\+24"),
+    ("observations NaN", lambda p: (p / "replay_buffer/storage/segment_0/observation.memmap").write_bytes(
+        torch.full((10 * 6 * 4,), float("nan")).numpy().tobytes()),
+     "replay_buffer/storage", r"'segment_0', 'observation'.*NaN or inf"),
+    ("index not JSON", lambda p: (p / "preference_buffer.json").write_text('{"format": 1,'),
+     "preference_buffer.json", "is not valid JSON"),
+    ("index missing", lambda p: (p / "preference_buffer.json").unlink(), "preference_buffer.json",
+     r"is missing, but .* holds \['replay_buffer'\]"),
+    ("storage index not JSON", lambda p: (p / "replay_buffer/storage/meta.json").write_text("{"),
+     "replay_buffer/storage/meta.json", "is not valid JSON"),
+]
+
+
+@pytest.mark.parametrize("damage, file, message", [c[1:] for c in DAMAGED_FORMAT_1], ids=[c[0] for c in DAMAGED_FORMAT_1])
+def test_a_damaged_format_1_store_is_a_clear_error_and_is_left_as_it_is(tmp_path, damage, file, message):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    path = tmp_path / "b"
+    write_format_1(path, make_queries(3), 10)
+    damage(path)
+    before = snapshot(path)
+    with pytest.raises(PreferenceStoreError, match=message) as raised:
+        PreferenceBuffer(10, path=path)
+    assert str(raised.value).startswith(str(path / file))
+    assert snapshot(path) == before
+
+
+# -- properties: whatever the damage or the input, refused by name or harmless ----------------------
+@functools.lru_cache(maxsize=1)
+def _stored_files() -> tuple[dict, dict]:
+    """The files of a small stored buffer, and its rows and ids: each example writes them afresh."""
+    with tempfile.TemporaryDirectory() as folder:
+        buf = PreferenceBuffer(10, path=Path(folder) / "b")
+        buf.extend(make_queries(3, env_reward=True), query_ids=["a", "b", "c"])
+        return {p.name: p.read_bytes() for p in (Path(folder) / "b").iterdir()}, {"rows": buf[:], "ids": buf.query_ids}
+
+
+corruption = st.tuples(st.sampled_from(["preference_buffer.json", "labels-00000001.pt"]), st.one_of(
+    st.tuples(st.just("truncate"), st.floats(0, 1, exclude_max=True)),
+    st.tuples(st.just("flip"), st.floats(0, 1, exclude_max=True), st.integers(1, 255)),
+    st.tuples(st.just("append"), st.binary(min_size=1, max_size=8)),
+))
+
+
+@settings(max_examples=60, deadline=None)
+@given(corruption)
+def test_any_corruption_of_a_stored_file_is_refused_by_name_or_changes_nothing(damage):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    files, original = _stored_files()
+    name, (kind, *how) = damage
+    data = files[name]
+    if kind == "truncate":
+        damaged = data[: int(how[0] * len(data))]
+    elif kind == "flip":
+        at = int(how[0] * len(data))
+        damaged = data[:at] + bytes([data[at] ^ how[1]]) + data[at + 1:]
+    else:
+        damaged = data + how[0]
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "b"
+        path.mkdir()
+        for file, content in {**files, name: damaged}.items():
+            (path / file).write_bytes(content)
+        before = snapshot(path)
+        try:
+            buf = PreferenceBuffer(10, path=path)
+        except PreferenceStoreError as e:
+            assert str(e).startswith(str(path / name))
+        else:  # only a change JSON does not see (whitespace, say) may load, and then exactly as stored
+            assert name == "preference_buffer.json" and json.loads(damaged) == json.loads(data)
+            assert _equal(buf[:], original["rows"]) and buf.query_ids == original["ids"]
+        assert snapshot(path) == before
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.one_of(st.sampled_from([0.0, 0.5, 1.0]), st.floats(width=32)), min_size=3, max_size=3))
+def test_extend_stores_exactly_the_preferences_0_half_and_1(preferences):
+    buf = PreferenceBuffer(10)
+    q = make_queries(3)
+    q["preference"] = torch.tensor(preferences, dtype=torch.float32)
+    if all(p in (0.0, 0.5, 1.0) for p in preferences):
+        buf.extend(q)
+        assert buf[:]["preference"].tolist() == preferences
+    else:
+        with pytest.raises(ValueError, match="'preference'"):
+            buf.extend(q)
+        assert len(buf) == 0
+
+
+FLOAT_ENTRIES = [("segment_0", "observation"), ("segment_1", "observation"), ("segment_0", "action"),
+                 ("segment_1", "action"), ("segment_0", "env_reward"), ("segment_1", "env_reward")]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(FLOAT_ENTRIES), st.integers(0, 10_000), st.sampled_from([float("nan"), float("inf"), -float("inf")]))
+def test_extend_refuses_any_non_finite_value_by_name(key, position, value):
+    q = make_queries(2, env_reward=True)
+    flat = q[key].view(-1)
+    flat[position % flat.numel()] = value
+    buf = PreferenceBuffer(10)
+    with pytest.raises(ValueError, match=re.escape(repr(key)) + ".*NaN or inf"):
+        buf.extend(q)
+    assert len(buf) == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.one_of(st.text(max_size=3), st.integers(), st.none()), min_size=2, max_size=2))
+def test_query_ids_are_stored_only_when_distinct_new_strings(ids):
+    buf = PreferenceBuffer(10)
+    buf.extend(make_queries(1), query_ids=["a"])
+    valid = all(isinstance(i, str) and i for i in ids) and len(set(ids)) == 2 and "a" not in ids
+    if valid:
+        buf.extend(make_queries(2, seed=1), query_ids=ids)
+        assert buf.query_ids == ["a", *ids]
+    else:
+        with pytest.raises((TypeError, ValueError), match="query_ids|already stored"):
+            buf.extend(make_queries(2, seed=1), query_ids=ids)
+        assert buf.query_ids == ["a"]

@@ -1,4 +1,4 @@
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS, PreferenceBuffer
+from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS, PreferenceBuffer, PreferenceStoreError
 from torchrl_annopref.data.segments import TrajectoryBuffer
 
-__all__ = ["SEGMENT_KEYS", "PreferenceBuffer", "TrajectoryBuffer"]
+__all__ = ["SEGMENT_KEYS", "PreferenceBuffer", "PreferenceStoreError", "TrajectoryBuffer"]

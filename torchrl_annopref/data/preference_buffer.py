@@ -1,22 +1,44 @@
-"""Durable store of labelled queries (σ0, σ1, y, e0, e1) on a TorchRL storage."""
+"""Durable store of labelled queries (σ0, σ1, y, e0, e1) on a TorchRL storage.
+
+The folder a buffer is stored in, its checksums and what a crash at any point leaves are
+described in docs/label_store.md.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
+import math
 import os
+import re
 import shutil
-import tempfile
-from collections.abc import Iterator
+import uuid
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
+from torchrl_annopref._utils import check_positive_int
+from torchrl_annopref.data.durable import atomic_write, fsync_folder, write_file
+
 SEGMENT_KEYS = ("segment_0", "segment_1")
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
 _META_FILE = "preference_buffer.json"
-_RB_DIR = "replay_buffer"
+_DATA_RE = re.compile(r"^labels-(\d{8})\.pt$")
+_V1_DIR = "replay_buffer"  # format 1 kept TorchRL's ReplayBuffer.dumps() layout here
+_META_KEYS = {  # format 2's index: key -> allowed types
+    "format": (int,), "capacity": (int,), "length": (int,), "schema": (dict, type(None)),
+    "data": (str, type(None)), "data_bytes": (int,), "data_sha256": (str, type(None)), "meta_sha256": (str,),
+}
+_SCHEMA_KEYS = {"segment_length": int, "observation_dim": int, "action_dim": int, "env_reward": bool}
+
+
+class PreferenceStoreError(ValueError):
+    """A stored PreferenceBuffer that cannot be read as it was written: a missing, damaged or
+    unknown file. The message names the file and what is wrong; nothing in the store is changed."""
 
 
 class PreferenceBuffer:
@@ -35,6 +57,9 @@ class PreferenceBuffer:
     ``"preference"``                          [N] float32   P(σ1 ≻ σ0) in {0, 0.5, 1}
     ========================================  ============  ==============================
 
+    and, beside the TensorDict, an optional query id (:attr:`query_ids`): the labelling
+    app's id of a human label, by which a label is stored at most once.
+
     The first write fixes the schema (T, obs, act and whether ``env_reward``
     is kept); later writes must match it. A query written without
     explanations gets all-False masks and ``annotated=False``; one written
@@ -50,9 +75,12 @@ class PreferenceBuffer:
         capacity: maximum number of queries.
 
     Keyword Args:
-        path: if given, the buffer is saved there after every write (atomically:
-            a crash leaves the previous complete copy), so no label is lost.
-            An existing buffer at ``path`` is loaded.
+        path: if given, every write is stored in the folder ``path`` before
+            :meth:`extend` returns (atomically and durably: a crash at any point
+            leaves the last complete copy, which opening ``path`` again reads), so
+            no acknowledged label is lost. A buffer stored at ``path`` is loaded,
+            checksums and values checked: a damaged store raises
+            :class:`PreferenceStoreError` naming the file, and is left as it is.
 
     Examples:
         >>> import torch
@@ -69,26 +97,38 @@ class PreferenceBuffer:
         torch.Size([32, 50, 3])
         >>> [len(minibatch) for minibatch in buf.iterate(32)]  # one shuffled epoch
         [32, 8]
+
+        Stored in a folder, with query ids:
+
+        >>> import tempfile
+        >>> path = tempfile.mkdtemp() + "/labels"
+        >>> stored = PreferenceBuffer(100, path=path)
+        >>> stored.extend(queries[:2], query_ids=["q-a", "q-b"]).tolist()
+        [0, 1]
+        >>> again = PreferenceBuffer(100, path=path)  # e.g. after a restart
+        >>> len(again), again.query_ids
+        (2, ['q-a', 'q-b'])
     """
 
     def __init__(self, capacity: int, *, path: str | os.PathLike | None = None):
-        if not isinstance(capacity, int) or capacity < 1:
-            raise ValueError(f"capacity must be a positive int, got {capacity!r}.")
-        self._capacity = capacity
-        self._schema: dict | None = None
-        self._rb = self._new_replay_buffer(capacity)
+        check_positive_int("capacity", capacity)
+        self._set(capacity, None, None, [])
         self.path = None if path is None else Path(path)
-        if self.path is not None and (self.path / _META_FILE).exists():
-            self._restore(self.path)
-            if self._capacity != capacity:
-                raise ValueError(
-                    f"the PreferenceBuffer at {self.path} has capacity {self._capacity}, "
-                    f"not {capacity}; pass the stored capacity or another path."
-                )
+        if self.path is not None:
+            stored = _read_store(self.path)
+            if stored is not None:
+                if stored[0] != capacity:
+                    raise ValueError(
+                        f"the PreferenceBuffer at {self.path} has capacity {stored[0]}, "
+                        f"not {capacity}; pass the stored capacity or another path."
+                    )
+                self._set(*stored)
 
-    @staticmethod
-    def _new_replay_buffer(capacity: int) -> ReplayBuffer:
-        return ReplayBuffer(storage=LazyTensorStorage(capacity))
+    def _set(self, capacity: int, schema: dict | None, rows: TensorDictBase | None, query_ids: list) -> None:
+        self._capacity, self._schema, self._query_ids = capacity, schema, query_ids
+        self._rb = ReplayBuffer(storage=LazyTensorStorage(capacity))
+        if rows is not None:
+            self._rb.extend(rows)
 
     # -- size ------------------------------------------------------------------
     @property
@@ -106,119 +146,54 @@ class PreferenceBuffer:
     def num_annotated(self) -> int:
         return int(self[:]["annotated"].sum()) if len(self) else 0
 
+    @property
+    def query_ids(self) -> list[str | None]:
+        """The query id of each stored row (``None`` where none was given), in row order."""
+        return list(self._query_ids)
+
     # -- writing ---------------------------------------------------------------
-    def extend(self, queries: TensorDictBase) -> torch.Tensor:
-        """Validates and appends ``queries`` (batch ``[n]``); returns their indices ``[n]``."""
-        queries, schema = self._validated(queries)
-        if len(self) + queries.shape[0] > self._capacity:
+    def extend(self, queries: TensorDictBase, *, query_ids: Sequence[str] | None = None) -> torch.Tensor:
+        """Validates and appends ``queries`` (batch ``[n]``); returns their indices ``[n]``.
+
+        ``query_ids`` (``n`` distinct non-empty strings) are stored with the rows; an id the
+        buffer already holds is refused, so a label is never stored twice. With ``path``
+        set the new copy is on disk when this returns; if writing it fails, the buffer
+        (in memory and on disk) is unchanged.
+        """
+        queries, schema = _validated(queries, self._schema)
+        n = queries.shape[0]
+        ids = self._checked_ids(query_ids, n)
+        if len(self) + n > self._capacity:
             raise ValueError(
                 f"PreferenceBuffer is full: {len(self)} of {self._capacity} queries stored, "
-                f"cannot add {queries.shape[0]} more. Create a larger buffer."
+                f"cannot add {n} more. Create a larger buffer."
             )
+        if self.path is not None:  # on disk first: memory never holds a label the store lacks
+            rows = torch.cat([self[:], queries]) if len(self) else queries
+            _write_store(self.path, self._capacity, schema, rows, self._query_ids + ids)
         start = len(self)
         self._rb.extend(queries)
         self._schema = schema
-        if self.path is not None:
-            self.save(self.path)
-        return torch.arange(start, start + queries.shape[0])
+        self._query_ids = self._query_ids + ids
+        return torch.arange(start, start + n)
 
-    def _validated(self, queries: TensorDictBase) -> tuple[TensorDictBase, dict]:
-        if not isinstance(queries, TensorDictBase):
-            raise TypeError(f"queries must be a TensorDict, got {type(queries).__name__}.")
-        if queries.batch_dims != 1:
-            raise ValueError(
-                f"queries must have one batch dimension [N], got batch_size {tuple(queries.batch_size)}."
-            )
-        n = queries.shape[0]
-        if n == 0:
-            raise ValueError("queries is empty.")
-        out = TensorDict({}, batch_size=[n])
-        dims = {}
-        with_reward = []
-        with_explanation = []
-        for seg in SEGMENT_KEYS:
-            obs = _get(queries, (seg, "observation"))
-            act = _get(queries, (seg, "action"))
-            for name, value in (("observation", obs), ("action", act)):
-                key = (seg, name)
-                _check_float(key, value)
-                if value.ndim != 3:
-                    raise ValueError(f"{key} must be [N, T, {name}_dim], got shape {tuple(value.shape)}.")
-                _check_finite(key, value)
-                out[key] = value.to(torch.float32)
-            if obs.shape[1] != act.shape[1]:
-                raise ValueError(
-                    f"{seg}: observation has {obs.shape[1]} steps but action has {act.shape[1]}."
-                )
-            dims[seg] = (obs.shape[1], obs.shape[2], act.shape[2])
-            explanation = queries.get((seg, "explanation"), None)
-            with_explanation.append(explanation is not None)
-            if explanation is None:
-                explanation = torch.zeros(n, obs.shape[1], dtype=torch.bool)
-            elif explanation.dtype != torch.bool:
-                raise TypeError(
-                    f"{(seg, 'explanation')} must be a bool mask, got dtype {explanation.dtype}."
-                )
-            elif tuple(explanation.shape) != (n, obs.shape[1]):
-                raise ValueError(
-                    f"{(seg, 'explanation')} must be [N, T] = [{n}, {obs.shape[1]}] "
-                    f"(one mark per segment step), got shape {tuple(explanation.shape)}."
-                )
-            out[seg, "explanation"] = explanation
-            reward = queries.get((seg, "env_reward"), None)
-            with_reward.append(reward is not None)
-            if reward is not None:
-                key = (seg, "env_reward")
-                _check_float(key, reward)
-                if tuple(reward.shape) != (n, obs.shape[1]):
-                    raise ValueError(
-                        f"{key} must be [N, T] = [{n}, {obs.shape[1]}], got shape {tuple(reward.shape)}."
-                    )
-                _check_finite(key, reward)
-                out[key] = reward.to(torch.float32)
-        if dims["segment_0"] != dims["segment_1"]:
-            raise ValueError(
-                "segment_0 and segment_1 must have the same (T, obs_dim, act_dim), got "
-                f"{dims['segment_0']} and {dims['segment_1']}."
-            )
-        if with_reward[0] != with_reward[1]:
-            raise KeyError("env_reward must be given for both segments or for neither.")
-        if with_explanation[0] != with_explanation[1]:
-            raise KeyError("explanation must be given for both segments or for neither.")
-
-        preference = _get(queries, "preference")
-        _check_float("preference", preference)
-        if tuple(preference.shape) != (n,):
-            raise ValueError(f"'preference' must be [N] = [{n}], got shape {tuple(preference.shape)}.")
-        _check_finite("preference", preference)
-        allowed = (preference == 0) | (preference == 0.5) | (preference == 1)
-        if not allowed.all():
-            bad = preference[~allowed][:5].tolist()
-            raise ValueError(f"'preference' must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got {bad}.")
-        out["preference"] = preference.to(torch.float32)
-
-        annotated = queries.get("annotated", None)
-        if annotated is None:
-            annotated = torch.full((n,), with_explanation[0], dtype=torch.bool)
-        elif annotated.dtype != torch.bool or tuple(annotated.shape) != (n,):
-            raise TypeError(
-                f"'annotated' must be a bool tensor [N] = [{n}], got {annotated.dtype} {tuple(annotated.shape)}."
-            )
-        out["annotated"] = annotated
-
-        T, obs_dim, act_dim = dims["segment_0"]
-        schema = {
-            "segment_length": T,
-            "observation_dim": obs_dim,
-            "action_dim": act_dim,
-            "env_reward": with_reward[0],
-        }
-        if self._schema is not None and schema != self._schema:
-            diff = {k: (self._schema[k], schema[k]) for k in schema if schema[k] != self._schema[k]}
-            raise ValueError(
-                f"queries do not match the buffer's schema; (stored, given): {diff}."
-            )
-        return out, schema
+    def _checked_ids(self, query_ids, n: int) -> list:
+        if query_ids is None:
+            return [None] * n
+        if isinstance(query_ids, str):
+            raise TypeError("query_ids must be a sequence of strings, got one string.")
+        ids = list(query_ids)
+        if len(ids) != n:
+            raise ValueError(f"query_ids must give one id per query ({n}), got {len(ids)}.")
+        bad = [i for i in ids if not isinstance(i, str) or not i]
+        if bad:
+            raise TypeError(f"query_ids must be non-empty strings, got {bad[0]!r}.")
+        if len(set(ids)) != n:
+            raise ValueError(f"query_ids repeat {sorted({i for i in ids if ids.count(i) > 1})[:3]}.")
+        stored = set(ids).intersection(self._query_ids)
+        if stored:
+            raise ValueError(f"queries {sorted(stored)[:3]} are already stored: a label is stored once.")
+        return ids
 
     # -- reading ---------------------------------------------------------------
     def __getitem__(self, index) -> TensorDictBase:
@@ -247,49 +222,339 @@ class PreferenceBuffer:
 
     # -- persistence -----------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
-        """Writes the buffer to the folder ``path`` atomically (exact round trip with :meth:`load`)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        meta = {"format": _FORMAT_VERSION, "capacity": self._capacity, "schema": self._schema, "length": len(self)}
-        if len(self):
-            self._rb.dumps(tmp / _RB_DIR)
-        (tmp / _META_FILE).write_text(json.dumps(meta, indent=1))
-        # Swap in the new copy; the old one is removed only once the new one is in place.
-        old = path.with_name(f".{path.name}.old")
-        if path.exists():
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old, ignore_errors=True)
+        """Writes the buffer to the folder ``path`` atomically and durably (exact round trip with :meth:`load`).
+
+        A store already at ``path`` is replaced; an existing folder that holds something else is refused.
+        """
+        _write_store(Path(path), self._capacity, self._schema, self[:] if len(self) else None, list(self._query_ids))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> PreferenceBuffer:
-        """Loads a buffer written by :meth:`save`; later writes are not saved unless ``path`` is set."""
+        """Loads a buffer written by :meth:`save` (checked as ``path=`` is); later writes are not saved unless ``path`` is set.
+
+        Raises :class:`FileNotFoundError` if nothing is stored at ``path`` and
+        :class:`PreferenceStoreError` if what is stored there is damaged.
+        """
+        stored = _read_store(Path(path))
+        if stored is None:
+            raise FileNotFoundError(f"no PreferenceBuffer at {path} (no {_META_FILE}).")
         buffer = cls.__new__(cls)
         buffer.path = None
-        buffer._restore(Path(path))
+        buffer._set(*stored)
         return buffer
-
-    def _restore(self, path: Path) -> None:
-        if not (path / _META_FILE).exists() and path.with_name(f".{path.name}.old").exists():
-            path = path.with_name(f".{path.name}.old")  # a crash between the two renames of save()
-        meta_file = path / _META_FILE
-        if not meta_file.exists():
-            raise FileNotFoundError(f"no PreferenceBuffer at {path} (missing {_META_FILE}).")
-        meta = json.loads(meta_file.read_text())
-        if meta.get("format") != _FORMAT_VERSION:
-            raise ValueError(f"{meta_file}: unsupported format {meta.get('format')!r}.")
-        self._capacity = meta["capacity"]
-        self._schema = meta["schema"]
-        self._rb = self._new_replay_buffer(self._capacity)
-        if meta["length"]:
-            self._rb.loads(path / _RB_DIR)
-        if len(self._rb) != meta["length"]:
-            raise ValueError(f"{path}: expected {meta['length']} queries, found {len(self._rb)}.")
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(len={len(self)}, capacity={self._capacity}, schema={self._schema})"
+
+
+# -- the stored folder (docs/label_store.md) -----------------------------------------------
+# Format 2: PATH/preference_buffer.json (the index: capacity, schema, length, the data file's
+# name, size and sha256, and its own sha256) and PATH/labels-NNNNNNNN.pt (the rows and their
+# query ids, one torch.save'd dict). A save writes the next data file, then replaces the index:
+# that rename is the commit. The first save builds the folder beside PATH and renames it in.
+def _write_store(path: Path, capacity: int, schema: dict | None, rows: TensorDictBase | None, query_ids: list) -> None:
+    path = Path(os.path.abspath(path))
+    in_place = (path / _META_FILE).exists()
+    if not in_place and path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise ValueError(f"{path} exists and holds no PreferenceBuffer ({_META_FILE} is missing): "
+                         "refusing to write over it; give another path.")
+    blob, name = b"", None
+    if rows is not None:
+        buffer = io.BytesIO()
+        tensors = {"/".join(_as_tuple(k)): v.contiguous() for k, v in rows.items(True, True)}
+        torch.save({"tensors": tensors, "query_ids": query_ids}, buffer)
+        blob = buffer.getvalue()
+        generations = [int(m[1]) for m in map(_DATA_RE.match, os.listdir(path) if in_place else []) if m]
+        name = f"labels-{max(generations, default=0) + 1:08d}.pt"
+    meta = {"format": _FORMAT_VERSION, "capacity": capacity, "length": len(query_ids), "schema": schema,
+            "data": name, "data_bytes": len(blob), "data_sha256": hashlib.sha256(blob).hexdigest() if name else None}
+    meta["meta_sha256"] = _meta_digest(meta)
+    meta_bytes = json.dumps(meta, indent=1).encode()
+    if in_place:
+        if name is not None:
+            write_file(path / name, blob)  # fsynced: the index never names bytes that are not on disk
+        atomic_write(path / _META_FILE, meta_bytes)  # the commit
+        for entry in os.listdir(path):  # the copy it replaced, and a format-1 store it upgraded
+            if _DATA_RE.match(entry) and entry != name:
+                os.unlink(path / entry)
+            elif entry == _V1_DIR:
+                shutil.rmtree(path / entry)
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:12]}")
+        tmp.mkdir()  # with the user's umask, unlike mkdtemp's private 0700
+        if name is not None:
+            write_file(tmp / name, blob)
+        write_file(tmp / _META_FILE, meta_bytes)
+        fsync_folder(tmp)
+        os.replace(tmp, path)  # the commit: PATH appears complete (an empty folder there is replaced)
+        fsync_folder(path.parent)
+    _remove_leftovers_beside(path)
+
+
+def _remove_leftovers_beside(path: Path) -> None:
+    """Removes what crashed saves left beside ``path``: first-save folders (``.NAME.tmp-*``) and format 1's
+    copies (``.NAME.old``, ``.NAME.XXXXXXXX``); only called once a complete copy is committed at ``path``."""
+    leftover = re.compile(rf"^\.{re.escape(path.name)}\.(old|tmp-[0-9a-f]{{12}}|[a-z0-9_]{{8}})$")
+    for entry in os.listdir(path.parent):
+        if leftover.match(entry):
+            shutil.rmtree(path.parent / entry, ignore_errors=True)
+
+
+def _read_store(path: Path) -> tuple[int, dict | None, TensorDictBase | None, list] | None:
+    """``(capacity, schema, rows, query_ids)`` of the store at ``path``, checked; ``None`` if nothing is stored."""
+    path = Path(os.path.abspath(path))
+    folder = path
+    if not (path / _META_FILE).exists():
+        if not path.exists():
+            folder = path.with_name(f".{path.name}.old")  # format 1, killed between its two renames
+            if not (folder / _META_FILE).exists():
+                return None
+        elif not path.is_dir():
+            raise PreferenceStoreError(f"{path} is a file, not a PreferenceBuffer folder.")
+        elif any(path.iterdir()):
+            raise _damaged(path / _META_FILE, f"is missing, but {path} holds {sorted(os.listdir(path))[:5]}: "
+                           "the store's index is gone")
+        else:
+            return None  # an empty folder: nothing stored yet
+    meta = _read_meta(folder / _META_FILE)
+    rows, query_ids = (_read_v1 if meta["format"] == 1 else _read_v2)(folder, meta)
+    return meta["capacity"], meta["schema"], rows, query_ids
+
+
+def _read_meta(file: Path) -> dict:
+    try:
+        meta = json.loads(file.read_bytes())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise _damaged(file, f"is not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise _damaged(file, f"holds a JSON {type(meta).__name__}, not an object")
+    version = meta.get("format")
+    if version not in (1, 2) or isinstance(version, bool):
+        raise _damaged(file, f"has format {version!r}; this version of torchrl-annopref reads formats 1 and 2 "
+                       "(was it written by a newer one?)")
+    if version == 2:
+        if meta.get("meta_sha256") != _meta_digest(meta):
+            raise _damaged(file, "does not match its own sha256 (meta_sha256): it was changed after it was written")
+        keys = _META_KEYS
+    else:
+        keys = {k: _META_KEYS[k] for k in ("format", "capacity", "length", "schema")}
+    for key, types in keys.items():
+        if key not in meta:
+            raise _damaged(file, f"lacks {key!r}")
+        if not isinstance(meta[key], types) or isinstance(meta[key], bool):
+            raise _damaged(file, f"has {key}={meta[key]!r}, expected {' or '.join(t.__name__ for t in types)}")
+    capacity, length, schema = meta["capacity"], meta["length"], meta["schema"]
+    if capacity < 1 or not 0 <= length <= capacity:
+        raise _damaged(file, f"records length {length} and capacity {capacity}")
+    if (schema is None) != (length == 0):
+        raise _damaged(file, f"records {length} rows but {'no' if schema is None else 'a'} schema")
+    if schema is not None and (set(schema) != set(_SCHEMA_KEYS) or not all(
+            type(schema[k]) is t and (t is bool or schema[k] > 0) for k, t in _SCHEMA_KEYS.items())):
+        raise _damaged(file, f"has the schema {schema}, expected positive ints {sorted(_SCHEMA_KEYS)[1:]} and a bool env_reward")
+    data = meta.get("data")
+    if version == 2 and ((data is None) != (length == 0) or (data is not None and not _DATA_RE.match(data))):
+        raise _damaged(file, f"names the data file {data!r} for {length} rows")
+    return meta
+
+
+def _read_v2(folder: Path, meta: dict) -> tuple[TensorDictBase | None, list]:
+    if meta["length"] == 0:
+        return None, []
+    file = folder / meta["data"]
+    try:
+        blob = file.read_bytes()
+    except FileNotFoundError:
+        raise _damaged(file, f"is missing ({_META_FILE} names it)") from None
+    if len(blob) != meta["data_bytes"]:
+        raise _damaged(file, f"is {len(blob)} bytes, {_META_FILE} records {meta['data_bytes']} (truncated or overwritten)")
+    if hashlib.sha256(blob).hexdigest() != meta["data_sha256"]:
+        raise _damaged(file, f"does not match the sha256 in {_META_FILE}: its bytes changed after it was written")
+    try:
+        content = torch.load(io.BytesIO(blob), weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same damage
+        raise _damaged(file, f"cannot be read by torch.load ({type(e).__name__})") from None
+    if not isinstance(content, dict) or set(content) != {"tensors", "query_ids"} or not isinstance(content["tensors"], dict):
+        raise _damaged(file, "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')")
+    query_ids = content["query_ids"]
+    if not isinstance(query_ids, list) or len(query_ids) != meta["length"] or not all(
+            i is None or (isinstance(i, str) and i) for i in query_ids):
+        raise _damaged(file, f"holds query ids that are not {meta['length']} strings or None")
+    named = [i for i in query_ids if i is not None]
+    if len(set(named)) != len(named):
+        raise _damaged(file, "holds a query id twice")
+    return _checked_rows(file, content["tensors"], meta), query_ids
+
+
+def _read_v1(folder: Path, meta: dict) -> tuple[TensorDictBase | None, list]:
+    """Format 1 (TorchRL's ReplayBuffer.dumps() layout) has no checksums: file sizes and values are checked."""
+    if meta["length"] == 0:
+        return None, []
+    storage = folder / _V1_DIR / "storage"
+    for meta_file in sorted(storage.rglob("meta.json")):  # a short memmap file would load as zeros
+        try:
+            entries = json.loads(meta_file.read_bytes())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise _damaged(meta_file, f"is not valid JSON ({e})") from None
+        for key, spec in entries.items():
+            if isinstance(spec, dict) and "shape" in spec:
+                file = meta_file.parent / f"{key}.memmap"
+                dtype = getattr(torch, str(spec.get("dtype")).removeprefix("torch."), None)
+                if not isinstance(dtype, torch.dtype):
+                    raise _damaged(meta_file, f"gives {key!r} the dtype {spec.get('dtype')!r}")
+                expected = math.prod(spec["shape"]) * dtype.itemsize
+                size = file.stat().st_size if file.exists() else None
+                if size != expected:
+                    raise _damaged(file, "is missing" if size is None else
+                                   f"is {size} bytes, expected {expected} ({dtype} {spec['shape']}): truncated")
+    try:
+        stored = TensorDict.load_memmap(storage)
+    except Exception as e:  # noqa: BLE001
+        raise _damaged(storage, f"cannot be read ({type(e).__name__}: {e})") from None
+    if stored.batch_dims != 1 or stored.shape[0] < meta["length"]:
+        raise _damaged(storage, f"holds {tuple(stored.shape)} rows, {_META_FILE} records {meta['length']}")
+    tensors = {"/".join(_as_tuple(k)): v.clone() for k, v in stored[: meta["length"]].items(True, True)}
+    return _checked_rows(storage, tensors, meta), [None] * meta["length"]
+
+
+def _checked_rows(file: Path, tensors: dict, meta: dict) -> TensorDictBase:
+    """The stored rows as a TensorDict, refused unless exactly what :meth:`PreferenceBuffer.extend` would store."""
+    schema, n = meta["schema"], meta["length"]
+    expected = {"preference": torch.float32, "annotated": torch.bool}
+    for seg in SEGMENT_KEYS:
+        expected.update({f"{seg}/observation": torch.float32, f"{seg}/action": torch.float32,
+                         f"{seg}/explanation": torch.bool})
+        if schema["env_reward"]:
+            expected[f"{seg}/env_reward"] = torch.float32
+    if set(tensors) != set(expected):
+        raise _damaged(file, f"holds the entries {sorted(tensors)}, expected {sorted(expected)}")
+    rows = TensorDict({}, batch_size=[n])
+    for key, dtype in expected.items():
+        value = tensors[key]
+        if not isinstance(value, torch.Tensor) or value.dtype != dtype:
+            raise _damaged(file, f"holds {key!r} as {getattr(value, 'dtype', type(value).__name__)}, expected {dtype}")
+        if value.ndim == 0 or value.shape[0] != n:
+            raise _damaged(file, f"holds {key!r} with shape {tuple(value.shape)}, but {_META_FILE} records {n} rows")
+        rows.set(tuple(key.split("/")), value)
+    try:
+        rows, _ = _validated(rows, schema)
+    except (ValueError, KeyError, TypeError) as e:
+        raise _damaged(file, f"holds values a PreferenceBuffer refuses: {e}") from None
+    return rows
+
+
+def _damaged(file: Path, problem: str) -> PreferenceStoreError:
+    return PreferenceStoreError(f"{file} {problem.rstrip('.')}. The PreferenceBuffer was not loaded and nothing was changed: "
+                                "restore the file, or move the folder away to start a new store.")
+
+
+def _meta_digest(meta: dict) -> str:
+    content = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    return hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _as_tuple(key) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
+
+
+def _validated(queries: TensorDictBase, stored_schema: dict | None) -> tuple[TensorDictBase, dict]:
+    """``queries`` checked as a whole and in the stored layout, and their schema; raises naming the field."""
+    if not isinstance(queries, TensorDictBase):
+        raise TypeError(f"queries must be a TensorDict, got {type(queries).__name__}.")
+    if queries.batch_dims != 1:
+        raise ValueError(
+            f"queries must have one batch dimension [N], got batch_size {tuple(queries.batch_size)}."
+        )
+    n = queries.shape[0]
+    if n == 0:
+        raise ValueError("queries is empty.")
+    out = TensorDict({}, batch_size=[n])
+    dims = {}
+    with_reward = []
+    with_explanation = []
+    for seg in SEGMENT_KEYS:
+        obs = _get(queries, (seg, "observation"))
+        act = _get(queries, (seg, "action"))
+        for name, value in (("observation", obs), ("action", act)):
+            key = (seg, name)
+            _check_float(key, value)
+            if value.ndim != 3:
+                raise ValueError(f"{key} must be [N, T, {name}_dim], got shape {tuple(value.shape)}.")
+            _check_finite(key, value)
+            out[key] = value.to(torch.float32)
+        if obs.shape[1] != act.shape[1]:
+            raise ValueError(
+                f"{seg}: observation has {obs.shape[1]} steps but action has {act.shape[1]}."
+            )
+        dims[seg] = (obs.shape[1], obs.shape[2], act.shape[2])
+        explanation = queries.get((seg, "explanation"), None)
+        with_explanation.append(explanation is not None)
+        if explanation is None:
+            explanation = torch.zeros(n, obs.shape[1], dtype=torch.bool)
+        elif explanation.dtype != torch.bool:
+            raise TypeError(
+                f"{(seg, 'explanation')} must be a bool mask, got dtype {explanation.dtype}."
+            )
+        elif tuple(explanation.shape) != (n, obs.shape[1]):
+            raise ValueError(
+                f"{(seg, 'explanation')} must be [N, T] = [{n}, {obs.shape[1]}] "
+                f"(one mark per segment step), got shape {tuple(explanation.shape)}."
+            )
+        out[seg, "explanation"] = explanation
+        reward = queries.get((seg, "env_reward"), None)
+        with_reward.append(reward is not None)
+        if reward is not None:
+            key = (seg, "env_reward")
+            _check_float(key, reward)
+            if tuple(reward.shape) != (n, obs.shape[1]):
+                raise ValueError(
+                    f"{key} must be [N, T] = [{n}, {obs.shape[1]}], got shape {tuple(reward.shape)}."
+                )
+            _check_finite(key, reward)
+            out[key] = reward.to(torch.float32)
+    if dims["segment_0"] != dims["segment_1"]:
+        raise ValueError(
+            "segment_0 and segment_1 must have the same (T, obs_dim, act_dim), got "
+            f"{dims['segment_0']} and {dims['segment_1']}."
+        )
+    if with_reward[0] != with_reward[1]:
+        raise KeyError("env_reward must be given for both segments or for neither.")
+    if with_explanation[0] != with_explanation[1]:
+        raise KeyError("explanation must be given for both segments or for neither.")
+
+    preference = _get(queries, "preference")
+    _check_float("preference", preference)
+    if tuple(preference.shape) != (n,):
+        raise ValueError(f"'preference' must be [N] = [{n}], got shape {tuple(preference.shape)}.")
+    _check_finite("preference", preference)
+    allowed = (preference == 0) | (preference == 0.5) | (preference == 1)
+    if not allowed.all():
+        bad = preference[~allowed][:5].tolist()
+        raise ValueError(f"'preference' must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got {bad}.")
+    out["preference"] = preference.to(torch.float32)
+
+    annotated = queries.get("annotated", None)
+    if annotated is None:
+        annotated = torch.full((n,), with_explanation[0], dtype=torch.bool)
+    elif annotated.dtype != torch.bool or tuple(annotated.shape) != (n,):
+        raise TypeError(
+            f"'annotated' must be a bool tensor [N] = [{n}], got {annotated.dtype} {tuple(annotated.shape)}."
+        )
+    out["annotated"] = annotated
+
+    T, obs_dim, act_dim = dims["segment_0"]
+    schema = {
+        "segment_length": T,
+        "observation_dim": obs_dim,
+        "action_dim": act_dim,
+        "env_reward": with_reward[0],
+    }
+    if stored_schema is not None and schema != stored_schema:
+        diff = {k: (stored_schema[k], schema[k]) for k in schema if schema[k] != stored_schema[k]}
+        raise ValueError(
+            f"queries do not match the buffer's schema; (stored, given): {diff}."
+        )
+    return out, schema
 
 
 def _get(td: TensorDictBase, key):

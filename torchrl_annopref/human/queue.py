@@ -236,10 +236,16 @@ class QueryQueue:
 
         The result is in the PreferenceBuffer layout (observation, action,
         explanation, optional env_reward, ``annotated``, ``preference``) and may
-        have ``n == 0``. Skipped queries are never returned. With ``buffer``
-        (a :class:`~torchrl_annopref.PreferenceBuffer`) the labels are added
-        to it *before* they are marked consumed, in one transaction: if
-        ``extend`` fails nothing is consumed. ``query_ids`` restricts to those ids.
+        have ``n == 0``. Skipped queries are never returned. ``query_ids``
+        restricts to those ids.
+
+        With ``buffer`` (a :class:`~torchrl_annopref.PreferenceBuffer`, ideally
+        with ``path=``) the labels are stored in it with their query ids
+        *before* they are marked consumed, inside one SQLite transaction, so
+        each label is stored exactly once: if ``extend`` fails nothing is
+        consumed, and labels the buffer already holds (a process killed after
+        the buffer's save and before this commit) are marked consumed without
+        being stored or returned again.
         """
         with self._connect(write=True) as conn:
             sql = (
@@ -248,6 +254,11 @@ class QueryQueue:
                 "WHERE l.consumed IS NULL AND l.choice != 'skip' ORDER BY q.seq"
             )
             rows = conn.execute(sql).fetchall()
+            held = []  # already in the buffer: stored by a consume whose commit never happened
+            if buffer is not None:
+                in_buffer = set(buffer.query_ids)
+                held = [r for r in rows if r[0] in in_buffer]
+                rows = [r for r in rows if r[0] not in in_buffer]
             if query_ids is not None:
                 wanted = set(query_ids)
                 rows = [r for r in rows if r[0] in wanted]
@@ -255,9 +266,9 @@ class QueryQueue:
                 rows = rows[:max_labels]
             out = self._labelled_td(rows)
             if buffer is not None and rows:
-                buffer.extend(out)
+                buffer.extend(out, query_ids=[r[0] for r in rows])  # durable before the commit below
             now = time.time()
-            conn.executemany("UPDATE labels SET consumed = ? WHERE qid = ?", [(now, r[0]) for r in rows])
+            conn.executemany("UPDATE labels SET consumed = ? WHERE qid = ?", [(now, r[0]) for r in held + rows])
         return out
 
     @staticmethod

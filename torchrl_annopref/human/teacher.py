@@ -34,8 +34,10 @@ class HumanTeacher:
             returned and the rest stay pending; they come back from a later call.
         min_labels: with ``wait``, return as soon as this many new labels are in.
         poll_interval: seconds between looks at the queue while waiting.
-        buffer: optional PreferenceBuffer; labels are added to it in the same transaction
-            that marks them consumed (so a failed ``extend`` consumes nothing).
+        buffer: optional PreferenceBuffer; labels are added to it, with their query ids, in the
+            same transaction that marks them consumed: a failed ``extend`` consumes nothing, and
+            a trainer killed between the buffer's save and the queue's commit stores no label
+            twice (:meth:`QueryQueue.consume`).
         fps: playback rate the page uses.
     """
 
