@@ -135,6 +135,11 @@ class Grid:
     depth: int = 2
     saliency: str = "gradient"
     steps_per_round: int = 50
+    fixed_updates: bool = False  # True: exactly steps_per_round updates a round; False: until 97% or about that many
+
+    def use_paper_model(self) -> None:
+        """The paper's reward model (3 members of 3x300) instead of the grid's."""
+        self.members, self.hidden, self.depth = 3, 300, 3
 
 
 TASKS = ["walker-walk", "cheetah-run", "cartpole-swingup"]
@@ -145,6 +150,12 @@ GRIDS = {
         tasks=TASKS, seeds=5, budgets=BUDGETS, conditions=list(CONDITIONS),
         teachers=list(TEACHERS[1:]), teacher_conditions=list(TEACHER_CONDITIONS), teacher_seeds=3,
         ablations=list(ABLATIONS), ablation_budgets=[25, 100],
+    ),
+    # The RL benchmark's tasks and conditions, to run under either training protocol and model size.
+    "protocol": Grid(
+        tasks=["walker-walk", "cheetah-run"], seeds=5, budgets=[25, 50, 100, 300],
+        conditions=["pebble", "paper", "contribution", "contribution+random"],
+        ablations=["contribution a1=1"], ablation_budgets=[25, 50, 100, 300],
     ),
     "full": Grid(
         tasks=TASKS, seeds=10, budgets=BUDGETS, conditions=list(CONDITIONS),
@@ -235,8 +246,9 @@ def make_oracle(kind: str, task: TaskData, seed: int, obs_dim: int, act_dim: int
     return nn.Sequential(oracle, RandomMarks(seed=seed + 1)) if kind == "random" else oracle
 
 
-def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float]:
-    """(held-out preference accuracy, per-step Pearson correlation of learned and true reward)."""
+def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float, float]:
+    """(held-out preference accuracy, per-step Pearson correlation of learned and true reward,
+    the learned reward's scale: its standard deviation over the held-out steps)."""
     pairs, steps = task.test_pairs, task.test_steps
     with torch.no_grad():
         r = ensemble.member_rewards(steps["observation"], steps["action"]).mean(0)  # [S]
@@ -248,7 +260,7 @@ def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float]
     x = torch.stack([r, true_steps])
     # A constant learned reward carries no information: correlation 0 rather than NaN.
     correlation = 0.0 if x[0].std() == 0 else float(torch.corrcoef(x)[0, 1])
-    return float(accuracy), correlation
+    return float(accuracy), correlation, float(r.std())
 
 
 def run_job(job: Job, grid: Grid, task: TaskData) -> list[dict]:
@@ -277,13 +289,17 @@ def run_job(job: Job, grid: Grid, task: TaskData) -> list[dict]:
                 labelled = oracle(labelled)
             if labelled.shape[0] > 0:
                 buffer.extend(labelled)
-        batches = math.ceil(len(buffer) / 32)
-        train_reward_model(loss, buffer, optimizer, max_epochs=math.ceil(grid.steps_per_round / batches),
-                           generator=generator)
-        accuracy, correlation = scores(ensemble, task)
+        if grid.fixed_updates:
+            train_reward_model(loss, buffer, optimizer, max_epochs=grid.steps_per_round, target_accuracy=None,
+                               max_updates=grid.steps_per_round, generator=generator)
+        else:
+            batches = math.ceil(len(buffer) / 32)
+            train_reward_model(loss, buffer, optimizer, max_epochs=math.ceil(grid.steps_per_round / batches),
+                               generator=generator)
+        accuracy, correlation, reward_scale = scores(ensemble, task)
         rows.append({"task": job.task, "teacher": job.teacher, "condition": job.condition, "seed": job.seed,
                      "labels": len(buffer), "accuracy": accuracy, "correlation": correlation,
-                     "seconds": time.perf_counter() - start})
+                     "reward_scale": reward_scale, "seconds": time.perf_counter() - start})
     return rows
 
 
@@ -302,20 +318,27 @@ def _run_in_worker(job: Job) -> list[dict]:
     return run_job(job, _WORKER["grid"], tasks[job.task])
 
 
-FIELDS = ["task", "teacher", "condition", "seed", "labels", "accuracy", "correlation", "seconds"]
+FIELDS = ["task", "teacher", "condition", "seed", "labels", "accuracy", "correlation", "reward_scale", "seconds"]
 
 
-def run_grid(grid: Grid, out: Path, workers: int) -> list[dict]:
-    """Runs every job (``workers`` processes), appending rows to ``out/results.csv`` as jobs finish."""
+def run_grid(grid: Grid, out: Path, workers: int, resume: bool = False) -> list[dict]:
+    """Runs every job (``workers`` processes), appending rows to ``out/results.csv`` as jobs finish.
+
+    ``resume``: keep the rows already in ``out/results.csv`` and run only the jobs that have none
+    (a job's rows are written together, so a job is either there whole or not at all).
+    """
     todo = jobs(grid)
     for task in {j.task for j in todo}:
         trajectory_path(task)  # fail before starting anything; the workers load the data themselves
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.csv"
-    rows = []
-    with path.open("w", newline="") as f:
+    rows = read_rows(path) if resume and path.exists() else []
+    done = {(r["task"], r["teacher"], r["condition"], r["seed"]) for r in rows}
+    todo = [j for j in todo if (j.task, j.teacher, j.condition, j.seed) not in done]
+    with path.open("a" if rows else "w", newline="") as f:
         writer = csv.DictWriter(f, FIELDS)
-        writer.writeheader()
+        if not rows:
+            writer.writeheader()
         start = time.perf_counter()
         with multiprocessing.get_context("spawn").Pool(workers, _init_worker, (grid,)) as pool:
             for i, job_rows in enumerate(pool.imap_unordered(_run_in_worker, todo), 1):
@@ -336,8 +359,8 @@ def read_rows(path: Path) -> list[dict]:
     for row in rows:
         for key in ("seed", "labels"):
             row[key] = int(row[key])
-        for key in ("accuracy", "correlation", "seconds"):
-            row[key] = float(row[key])
+        for key in ("accuracy", "correlation", "reward_scale", "seconds"):
+            row[key] = float(row[key]) if row.get(key) not in (None, "") else math.nan  # older files lack reward_scale
     return rows
 
 
@@ -376,6 +399,8 @@ def _verdict(low: float, high: float) -> str:
 
 
 METRICS = {"accuracy": "held-out preference accuracy", "correlation": "per-step reward correlation"}
+#: Tabled but not a score: how large the learned reward is, which sets how much SAC's entropy term weighs.
+SCALE = {"reward_scale": "learned reward scale (std of the per-step reward over the held-out steps)"}
 
 
 def write_report(rows: list[dict], out: Path, command: str) -> None:
@@ -386,7 +411,8 @@ def write_report(rows: list[dict], out: Path, command: str) -> None:
     oracle_rows = [r for r in rows if r["teacher"] == "oracle"]
     main = [c for c in CONDITIONS if any(r["condition"] == c for r in oracle_rows)]
     tasks = [t for t in TASKS if any(r["task"] == t for r in oracle_rows)] or sorted({r["task"] for r in rows})
-    for metric, title in METRICS.items():
+    has_scale = any(not math.isnan(r.get("reward_scale", math.nan)) for r in rows)
+    for metric, title in {**METRICS, **(SCALE if has_scale else {})}.items():
         budgets = sorted({r["labels"] for r in oracle_rows if r["condition"] in main})
         lines.append(f"## {title} (oracle teacher)\n")
         for task in tasks:
@@ -427,7 +453,7 @@ def write_report(rows: list[dict], out: Path, command: str) -> None:
     if ablations:
         task = next(r["task"] for r in rows if r["condition"] in ablations)
         budgets = sorted({r["labels"] for r in rows if r["condition"] in ablations})
-        for metric, title in METRICS.items():
+        for metric, title in {**METRICS, **(SCALE if has_scale else {})}.items():
             lines.append(f"## Ablations on {task}: {title}\n")
             lines.append("| condition | " + " | ".join(f"{b} labels" for b in budgets) + " |")
             lines.append("|---|" + "---|" * len(budgets))
@@ -495,8 +521,13 @@ def main(argv=None) -> None:
     parser.add_argument("--tasks", nargs="+", help="override the grid's tasks")
     parser.add_argument("--seeds", type=int, help="override the grid's seeds")
     parser.add_argument("--workers", type=int, default=2, help="parallel runs (one thread each). Default 2")
+    parser.add_argument("--paper-model", action="store_true", help="the paper's reward model (3 x 300 x 3)")
+    parser.add_argument("--fixed-updates", action="store_true",
+                        help="exactly 50 updates a round instead of until 97%% training accuracy")
     parser.add_argument("--out", type=Path, default=Path("results/reward_benchmark"))
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from OUT/results.csv")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the grid in OUT: keep its rows, run the jobs that have none (same command)")
     args = parser.parse_args(argv)
     grid = GRIDS[args.grid]
     if args.tasks:
@@ -506,16 +537,22 @@ def main(argv=None) -> None:
         grid.tasks = args.tasks
     if args.seeds:
         grid.seeds = args.seeds
+    if args.paper_model:
+        grid.use_paper_model()
+    grid.fixed_updates = args.fixed_updates
     # The report names the command that made results.csv, also when it is rewritten with --report-only.
     command_file = args.out / "command.txt"
     if args.report_only:
         rows = read_rows(args.out / "results.csv")
         command = command_file.read_text() if command_file.exists() else "(unknown)"
     else:
-        command = " ".join(["python recipes/reward_benchmark.py", *(argv if argv is not None else sys.argv[1:])])
+        given = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--resume"]
+        command = " ".join(["python recipes/reward_benchmark.py", *given])
+        if args.resume and command_file.exists() and command_file.read_text() != command:
+            parser.error(f"--resume: {args.out} holds the results of `{command_file.read_text()}`, not of `{command}`")
         args.out.mkdir(parents=True, exist_ok=True)
         command_file.write_text(command)
-        rows = run_grid(grid, args.out, args.workers)
+        rows = run_grid(grid, args.out, args.workers, resume=args.resume)
     write_report(rows, args.out, command)
     print(f"wrote {args.out / 'results.md'} and {args.out / 'reward_benchmark.png'}")
 

@@ -58,7 +58,7 @@ def test_split_alternates_episodes_and_test_pairs_lie_in_held_out_episodes(task)
 
 def test_scores_match_an_independent_computation(task):
     ensemble = RewardModelEnsemble(OBS, ACT, num_members=2, num_cells=8, depth=1, seed=3)
-    accuracy, correlation = rb.scores(ensemble, task)
+    accuracy, correlation, scale = rb.scores(ensemble, task)
     members = [ensemble.member_module(i) for i in range(2)]
 
     def reward(obs, act):  # the members as plain nn.Sequential, averaged
@@ -74,6 +74,28 @@ def test_scores_match_an_independent_computation(task):
     assert accuracy == pytest.approx(np.mean(agree), abs=1e-6)
     expected = np.corrcoef(steps, task.test_steps["next", "reward"].reshape(-1).numpy())[0, 1]
     assert correlation == pytest.approx(expected, abs=1e-5)
+    assert scale == pytest.approx(np.std(steps, ddof=1), rel=1e-5)
+
+
+@pytest.mark.parametrize("fixed", [True, False])
+def test_a_round_trains_a_fixed_number_of_updates_or_until_the_accuracy_target(task, monkeypatch, fixed):
+    histories = []
+    original = rb.train_reward_model
+
+    def spy(*args, **kwargs):
+        histories.append(original(*args, **kwargs))
+        return histories[-1]
+
+    monkeypatch.setattr(rb, "train_reward_model", spy)
+    grid = rb.Grid(tasks=["toy"], seeds=1, budgets=[40, 80], conditions=["pebble"], hidden=8, steps_per_round=7,
+                   fixed_updates=fixed)
+    rb.run_job(rb.Job("toy", "oracle", "pebble", 0, (40, 80)), grid, task)
+    updates = [h[-1]["updates"] for h in histories]
+    if fixed:
+        assert updates == [7, 7]
+    else:  # B-Pref's rule: whole epochs (2 and 3 minibatches of 32), ceil(7 / batches) of them at most
+        assert updates[0] in (2, 4, 6, 8) and updates[1] in (3, 6, 9)
+        assert all(h[-1]["preference_accuracy"] >= 0.97 or len(h) == -(-7 // b) for h, b in zip(histories, (2, 3)))
 
 
 def test_a_run_reaches_every_budget_and_is_reproducible(task):
@@ -119,7 +141,7 @@ def test_grid_jobs_cover_conditions_teachers_and_ablations():
 def rows_for(values: dict[str, list[float]], labels=(25, 100)) -> list[dict]:
     return [
         {"task": "walker-walk", "teacher": "oracle", "condition": c, "seed": s, "labels": b,
-         "accuracy": v + 0.01 * b, "correlation": v, "seconds": 1.0}
+         "accuracy": v + 0.01 * b, "correlation": v, "reward_scale": 2 * v, "seconds": 1.0}
         for c, per_seed in values.items() for s, v in enumerate(per_seed) for b in labels
     ]
 
@@ -139,6 +161,9 @@ def test_report_pairs_by_seed_and_says_the_verdict(tmp_path):
     assert "| walker-walk | accuracy | contribution − pebble | -0.100 [-0.100, -0.100] | worse |" in text
     # The per-budget table: the mean over seeds at 25 labels is 0.65 + 0.25 for PEBBLE's accuracy.
     assert "| pebble | 0.900 [" in text
+    scale_table = text.split("## learned reward scale")[1].split("##")[0]
+    assert "| pebble | 1.300 [" in scale_table  # 2 x the mean of 0.5 ... 0.8, tabled without a verdict
+    assert "| reward_scale |" not in text
     assert (tmp_path / "reward_benchmark.png").stat().st_size > 10_000
 
 
@@ -177,3 +202,17 @@ def test_shipped_trajectory_sets_load():
         assert task.test_pairs.batch_size[0] == rb.TEST_PAIRS
         returns = task.train["next", "reward"].reshape(-1, 1000 // task.env["frame_skip"]).sum(-1)
         assert returns.max() > 2 * returns.min() + 1  # the set spans stages of training
+
+
+def test_a_resumed_grid_keeps_its_rows_and_runs_only_the_missing_jobs(tmp_path):
+    grid = rb.Grid(tasks=["walker-walk"], seeds=1, budgets=[5], conditions=["pebble"], hidden=8, steps_per_round=2)
+    first = rb.run_grid(grid, tmp_path, workers=1)
+    before = (tmp_path / "results.csv").read_text()
+    grid.conditions, grid.seeds = ["pebble", "contribution"], 2
+    rows = rb.run_grid(grid, tmp_path, workers=1, resume=True)
+    after = (tmp_path / "results.csv").read_text()
+    assert after.startswith(before)  # appended, nothing rewritten
+    stored = rb.read_rows(tmp_path / "results.csv")
+    assert sorted((r["condition"], r["seed"]) for r in stored) == [("contribution", 0), ("contribution", 1),
+                                                                    ("pebble", 0), ("pebble", 1)]
+    assert len(rows) == 4 and rows[0]["accuracy"] == pytest.approx(first[0]["accuracy"])
