@@ -11,6 +11,7 @@ def test_defaults_are_the_papers():
     assert ens.num_members == 3
     assert ens.num_cells == [300, 300, 300]
     assert ens.output_activation == "tanh"
+    assert ens.activation == "leaky_relu"  # B-Pref's reward network
     assert [tuple(w.shape) for w in ens.weights] == [(3, 7, 300), (3, 300, 300), (3, 300, 300), (3, 300, 1)]
 
 
@@ -86,3 +87,40 @@ def test_bad_input_shape_names_dims():
     ens = RewardModelEnsemble(3, 1, num_cells=4)
     with pytest.raises(ValueError, match=r"observation \[..., 3\] and action \[..., 1\]"):
         ens.member_rewards(torch.randn(2, 4), torch.randn(2, 1))
+
+
+def _bpref_member(x, weights, biases):
+    """B-Pref's reward MLP written out: LeakyReLU with negative slope 0.01 (the literal, not the module's
+    constant) after each hidden layer, tanh on the output."""
+    h = x
+    for w, b in zip(weights[:-1], biases[:-1]):
+        z = h @ w + b
+        h = torch.where(z > 0, z, 0.01 * z)
+    return torch.tanh(h @ weights[-1] + biases[-1]).squeeze(-1)
+
+
+def test_default_hidden_activation_is_leaky_relu_with_slope_one_hundredth():
+    # A known example first: one unit, pre-activation -5, so the slope alone decides the reward.
+    ens = RewardModelEnsemble(1, 1, num_members=1, num_cells=[1], output_activation="identity")
+    with torch.no_grad():
+        ens.weights[0].copy_(torch.ones(1, 2, 1))
+        ens.weights[1].copy_(torch.ones(1, 1, 1))
+        for b in ens.biases:
+            b.zero_()
+    obs, act = torch.tensor([[-3.0]]), torch.tensor([[-2.0]])
+    assert ens.member_rewards(obs, act).item() == pytest.approx(-0.05)
+    _, grad = ens.reward_and_input_gradient(torch.tensor([[-3.0, -2.0]]))
+    torch.testing.assert_close(grad, torch.full((1, 1, 2), 0.01))
+    assert ens.member_module(0)(torch.tensor([[-3.0, -2.0]])).item() == pytest.approx(-0.05)
+    # Then the default network on random inputs, against the hand-written member and its autograd gradient.
+    ens = RewardModelEnsemble(4, 2, num_cells=[9, 7], seed=4)
+    x = torch.randn(50, 6, generator=torch.Generator().manual_seed(0)) * 3
+    reward, grad = ens.reward_and_input_gradient(x)
+    for m in range(3):
+        weights, biases = [w[m] for w in ens.weights], [b[m] for b in ens.biases]
+        xm = x.clone().requires_grad_(True)
+        expected = _bpref_member(xm, weights, biases)
+        (expected_grad,) = torch.autograd.grad(expected.sum(), xm)
+        torch.testing.assert_close(reward[m], expected.detach())
+        torch.testing.assert_close(grad[m], expected_grad)
+        torch.testing.assert_close(ens.member_module(m)(x).squeeze(-1), expected.detach())

@@ -292,3 +292,24 @@ def test_bad_inputs():
         build_expert_networks(OBS, ACT, {"activation": "gelu"})
     with pytest.raises(ValueError, match=r"\[N, T, D\]"):
         integrated_gradients(small_critic(), torch.randn(4, OBS + ACT))
+
+
+@pytest.mark.parametrize("baseline", ["mean", "tensor"])
+def test_ig_oracle_attributes_against_its_baseline(baseline):
+    """The oracle's scores are captum's per-step |IG| from the baseline it was given, not from zeros."""
+    critic = small_critic(2)
+    td = queries(n=3, T=8, seed=1)
+    x = torch.stack([torch.cat([td[s, "observation"], td[s, "action"]], -1) for s in ("segment_0", "segment_1")])
+    if baseline == "mean":
+        option, base = "mean", x.mean(2, keepdim=True).expand_as(x)  # each segment's mean step
+    else:
+        option = torch.linspace(-1.0, 1.0, OBS + ACT)
+        base = option.expand_as(x)
+    oracle = IntegratedGradientsOracle(critic, baseline=option, n_steps=24, seed=0)
+    scores = oracle.step_scores(td)  # [2, N, T]
+    reference = IntegratedGradients(lambda z: critic(z)[:, 0]).attribute(
+        x.reshape(-1, OBS + ACT), baselines=base.reshape(-1, OBS + ACT), n_steps=24
+    )
+    torch.testing.assert_close(scores, reference.abs().sum(-1).reshape(2, 3, 8), rtol=1e-5, atol=1e-6)
+    from_zeros = IntegratedGradientsOracle(critic, n_steps=24).step_scores(td)
+    assert (scores - from_zeros).abs().max() > 0.05  # the baseline matters for this critic

@@ -67,11 +67,11 @@ def test_soft_label_loss_is_minimal_at_equal_returns():
     assert math.isnan(out["preference_accuracy"].item())  # no decisive label
 
 
-@pytest.mark.parametrize("logits", ["raw", "standardized"])
-def test_annotation_and_structural_terms_equal_the_equations(ens, logits):
+@pytest.mark.parametrize("logits, eps", [("raw", 0.2), ("standardized", 0.2), ("raw", 0.0), ("raw", 1.0)])
+def test_annotation_and_structural_terms_equal_the_equations(ens, logits, eps):
     batch = make_queries(6, T, OBS, ACT, seed=2)
     batch["annotated"][:2] = False  # contribute to the preference term only
-    a1, a2, eps = 0.25, 0.1, 0.2
+    a1, a2 = 0.25, 0.1  # label smoothing eps in [0, 1], both ends included
     loss = AnnotatedPreferenceLoss(
         ens, annotation_coef=a1, structural_coef=a2, label_smoothing=eps, saliency="gradient", logits=logits
     )
@@ -223,3 +223,121 @@ def test_contribution_variant_equals_its_equation(ens):
     assert out["loss_annotation"].item() == pytest.approx(0.25 * expected, rel=1e-5)
     with pytest.raises(ValueError, match="explanation='gradcam'"):
         AnnotatedPreferenceLoss(ens, explanation="gradcam")
+
+
+@pytest.mark.parametrize(
+    "scope, structural_coef, scale",
+    [("annotated", 0.1, 1.0), ("all", 0.1, 1.0), ("all", 0.0, 1.0), ("annotated", 0.1, 1e-3)],
+    ids=["annotated", "all", "all-without-structural-term", "tiny-saliency"],
+)
+def test_saliency_diagnostics_equal_their_definitions(ens, scope, structural_coef, scale):
+    """saliency_mean is the mean ξ_t and saliency_marked_share the share of Σ ξ on marked steps, over the
+    pairs the saliency terms cover (recomputed from an independent autograd saliency). The scope "all"
+    widens the structural term only, so without one the annotated pairs are covered; the share does not
+    depend on the saliency's scale."""
+    with torch.no_grad():
+        ens.weights[-1].mul_(scale)
+    batch = make_queries(6, T, OBS, ACT, seed=10)
+    batch["annotated"][:2] = False
+    for seg in ("segment_0", "segment_1"):
+        batch[seg, "explanation"][:2] = False  # as stored: unannotated pairs carry no marks
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient", structural_scope=scope, structural_coef=structural_coef)
+    out = loss(batch)
+    covered = batch["annotated"] if scope == "annotated" or structural_coef == 0 else torch.ones(6, dtype=torch.bool)
+    xi = torch.stack(_member_saliency(ens, batch))[:, covered]  # [E, N_covered, 2, T]
+    marks = torch.stack([batch["segment_0", "explanation"], batch["segment_1", "explanation"]], 1)[covered]
+    share = sum(xi[m][marks].sum() for m in range(3)) / xi.sum()
+    assert 0.05 < share.item() < 0.95  # marked and unmarked steps both carry saliency
+    assert out["saliency_mean"].item() == pytest.approx(xi.mean().item(), rel=1e-5)
+    assert out["saliency_marked_share"].item() == pytest.approx(share.item(), rel=1e-5)
+    assert not out["saliency_mean"].requires_grad and not out["saliency_marked_share"].requires_grad
+
+
+def test_saliency_settings_and_generator_reach_the_saliency_map(ens):
+    from torchrl_annopref.saliency import integrated_gradients_saliency, smoothgrad_saliency
+
+    batch = make_queries(3, T, OBS, ACT, seed=11)
+    x = _segments(batch)
+    obs, act = x[..., :OBS], x[..., OBS:]
+    # the paper's defaults: SmoothGrad with K = 16 and noise 0.01, drawn from the loss's generator
+    loss = AnnotatedPreferenceLoss(ens, generator=torch.Generator().manual_seed(3))
+    expected = smoothgrad_saliency(ens, obs, act, samples=16, noise=0.01, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(loss.saliency_map(obs, act), expected)
+    loss = AnnotatedPreferenceLoss(
+        ens, smoothgrad_samples=2, smoothgrad_noise=0.5, generator=torch.Generator().manual_seed(3)
+    )
+    expected = smoothgrad_saliency(ens, obs, act, samples=2, noise=0.5, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(loss.saliency_map(obs, act), expected)
+    for kwargs, steps in (({}, 32), ({"ig_steps": 3}, 3)):
+        loss = AnnotatedPreferenceLoss(ens, saliency="integrated_gradients", **kwargs)
+        torch.testing.assert_close(loss.saliency_map(obs, act), integrated_gradients_saliency(ens, obs, act, steps=steps))
+
+
+def test_accuracy_counts_members_that_order_the_decisive_pairs_like_the_label():
+    # A one-member ensemble whose reward is the first observation feature: it orders pairs by that sum.
+    ens = RewardModelEnsemble(OBS, ACT, num_members=1, num_cells=[1], activation="identity", output_activation="identity")
+    with torch.no_grad():
+        for p in ens.parameters():
+            p.zero_()
+        ens.weights[0][0, 0, 0] = 1.0
+        ens.weights[1][0, 0, 0] = 1.0
+    batch = make_queries(8, T, OBS, ACT, seed=12)
+    gap = batch["segment_1", "observation"][..., 0].sum(-1) - batch["segment_0", "observation"][..., 0].sum(-1)
+    soft = torch.tensor([0.3, 0.8, 0.5, 0.5, 1.0, 0.0, 0.6, 0.4])  # soft labels are decisive, 0.5 is not
+    batch["preference"] = torch.where(gap > 0, soft.clamp_min(0.5), soft.clamp_max(0.5))
+    loss = AnnotatedPreferenceLoss(ens, annotation_coef=0, structural_coef=0)
+    agree = loss(batch)["preference_accuracy"].item()
+    batch["preference"] = 1 - batch["preference"]
+    disagree = loss(batch)["preference_accuracy"].item()
+    assert (agree, disagree) == (1.0, 0.0)
+    # a member with no preference (P = 0.5 exactly) counts as choosing segment_0
+    with torch.no_grad():
+        ens.weights[1].zero_()
+    batch["preference"] = torch.tensor([0.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5, 0.5])
+    assert loss(batch)["preference_accuracy"].item() == pytest.approx(1 / 3)
+
+
+def test_integer_labels_and_double_precision():
+    batch = make_queries(5, T, OBS, ACT, seed=13)
+    ens = RewardModelEnsemble(OBS, ACT, num_cells=[8], activation="tanh", seed=1)
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient")
+    reference = loss(batch)
+    hard = batch.clone()
+    hard["preference"] = (batch["preference"] > 0.5).long()  # labels stored as ints: cast, not refused
+    expected = loss(batch.clone().set("preference", hard["preference"].float()))
+    torch.testing.assert_close(loss(hard), expected)
+    # a float64 ensemble on float64 queries computes every term in float64
+    double = AnnotatedPreferenceLoss(ens.double(), saliency="gradient")(
+        batch.apply(lambda t: t.double() if t.is_floating_point() else t)
+    )
+    for key, value in double.items():
+        assert value.dtype == (torch.float32 if key == "preference_accuracy" else torch.float64), key
+        torch.testing.assert_close(value.float(), reference[key], rtol=1e-4, atol=1e-6)
+
+
+def test_bad_coefficients_are_named_exactly(ens):
+    for name in ("annotation_coef", "structural_coef"):
+        with pytest.raises(ValueError, match=rf"^{name} must be >= 0, got -1\.$"):
+            AnnotatedPreferenceLoss(ens, **{name: -1})
+    with pytest.raises(ValueError, match=r"^label_smoothing must be in \[0, 1\], got 1\.5\.$"):
+        AnnotatedPreferenceLoss(ens, label_smoothing=1.5)
+
+
+def test_contribution_mode_with_a_structural_term_keeps_the_contribution_marks(ens):
+    """The structural term needs saliency; the annotation term still reads the marks against the rewards."""
+    batch = make_queries(6, T, OBS, ACT, seed=14)
+    only = AnnotatedPreferenceLoss(ens, explanation="contribution", structural_coef=0.0)(batch)
+    both = AnnotatedPreferenceLoss(ens, explanation="contribution", structural_coef=0.1, saliency="gradient")(batch)
+    assert both["loss_annotation"].item() == pytest.approx(only["loss_annotation"].item(), rel=1e-6)
+    expected = sum(xi.sum() / (2 * 6) for xi in _member_saliency(ens, batch)) / 3
+    assert both["loss_structural"].item() == pytest.approx(0.1 * expected.item(), rel=1e-5)
+
+
+def test_contribution_signs_follow_soft_labels(ens):
+    """A soft label below 0.5 prefers segment_0: its steps are signed towards it, like a hard 0."""
+    batch = make_queries(4, T, OBS, ACT, seed=15)
+    loss = AnnotatedPreferenceLoss(ens, explanation="contribution", structural_coef=0.0)
+    soft, hard = batch.clone(), batch.clone()
+    soft["preference"] = torch.tensor([0.4, 0.6, 0.45, 0.9])
+    hard["preference"] = torch.tensor([0.0, 1.0, 0.0, 1.0])
+    assert loss(soft)["loss_annotation"].item() == pytest.approx(loss(hard)["loss_annotation"].item(), rel=1e-4)

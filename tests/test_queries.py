@@ -1,6 +1,7 @@
 """Query selection against a brute-force, loop-based computation."""
 
 import math
+import re
 import statistics
 
 import pytest
@@ -11,6 +12,7 @@ from torchrl_annopref.queries import (
     SELECTION_METHODS,
     disagreement_scores,
     entropy_scores,
+    member_preference_logits,
     predictive_entropy_scores,
     sample_queries,
     select_indices,
@@ -119,3 +121,65 @@ def test_bad_inputs(candidates, ensemble):
         select_queries(candidates, ensemble, 61, "entropy")
     with pytest.raises(ValueError, match="large_batch"):
         sample_queries(RecordingBuffer(candidates), ensemble, 5, "entropy", large_batch=0)
+
+
+def test_defaults_are_disagreement_over_ten_times_the_queries(candidates, ensemble):
+    top = disagreement_scores(candidates, ensemble).topk(4).indices
+    assert torch.equal(select_indices(candidates, ensemble, 4), top)
+    assert torch.equal(select_queries(candidates, ensemble, 4)["segment_0", "action"], candidates["segment_0", "action"][top])
+    buffer = RecordingBuffer(candidates)
+    out = sample_queries(buffer, ensemble, 6)
+    assert buffer.requests == [(60, None)]  # B-Pref's large batch: 10 x num_queries
+    assert torch.equal(out["segment_1", "observation"], select_queries(candidates, ensemble, 6)["segment_1", "observation"])
+
+
+def test_sample_queries_forwards_method_and_segment_length(candidates, ensemble):
+    buffer = RecordingBuffer(candidates)
+    out = sample_queries(buffer, ensemble, 3, "entropy", large_batch=20, segment_length=T)
+    assert buffer.requests == [(60, T)]
+    top = entropy_scores(candidates, ensemble).topk(3).indices
+    assert torch.equal(out["segment_0", "observation"], candidates["segment_0", "observation"][top])
+    sample_queries(buffer, ensemble, 60, "entropy", large_batch=1)  # the smallest pool: every candidate
+    assert buffer.requests[-1] == (60, None)
+
+
+def test_select_queries_draws_uniform_subsets_from_its_generator(candidates):
+    chosen = select_queries(candidates, None, 5, "uniform", generator=torch.Generator().manual_seed(9))
+    index = select_indices(candidates, None, 5, "uniform", generator=torch.Generator().manual_seed(9))
+    assert torch.equal(chosen["segment_0", "action"], candidates["segment_0", "action"][index])
+
+
+def test_one_query_or_every_candidate_can_be_selected(candidates, ensemble):
+    scores = disagreement_scores(candidates, ensemble)
+    assert select_indices(candidates, ensemble, 1).tolist() == [scores.argmax().item()]
+    assert torch.equal(select_indices(candidates, ensemble, 60), scores.argsort(descending=True))
+
+
+def test_predictive_entropy_of_saturated_predictions_is_finite_and_lowest():
+    # identity-output members with large weights: P is exactly 0 or 1 in float32 for most pairs
+    ens = RewardModelEnsemble(OBS, ACT, num_members=2, num_cells=[4], output_activation="identity", seed=0)
+    with torch.no_grad():
+        ens.weights[-1].mul_(500.0)
+    g = torch.Generator().manual_seed(1)
+    pairs = TensorDict(
+        {s: {"observation": torch.randn(20, T, OBS, generator=g), "action": torch.randn(20, T, ACT, generator=g)}
+         for s in ("segment_0", "segment_1")}, batch_size=[20])
+    pairs["segment_1"][1] = pairs["segment_0"][1].clone()  # equal segments: P = 1/2, the most uncertain pair
+    p = torch.sigmoid(member_preference_logits(pairs, ens)).mean(0)
+    assert (p == 1).any() and (p == 0).any()
+    scores = predictive_entropy_scores(pairs, ens)
+    assert torch.isfinite(scores).all() and (scores >= 0).all()
+    assert scores[1].item() == pytest.approx(math.log(2))
+    assert scores[(p == 0) | (p == 1)].max() < 1e-5
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"num_queries": True}, "num_queries must be a positive int, got True."),
+    ({"num_queries": 2.0}, "num_queries must be a positive int, got 2.0."),
+    ({"large_batch": True}, "large_batch must be a positive int, got True."),
+    ({"large_batch": 0}, "large_batch must be a positive int, got 0."),
+])
+def test_sample_queries_refuses_non_int_counts_by_name(candidates, ensemble, kwargs, message):
+    kwargs = {"num_queries": 3, **kwargs}
+    with pytest.raises(ValueError, match=re.escape(message)):
+        sample_queries(RecordingBuffer(candidates), ensemble, method="entropy", **kwargs)

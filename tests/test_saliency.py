@@ -96,3 +96,94 @@ def test_unknown_method_and_bad_arguments(ens, segments):
         smoothgrad_saliency(ens, obs, act, samples=0)
     with pytest.raises(ValueError, match="steps must be >= 1"):
         integrated_gradients_saliency(ens, obs, act, steps=0)
+
+
+def test_defaults_and_dispatch_by_name(ens, segments):
+    obs, act = segments
+    g = lambda: torch.Generator().manual_seed(11)  # noqa: E731
+    # SmoothGrad is the default method, with K = 16 and noise 0.01 (the paper's settings)
+    default = segment_saliency(ens, obs, act, generator=g())
+    torch.testing.assert_close(default, smoothgrad_saliency(ens, obs, act, samples=16, noise=0.01, generator=g()))
+    assert not torch.allclose(default, smoothgrad_saliency(ens, obs, act, samples=15, noise=0.01, generator=g()))
+    assert not torch.allclose(default, smoothgrad_saliency(ens, obs, act, samples=16, noise=0.5, generator=g()))
+    torch.testing.assert_close(smoothgrad_saliency(ens, obs, act, generator=g()), default)
+    # IG by name, its options forwarded; 32 steps by default
+    torch.testing.assert_close(
+        segment_saliency(ens, obs, act, "integrated_gradients", steps=3),
+        integrated_gradients_saliency(ens, obs, act, steps=3),
+    )
+    torch.testing.assert_close(
+        integrated_gradients_saliency(ens, obs, act), integrated_gradients_saliency(ens, obs, act, steps=32)
+    )
+    assert not torch.allclose(
+        integrated_gradients_saliency(ens, obs, act, steps=3), integrated_gradients_saliency(ens, obs, act, steps=32)
+    )
+
+
+def test_one_sample_and_one_step_are_allowed(ens, segments):
+    obs, act = segments
+    x = torch.cat([obs, act], -1)
+    eps = torch.randn((1, *x.shape), generator=torch.Generator().manual_seed(2))
+    noisy = x + eps[0] * 0.3 * x.std(dim=-2, keepdim=True, unbiased=False)
+    xi = smoothgrad_saliency(ens, obs, act, samples=1, noise=0.3, generator=torch.Generator().manual_seed(2))
+    ig = integrated_gradients_saliency(ens, obs, act, steps=1)  # the midpoint rule's one point, x / 2
+    for m in range(3):
+        member = ens.member_module(m)
+        torch.testing.assert_close(xi[m], _member_grad(member, noisy).abs().sum(-1))
+        torch.testing.assert_close(ig[m], (x * _member_grad(member, x / 2)).abs().sum(-1))
+
+
+def test_single_unbatched_segment_takes_the_noise_scale_over_its_steps(ens, segments):
+    # [T, D] and [N, T, D] inputs: the std is over the step dimension (-2) whatever the batch dims
+    obs, act = segments[0][0], segments[1][0]  # [2, T, obs]: two segments
+    for o, a in ((obs, act), (obs[0], act[0])):
+        x = torch.cat([o, a], -1)
+        eps = torch.randn((2, *x.shape), generator=torch.Generator().manual_seed(4))
+        xi = smoothgrad_saliency(ens, o, a, samples=2, noise=0.5, generator=torch.Generator().manual_seed(4))
+        std = x.std(dim=-2, keepdim=True, unbiased=False)
+        for m in range(3):
+            member = ens.member_module(m)
+            grads = torch.stack([_member_grad(member, x + eps[k] * 0.5 * std) for k in range(2)])
+            torch.testing.assert_close(xi[m], grads.mean(0).abs().sum(-1))
+
+
+@pytest.mark.parametrize("shape", ["per_feature", "per_step"])
+def test_integrated_gradients_from_a_baseline_match_captum(ens, segments, shape):
+    obs, act = segments
+    x = torch.cat([obs, act], -1)
+    if shape == "per_feature":
+        baseline = torch.linspace(-1.0, 1.0, OBS + ACT)  # broadcast to every step
+    else:
+        baseline = torch.randn(x.shape, generator=torch.Generator().manual_seed(8))
+    xi = integrated_gradients_saliency(ens, obs, act, steps=20, baseline=baseline)
+    flat, base = x.reshape(-1, OBS + ACT), baseline.expand_as(x).reshape(-1, OBS + ACT)
+    for m in range(3):
+        member = ens.member_module(m)
+        attr = IntegratedGradients(lambda inp: member(inp).squeeze(-1)).attribute(
+            flat, baselines=base, n_steps=20, method="riemann_middle"
+        )
+        torch.testing.assert_close(xi[m].reshape(-1), attr.abs().sum(-1), rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(xi, integrated_gradients_saliency(ens, obs, act, steps=20), atol=1e-3)
+
+
+def test_double_precision_inputs_are_integrated_in_double(segments):
+    ens = RewardModelEnsemble(OBS, ACT, num_cells=[16, 16], activation="tanh", seed=3).double()
+    obs, act = (s.double() for s in segments)
+    x = torch.cat([obs, act], -1)
+    ig = integrated_gradients_saliency(ens, obs, act, steps=7)
+    alphas = [(s + 0.5) / 7 for s in range(7)]  # Python floats: exact midpoints
+    eps = torch.randn((3, *x.shape), generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    xi = smoothgrad_saliency(ens, obs, act, samples=3, noise=0.2, generator=torch.Generator().manual_seed(1))
+    std = x.std(dim=-2, keepdim=True, unbiased=False)
+    for m in range(3):
+        member = ens.member_module(m).double()
+        mean_grad = sum(_member_grad(member, a * x) for a in alphas) / 7
+        torch.testing.assert_close(ig[m], (x * mean_grad).abs().sum(-1), rtol=1e-12, atol=1e-12)
+        grads = torch.stack([_member_grad(member, x + eps[k] * 0.2 * std) for k in range(3)])
+        torch.testing.assert_close(xi[m], grads.mean(0).abs().sum(-1), rtol=1e-12, atol=1e-12)
+    assert ig.dtype == xi.dtype == torch.float64
+
+
+def test_negative_noise_is_refused_by_name(ens, segments):
+    with pytest.raises(ValueError, match=r"^noise must be >= 0, got -0\.1\.$"):
+        smoothgrad_saliency(ens, *segments, noise=-0.1)

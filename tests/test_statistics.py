@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -88,3 +90,54 @@ def test_bad_input():
         probability_of_improvement(np.zeros((3, 2)), np.zeros((3, 1)))
     with pytest.raises(ValueError, match="confidence"):
         bootstrap_ci(mean, np.zeros((3, 2)), confidence=1.5)
+
+
+def test_performance_profile_counts_scores_strictly_above_the_threshold():
+    # rliable's score distribution is P(score > tau): a score exactly at tau does not count.
+    scores = np.array([[0.0, 0.5], [0.5, 1.0], [0.25, 0.5]])  # [runs=3, tasks=2]
+    profile = performance_profile(scores, [0.0, 0.25, 0.5, 1.0])
+    # per task, the share of runs strictly above tau, then the mean over the two tasks
+    np.testing.assert_allclose(profile, [(2 / 3 + 1) / 2, (1 / 3 + 1) / 2, (0 + 1 / 3) / 2, 0.0])
+
+
+def test_one_dimensional_scores_are_one_task_and_median_is_over_task_means():
+    runs = np.array([0.2, 0.4, 0.9])
+    assert mean(runs) == mean(runs[:, None]) == pytest.approx(0.5)
+    assert iqm(runs) == iqm(runs[:, None])
+    # three tasks whose means (0.1, 0.2, 0.9) have a median (0.2) unlike their mean (0.4)
+    scores = np.array([[0.0, 0.1, 0.8], [0.2, 0.3, 1.0]])
+    assert median(scores) == pytest.approx(0.2)
+
+
+def test_missing_or_empty_scores_are_refused_by_name():
+    with pytest.raises(ValueError, match=r"^scores contain NaN or inf\.$"):
+        mean([[0.1, None]])  # a run that recorded nothing
+    for shape in [(0, 3), (3, 0)]:
+        with pytest.raises(ValueError, match=re.escape(f"scores must be [runs, tasks] (or [runs]), got shape {shape}.")):
+            iqm(np.zeros(shape))
+
+
+def test_bootstrap_defaults_and_arguments_reach_every_aggregate():
+    scores = np.random.default_rng(5).uniform(size=(6, 2))
+    # the documented defaults: 2000 replicates, a 95 % interval, seed 0
+    assert bootstrap_ci(iqm, scores) == bootstrap_ci(iqm, scores, reps=2000, confidence=0.95, seed=0)
+    assert aggregate_with_ci(scores) == {
+        name: bootstrap_ci(fn, scores, reps=2000, confidence=0.95, seed=0)
+        for name, fn in [("mean", mean), ("median", median), ("iqm", iqm), ("optimality_gap", optimality_gap)]
+    }
+    custom = aggregate_with_ci(scores, reps=50, confidence=0.5, seed=3)
+    assert custom["iqm"] == bootstrap_ci(iqm, scores, reps=50, confidence=0.5, seed=3)
+    assert custom["iqm"] != bootstrap_ci(iqm, scores, reps=2000, confidence=0.5, seed=3)
+    # a single replicate is allowed: the interval collapses onto that replicate's value
+    _, low, high = bootstrap_ci(mean, scores, reps=1, seed=0)
+    assert low == high
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"confidence": 0.0}, "confidence must be in (0, 1), got 0.0."),
+    ({"confidence": 1.0}, "confidence must be in (0, 1), got 1.0."),
+    ({"reps": 0}, "reps must be >= 1, got 0."),
+])
+def test_bootstrap_refuses_bad_settings_by_name(kwargs, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        bootstrap_ci(mean, np.zeros((3, 2)), **kwargs)
