@@ -213,21 +213,29 @@ def test_idle_and_half_open_connections_are_closed_after_the_request_timeout(que
 
 def test_label_answered_while_idle_connections_flood_past_the_cap(queue, qids):
     """200 idle connections (half send nothing, half a partial request) against a cap of 100: the
-    ones idle longest are closed, so the open count stays bounded, and a label is still answered."""
+    oldest that never sent a request are closed, so the open count stays bounded, and a labeller's
+    kept-alive connection (a tab that has been answered before) survives and gets its label in."""
     app = create_app(queue, renderer=FakeRenderer(), prerender=0)
     with live_server(app, max_connections=100) as (port, _):
+        tab = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        tab.request("GET", "/api/status", headers={"Host": "localhost"})
+        assert tab.getresponse().read() and tab.sock is not None
         idle = open_idle(port, 100) + open_idle(port, 100, PARTIAL_HEAD)
         deadline = time.time() + 10
-        while closed_by_server(idle) < 100 and time.time() < deadline:  # closed ones stay counted
+        while closed_by_server(idle) < 101 and time.time() < deadline:  # closed ones stay counted
             time.sleep(0.05)
-        status, seconds = timed_label(port, qids[0])
+        time.sleep(0.2)
+        t0 = time.perf_counter()
+        tab.request("POST", f"/api/queries/{qids[0]}/label", body=json.dumps({"preference": "left"}),
+                    headers={"Content-Type": "application/json", "Host": "localhost"})
+        status, seconds = tab.getresponse().status, time.perf_counter() - t0
         assert status == 201 and seconds < 2.0, (status, seconds)  # ~30 ms on the project's 2-core box
-        closed = closed_by_server(idle)
-        assert 100 <= closed <= 101, closed  # the oldest 100, plus one for the label's connection
-        assert closed_by_server(idle[-50:]) == 0  # the newest are still open
+        assert closed_by_server(idle) == 101  # 201 connections, cap 100: the oldest idle ones went
+        assert closed_by_server(idle[:101]) == 101 and closed_by_server(idle[101:]) == 0
         [s.close() for s in idle]
+        tab.close()
     limiter = next(f for f in logging.getLogger("uvicorn").handlers[0].filters if isinstance(f, RateLimitFilter))
-    assert limiter.dropped >= 100 - limiter.max_records  # one warning per eviction, the rest dropped
+    assert limiter.dropped >= 101 - limiter.max_records  # one warning per eviction, the rest dropped
 
 
 @pytest.mark.slow

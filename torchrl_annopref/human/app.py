@@ -333,16 +333,13 @@ def create_app(
     @app.post("/api/queries/{qid}/label", status_code=201)
     def label(qid: str, body: LabelIn, request: Request):
         labeller = _labeller(request)
-        query = _query(qid)
+        if not QUERY_ID_RE.match(qid):
+            raise ApiError(404, "unknown query id (ids are 32 hex digits).")
         try:
             choice = parse_preference(body.preference)
         except ValueError as err:
             raise ApiError(400, str(err)) from None
-        T = query["length"]
-        for name in ("explanation_0", "explanation_1"):
-            mask = getattr(body, name)
-            if mask is not None and len(mask) != T:
-                raise ApiError(422, f"{name} must have one entry per step: T={T}, got {len(mask)}.")
+        # add_label checks the id and the mask lengths itself: no need to load the query's tensors here
         try:
             stored = queue.add_label(qid, choice, body.explanation_0, body.explanation_1,
                                      annotated=body.annotated, labeller=labeller)
@@ -430,35 +427,40 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
     (measured: 200 idle connections with ``limit_concurrency=100`` turned every label into a
     503). So: a request (head and body) must be complete ``request_timeout`` seconds after the
     connection opened or its previous response ended, or the connection is closed; and when a
-    connection beyond ``max_connections`` arrives, the one that has waited longest for its request
-    is closed (a connection busy with a request is never closed), so a flood of idle connections
-    cannot lock real clients out nor run the process out of file descriptors.
+    connection beyond ``max_connections`` arrives, one that is waiting for a request is closed to
+    make room: the oldest that never completed one, else the one kept alive longest. A connection
+    busy with a request is never closed, and a labeller's kept-alive tab outlives a flood of
+    connections that never send a whole request.
     """
     import h11
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
-    waiting: dict = {}  # protocol -> deadline timer, oldest first; connections still owing a request
+    # connections owing a request -> their deadline timer, oldest first: new ones, kept-alive ones
+    fresh: dict = {}
+    kept: dict = {}
 
     class LimitedH11Protocol(H11Protocol):
         def connection_made(self, transport):
             super().connection_made(transport)
+            self._answered = False
             if len(self.connections) > max_connections:
-                victim = next(iter(waiting), None)
+                victim = next(iter(fresh), None) or next(iter(kept), None)
                 if victim is None:  # every open connection is busy with a request: refuse this one
                     self.connections.discard(self)
                     transport.abort()
                     _log.warning("connection limit (%d) reached, all busy: refused a connection", max_connections)
                     return
-                _log.warning("connection limit (%d) reached: closed the connection idle longest", max_connections)
+                _log.warning("connection limit (%d) reached: closed a connection waiting for a request",
+                             max_connections)
                 victim._close()
             self._arm()
 
         def _arm(self):
             self._disarm()
-            waiting[self] = self.loop.call_later(request_timeout, self._timed_out)
+            (kept if self._answered else fresh)[self] = self.loop.call_later(request_timeout, self._timed_out)
 
         def _disarm(self):
-            timer = waiting.pop(self, None)
+            timer = fresh.pop(self, None) or kept.pop(self, None)
             if timer is not None:
                 timer.cancel()
 
@@ -468,7 +470,6 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
             self.transport.abort()
 
         def _timed_out(self):
-            waiting.pop(self, None)
             _log.info("closed a connection that sent no complete request in %.3g s", request_timeout)
             self._close()
 
@@ -479,6 +480,7 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
 
         def on_response_complete(self):
             super().on_response_complete()
+            self._answered = True
             if not self.transport.is_closing() and self.conn.their_state is not h11.DONE:
                 self._arm()  # waiting for the next request on a kept-alive connection
 
@@ -498,6 +500,7 @@ def server_config(
     timeout_keep_alive: int = 5,
     max_connections: int | None = None,
     max_header_bytes: int = 16 * 1024,
+    backlog: int = 256,
     log_records: tuple[int, float] = (20, 10.0),
     log_level: str = "warning",
 ):
@@ -513,9 +516,12 @@ def server_config(
             has no such timeout (see ``docs/human.md``, "Under load").
         timeout_keep_alive: seconds an idle kept-alive connection is held after a response (uvicorn's).
         max_connections: open connections at most; beyond it the connection idle longest is closed.
-            Default: 2048, or fewer when the file-descriptor soft limit is low (256 kept for the
-            app's own files: SQLite, frames).
+            Default: 2048, or fewer when the file-descriptor soft limit is low: the limit less
+            ``2 * backlog`` and 256 for the app's own files (SQLite, frames).
         max_header_bytes: a request head larger than this gets 400 (h11's incomplete-event limit).
+        backlog: the listen queue, and how many connections asyncio accepts in one go before the
+            cap sees them; the connections closed to make room for them free their descriptors one
+            loop turn later, so at most ``max_connections + 2 * backlog`` descriptors are sockets.
         log_records: ``(n, seconds)``: at most n log records per that many seconds
             (:class:`RateLimitFilter`), for uvicorn's and asyncio's loggers.
         log_level: uvicorn's log level.
@@ -533,7 +539,7 @@ def server_config(
         raise ValueError(f"request_timeout must be > 0 seconds, got {request_timeout}.")
     if max_connections is None:
         soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
-        max_connections = 2048 if soft == resource.RLIM_INFINITY else max(16, min(2048, soft - 256))
+        max_connections = 2048 if soft == resource.RLIM_INFINITY else max(16, min(2048, soft - 2 * backlog - 256))
     if max_connections < 1:
         raise ValueError(f"max_connections must be >= 1, got {max_connections}.")
     log_config = copy.deepcopy(LOGGING_CONFIG)
@@ -545,6 +551,6 @@ def server_config(
     log_config["loggers"]["asyncio"] = {"handlers": ["default"], "level": "WARNING", "propagate": False}
     return uvicorn.Config(
         app, host=host, port=port, http=_limited_h11_protocol(request_timeout, max_connections), ws="none",
-        timeout_keep_alive=timeout_keep_alive, h11_max_incomplete_event_size=max_header_bytes,
+        timeout_keep_alive=timeout_keep_alive, h11_max_incomplete_event_size=max_header_bytes, backlog=backlog,
         log_config=log_config, log_level=log_level,
     )
