@@ -65,6 +65,7 @@ reward:
   logits: raw             # raw (the paper) | standardized
   explanation: saliency   # saliency (the paper) | contribution (marks on the per-step learned reward)
   structural_scope: annotated  # annotated | all (all + annotation_coef=0: the structural-only control)
+  standardize: false      # SAC sees the learned reward standardised over the replay buffer at every reward update
 
 feedback:
   every: 20000

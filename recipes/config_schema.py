@@ -107,6 +107,7 @@ class RewardConfig(_Section):
     logits: Literal[LOGIT_MODES]
     explanation: Literal[EXPLANATION_MODES]
     structural_scope: Literal[STRUCTURAL_SCOPES]
+    standardize: bool
 
 
 class HumanConfig(_Section):

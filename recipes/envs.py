@@ -33,12 +33,14 @@ def make_base_env(env_cfg) -> TransformedEnv:
 
 
 def make_env(
-    env_cfg, seed: int, reward_model: RewardModelEnsemble | None = None, *, record_physics: bool = False
+    env_cfg, seed: int, reward_model: RewardModelEnsemble | None = None, *, standardize_reward: bool = False,
+    record_physics: bool = False,
 ) -> TransformedEnv:
     """A seeded env; with ``reward_model`` its ``("next", "reward")`` is the learned one.
 
     The :class:`~torchrl_annopref.RewardModelTransform` goes last (outermost), so the
-    true reward is kept as ``("next", "env_reward")``. ``record_physics`` adds dm_control's
+    true reward is kept as ``("next", "env_reward")``; ``standardize_reward`` is its
+    ``standardize`` (the replay buffer's statistics). ``record_physics`` adds dm_control's
     physics state as ``"physics"`` at every step, which the labelling app renders clips from.
     """
     env = make_base_env(env_cfg)
@@ -47,7 +49,7 @@ def make_env(
             raise ValueError("feedback.teacher=human renders clips from dm_control: env.backend must be dm_control.")
         env.append_transform(DMCPhysicsState())
     if reward_model is not None:
-        env.append_transform(RewardModelTransform(reward_model))
+        env.append_transform(RewardModelTransform(reward_model, standardize=standardize_reward))
     env.set_seed(seed)
     return env
 

@@ -64,7 +64,8 @@ def run(cfg: DictConfig) -> dict:
     ensemble = loss_reward = optim_reward = None
     if learned:
         ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
-    env = make_env(cfg.env, cfg.env.seed, ensemble, record_physics=learned and cfg.feedback.teacher == "human")
+    env = make_env(cfg.env, cfg.env.seed, ensemble, standardize_reward=cfg.reward.standardize,
+                   record_physics=learned and cfg.feedback.teacher == "human")
     eval_env = make_env(cfg.env, cfg.env.eval_seed)
     reward_key = ("next", "env_reward") if learned else ("next", "reward")
 

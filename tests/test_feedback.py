@@ -14,6 +14,7 @@ from torchrl_annopref import (
     PreferenceBuffer,
     PreferenceFeedback,
     RewardModelEnsemble,
+    RewardModelTransform,
     ScriptedTeacher,
     TrajectoryBuffer,
 )
@@ -370,3 +371,27 @@ def test_reset_critic_waits_for_the_first_round_that_trains_the_reward():
         if feedback(collector_batch(start, 10)) is not None:
             weights.append((feedback.reward_updates, critic.qvalue_network_params["weight"][0].item()))
     assert weights == [(0, 4.0), (1, 0.0), (2, 3.0)]  # reset at the first trained round (frames 70), not after
+
+
+def test_the_reward_transforms_standardisation_is_fit_by_the_round_and_kept_in_the_state_dict(tmp_path):
+    def make():  # over the same stored labels
+        replay_buffer = ReplayBuffer(storage=LazyTensorStorage(500))
+        feedback = make_feedback(tmp_path, replay_buffer=replay_buffer)
+        feedback.reward_transform = RewardModelTransform(feedback.reward_model, standardize=True)  # the env's
+        return feedback, replay_buffer
+
+    feedback, replay_buffer = make()
+    for start in range(0, 100, 10):
+        batch = collector_batch(start, 10)
+        replay_buffer.extend(batch)
+        if feedback(batch) is not None:
+            break  # the statistics are of the transitions stored at the round
+    assert feedback.rounds == 1
+    learned = feedback.reward_model.member_rewards(replay_buffer[:]["observation"], replay_buffer[:]["action"]).mean(0)
+    loc, scale = float(learned.mean()), float(learned.std(correction=0))
+    assert float(feedback.reward_transform.reward_loc) == pytest.approx(loc, rel=1e-5)
+    assert float(feedback.reward_transform.reward_scale) == pytest.approx(scale, rel=1e-5)
+    restored, _ = make()
+    restored.load_state_dict(feedback.state_dict())
+    assert float(restored.reward_transform.reward_scale) == pytest.approx(scale, rel=1e-5)
+    assert float(restored.reward_transform.reward_loc) == pytest.approx(loc, rel=1e-5)

@@ -124,6 +124,22 @@ def test_tiny_run(tmp_path, method):
     assert buffer.num_annotated == (12 if method == "annopref" else 0)
 
 
+def test_with_reward_standardize_sac_sees_the_final_reward_standardised_by_the_buffers_statistics(tmp_path):
+    run(tiny_cfg(tmp_path, "reward.standardize=true"))
+    cfg = tiny_cfg(tmp_path)
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    stats = checkpoint["feedback"]["reward_standardization"]
+    ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, cfg.seed)
+    ensemble.load_state_dict(checkpoint["feedback"]["reward_model"])
+    stored = load_replay_buffer(cfg, tmp_path, checkpoint)[:]
+    with torch.no_grad():
+        raw = ensemble.member_rewards(stored["observation"], stored["action"]).mean(0).unsqueeze(-1)
+    assert float(stats["reward_scale"]) != 1.0
+    # Every transition, stored before the last reward update (relabelled) or after it (written by the env):
+    torch.testing.assert_close(stored["next", "reward"], (raw - stats["reward_loc"]) / stats["reward_scale"],
+                               rtol=1e-4, atol=1e-5)
+
+
 def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     # Crash right after the second round's labels are written, before its reward update and checkpoint.
     import checkpoint as recipe_checkpoint

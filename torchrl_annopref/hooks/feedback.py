@@ -283,9 +283,9 @@ class PreferenceFeedback(TrainerHookBase):
 
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Counters, the query pool, the reward model and its optimiser, and every random
-        generator (this component's, the loss's, the teacher's and the oracle's). The labels
-        themselves live in the durable preference buffer."""
+        """Counters, the query pool, the reward model and its optimiser, the reward transform's
+        standardisation statistics, and every random generator (this component's, the loss's,
+        the teacher's and the oracle's). The labels themselves live in the durable preference buffer."""
         return {
             "frames": self.frames, "next_round": self.next_round, "rounds": self.rounds,
             "queries_asked": self.queries_asked, "labels_counted": self.labels_counted,
@@ -293,6 +293,7 @@ class PreferenceFeedback(TrainerHookBase):
             "generator": self.generator.get_state(),
             "query_pool": self.query_pool.state(),
             "reward_model": self.reward_model.state_dict(),
+            "reward_standardization": _own_buffers(self.reward_transform),
             "optimizer": self.optimizer.state_dict(),
             "loss_generators": [g.get_state() for g in _generators(self.loss)],
             "teacher": self.teacher.state() if hasattr(self.teacher, "state") else None,
@@ -312,6 +313,8 @@ class PreferenceFeedback(TrainerHookBase):
         self._pending = []  # batches of the run before the load
         self._query_pool.load_state(state_dict["query_pool"])
         self.reward_model.load_state_dict(state_dict["reward_model"])
+        for name, value in state_dict["reward_standardization"].items():
+            getattr(self.reward_transform, name).copy_(value)  # in place: the transform's clones share them
         self.optimizer.load_state_dict(state_dict["optimizer"])
         if hasattr(self.teacher, "load_state"):
             self.teacher.load_state(state_dict["teacher"])
@@ -325,6 +328,11 @@ class PreferenceFeedback(TrainerHookBase):
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(frames={self.frames}, rounds={self.rounds}, queries_asked={self.queries_asked}"
                 f"/{self.max_queries}, labels={self.labels_counted}, next_round={self.next_round})")
+
+
+def _own_buffers(module: nn.Module) -> dict[str, torch.Tensor]:
+    """``module``'s buffers, without its submodules' (the transform's, not its ensemble's)."""
+    return {name: buffer.clone() for name, buffer in module.named_buffers(recurse=False)}
 
 
 def _generators(module) -> list[torch.Generator]:

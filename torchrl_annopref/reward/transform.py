@@ -51,12 +51,23 @@ class RewardModelTransform(Transform):
     or when a :class:`~torchrl.envs.TransformedEnv` wraps the training env)
     stay on the same base env and work.
 
+    Standardisation (``standardize=True``): the written reward is
+    ``(mean - reward_loc) / reward_scale`` and ``reward_std`` is divided by
+    ``reward_scale``, where the two buffers are the learned reward's mean and
+    standard deviation over the replay buffer, refit by every
+    :meth:`relabel_replay_buffer` (identity until the first). An explanation term
+    that keeps the learned reward small then cannot shrink what SAC sees next to
+    its entropy bonus; Bradley–Terry leaves the reward's offset and scale free, so
+    this discards nothing the labels say. The buffers are in the transform's
+    ``state_dict`` and shared with its clones.
+
     Args:
         reward_model: the ensemble.
 
     Keyword Args:
         observation_key, action_key: inputs read at time t (root of the step tensordict).
         reward_key, env_reward_key, reward_std_key: entries written under ``"next"``.
+        standardize: standardise the written reward with the replay buffer's statistics (above).
 
     Examples:
         >>> import torch
@@ -86,12 +97,16 @@ class RewardModelTransform(Transform):
         reward_key: NestedKey = "reward",
         env_reward_key: NestedKey = "env_reward",
         reward_std_key: NestedKey = "reward_std",
+        standardize: bool = False,
     ):
         super().__init__(
             in_keys=[observation_key, action_key],
             out_keys=[reward_key, env_reward_key, reward_std_key],
         )
         self.reward_model = reward_model
+        self.standardize = standardize
+        self.register_buffer("reward_loc", torch.zeros(()))
+        self.register_buffer("reward_scale", torch.ones(()))
         # Set on clones only: a weak reference to the base env of the transform cloned from.
         self._cloned_on = None
 
@@ -155,6 +170,8 @@ class RewardModelTransform(Transform):
         if keep_true_reward:
             self._move_true_reward(next_step)
         mean, std = self.learned_reward(step.get(self.in_keys[0]), step.get(self.in_keys[1]))
+        if self.standardize:
+            mean, std = (mean - self.reward_loc) / self.reward_scale, std / self.reward_scale
         next_step.set(self._reward_key, mean.to(next_step.get(self._env_reward_key).dtype))
         next_step.set(self._reward_std_key, std)
 
@@ -216,6 +233,9 @@ class RewardModelTransform(Transform):
           ``ReplayBuffer()``) and its subclasses, when they hold TensorDicts;
           the true reward is moved per transition, where it has not been yet.
 
+        With ``standardize=True`` the statistics are refit first, from the learned
+        reward of every stored transition (a forward pass more over the buffer).
+
         The writer's cursor and the buffer's length are unchanged. Batches that a
         ``prefetch=k`` buffer sampled ahead carry the old rewards: they are
         dropped, and the next :meth:`~torchrl.data.ReplayBuffer.sample` draws fresh ones
@@ -234,8 +254,26 @@ class RewardModelTransform(Transform):
             )
         if len(storage) == 0:
             return 0
+        if self.standardize:
+            self._fit_standardization(storage, batch_size)
         with _prefetch_dropped(replay_buffer):
             return relabel(storage, batch_size)
+
+    def _fit_standardization(self, storage, batch_size: int) -> None:
+        """``reward_loc`` / ``reward_scale``: mean and std of the learned reward over ``storage``."""
+        tensor_storage = isinstance(storage, TensorStorage)
+        rows = storage.shape[0] if tensor_storage else len(storage)  # a [rows, num_envs] storage: by rows
+        total = total_sq = torch.zeros((), dtype=torch.float64, device=self.reward_loc.device)
+        count = 0
+        for start in range(0, rows, batch_size):
+            index = slice(start, min(start + batch_size, rows))
+            steps = storage.get(index) if tensor_storage else lazy_stack(list(storage.get(list(range(rows))[index])))
+            mean = self.learned_reward(steps.get(self.in_keys[0]), steps.get(self.in_keys[1]))[0].double()
+            total, total_sq, count = total + mean.sum(), total_sq + mean.square().sum(), count + mean.numel()
+        loc = total / count
+        std = (total_sq / count - loc.square()).clamp_min(0).sqrt()
+        self.reward_loc.copy_(loc)
+        self.reward_scale.copy_(torch.where(std > 1e-8, std, torch.ones_like(std)))  # a constant reward: only centred
 
     def _relabel_tensor_storage(self, storage: TensorStorage, batch_size: int) -> int:
         first = storage.get(slice(0, 1))
