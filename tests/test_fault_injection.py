@@ -219,6 +219,7 @@ def test_the_first_save_killed_anywhere_leaves_no_store_or_the_new_one(tmp_path)
     _store_sweep(tmp_path, tmp_path / "template", None, "PreferenceBuffer.extend (first save)")
 
 
+@pytest.mark.slow  # a one-time upgrade, 30-odd kill points through TorchRL's many files: ~10 s
 def test_upgrading_a_format_1_store_killed_anywhere_keeps_its_labels(tmp_path):
     old = make_queries(6, seed=3, env_reward=True)
     write_format_1(tmp_path / "template" / "labels", old, CAPACITY)

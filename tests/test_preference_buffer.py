@@ -359,8 +359,8 @@ def test_a_damaged_store_is_a_clear_error_and_is_left_as_it_is(tmp_path, damage,
     for opening in (lambda: PreferenceBuffer(10, path=path), lambda: PreferenceBuffer.load(path)):
         with pytest.raises(PreferenceStoreError, match=message) as raised:
             opening()
-        assert str(raised.value).startswith(str(path / file) if file != "b" else str(path))
-        assert "nothing was changed" in str(raised.value) or file == "b"
+        assert str(raised.value).startswith(str(path / file if file != "b" else path))
+        assert str(raised.value).endswith("nothing was changed: restore the file, or move the folder away to start a new store.")
     assert snapshot(path) == before
 
 

@@ -311,7 +311,7 @@ def _read_store(path: Path) -> tuple[int, dict | None, TensorDictBase | None, li
             if not (folder / _META_FILE).exists():
                 return None
         elif not path.is_dir():
-            raise PreferenceStoreError(f"{path} is a file, not a PreferenceBuffer folder.")
+            raise _damaged(path, "is a file, not a PreferenceBuffer folder")
         elif any(path.iterdir()):
             raise _damaged(path / _META_FILE, f"is missing, but {path} holds {sorted(os.listdir(path))[:5]}: "
                            "the store's index is gone")
