@@ -124,3 +124,56 @@ def test_default_hidden_activation_is_leaky_relu_with_slope_one_hundredth():
         torch.testing.assert_close(reward[m], expected.detach())
         torch.testing.assert_close(grad[m], expected_grad)
         torch.testing.assert_close(ens.member_module(m)(x).squeeze(-1), expected.detach())
+
+
+def test_initialisation_is_torch_linear_default_for_weights_and_biases():
+    ens = RewardModelEnsemble(7, 3, num_cells=[400], seed=5)
+    for w, b in zip(ens.weights, ens.biases):
+        bound = 1 / w.shape[1] ** 0.5  # uniform in +-1/sqrt(fan_in)
+        for p in (w, b):
+            assert p.abs().max() <= bound
+            if p.numel() >= 100:  # enough draws to reach both ends of the range
+                assert p.max() > 0.9 * bound and p.min() < -0.9 * bound
+    again = RewardModelEnsemble(7, 3, num_cells=[400], seed=5)
+    for b, b_again in zip(ens.biases, again.biases):
+        assert torch.equal(b, b_again)  # the seed covers the biases too
+
+
+@pytest.mark.parametrize("output_activation", ["silu", "leaky_relu"])
+def test_analytic_input_gradient_through_output_activations_that_read_the_pre_activation(output_activation):
+    ens = RewardModelEnsemble(4, 2, num_cells=[9], activation="tanh", output_activation=output_activation, seed=3)
+    x = torch.randn(12, 6, generator=torch.Generator().manual_seed(1)) * 3
+    _, grad = ens.reward_and_input_gradient(x)
+    for m in range(3):
+        xm = x.clone().requires_grad_(True)
+        (expected,) = torch.autograd.grad(ens.member_module(m)(xm).sum(), xm)
+        torch.testing.assert_close(grad[m], expected)
+
+
+def test_float64_inputs_are_cast_to_the_parameters_dtype():
+    ens = RewardModelEnsemble(3, 1, num_cells=4, seed=0)
+    obs, act = torch.randn(5, 3, dtype=torch.float64), torch.randn(5, 1, dtype=torch.float64)
+    rewards = ens.member_rewards(obs, act)
+    assert rewards.dtype == torch.float32
+    torch.testing.assert_close(rewards, ens.member_rewards(obs.float(), act.float()))
+    out = ens(TensorDict(observation=obs.float(), action=act.float(), batch_size=[5]))
+    assert out.device == torch.device("cpu")  # the output lives where the rewards were computed
+
+
+@pytest.mark.parametrize("name", ["observation_dim", "action_dim", "num_members"])
+def test_bad_sizes_are_named_exactly(name):
+    kwargs = {"observation_dim": 3, "action_dim": 1, name: 0}
+    with pytest.raises(ValueError, match=rf"^{name} must be a positive int, got 0\.$"):
+        RewardModelEnsemble(kwargs.pop("observation_dim"), kwargs.pop("action_dim"), **kwargs)
+
+
+def test_bad_input_messages_give_the_shapes():
+    import re
+
+    ens = RewardModelEnsemble(3, 1, num_cells=4)
+    message = "expected inputs whose last dimension is observation_dim + action_dim = 3 + 1 = 4, got shape (2, 5)."
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        ens.rewards_from_input(torch.randn(2, 5))
+    message = "observation (2, 3) and action (4, 1) must share their batch dimensions."
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        ens.member_rewards(torch.randn(2, 3), torch.randn(4, 1))

@@ -270,7 +270,7 @@ def test_saliency_settings_and_generator_reach_the_saliency_map(ens):
     torch.testing.assert_close(loss.saliency_map(obs, act), expected)
     for kwargs, steps in (({}, 32), ({"ig_steps": 3}, 3)):
         loss = AnnotatedPreferenceLoss(ens, saliency="integrated_gradients", **kwargs)
-        torch.testing.assert_close(loss.saliency_map(obs, act), integrated_gradients_saliency(ens, obs, act, steps=steps))
+        assert torch.equal(loss.saliency_map(obs, act), integrated_gradients_saliency(ens, obs, act, steps=steps))
 
 
 def test_accuracy_counts_members_that_order_the_decisive_pairs_like_the_label():

@@ -112,9 +112,7 @@ def test_defaults_and_dispatch_by_name(ens, segments):
         segment_saliency(ens, obs, act, "integrated_gradients", steps=3),
         integrated_gradients_saliency(ens, obs, act, steps=3),
     )
-    torch.testing.assert_close(
-        integrated_gradients_saliency(ens, obs, act), integrated_gradients_saliency(ens, obs, act, steps=32)
-    )
+    assert torch.equal(integrated_gradients_saliency(ens, obs, act), integrated_gradients_saliency(ens, obs, act, steps=32))
     assert not torch.allclose(
         integrated_gradients_saliency(ens, obs, act, steps=3), integrated_gradients_saliency(ens, obs, act, steps=32)
     )

@@ -1,6 +1,7 @@
 """ScriptedTeacher: B-Pref semantics, checked against independent computations."""
 
 import math
+import re
 
 import pytest
 import torch
@@ -254,3 +255,111 @@ def test_a_stochastic_teacher_prefers_with_probability_sigmoid_of_beta_times_the
     labels = ScriptedTeacher(beta=beta, seed=0)(queries)["preference"]
     expected = 1 / (1 + math.exp(-beta * gap))
     assert abs(labels.mean().item() - expected) < 4 * math.sqrt(expected * (1 - expected) / n)
+
+
+def test_myopic_returns_on_batched_double_rewards():
+    # [*B, T] with two batch dims, in float64: the weights are exact powers of gamma
+    r = torch.rand(2, 3, 7, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    loop = torch.tensor([[sum(0.9 ** (6 - t) * row[t].item() for t in range(7)) for row in b] for b in r],
+                        dtype=torch.float64)
+    torch.testing.assert_close(myopic_returns(r, 0.9), loop, rtol=1e-14, atol=1e-14)
+
+
+def test_beta_scales_the_return_gap_between_nonzero_returns():
+    # G0 = 3 and G1 = 3.5: the label follows sigmoid(beta (G1 - G0)), not a function of G1 + G0.
+    n, beta = 20_000, 2.0
+    labels = ScriptedTeacher(beta=beta, seed=1)(returns_queries(torch.full((n,), 3.0), torch.full((n,), 3.5)))
+    expected = 1 / (1 + math.exp(-beta * 0.5))
+    assert abs(labels["preference"].mean().item() - expected) < 4 * math.sqrt(expected * (1 - expected) / n)
+
+
+def test_stochastic_labels_are_bernoulli_draws_from_the_teachers_generator():
+    # One uniform draw per pair and batch, compared with sigmoid(beta * gap); nothing else drawn
+    # (eps_mistake = 0 draws no flips), so a second batch continues the same stream.
+    g = torch.Generator().manual_seed(6)
+    gap = torch.randn(2, 50, generator=g)
+    teacher = ScriptedTeacher(beta=1.5, seed=42)
+    stream = torch.Generator().manual_seed(42)
+    for batch in gap:
+        labels = teacher(returns_queries(torch.zeros(50), batch))["preference"]
+        expected = (torch.rand(50, generator=stream) < torch.sigmoid(1.5 * batch)).float()
+        assert torch.equal(labels, expected)
+
+
+def test_beta_zero_is_deterministic():
+    g0, g1 = torch.tensor([0.0, 1.0, 2.0]), torch.tensor([1.0, 0.0, 2.5])
+    out = ScriptedTeacher(beta=0.0, seed=0)(returns_queries(g0, g1))
+    assert out["preference"].tolist() == [1.0, 0.0, 1.0]
+
+
+def test_skip_thresholds_below_one_still_skip():
+    teacher = ScriptedTeacher(eps_skip=0.1, seed=0)
+    teacher.update_thresholds(100.0, 50, 1000)  # margin 5, thres_skip 0.5
+    _, kept = teacher.label(returns_queries(torch.tensor([0.2, 0.2, 0.7]), torch.tensor([0.4, 0.6, 0.1])))
+    assert kept.tolist() == [False, True, True]
+
+
+def test_one_step_segments_and_unit_thresholds():
+    # T = 1: rewards [N, 1] are N one-step segments, not a trailing singleton to squeeze
+    queries = make_queries(torch.tensor([[1.0], [0.0]]), torch.tensor([[0.0], [2.0]]))
+    assert ScriptedTeacher()(queries)["preference"].tolist() == [0.0, 1.0]
+    teacher = ScriptedTeacher(eps_equal=0.5)
+    teacher.update_thresholds(4.0, 1, 1)  # the smallest segment and episode: margin 4
+    assert teacher.thres_equal == 2.0
+
+
+def test_extra_repr_names_the_five_parameters():
+    assert ScriptedTeacher.from_preset("noisy", seed=0).extra_repr() == (
+        "beta=1.0, gamma=1.0, eps_mistake=0.0, eps_skip=0.0, eps_equal=0.0"
+    )
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"beta": float("nan")}, "beta must be a finite number, got nan."),
+        ({"gamma": 0.0}, "gamma must be > 0.0, got 0.0."),
+        ({"gamma": 1.5}, "gamma must be <= 1.0, got 1.5."),
+        ({"eps_mistake": 1.5}, "eps_mistake must be <= 1.0, got 1.5."),
+        ({"eps_skip": -0.1}, "eps_skip must be >= 0.0, got -0.1."),
+        ({"eps_equal": -0.1}, "eps_equal must be >= 0.0, got -0.1."),
+    ],
+)
+def test_bad_parameters_are_named_exactly(kwargs, message):
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        ScriptedTeacher(**kwargs)
+
+
+def test_bad_inputs_are_named_exactly():
+    teacher = ScriptedTeacher()
+    for args, message in [
+        ((float("nan"), 50, 1000), "mean_episode_return must be a finite number, got nan."),
+        ((1.0, True, 1000), "segment_length must be a positive int, got True."),
+        ((1.0, 50, 0), "max_episode_steps must be a positive int, got 0."),
+    ]:
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+            teacher.update_thresholds(*args)
+    queries = make_queries(torch.zeros(3, 4), torch.zeros(3, 4))
+    del queries["segment_1", "env_reward"]
+    message = ("ScriptedTeacher needs the true per-step reward at ('segment_1', 'env_reward') (shape [N, T]); the "
+               "queries have [\"('segment_0', 'env_reward')\", \"('segment_0', 'observation')\", "
+               "\"('segment_1', 'observation')\"].")
+    with pytest.raises(KeyError) as missing:
+        teacher(queries)
+    assert missing.value.args == (message,)
+    wide = TensorDict({"segment_0": {"env_reward": torch.zeros(3, 4, 2)},
+                       "segment_1": {"env_reward": torch.zeros(3, 4, 2)}}, batch_size=[3])
+    with pytest.raises(ValueError, match=re.escape("('segment_0', 'env_reward') must have shape [N, T] with N = 3, "
+                                                   "got (3, 4, 2).")):
+        teacher(wide)
+    uneven = TensorDict({"segment_0": {"env_reward": torch.zeros(3, 4)},
+                         "segment_1": {"env_reward": torch.zeros(3, 5)}}, batch_size=[3])
+    with pytest.raises(ValueError, match=re.escape("both segments must have the same length; got (3, 4) and (3, 5).")):
+        teacher(uneven)
+    with pytest.raises(ValueError, match=re.escape("queries must have one batch dimension [N], got batch_size (3, 4).")):
+        teacher(TensorDict({"segment_0": {"env_reward": torch.zeros(3, 4)}}, batch_size=[3, 4]))
+    message = ("this teacher skips or answers 'equal' relative to a margin: call "
+               "update_thresholds(mean_episode_return, segment_length, max_episode_steps) before labelling.")
+    for preset in ("skip", "equal"):
+        with pytest.raises(RuntimeError, match=f"^{re.escape(message)}$"):
+            ScriptedTeacher.from_preset(preset)(make_queries(torch.zeros(3, 4), torch.zeros(3, 4)))
