@@ -54,6 +54,13 @@ CAPACITY = 40
 _OS_CALLS = ("fsync", "replace", "rename", "unlink", "remove", "rmdir", "mkdir")
 
 
+@pytest.fixture(autouse=True)
+def _no_disk_flush(monkeypatch):
+    """A SIGKILL loses nothing the kernel accepted, so here fsync only counts (as a kill point); flushing
+    to the disk each time would make these tests several times slower and prove nothing more."""
+    monkeypatch.setattr(os, "fsync", lambda fd: None)
+
+
 def _kill_at(k: int) -> None:
     """Makes this process SIGKILL itself at its k-th file operation from now on."""
     calls = 0
