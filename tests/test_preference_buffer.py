@@ -1,6 +1,9 @@
 import functools
+import hashlib
+import io
 import json
 import re
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -254,8 +257,6 @@ def _index(path: Path) -> dict:
 
 def _rewrite_index(path: Path, meta: dict) -> None:
     """Writes ``meta`` with its own checksum recomputed as docs/label_store.md defines it."""
-    import hashlib
-
     content = {k: v for k, v in meta.items() if k != "meta_sha256"}
     meta = {**content, "meta_sha256": hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()}
     (path / "preference_buffer.json").write_text(json.dumps(meta))
@@ -264,9 +265,6 @@ def _rewrite_index(path: Path, meta: dict) -> None:
 def _rewrite_data(path: Path, mutate) -> None:
     """Rewrites the data file with ``mutate(content)`` applied and the index's checksums made to match:
     damage that only the value checks can catch."""
-    import hashlib
-    import io
-
     meta = _index(path)
     file = path / meta["data"]
     content = torch.load(file, weights_only=True)
@@ -315,7 +313,7 @@ DAMAGED = [  # (what is damaged, how, the error's file, its message)
     ("data one bit flipped", lambda p: _data(p).write_bytes(bytes([b ^ (i == 700) for i, b in enumerate(_data(p).read_bytes())])),
      "labels-00000001.pt", "does not match the sha256"),
     ("data not a torch file", lambda p: (_data(p).write_bytes(b"x" * 64), _rewrite_index(p, {
-        **_index(p), "data_bytes": 64, "data_sha256": __import__("hashlib").sha256(b"x" * 64).hexdigest()})),
+        **_index(p), "data_bytes": 64, "data_sha256": hashlib.sha256(b"x" * 64).hexdigest()})),
      "labels-00000001.pt", r"cannot be read by torch.load"),
     ("preference 1e25", lambda p: _rewrite_data(p, _set_tensor("preference", torch.tensor([0.0, 1e25, 1.0]))),
      "labels-00000001.pt", r"holds values a PreferenceBuffer refuses: 'preference' must be 0, 0.5 or 1.*e\+24"),
@@ -338,14 +336,8 @@ DAMAGED = [  # (what is damaged, how, the error's file, its message)
      "labels-00000001.pt", "holds a query id twice"),
     ("query ids not strings", lambda p: _rewrite_data(p, lambda c: c.__setitem__("query_ids", [1, 2, 3])),
      "labels-00000001.pt", "holds query ids that are not 3 strings or None"),
-    ("store is a file", lambda p: (shutil_rmtree(p), p.write_bytes(b"labels")), "b", "is a file, not a PreferenceBuffer folder"),
+    ("store is a file", lambda p: (shutil.rmtree(p), p.write_bytes(b"labels")), "b", "is a file, not a PreferenceBuffer folder"),
 ]
-
-
-def shutil_rmtree(path):
-    import shutil
-
-    shutil.rmtree(path)
 
 
 @pytest.mark.parametrize("damage, file, message", [c[1:] for c in DAMAGED], ids=[c[0] for c in DAMAGED])
