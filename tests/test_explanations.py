@@ -2,6 +2,8 @@
 
 import itertools
 import math
+import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -313,3 +315,209 @@ def test_ig_oracle_attributes_against_its_baseline(baseline):
     torch.testing.assert_close(scores, reference.abs().sum(-1).reshape(2, 3, 8), rtol=1e-5, atol=1e-6)
     from_zeros = IntegratedGradientsOracle(critic, n_steps=24).step_scores(td)
     assert (scores - from_zeros).abs().max() > 0.05  # the baseline matters for this critic
+
+
+# -- what the surviving mutants asked for ------------------------------------------------
+def test_integrated_gradients_options_reach_captum():
+    critic = small_critic(3)
+    x = torch.randn(2, 3, OBS + ACT, generator=torch.Generator().manual_seed(2)) * 3
+    flat = x.reshape(6, -1)
+
+    def captum(**kwargs):
+        return IntegratedGradients(lambda z: critic(z)[:, 0]).attribute(flat, baselines=torch.zeros_like(flat), **kwargs)
+
+    # a crude two-point rule is far from the integral, so the step count and the rule both show
+    two_left = integrated_gradients(critic, x, n_steps=2, method="riemann_left")
+    assert torch.allclose(two_left.reshape(6, -1), captum(n_steps=2, method="riemann_left"), atol=1e-6)
+    assert not torch.allclose(two_left.reshape(6, -1), captum(n_steps=2, method="gausslegendre"), atol=1e-4)
+    assert not torch.allclose(two_left.reshape(6, -1), captum(n_steps=50, method="riemann_left"), atol=1e-4)
+    # defaults: 32 points of Gauss-Legendre
+    assert torch.equal(integrated_gradients(critic, x), integrated_gradients(critic, x, n_steps=32, method="gausslegendre"))
+    oracle = IntegratedGradientsOracle(critic, seed=0)
+    td = queries(n=2, T=3, seed=4)
+    scores = oracle.step_scores(td)
+    x = torch.cat([torch.cat([td[s, "observation"], td[s, "action"]], -1) for s in ("segment_0", "segment_1")])
+    expected = integrated_gradients(critic, x, n_steps=32).abs().sum((-2, -1)).reshape(2, 2, 3)  # both segments at once
+    assert torch.equal(scores, expected)
+    two = IntegratedGradientsOracle(critic, n_steps=2, method="riemann_left").step_scores(td)
+    assert not torch.allclose(two, scores, atol=1e-4)
+
+
+def test_output_indices_select_the_explained_outputs():
+    actor, _ = build_expert_networks(OBS, ACT, {"num_cells": [8], "activation": "tanh"})
+    x = torch.randn(2, 4, OBS)
+    every = integrated_gradients(actor, x, n_steps=8)
+    chosen = integrated_gradients(actor, x, n_steps=8, output_indices=[2, 0])
+    assert chosen.shape == (2, 4, 2, OBS)
+    assert torch.allclose(chosen, every[:, :, [2, 0]])
+    td = queries(n=2, T=4)
+    oracle = IntegratedGradientsOracle(actor, inputs="observation", n_steps=8, output_indices=[1])
+    assert oracle.inputs == "observation"
+    expected = torch.stack([
+        integrated_gradients(actor, td[s, "observation"], n_steps=8, output_indices=[1]).abs().sum((-2, -1))
+        for s in ("segment_0", "segment_1")
+    ])
+    assert torch.allclose(oracle.step_scores(td), expected)
+
+
+def test_a_float64_baseline_for_float32_inputs():
+    critic = small_critic(1)
+    x = torch.randn(2, 3, OBS + ACT)
+    base = torch.linspace(-1.0, 1.0, OBS + ACT, dtype=torch.float64)
+    out = integrated_gradients(critic, x, baseline=base, n_steps=8)
+    assert out.dtype == torch.float32
+    assert torch.equal(out, integrated_gradients(critic, x, baseline=base.float(), n_steps=8))
+
+
+def test_ig_oracle_passes_the_oracle_options_on():
+    td = queries(n=200, T=10)
+    oracle = IntegratedGradientsOracle(small_critic(), n_steps=4, annotation_prob=0.5, seed=3,
+                                       explanation_key="marks", annotated_key="has_marks")
+    out = oracle(td)
+    assert ("segment_0", "marks") in out.keys(True) and "annotated" not in out.keys()
+    assert torch.equal(out["has_marks"], torch.rand(200, generator=torch.Generator().manual_seed(3)) < 0.5)
+
+
+def test_oracle_draws_only_what_it_needs_from_its_generator():
+    # Without misses or strays the marks draw nothing; annotation_prob < 1 draws one number per query;
+    # annotation_prob = 1 draws none, so misses continue the same stream call after call.
+    out = GroundTruthOracle(annotation_prob=0.5, generator=torch.Generator().manual_seed(8))(
+        queries(n=50, T=10, preference=torch.ones(50)))
+    assert torch.equal(out["annotated"], torch.rand(50, generator=torch.Generator().manual_seed(8)) < 0.5)
+    restrictions = MarkRestrictions(fraction=0.3, miss_prob=0.5)
+    oracle = GroundTruthOracle(restrictions, seed=9)
+    stream = torch.Generator().manual_seed(9)
+    for seed in (1, 2):
+        td = queries(n=5, T=10, seed=seed, preference=torch.ones(5))
+        scores = GroundTruthOracle().step_scores(td)
+        expected = restrictions(scores, stream)
+        out = oracle(td)
+        assert torch.equal(torch.stack([out["segment_0", "explanation"], out["segment_1", "explanation"]]), expected)
+
+
+def test_ground_truth_scores_are_centred_on_each_pairs_mean():
+    td = queries(n=4, T=6, preference=[1.0, 0.0, 0.5, 1.0])
+    scores = GroundTruthOracle().step_scores(td)
+    for n, y in enumerate([1.0, 0.0, 0.5, 1.0]):
+        r0, r1 = td["segment_0", "env_reward"][n], td["segment_1", "env_reward"][n]
+        m = torch.cat([r0, r1]).mean()
+        if y == 0.5:
+            expected = [(r0 - m).abs(), (r1 - m).abs()]
+        else:
+            sign = 1.0 if y == 1.0 else -1.0
+            expected = [-sign * (r0 - m), sign * (r1 - m)]
+        torch.testing.assert_close(scores[:, n], torch.stack(expected))
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_rewards_with_a_trailing_singleton_or_one_step_give_the_same_marks(n):
+    td = queries(n=n, T=8, preference=torch.ones(n))
+    squeezed = GroundTruthOracle(MarkRestrictions(max_marks=2, fraction=None))(td.clone())
+    singleton = td.clone()
+    for s in ("segment_0", "segment_1"):
+        singleton[s, "env_reward"] = td[s, "env_reward"][..., None]
+    singleton = GroundTruthOracle(MarkRestrictions(max_marks=2, fraction=None))(singleton)
+    for s in ("segment_0", "segment_1"):
+        assert torch.equal(singleton[s, "explanation"], squeezed[s, "explanation"])
+    # one-step segments: [N, 1] rewards are one step each, marked since k >= 1
+    short = queries(n=n, T=1, preference=torch.ones(n))
+    out = GroundTruthOracle()(short)
+    assert out["segment_0", "explanation"].shape == (n, 1) and out["segment_1", "explanation"].all()
+
+
+def test_random_marks_are_seeded_by_seed_or_generator():
+    td = GroundTruthOracle(seed=0)(queries(n=30, T=20, preference=torch.ones(30)))
+    a = RandomMarks(seed=5)(td.clone())
+    b = RandomMarks(generator=torch.Generator().manual_seed(5))(td.clone())
+    for s in ("segment_0", "segment_1"):
+        assert torch.equal(a[s, "explanation"], b[s, "explanation"])
+        assert not torch.equal(a[s, "explanation"], td[s, "explanation"])
+
+
+def test_random_marks_place_each_segments_mark_uniformly_and_independently():
+    n, T = 4000, 8
+    td = TensorDict({s: {"explanation": torch.zeros(n, T, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
+                     for s in ("segment_0", "segment_1")}, batch_size=[n])
+    moved = RandomMarks(seed=1)(td)["segment_0", "explanation"]
+    position = moved.float().argmax(-1)
+    counts = torch.bincount(position, minlength=T).float() / n
+    assert (counts - 1 / T).abs().max() < 4.5 * math.sqrt((1 / T) * (1 - 1 / T) / n)
+    # consecutive rows are independent: the pair of positions is uniform over T * T
+    pairs = torch.bincount(position[0::2] * T + position[1::2], minlength=T * T).float() / (n // 2)
+    assert (pairs - 1 / T**2).abs().max() < 4.5 * math.sqrt((1 / T**2) / (n // 2))
+
+
+def test_spans_in_double_precision_resolve_differences_below_float32():
+    scores = torch.tensor([[1.0, 1.0, 1.0 + 1e-9, 1.0 + 1e-9, 1.0]], dtype=torch.float64)
+    marks = MarkRestrictions(fraction=None, max_marks=2, num_spans=1)(scores)
+    assert marks[0].tolist() == [False, False, True, True, False]
+
+
+def test_expert_networks_follow_the_config():
+    actor, critic = build_expert_networks(OBS, ACT, {})  # defaults: two ReLU layers of 256
+    for net, (d_in, d_out) in ((actor, (OBS, 2 * ACT)), (critic, (OBS + ACT, 1))):
+        linears = [m for m in net if isinstance(m, nn.Linear)]
+        assert [(m.in_features, m.out_features) for m in linears] == [(d_in, 256), (256, 256), (256, d_out)]
+        assert sum(isinstance(m, nn.ReLU) for m in net) == 2
+    actor, critic = build_expert_networks(OBS, ACT, {"num_cells": [8], "activation": "elu"})
+    assert [type(m) for m in actor] == [nn.Linear, nn.ELU, nn.Linear] == [type(m) for m in critic]
+    assert critic(torch.zeros(5, OBS + ACT)).shape == (5, 1)
+
+
+def test_expert_checkpoint_refuses_pickled_objects_and_non_dicts(tmp_path):
+    actor, critic = build_expert_networks(OBS, ACT, {"num_cells": [4]})
+    path = tmp_path / "expert.pt"
+    save_expert_checkpoint(path, actor=actor, critic=critic, config={"num_cells": [4], "extra": Path("x")},
+                           env_name="walker-walk", observation_dim=OBS, action_dim=ACT)
+    with pytest.raises(Exception, match="[Ww]eights only load failed"):  # weights_only: no arbitrary objects
+        load_expert_checkpoint(path, observation_dim=OBS, action_dim=ACT, env_name="walker-walk")
+    listed = tmp_path / "list.pt"
+    torch.save([1, 2], listed)
+    message = (f"{listed} is not an expert checkpoint (a dict with keys ('actor', 'critic', 'config', 'env_name', "
+               "'observation_dim', 'action_dim')).")
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        load_expert_checkpoint(listed, observation_dim=OBS, action_dim=ACT, env_name="walker-walk")
+
+
+def test_restrictions_accept_one_step_and_unbatched_scores():
+    assert MarkRestrictions()(torch.tensor([[0.3]])).tolist() == [[True]]
+    marks = MarkRestrictions(fraction=None, max_marks=2)(torch.tensor([0.1, 0.9, 0.5, 0.7]))
+    assert marks.tolist() == [False, True, False, True]
+    assert repr(MarkRestrictions(fraction=0.2, num_spans=2)) == (
+        "MarkRestrictions(fraction=0.2, max_marks=None, num_spans=2, miss_prob=0.0, stray_prob=0.0)"
+    )
+
+
+def test_bad_inputs_are_named_exactly():
+    for kwargs, message in [
+        ({"fraction": None}, "give fraction or max_marks (or both) to fix how many steps are marked."),
+        ({"fraction": True}, "fraction must be in (0, 1], got True."),
+        ({"max_marks": True}, "max_marks must be a positive int or None, got True."),
+        ({"num_spans": 0}, "num_spans must be a positive int or None, got 0."),
+        ({"miss_prob": True}, "miss_prob must be a probability in [0, 1], got True."),
+        ({"stray_prob": 1.5}, "stray_prob must be a probability in [0, 1], got 1.5."),
+    ]:
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+            MarkRestrictions(**kwargs)
+    for scores in (torch.tensor(0.5), torch.zeros(3, 0)):
+        message = f"scores must have shape [*B, T] with T >= 1, got {tuple(scores.shape)}."
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+            MarkRestrictions()(scores)
+    with pytest.raises(ValueError, match=r"^scores must be finite\.$"):
+        MarkRestrictions()(torch.tensor([[0.0, float("inf")]]))
+    with pytest.raises(ValueError, match=re.escape("annotation_prob must be a probability in [0, 1], got 2.0.")):
+        GroundTruthOracle(annotation_prob=2.0)
+    td = queries(n=2, T=3)
+    with pytest.raises(KeyError) as missing:
+        GroundTruthOracle()(td)
+    assert missing.value.args == (
+        "GroundTruthOracle needs 'preference'; the queries have [\"('segment_0', 'action')\", "
+        "\"('segment_0', 'env_reward')\", \"('segment_0', 'observation')\", \"('segment_1', 'action')\", "
+        "\"('segment_1', 'env_reward')\", \"('segment_1', 'observation')\"].",
+    )
+    with pytest.raises(ValueError, match=re.escape("baseline must be 'zeros', 'mean' or a tensor, got 'ones'.")):
+        integrated_gradients(small_critic(), torch.randn(2, 3, OBS + ACT), baseline="ones")
+    for n_steps in (True, 2.0):
+        with pytest.raises(ValueError, match=re.escape(f"n_steps must be a positive int, got {n_steps!r}.")):
+            IntegratedGradientsOracle(small_critic(), n_steps=n_steps)
+    assert IntegratedGradientsOracle(small_critic(), n_steps=1).n_steps == 1
