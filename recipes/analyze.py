@@ -189,6 +189,17 @@ def load_run(directory: Path) -> Run:
     return run
 
 
+def name_budgets(runs: list[Run]) -> None:
+    """Where runs of one method have different label budgets (``feedback.max``), names each budget:
+    ``annopref-contribution (50 labels)``; a method with one budget keeps its plain name."""
+    budgets = defaultdict(set)
+    for run in runs:
+        budgets[run.method].add(run.config.get("feedback.max"))
+    for run in runs:
+        if len(budgets[run.method]) > 1:
+            run.method = f"{run.method} ({run.config.get('feedback.max')} labels)"
+
+
 def find_runs(roots: list[Path]) -> tuple[list[Run], list[str]]:
     """Every run under ``roots`` and the problems found on the way (directories without a config)."""
     problems: list[str] = []
@@ -205,6 +216,7 @@ def find_runs(roots: list[Path]) -> tuple[list[Run], list[str]]:
             problems.append(f"{directory}: metrics.csv without config.yaml, not analysed")
             continue
         runs.append(load_run(directory))
+    name_budgets(runs)
     if not runs:
         raise AnalysisError(
             f"no runs found under {', '.join(map(str, roots))}: a run is a directory with metrics.csv and "

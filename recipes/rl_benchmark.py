@@ -1,0 +1,237 @@
+"""The RL benchmark: does a marked label save labels in RL?
+
+    python recipes/rl_benchmark.py                       # the grid on this machine, two runs at a time
+    python recipes/rl_benchmark.py --seeds 1 --tasks walker-walk --conditions pebble contribution -- eval.every=1000
+    python recipes/rl_benchmark.py --collect runs/rl_benchmark   # rows from a sweep's run directories
+    python recipes/rl_benchmark.py --report              # tables and figures from the results CSV
+
+The grid is ``recipes/sweeps/rl_benchmark.yaml`` (tasks, seeds, the 50k-step quick-preset run)
+and its conditions are ``recipes/rl_condition/*.yaml``: PEBBLE, the ``contribution`` loss with 100
+and with 50 labels, its random-marks control and the paper's loss. Each run is
+``python recipes/sac_annopref.py +sweeps=rl_benchmark +rl_condition=C env.name=T seed=S
+resume=auto``, in ``runs/rl_benchmark/T/C/seedS``; a run that was stopped continues from its
+checkpoint. As each run ends, one row is appended to ``--csv``
+(``docs/results/rl_benchmark.csv``): task, condition, labels, seed, ``final_score`` (the mean
+``eval/score``, true return / 1000, of the last ``--last-k`` evaluations), ``auc`` (the mean
+over all evaluations), the steps, the run's wall minutes and its directory. Cells already in the
+CSV are not run again, so an unfinished grid continues where it stopped.
+
+``--report`` writes ``rl_benchmark.md`` beside the CSV: final score and AUC per condition and task
+with 95% bootstrap intervals over seeds (stratified by task when pooled), the differences paired by
+seed with their intervals, P(improvement), and label efficiency (contribution with 50 labels
+against PEBBLE with 100); with the run directories at hand, ``recipes/analyze.py``'s curves too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from analyze import AnalysisError, analyze, load_run
+from torchrl_annopref.evaluation import bootstrap_ci, probability_of_improvement
+
+RECIPES = Path(__file__).resolve().parent
+ROOT = RECIPES.parent
+SWEEP = RECIPES / "sweeps" / "rl_benchmark.yaml"
+CONDITIONS = sorted(p.stem for p in (RECIPES / "rl_condition").glob("*.yaml"))
+FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", "steps", "minutes", "run_dir"]
+#: (condition, baseline) pairs the report compares, paired by seed.
+COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random"),
+               ("contribution_50labels", "pebble"), ("paper", "pebble")]
+
+
+def sweep_grid() -> tuple[list[str], list[int]]:
+    """The tasks and seeds of ``sweeps/rl_benchmark.yaml``."""
+    params = OmegaConf.load(SWEEP).hydra.sweeper.params
+    tasks = str(params["env.name"]).split(",")
+    seeds = str(params["seed"])
+    if not (seeds.startswith("range(") and seeds.endswith(")")):
+        raise ValueError(f"{SWEEP}: seed must be range(N), got {seeds!r}")
+    return tasks, list(range(int(seeds[len("range("):-1])))
+
+
+def run_dir(runs: Path, task: str, condition: str, seed: int) -> Path:
+    """Where a cell runs: the sweep's layout under ``runs``."""
+    return runs / task / condition / f"seed{seed}"
+
+
+def row_of(directory: Path, condition: str, last_k: int, minutes: float | None = None) -> dict:
+    """The CSV row of a finished run in ``directory``; raises :class:`AnalysisError` if it is not finished."""
+    run = load_run(directory)
+    if not run.finished or len(run.scores) == 0:
+        raise AnalysisError(f"{directory}: not finished (step {run.last_step} of {run.total_frames})")
+    return {"task": run.task, "condition": condition, "labels": int(run.config["feedback.max"]) if run.method != "sac" else 0,
+            "seed": run.seed, "final_score": round(run.final_score(last_k), 6), "auc": round(run.final_score(None), 6),
+            "steps": run.last_step, "minutes": "" if minutes is None else round(minutes, 1),
+            "run_dir": str(directory.relative_to(ROOT) if directory.is_relative_to(ROOT) else directory)}
+
+
+def read_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        row["seed"], row["labels"] = int(row["seed"]), int(row["labels"])
+        row["final_score"], row["auc"] = float(row["final_score"]), float(row["auc"])
+    return rows
+
+
+def append_row(path: Path, row: dict) -> None:
+    """One row, flushed: a grid stopped at any moment keeps every finished run's row."""
+    new = not path.exists()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def run_cell(runs: Path, task: str, condition: str, seed: int, extra: list[str]) -> tuple[int, float, Path]:
+    """Runs (or continues) one cell as its own process; returns (exit code, minutes, log file)."""
+    log = runs / "logs" / f"{task}_{condition}_seed{seed}.log"
+    command = [sys.executable, str(RECIPES / "sac_annopref.py"), "+sweeps=rl_benchmark", f"+rl_condition={condition}",
+               f"env.name={task}", f"seed={seed}", "resume=auto", f"run_dir={run_dir(runs, task, condition, seed)}",
+               *extra]
+    start = time.time()
+    with log.open("w") as f:
+        code = subprocess.run(command, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT).returncode
+    return code, (time.time() - start) / 60, log
+
+
+def run_grid(args) -> None:
+    tasks, seeds = sweep_grid()
+    tasks, seeds = args.tasks or tasks, list(range(args.seeds)) if args.seeds else seeds
+    done = {(r["task"], r["condition"], r["seed"]) for r in read_rows(args.csv)}
+    todo = [(t, c, s) for s in seeds for t in tasks for c in args.conditions if (t, c, s) not in done]
+    print(f"{len(todo)} runs to go ({len(done)} in {args.csv})", flush=True)
+    (args.runs / "logs").mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with ThreadPoolExecutor(args.workers) as pool:  # each run is its own process, one torch thread
+        futures = {pool.submit(run_cell, args.runs, *cell, args.overrides): cell for cell in todo}
+        for i, future in enumerate(futures, 1):
+            task, condition, seed = futures[future]
+            code, minutes, log = future.result()
+            prefix = f"[{i}/{len(todo)} {(time.time() - start) / 60:5.1f} min] {task} {condition} seed {seed}"
+            if code != 0:
+                print(f"{prefix}: failed (exit {code}), see {log}", flush=True)
+                continue
+            row = row_of(run_dir(args.runs, task, condition, seed), condition, args.last_k, minutes)
+            append_row(args.csv, row)
+            print(f"{prefix}: final score {row['final_score']:.3f}, AUC {row['auc']:.3f} ({minutes:.1f} min)", flush=True)
+
+
+def collect(args) -> None:
+    """Rows for the finished runs under ``args.collect`` (a sweep's ``runs/rl_benchmark``)."""
+    done = {(r["task"], r["condition"], r["seed"]) for r in read_rows(args.csv)}
+    for config in sorted(Path(args.collect).glob("*/*/seed*/config.yaml")):
+        directory = config.parent
+        condition = directory.parent.name
+        try:
+            row = row_of(directory, condition, args.last_k)
+        except AnalysisError as err:
+            print(f"skipped: {err}")
+            continue
+        if (row["task"], condition, row["seed"]) not in done:
+            append_row(args.csv, row)
+            print(f"added {directory}")
+
+
+# -- report ---------------------------------------------------------------------------------
+def _scores(rows, metric, condition, tasks) -> dict[str, dict[int, float]]:
+    return {t: {r["seed"]: r[metric] for r in rows if r["task"] == t and r["condition"] == condition} for t in tasks}
+
+
+def _fmt(ci) -> str:
+    return f"{ci[0]:.3f} [{ci[1]:.3f}, {ci[2]:.3f}]"
+
+
+def _mean_ci(columns: list[list[float]]) -> tuple[float, float, float] | None:
+    """Mean and stratified-bootstrap 95% interval over ``[seeds, tasks]`` (the same seed count per task)."""
+    n = min(len(c) for c in columns)
+    if n < 2:
+        return None
+    return bootstrap_ci(lambda x: float(x.mean()), np.array([c[:n] for c in columns]).T)
+
+
+def paired(rows, metric, condition, baseline, tasks) -> list[list[float]]:
+    """Per task, the seed-paired differences condition − baseline."""
+    a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
+    return [[a[t][s] - b[t][s] for s in sorted(set(a[t]) & set(b[t]))] for t in tasks]
+
+
+def write_report(rows: list[dict], out: Path, last_k: int) -> str:
+    tasks = sorted({r["task"] for r in rows})
+    conditions = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
+    lines = ["# RL benchmark", "",
+             f"Made by `python recipes/rl_benchmark.py` (rows: `{out.name}`), reported by "
+             f"`python recipes/rl_benchmark.py --report`; {len(rows)} finished runs. final score: mean true "
+             f"`eval/score` of the last {last_k} evaluations; AUC: mean over all evaluations. Intervals: 95% "
+             "percentile bootstrap over seeds, stratified by task where tasks are pooled.", ""]
+    for metric, title in (("final_score", "Final score"), ("auc", "AUC")):
+        lines += [f"## {title}", "", "| condition | labels | " + " | ".join(tasks) + " | both tasks |",
+                  "|---|---|" + "---|" * (len(tasks) + 1)]
+        for c in conditions:
+            per_task = _scores(rows, metric, c, tasks)
+            cells = [_fmt(ci) if (ci := _mean_ci([list(per_task[t].values())])) else "" for t in tasks]
+            pooled = _mean_ci([list(per_task[t].values()) for t in tasks])
+            labels = sorted({r["labels"] for r in rows if r["condition"] == c})
+            lines.append(f"| {c} | {', '.join(map(str, labels))} | " + " | ".join(cells) + f" | {_fmt(pooled) if pooled else ''} |")
+        lines.append("")
+    lines += ["## Paired differences (by seed) and P(improvement)", "",
+              "| comparison | metric | " + " | ".join(tasks) + " | both tasks | P(improvement) |",
+              "|---|---|" + "---|" * (len(tasks) + 2)]
+    for condition, baseline in COMPARISONS:
+        if condition not in conditions or baseline not in conditions:
+            continue
+        for metric in ("final_score", "auc"):
+            diffs = paired(rows, metric, condition, baseline, tasks)
+            cells = [_fmt(ci) if (ci := _mean_ci([d])) else "" for d in diffs]
+            pooled = _mean_ci(diffs)
+            a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
+            n = min(min(len(a[t]), len(b[t])) for t in tasks)
+            p = (probability_of_improvement(np.array([list(a[t].values())[:n] for t in tasks]).T,
+                                            np.array([list(b[t].values())[:n] for t in tasks]).T) if n else None)
+            lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
+                         + f" | {_fmt(pooled) if pooled else ''} | {'' if p is None else f'{p:.2f}'} |")
+    lines.append("")
+    text = "\n".join(lines)
+    (out.parent / "rl_benchmark.md").write_text(text)
+    return text
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workers", type=int, default=2, help="runs at a time (one torch thread each). Default 2")
+    parser.add_argument("--tasks", nargs="+", help="override the sweep's tasks")
+    parser.add_argument("--seeds", type=int, help="override the sweep's seed count")
+    parser.add_argument("--conditions", nargs="+", choices=CONDITIONS, default=CONDITIONS)
+    parser.add_argument("--csv", type=Path, default=ROOT / "docs" / "results" / "rl_benchmark.csv")
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "rl_benchmark", help="where the runs are made")
+    parser.add_argument("--last-k", type=int, default=5, help="evaluations in the final score. Default 5 (the last 10k steps)")
+    parser.add_argument("--collect", type=Path, help="add the finished runs under this directory to the CSV")
+    parser.add_argument("--report", action="store_true", help="write rl_benchmark.md beside the CSV")
+    parser.add_argument("overrides", nargs="*",
+                        help="config overrides for every run, after `--` (e.g. -- collector.total_frames=2000)")
+    args = parser.parse_args(argv)
+    if args.collect:
+        collect(args)
+    elif args.report:
+        print(write_report(read_rows(args.csv), args.csv, args.last_k))
+        if args.runs.is_dir():  # the curves need the runs' metrics, which only the machine that ran them has
+            analyze([args.runs], args.csv.parent / "rl_benchmark", last_k=args.last_k)
+    else:
+        run_grid(args)
+
+
+if __name__ == "__main__":
+    main()

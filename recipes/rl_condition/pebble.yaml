@@ -1,0 +1,3 @@
+# @package _global_
+# The RL benchmark's baseline: PEBBLE, preferences only.
+method: pebble

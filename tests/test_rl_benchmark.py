@@ -1,0 +1,146 @@
+"""recipes/rl_benchmark.py: the grid's configs, a run's row, a grid that continues, the report's statistics."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+import analyze  # noqa: E402
+import rl_benchmark as rlb  # noqa: E402
+from config_schema import validate_config  # noqa: E402
+from metrics import CSV_FIELDS  # noqa: E402
+from test_config_schema import compose_recipe  # noqa: E402
+
+
+def test_the_grid_is_two_tasks_five_conditions_five_seeds_of_50k_steps():
+    tasks, seeds = rlb.sweep_grid()
+    assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
+    assert rlb.CONDITIONS == ["contribution", "contribution_50labels", "contribution_random", "paper", "pebble"]
+
+
+@pytest.mark.parametrize("condition, expected", [
+    ("pebble", {"method": "pebble", "feedback.max": 100}),
+    ("contribution", {"method": "annopref", "reward.explanation": "contribution", "reward.structural_coef": 0.0,
+                      "feedback.max": 100, "feedback.oracle": "auto"}),
+    ("contribution_50labels", {"method": "annopref", "reward.explanation": "contribution", "feedback.max": 50}),
+    ("contribution_random", {"method": "annopref", "reward.explanation": "contribution", "feedback.oracle": "random"}),
+    ("paper", {"method": "annopref", "reward.explanation": "saliency", "reward.structural_coef": 0.1}),
+])
+def test_each_condition_is_the_quick_preset_at_50k_steps_with_its_own_changes(condition, expected, tmp_path):
+    cfg = compose_recipe("+sweeps=rl_benchmark", f"+rl_condition={condition}", "seed=3", "env.name=cheetah-run")
+    # the run directory names the cell (hydra resolves it inside a job; here, its pattern)
+    assert OmegaConf.to_container(cfg)["run_dir"].endswith("/${env.name}/${hydra:runtime.choices.rl_condition}/seed${seed}")
+    cfg.run_dir = str(tmp_path)
+    validate_config(cfg)
+    for key, value in {**expected, "collector.total_frames": 50000, "env.frame_skip": 4, "feedback.teacher": "oracle",
+                       "env.seed": 1003, "env.eval_seed": 2003, "network.num_cells": [256, 256]}.items():
+        assert OmegaConf.select(cfg, key) == value, key
+
+
+def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores, *, total=500) -> Path:
+    """A finished run as the recipe leaves it: evaluations every 100 steps with ``scores``."""
+    directory.mkdir(parents=True)
+    cfg = {"method": "annopref", "seed": seed, "env": {"name": task, "frame_skip": 4}, "collector": {"total_frames": total},
+           "feedback": {"teacher": "oracle", "max": 100}, **condition_cfg}
+    OmegaConf.save(OmegaConf.create(cfg), directory / "config.yaml")
+    with (directory / "metrics.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows({"step": 100 * (i + 1), "eval/score": s} for i, s in enumerate(scores))
+    return directory
+
+
+def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
+    directory = write_run(tmp_path / "walker-walk" / "contribution" / "seed2", "walker-walk", {}, 2,
+                          [0.1, 0.2, 0.3, 0.4, 0.6])
+    row = rlb.row_of(directory, "contribution", last_k=2, minutes=3.25)
+    assert row == {"task": "walker-walk", "condition": "contribution", "labels": 100, "seed": 2,
+                   "final_score": pytest.approx(0.5), "auc": pytest.approx(0.32), "steps": 500, "minutes": 3.2,
+                   "run_dir": str(directory)}
+    unfinished = write_run(tmp_path / "other", "walker-walk", {}, 0, [0.1], total=1000)
+    with pytest.raises(analyze.AnalysisError, match="not finished \\(step 100 of 1000\\)"):
+        rlb.row_of(unfinished, "contribution", last_k=2)
+
+
+def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run_ends(tmp_path, monkeypatch):
+    made = []
+
+    def fake_run_cell(runs, task, condition, seed, extra):
+        made.append((task, condition, seed))
+        if condition == "paper":
+            return 1, 0.5, runs / "logs" / "x.log"  # a failed run: no row
+        write_run(rlb.run_dir(runs, task, condition, seed), task, {}, seed, [0.1, 0.3], total=200)
+        return 0, 1.0, runs / "logs" / "x.log"
+
+    monkeypatch.setattr(rlb, "run_cell", fake_run_cell)
+    monkeypatch.setattr(rlb, "sweep_grid", lambda: (["walker-walk", "cheetah-run"], [0, 1]))
+    results = tmp_path / "rl.csv"
+    args = ["--csv", str(results), "--runs", str(tmp_path / "runs"), "--workers", "1", "--last-k", "1"]
+    rlb.main([*args, "--conditions", "pebble", "paper", "--seeds", "1"])
+    assert sorted(made) == [("cheetah-run", "paper", 0), ("cheetah-run", "pebble", 0),
+                            ("walker-walk", "paper", 0), ("walker-walk", "pebble", 0)]
+    made.clear()
+    rlb.main([*args, "--conditions", "pebble", "paper"])  # both seeds now: seed 0's PEBBLE runs are in the CSV
+    assert sorted(made) == [("cheetah-run", "paper", 0), ("cheetah-run", "paper", 1), ("cheetah-run", "pebble", 1),
+                            ("walker-walk", "paper", 0), ("walker-walk", "paper", 1), ("walker-walk", "pebble", 1)]
+    rows = rlb.read_rows(results)
+    assert sorted((r["task"], r["seed"]) for r in rows) == [("cheetah-run", 0), ("cheetah-run", 1),
+                                                            ("walker-walk", 0), ("walker-walk", 1)]
+    assert {r["condition"] for r in rows} == {"pebble"} and all(r["final_score"] == pytest.approx(0.3) for r in rows)
+
+
+def test_collect_adds_the_finished_runs_of_a_sweep_once(tmp_path):
+    root = tmp_path / "runs"
+    write_run(root / "walker-walk" / "pebble" / "seed0", "walker-walk", {"method": "pebble"}, 0, [0.2, 0.4], total=200)
+    write_run(root / "walker-walk" / "contribution_50labels" / "seed1", "walker-walk",
+              {"feedback": {"teacher": "oracle", "max": 50}}, 1, [0.3], total=100)
+    write_run(root / "cheetah-run" / "paper" / "seed0", "cheetah-run", {}, 0, [0.1], total=1000)  # unfinished
+    results = tmp_path / "rl.csv"
+    for _ in range(2):
+        rlb.main(["--csv", str(results), "--collect", str(root), "--last-k", "1"])
+    rows = rlb.read_rows(results)
+    assert [(r["condition"], r["labels"], r["seed"], r["final_score"], r["auc"]) for r in rows] == [
+        ("contribution_50labels", 50, 1, 0.3, 0.3), ("pebble", 100, 0, 0.4, pytest.approx(0.3))]
+
+
+def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(tmp_path):
+    rng = np.random.default_rng(0)
+    base = {t: rng.uniform(0.1, 0.5, 6) for t in ("cheetah-run", "walker-walk")}
+    gain = {"cheetah-run": 0.1, "walker-walk": -0.02}
+    rows = []
+    for t in base:
+        for s in range(6):
+            rows.append({"task": t, "condition": "pebble", "labels": 100, "seed": s, "final_score": base[t][s], "auc": 0.1})
+            rows.append({"task": t, "condition": "contribution", "labels": 100, "seed": s,
+                         "final_score": base[t][s] + gain[t] + 0.01 * s, "auc": 0.2})
+    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    assert (tmp_path / "rl_benchmark.md").read_text() == text
+    line = next(x for x in text.splitlines() if x.startswith("| contribution − pebble | final_score |"))
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    # cheetah-run: differences 0.1 + 0.01 s, s = 0..5, mean 0.125; walker-walk: -0.02 + 0.01 s, mean 0.005
+    assert cells[2].startswith("0.125 [") and cells[3].startswith("0.005 [")
+    low, high = (float(x) for x in cells[2].split("[")[1].rstrip("]").split(","))
+    assert 0.1 <= low < 0.125 < high <= 0.15  # within the range of the six differences
+    assert cells[4].startswith("0.065 [")
+    a = np.array([[r["final_score"] for r in rows if r["task"] == t and r["condition"] == "contribution"] for t in base]).T
+    b = np.array([[r["final_score"] for r in rows if r["task"] == t and r["condition"] == "pebble"] for t in base]).T
+    # walker-walk, seed 2: a difference of exactly 0, a tie, which counts half
+    expected = np.mean([np.mean([[(x > y) + 0.5 * (x == y) for y in b[:, j]] for x in a[:, j]]) for j in range(2)])
+    assert cells[5] == f"{expected:.2f}"
+    assert "| contribution − pebble | auc | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] |" in text
+
+
+def test_analyze_names_a_methods_budgets_apart_when_they_differ(tmp_path):
+    for condition, budget in (("contribution", 100), ("contribution_50labels", 50)):
+        write_run(tmp_path / "walker-walk" / condition / "seed0", "walker-walk",
+                  {"reward": {"explanation": "contribution"}, "feedback": {"teacher": "oracle", "max": budget}}, 0, [0.2])
+    runs, _ = analyze.find_runs([tmp_path])
+    assert sorted(r.method for r in runs) == ["annopref-contribution (100 labels)", "annopref-contribution (50 labels)"]
