@@ -45,6 +45,30 @@ def test_each_condition_is_the_quick_preset_at_50k_steps_with_its_own_changes(co
         assert OmegaConf.select(cfg, key) == value, key
 
 
+def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+    from test_analyze import sweep_points
+
+    jobs, _ = sweep_points("rl_benchmark")
+    tasks, seeds = rlb.sweep_grid()
+    cells = {tuple(sorted(job)) for job in jobs}
+    assert cells == {tuple(sorted([f"env.name={t}", f"+rl_condition={c}", f"seed={s}"]))
+                     for t in tasks for c in rlb.CONDITIONS for s in seeds}
+    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
+        try:
+            for job in (jobs[0], jobs[-1]):
+                cfg = compose("config", overrides=["+sweeps=rl_benchmark", *job], return_hydra_config=True)
+                HydraConfig.instance().set_config(cfg)  # what a hydra job has, for ${hydra:...}
+                point = dict(override.lstrip("+").split("=") for override in job)
+                expected = f"runs/rl_benchmark/{point['env.name']}/{point['rl_condition']}/seed{point['seed']}"
+                assert cfg.run_dir == f"{cfg.hydra.sweep.dir}/{cfg.hydra.sweep.subdir}" == expected
+                assert rlb.run_dir(Path("runs/rl_benchmark"), point["env.name"], point["rl_condition"],
+                                   int(point["seed"])) == Path(expected)
+        finally:
+            HydraConfig.instance().cfg = None
+
+
 def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores, *, total=500) -> Path:
     """A finished run as the recipe leaves it: evaluations every 100 steps with ``scores``."""
     directory.mkdir(parents=True)
