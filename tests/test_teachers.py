@@ -48,6 +48,7 @@ def test_is_a_tensordict_module():
     teacher = ScriptedTeacher(reward_key="true_reward")
     assert teacher.in_keys == [("segment_0", "true_reward"), ("segment_1", "true_reward")]
     assert teacher.out_keys == ["preference"]
+    assert teacher.reward_key == "true_reward"
 
 
 def test_oracle_is_the_sign_of_the_return_difference():
@@ -287,9 +288,10 @@ def test_stochastic_labels_are_bernoulli_draws_from_the_teachers_generator():
 
 
 def test_beta_zero_is_deterministic():
-    g0, g1 = torch.tensor([0.0, 1.0, 2.0]), torch.tensor([1.0, 0.0, 2.5])
+    g = torch.Generator().manual_seed(7)
+    g0, g1 = torch.randn(64, generator=g), torch.randn(64, generator=g)
     out = ScriptedTeacher(beta=0.0, seed=0)(returns_queries(g0, g1))
-    assert out["preference"].tolist() == [1.0, 0.0, 1.0]
+    assert torch.equal(out["preference"], (g1 > g0).float())
 
 
 def test_skip_thresholds_below_one_still_skip():
