@@ -8,8 +8,8 @@ Three processes, so that neither client disturbs the other's timing nor shares i
 
 1. the server: the app (a fake renderer: no frame is requested) on a temporary run directory with
    published queries, served as ``python -m torchrl_annopref.human`` serves it (``server_config``:
-   request deadline, connection cap, rate-limited log), or with ``--plain-uvicorn`` as it was served
-   before (uvicorn's defaults);
+   request deadline, connection cap, rate-limited log; ``run_server``: garbage collector frozen
+   after start-up), or with ``--plain-uvicorn`` as it was served before (uvicorn's defaults);
 2. the idle holder: opens ``--idle`` connections that send nothing, a partial request head, or a
    request head whose body never comes (``--idle-mode mixed`` rotates the three), and reopens each
    one the server closes, so that number stays held open (a slowloris client);
@@ -69,7 +69,7 @@ def serve(run_dir: str, port_file: str, plain: bool, fd_limit: int | None, max_c
     sys.path.insert(0, str(ROOT))
     from tests.test_human_api import FakeRenderer
     from torchrl_annopref.human import create_app
-    from torchrl_annopref.human.app import server_config
+    from torchrl_annopref.human.app import run_server, server_config
 
     app = create_app(run_dir, renderer=FakeRenderer(), prerender=0)
     if plain:
@@ -78,7 +78,10 @@ def serve(run_dir: str, port_file: str, plain: bool, fd_limit: int | None, max_c
         config = server_config(app, port=0, max_connections=max_connections, request_timeout=request_timeout)
     sock = config.bind_socket()
     Path(port_file).write_text(str(sock.getsockname()[1]))
-    uvicorn.Server(config).run(sockets=[sock])
+    if plain:
+        uvicorn.Server(config).run(sockets=[sock])
+    else:
+        run_server(config, sockets=[sock])
 
 
 # -- process 2: the idle connections ------------------------------------------------------------------
@@ -147,6 +150,7 @@ def _labeller(port: int, qids: list[str], deadline: float, pause: float, out: di
                 out["errors"].append(f"label {r.status}")
                 continue
             out["latency"].append(time.perf_counter() - t0)
+            out["at"].append(t0)
             conn.request("GET", f"/api/next?after={qid}", headers=headers)
             r = conn.getresponse()
             r.read()
@@ -172,7 +176,7 @@ def _proc_stats(pid: int) -> dict:
 def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: float = 5.0, rounds: int = 2,
                   idle_mode: str = "mixed", pause: float = 0.0, queries: int | None = None, plain: bool = False,
                   server_fd_limit: int | None = None, max_connections: int | None = None,
-                  request_timeout: float = 10.0, expected_rate: float = 150.0) -> dict:
+                  request_timeout: float = 10.0, expected_rate: float = 50.0) -> dict:
     """Runs the phases; returns ``{"no idle": stats, "with idle": stats}`` (see the module docstring).
 
     ``queries`` defaults to what ``expected_rate`` labels/s would use up, with room to spare.
@@ -208,8 +212,13 @@ def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: flo
                     holder = subprocess.Popen([sys.executable, __file__, "--hold", str(port), str(idle), idle_mode],
                                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
                     assert holder.stdout.readline().strip() == "ready"
+                    # connected on the client's side; wait until the server has accepted them too
+                    wait_until = time.time() + 30
+                    while _proc_stats(server.pid)["server_fds"] < min(idle, max_connections or 2048) and \
+                            time.time() < wait_until:
+                        time.sleep(0.05)
                     time.sleep(0.5)
-                outs = [{"latency": [], "errors": [], "ran_out": False} for _ in range(labellers)]
+                outs = [{"latency": [], "at": [], "errors": [], "ran_out": False} for _ in range(labellers)]
                 end = time.perf_counter() + seconds
                 threads = [threading.Thread(target=_labeller, args=(port, per_labeller[i], end, pause, outs[i]))
                            for i in range(labellers)]
@@ -219,17 +228,22 @@ def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: flo
                 elapsed = time.perf_counter() - t0
                 for i, out in enumerate(outs):  # later phases answer the queries after these
                     per_labeller[i] = per_labeller[i][len(out["latency"]) + len(out["errors"]):]
-                stats = {"latency": [x for o in outs for x in o["latency"]],
+                slowest = sorted(((x, at - t0) for o in outs for x, at in zip(o["latency"], o["at"])), reverse=True)
+                stats = {"latency": [x for o in outs for x in o["latency"]], "slowest": slowest[:5],
                          "errors": [x for o in outs for x in o["errors"]],
                          "ran_out": any(o["ran_out"] for o in outs), "seconds": elapsed,
                          **_proc_stats(server.pid), "log_bytes": os.path.getsize(workdir / "server.log")}
                 if holder is not None:
-                    stats.update(json.loads(holder.communicate(input="")[0]))
+                    stats.update(json.loads(holder.communicate(input="", timeout=60)[0]))
                 results[phase].append(stats)
         return {phase: _summary(rs) for phase, rs in results.items()}
     finally:
         server.terminate()
-        server.wait(10)
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:  # a frozen server (--plain-uvicorn out of descriptors)
+            server.kill()
+            server.wait()
         log.close()
 
 

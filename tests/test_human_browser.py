@@ -5,9 +5,9 @@ skips with the reason when either is missing. Uses a fake renderer: real MuJoCo
 rendering is tested in test_human_api.py.
 """
 
+import contextlib
 import os
 import shutil
-import socket
 import tempfile
 import threading
 import time
@@ -46,87 +46,114 @@ def stripes(render_info, segment):
         yield f
 
 
-@pytest.fixture
-def server(tmp_path):
-    _need_browser()
+def _serve(app):
+    """Serves ``app`` as the command line does (``server_config``) on a free port; returns (port, stop)."""
     import uvicorn
 
-    from torchrl_annopref.human import QueryQueue, create_app
-    from tests.test_human_api import make_pending
+    from torchrl_annopref.human.app import server_config
 
-    queue = QueryQueue(tmp_path / "run", env_name="fake")
-    pending = make_pending(2, T=T)
-    pending["segment_0", "observation"][..., 0, 0] = -1.0
-    pending["segment_1", "observation"][..., 0, 0] = 1.0
-    qids = queue.publish(pending)
-    app = create_app(queue, renderer=stripes, token="tok123", prerender=2)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=srv.run, daemon=True)
+    config = server_config(app, port=0)
+    sock = config.bind_socket()
+    srv = uvicorn.Server(config)
+    th = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     th.start()
     deadline = time.time() + 10
     while not srv.started and time.time() < deadline:
         time.sleep(0.02)
     assert srv.started, "uvicorn did not start"
+
+    def stop():
+        srv.should_exit = True
+        th.join(5)
+
+    return sock.getsockname()[1], stop
+
+
+def _pending():
+    from tests.test_human_api import make_pending
+
+    pending = make_pending(2, T=T)
+    pending["segment_0", "observation"][..., 0, 0] = -1.0
+    pending["segment_1", "observation"][..., 0, 0] = 1.0
+    return pending
+
+
+@pytest.fixture
+def server(tmp_path):
+    _need_browser()
+    from torchrl_annopref.human import QueryQueue, create_app
+
+    queue = QueryQueue(tmp_path / "run", env_name="fake")
+    pending = _pending()
+    qids = queue.publish(pending)
+    port, stop = _serve(create_app(queue, renderer=stripes, token="tok123", prerender=2))
     yield f"http://127.0.0.1:{port}/?token=tok123", queue, qids, pending
-    srv.should_exit = True
-    th.join(5)
+    stop()
 
 
-def test_label_a_pair_in_chromium(server):
-    from playwright.sync_api import expect, sync_playwright
+@contextlib.contextmanager
+def _chromium():
+    from playwright.sync_api import sync_playwright
 
-    url, queue, qids, pending = server
     profile = tempfile.mkdtemp(prefix="annopref-chromium-")
     try:
         with sync_playwright() as pw:
             ctx = pw.chromium.launch_persistent_context(
                 profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
                 viewport={"width": 1000, "height": 820})
-            page = ctx.new_page()
-            page.set_default_timeout(10_000)
-            errors = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(url)
-            expect(page.locator("#progress")).to_contain_text("Query 1 of 2")
-            expect(page.locator("#timeline-0 .cell")).to_have_count(T)
-            expect(page.locator("#timeline-1 .cell:not(.missing)")).to_have_count(T)  # all frames loaded
-            # playback moves the frame
-            page.click("#play")
-            page.wait_for_function("() => window.annopref.t >= 3")
-            page.click("#play")
-            # a click marks one step in the left clip ...
-            page.click("#timeline-0 .cell[data-t='2']")
-            # ... a drag marks steps 5..8 in the right clip
-            box = lambda t: page.locator(f"#timeline-1 .cell[data-t='{t}']").bounding_box()  # noqa: E731
-            b5, b8 = box(5), box(8)
-            page.mouse.move(b5["x"] + b5["width"] / 2, b5["y"] + b5["height"] / 2)
-            page.mouse.down()
-            page.mouse.move(b8["x"] + b8["width"] / 2, b8["y"] + b8["height"] / 2, steps=6)
-            page.mouse.up()
-            expect(page.locator("#marks-1")).to_have_text("marked: 5–8")
-            expect(page.locator("#marks-0")).to_have_text("marked: 2")
-            assert page.locator("#img-1").evaluate("i => i.naturalWidth") == 96
-            page.click("#btn-right")
-            expect(page.locator("#message")).to_contain_text("saved: right, 5 steps marked")
-            expect(page.locator("#progress")).to_contain_text("Query 2 of 2")
-
-            # the second pair by keyboard: mark the current step of the left clip, choose left, then undo it
-            page.keyboard.press("1")
-            page.keyboard.press("ArrowLeft")
-            expect(page.locator("#message")).to_contain_text("saved: left, 1 step marked")
-            page.keyboard.press("u")
-            expect(page.locator("#message")).to_contain_text("undone: left")
-            expect(page.locator("#marks-0")).to_have_text("marked: 0")  # restored on screen
-            page.keyboard.press("s")
-            expect(page.locator("#message")).to_contain_text("saved: skip")
-            expect(page.locator("#empty")).to_be_visible()
-            assert not errors, errors
+            yield ctx
             ctx.close()
     finally:
         shutil.rmtree(profile, ignore_errors=True)
+
+
+def test_label_a_pair_in_chromium(server):
+    from playwright.sync_api import expect
+
+    url, queue, qids, pending = server
+    with _chromium() as ctx:
+        page = ctx.new_page()
+        page.set_default_timeout(10_000)
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        # the page runs under its Content-Security-Policy: Chromium reports any violation here
+        page.on("console", lambda m: errors.append(m.text) if "Content Security Policy" in m.text else None)
+        response = page.goto(url)
+        assert "frame-ancestors 'none'" in response.headers["content-security-policy"]
+        expect(page.locator("#progress")).to_contain_text("Query 1 of 2")
+        expect(page.locator("#timeline-0 .cell")).to_have_count(T)
+        expect(page.locator("#timeline-1 .cell:not(.missing)")).to_have_count(T)  # all frames loaded
+        # playback moves the frame
+        page.click("#play")
+        page.wait_for_function("() => window.annopref.t >= 3")
+        page.click("#play")
+        # a click marks one step in the left clip ...
+        page.click("#timeline-0 .cell[data-t='2']")
+        # ... a drag marks steps 5..8 in the right clip
+        box = lambda t: page.locator(f"#timeline-1 .cell[data-t='{t}']").bounding_box()  # noqa: E731
+        b5, b8 = box(5), box(8)
+        page.mouse.move(b5["x"] + b5["width"] / 2, b5["y"] + b5["height"] / 2)
+        page.mouse.down()
+        page.mouse.move(b8["x"] + b8["width"] / 2, b8["y"] + b8["height"] / 2, steps=6)
+        page.mouse.up()
+        expect(page.locator("#marks-1")).to_have_text("marked: 5–8")
+        expect(page.locator("#marks-0")).to_have_text("marked: 2")
+        assert page.locator("#img-1").evaluate("i => i.naturalWidth") == 96
+        page.click("#btn-right")
+        expect(page.locator("#message")).to_contain_text("saved: right, 5 steps marked")
+        expect(page.locator("#progress")).to_contain_text("Query 2 of 2")
+
+        # the second pair by keyboard: mark the current step of the left clip, choose left, then undo it
+        page.keyboard.press("1")
+        page.keyboard.press("ArrowLeft")
+        expect(page.locator("#message")).to_contain_text("saved: left, 1 step marked")
+        page.keyboard.press("u")
+        expect(page.locator("#message")).to_contain_text("undone: left")
+        expect(page.locator("#marks-0")).to_have_text("marked: 0")  # restored on screen
+        page.keyboard.press("s")
+        expect(page.locator("#message")).to_contain_text("saved: skip")
+        expect(page.locator("#empty")).to_be_visible()
+        assert not errors, errors
 
     label = queue.label(qids[0])
     assert label.choice == "right" and label.labeller.startswith("tab-")
@@ -141,3 +168,80 @@ def test_label_a_pair_in_chromium(server):
         torch.testing.assert_close(got[seg, "observation"][0], pending[seg, "observation"][0])
         torch.testing.assert_close(got[seg, "action"][0], pending[seg, "action"][0])
     assert queue.label(qids[1]).choice == "skip"
+
+
+ATTACK_PAGE = """<!doctype html><html><body>
+<iframe name="a"></iframe><iframe name="b"></iframe><iframe name="c"></iframe>
+<form id="undo" method="POST" target="a" action="APP/api/undo"><input name="x" value="1"></form>
+<form id="label" method="POST" target="b" enctype="text/plain" action="APP/api/queries/QID/label">
+  <input name='{"preference": "left", "x": "' value='"}'></form>
+<form id="undo-multipart" method="POST" target="c" enctype="multipart/form-data" action="APP/api/undo">
+  <input name="x" value="1"></form>
+<script>
+  for (const f of document.forms) f.submit();
+  // JSON from another origin: the browser asks first (CORS preflight), the app never allows it
+  fetch("APP/api/undo", {method: "POST", headers: {"Content-Type": "application/json"}, body: "{}"})
+    .then(() => { document.title = "json sent"; }, () => { document.title = "json blocked"; });
+</script></body></html>"""
+
+
+@contextlib.contextmanager
+def _attack_site(html: str):
+    """Serves ``html`` from a plain HTTP server on another port of 127.0.0.1: another origin in the
+    same (loopback) address space, so the browser's local-network checks do not stop its requests
+    and what stops them has to be the app."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    class Page(BaseHTTPRequestHandler):
+        def do_GET(self):
+            body = html.encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Page)
+    th = threading.Thread(target=httpd.serve_forever, daemon=True)
+    th.start()
+    try:
+        yield f"http://127.0.0.1:{httpd.server_address[1]}"
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+
+
+def test_a_page_on_another_origin_cannot_label_or_undo_in_chromium(tmp_path):
+    """The issue's attack in a real browser: a page on another origin auto-submits forms to the app,
+    which has no token (loopback), and tries JSON with fetch. The app refuses the forms itself (403),
+    the browser stops the JSON (the app grants no CORS preflight), and nothing changes."""
+    _need_browser()
+    from torchrl_annopref.human import QueryQueue, create_app
+
+    queue = QueryQueue(tmp_path / "run", env_name="fake")
+    qids = queue.publish(_pending())
+    queue.add_label(qids[0], "right", labeller="anonymous")  # what a forged undo would withdraw
+    port, stop = _serve(create_app(queue, renderer=stripes, prerender=0))
+    app_url = f"http://127.0.0.1:{port}"
+    try:
+        with _attack_site(ATTACK_PAGE.replace("APP", app_url).replace("QID", qids[1])) as evil, _chromium() as ctx:
+            page = ctx.new_page()
+            page.set_default_timeout(10_000)
+            answers = []
+            page.on("response", lambda r: answers.append((r.request.method, r.url, r.status))
+                    if r.url.startswith(app_url) else None)
+            page.goto(evil + "/attack.html")
+            page.wait_for_function("() => document.title.startsWith('json')")
+            deadline = time.time() + 10
+            while len([a for a in answers if a[0] == "POST"]) < 3 and time.time() < deadline:
+                page.wait_for_timeout(100)
+            title = page.title()
+    finally:
+        stop()
+    posts = sorted((url[len(app_url):], status) for method, url, status in answers if method == "POST")
+    assert posts == sorted([("/api/undo", 403), ("/api/undo", 403), (f"/api/queries/{qids[1]}/label", 403)]), answers
+    assert title == "json blocked"
+    assert queue.label(qids[0]).choice == "right" and queue.label(qids[1]) is None

@@ -194,7 +194,7 @@ PARTIAL_BODY = (b"POST /api/undo HTTP/1.1\r\nHost: localhost\r\nContent-Type: ap
 
 def test_idle_and_half_open_connections_are_closed_after_the_request_timeout(queue, qids):
     app = create_app(queue, renderer=FakeRenderer(), prerender=0)
-    with live_server(app, request_timeout=0.5, timeout_keep_alive=60) as (port, _):
+    with live_server(app, request_timeout=1.0, timeout_keep_alive=60) as (port, _):
         kept_alive = open_idle(port, 5, b"GET /api/status HTTP/1.1\r\nHost: localhost\r\n\r\n")
         time.sleep(0.2)
         for s in kept_alive:  # answered; now a partial next request on the kept-alive connection
@@ -202,9 +202,9 @@ def test_idle_and_half_open_connections_are_closed_after_the_request_timeout(que
             s.sendall(b"GET /api/status HTTP/1.1\r\n")
         groups = {"nothing": open_idle(port, 5), "partial head": open_idle(port, 5, PARTIAL_HEAD),
                   "partial body": open_idle(port, 5, PARTIAL_BODY), "kept alive, partial head": kept_alive}
-        time.sleep(0.25)
-        assert {g: closed_by_server(s) for g, s in groups.items()} == dict.fromkeys(groups, 0)  # not before 0.5 s
-        time.sleep(0.75)
+        time.sleep(0.25)  # each is closed after a random 0.5-1.0 s: none yet
+        assert {g: closed_by_server(s) for g, s in groups.items()} == dict.fromkeys(groups, 0)
+        time.sleep(1.3)
         assert {g: closed_by_server(s) for g, s in groups.items()} == dict.fromkeys(groups, 5)
         assert timed_label(port, qids[0])[0] == 201
         for socks in groups.values():
@@ -291,17 +291,16 @@ def test_server_log_config_limits_uvicorn_and_asyncio(queue):
 # -- the command line --------------------------------------------------------------------------
 def run_cli(monkeypatch, capsys, *args):
     """main() up to serving: returns (stderr, the app it would serve, the port it bound)."""
-    import uvicorn
-
+    from torchrl_annopref.human import app as app_module
     from torchrl_annopref.human.__main__ import main
 
     served = {}
 
-    def fake_run(self, sockets=None):
-        served["app"], served["port"] = self.config.app, sockets[0].getsockname()[1]
+    def fake_run(config, sockets=None):
+        served["app"], served["port"] = config.app, sockets[0].getsockname()[1]
         sockets[0].close()
 
-    monkeypatch.setattr(uvicorn.Server, "run", fake_run)
+    monkeypatch.setattr(app_module, "run_server", fake_run)
     assert main([*args, "--renderer", "tests.test_human_api:FakeRenderer", "--prerender", "0", "--port", "0"]) == 0
     return capsys.readouterr().err, served["app"], served["port"]
 
@@ -337,3 +336,19 @@ def test_cli_loopback_url_and_token(tmp_path, monkeypatch, capsys):
     with TestClient(app) as c:
         assert c.get("/api/status?token=t0k", headers={"Host": "evil.example"}).status_code == 400
         assert c.get("/api/status?token=t0k", headers={"Host": f"localhost:{port}"}).status_code == 200
+
+
+def test_run_server_freezes_the_collector_before_serving(monkeypatch):
+    """Without gc.freeze() a full collection over torch's objects paused the server 200-350 ms."""
+    import gc
+
+    import uvicorn
+
+    from torchrl_annopref.human.app import run_server
+
+    calls = []
+    monkeypatch.setattr(gc, "collect", lambda *a: calls.append("collect"))
+    monkeypatch.setattr(gc, "freeze", lambda: calls.append("freeze"))
+    monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: calls.append(("run", sockets)))
+    run_server(uvicorn.Config(object()), sockets=["sock"])
+    assert calls == ["collect", "freeze", ("run", ["sock"])]

@@ -108,9 +108,7 @@ def main(argv=None) -> int:
     if os.environ["MUJOCO_GL"] == "osmesa":
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-    import uvicorn
-
-    from torchrl_annopref.human.app import LOCAL_HOSTS, create_app, server_config
+    from torchrl_annopref.human.app import LOCAL_HOSTS, create_app, run_server, server_config
     from torchrl_annopref.human.render import DMCRenderer
 
     if args.renderer == "dmc":
@@ -138,7 +136,7 @@ def main(argv=None) -> int:
     else:
         where = f"http://{'localhost' if _is_loopback(args.host) else _host_name(args.host)}:{port}/{query}"
     print(f"labelling {args.run_dir} at {where}", file=sys.stderr, flush=True)
-    uvicorn.Server(config).run(sockets=[sock])
+    run_server(config, sockets=[sock])
     return 0
 
 

@@ -19,7 +19,8 @@ undo only touches the caller's own answers, and, when the app has a token,
 and, when it carries ``Origin`` (or, without one, ``Referer``), come from the app's own
 host (else 403): a form or a script on another site cannot label or undo.
 
-:func:`server_config` is the uvicorn configuration to serve the app with: every
+:func:`server_config` is the uvicorn configuration to serve the app with (and
+:func:`run_server` runs it, as the command line does): every
 connection must deliver a complete request within ``request_timeout`` seconds,
 at most ``max_connections`` are open at a time (the one idle longest is closed
 to make room), and the server's log is rate-limited (:class:`RateLimitFilter`).
@@ -28,8 +29,10 @@ to make room), and the server's log is rate-limited (:class:`RateLimitFilter`).
 from __future__ import annotations
 
 import copy
+import gc
 import hmac
 import logging
+import random
 import re
 import resource
 import threading
@@ -48,7 +51,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 from torchrl_annopref.human.queue import QUERY_ID_RE, QueryConflict, QueryQueue, parse_preference
 from torchrl_annopref.human.render import FrameCache, Renderer
 
-__all__ = ["create_app", "LabelIn", "server_config", "RateLimitFilter", "LOCAL_HOSTS"]
+__all__ = ["create_app", "LabelIn", "server_config", "run_server", "RateLimitFilter", "LOCAL_HOSTS"]
 
 _LABELLER_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STATIC = {"app.js": "text/javascript", "app.css": "text/css"}
@@ -365,6 +368,21 @@ def create_app(
     return app
 
 
+def run_server(config, sockets=None) -> None:
+    """Serves ``config`` (:func:`server_config`) until the server is stopped (Ctrl+C, SIGTERM).
+
+    First the garbage collector is told to leave alone what is loaded by then (``gc.freeze()``):
+    torch and the app make ~460k long-lived objects, and a full collection walking them paused the
+    server for 200-350 ms, which connection churn (a flood, or the request deadline closing idle
+    connections) triggers more often. Objects made later are still collected.
+    """
+    import uvicorn
+
+    gc.collect()
+    gc.freeze()
+    uvicorn.Server(config).run(sockets=sockets)
+
+
 def _static_text(name: str) -> str:
     return (Path(__file__).parent / "static" / name).read_text(encoding="utf-8")
 
@@ -426,7 +444,9 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
     answers 503 to *every* request once that many connections are open, idle ones included
     (measured: 200 idle connections with ``limit_concurrency=100`` turned every label into a
     503). So: a request (head and body) must be complete ``request_timeout`` seconds after the
-    connection opened or its previous response ended, or the connection is closed; and when a
+    connection opened or its previous response ended (a random 50-100 % of it, so that
+    connections opened together by a flood are not all closed, and reopened, in the same
+    instant), or the connection is closed; and when a
     connection beyond ``max_connections`` arrives, one that is waiting for a request is closed to
     make room: the oldest that never completed one, else the one kept alive longest. A connection
     busy with a request is never closed, and a labeller's kept-alive tab outlives a flood of
@@ -457,7 +477,8 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
 
         def _arm(self):
             self._disarm()
-            (kept if self._answered else fresh)[self] = self.loop.call_later(request_timeout, self._timed_out)
+            delay = request_timeout * random.uniform(0.5, 1.0)
+            (kept if self._answered else fresh)[self] = self.loop.call_later(delay, self._timed_out)
 
         def _disarm(self):
             timer = fresh.pop(self, None) or kept.pop(self, None)
@@ -470,7 +491,7 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
             self.transport.abort()
 
         def _timed_out(self):
-            _log.info("closed a connection that sent no complete request in %.3g s", request_timeout)
+            _log.info("closed a connection that sent no complete request in time (%.3g s at most)", request_timeout)
             self._close()
 
         def data_received(self, data):
@@ -512,8 +533,9 @@ def server_config(
 
     Keyword Args:
         request_timeout: seconds a connection has to deliver a complete request (head and body),
-            from when it opens or its previous response ends; then it is closed. uvicorn itself
-            has no such timeout (see ``docs/human.md``, "Under load").
+            from when it opens or its previous response ends; then it is closed (after a random
+            50-100 % of it: a flood's connections do not all expire at once). uvicorn itself has
+            no such timeout (see ``docs/human.md``, "Under load and hostile clients").
         timeout_keep_alive: seconds an idle kept-alive connection is held after a response (uvicorn's).
         max_connections: open connections at most; beyond it the connection idle longest is closed.
             Default: 2048, or fewer when the file-descriptor soft limit is low: the limit less
