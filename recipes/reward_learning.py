@@ -21,6 +21,7 @@ from torchrl_annopref import (
     make_reward_optimizer,
 )
 from torchrl_annopref.human import HumanTeacher
+from torchrl_annopref.seeding import spawn_seeds
 from torchrl_annopref.teachers import RandomMarks, load_expert_critic
 
 METHODS = ("annopref", "pebble", "sac")
@@ -45,10 +46,13 @@ def keep_freed_memory() -> bool:
 
 
 def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int):
-    """The ensemble, its loss (the PEBBLE loss for ``method=pebble``) and its optimiser."""
+    """The ensemble, its loss (the PEBBLE loss for ``method=pebble``) and its optimiser; their
+    random streams are children of ``seed``."""
     rcfg = cfg.reward
+    seeds = spawn_seeds(seed, "reward_model", "reward_loss")
     ensemble = RewardModelEnsemble(
-        obs_dim, act_dim, num_members=rcfg.num_members, num_cells=rcfg.num_cells, depth=rcfg.depth, seed=seed
+        obs_dim, act_dim, num_members=rcfg.num_members, num_cells=rcfg.num_cells, depth=rcfg.depth,
+        seed=seeds["reward_model"],
     )
     annotated = cfg.method == "annopref"
     loss = AnnotatedPreferenceLoss(
@@ -62,7 +66,7 @@ def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int):
         logits=rcfg.logits,
         explanation=rcfg.explanation,
         structural_scope=rcfg.structural_scope,
-        generator=torch.Generator().manual_seed(seed + 1),
+        generator=torch.Generator().manual_seed(seeds["reward_loss"]),
     )
     optimizer = make_reward_optimizer(loss, lr=rcfg.lr, betas=tuple(rcfg.betas), weight_decay=rcfg.weight_decay)
     return ensemble, loss, optimizer
@@ -73,7 +77,7 @@ def make_explanation_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
 
     ``feedback.oracle``: ``auto`` (``ig`` when ``feedback.expert_path`` is set, else
     ``ground_truth``), ``ground_truth``, ``ig``, ``random`` (ground-truth counts at
-    random steps: the random-marks control) or ``none``.
+    random steps: the random-marks control) or ``none``. Its random streams are children of ``seed``.
     """
     fcfg = cfg.feedback
     kind = fcfg.oracle
@@ -85,20 +89,21 @@ def make_explanation_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
         fraction=fcfg.marks.fraction, max_marks=fcfg.marks.max_marks, num_spans=fcfg.marks.num_spans,
         miss_prob=fcfg.marks.miss_prob, stray_prob=fcfg.marks.stray_prob,
     )
+    seeds = spawn_seeds(seed, "oracle", "random_marks")
     if kind == "ig":
         if not fcfg.expert_path:
             raise ValueError("feedback.oracle=ig needs feedback.expert_path (train one with recipes/train_expert.py).")
         critic = load_expert_critic(fcfg.expert_path, observation_dim=obs_dim, action_dim=act_dim, env_name=cfg.env.name)
-        return IntegratedGradientsOracle(critic, restrictions, seed=seed)
+        return IntegratedGradientsOracle(critic, restrictions, seed=seeds["oracle"])
     if kind in ("ground_truth", "random"):
-        oracle = GroundTruthOracle(restrictions, seed=seed)
+        oracle = GroundTruthOracle(restrictions, seed=seeds["oracle"])
         if kind == "random":
-            return nn.Sequential(oracle, RandomMarks(seed=seed + 1))
+            return nn.Sequential(oracle, RandomMarks(seed=seeds["random_marks"]))
         return oracle
     raise ValueError(f"feedback.oracle must be one of {ORACLES}; got {kind!r}.")
 
 
-def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer):
+def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer, seed: int):
     """A B-Pref :class:`~torchrl_annopref.ScriptedTeacher` by preset name, or, for
     ``feedback.teacher=human``, a :class:`~torchrl_annopref.human.HumanTeacher` serving
     ``run_dir`` to ``python -m torchrl_annopref.human RUN_DIR``; its labels go into
@@ -109,28 +114,30 @@ def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer):
             run_dir, env_name=cfg.env.name, wait=fcfg.human.wait, timeout=fcfg.human.timeout,
             min_labels=fcfg.human.min_labels, poll_interval=fcfg.human.poll_interval, buffer=preference_buffer,
         )
-    return ScriptedTeacher.from_preset(fcfg.teacher, seed=cfg.seed)
+    return ScriptedTeacher.from_preset(fcfg.teacher, seed=seed)
 
 
 def make_feedback(cfg, run_dir, loss: AnnotatedPreferenceLoss, optimizer, replay_buffer, reward_transform,
                   episode_steps: int, obs_dim: int, act_dim: int) -> PreferenceFeedback:
     """PEBBLE's feedback rounds as ``cfg.feedback`` sets them: a :class:`~torchrl_annopref.PreferenceFeedback`.
 
+    The pool, the teacher, the oracle and the component draw from children of ``cfg.seed``.
     The first round is due after the seed and state-entropy steps; the labels are kept in
     ``run_dir/preferences``; ``feedback.teacher=human`` serves the queries to the labelling app,
     whose clips need the physics states the pool then keeps, and whose people mark steps themselves.
     """
     fcfg, human = cfg.feedback, cfg.feedback.teacher == "human"
+    seeds = spawn_seeds(cfg.seed, "query_pool", "teacher", "explanations", "feedback")
     preferences = PreferenceBuffer(fcfg.max, path=Path(run_dir) / "preferences")
-    pool = TrajectoryBuffer(fcfg.max_episodes, fcfg.segment_length, reward_key=("next", "env_reward"), seed=cfg.seed,
-                            extra_keys=["physics"] if human else ())
+    pool = TrajectoryBuffer(fcfg.max_episodes, fcfg.segment_length, reward_key=("next", "env_reward"),
+                            seed=seeds["query_pool"], extra_keys=["physics"] if human else ())
     return PreferenceFeedback(
-        pool, loss, preferences, make_teacher(cfg, run_dir, preferences),
-        oracle=None if human else make_explanation_oracle(cfg, obs_dim, act_dim, cfg.seed),
+        pool, loss, preferences, make_teacher(cfg, run_dir, preferences, seeds["teacher"]),
+        oracle=None if human else make_explanation_oracle(cfg, obs_dim, act_dim, seeds["explanations"]),
         optimizer=optimizer, replay_buffer=replay_buffer, reward_transform=reward_transform,
         start_frames=cfg.collector.init_random_frames + cfg.collector.unsup_frames, every=fcfg.every,
         max_queries=fcfg.max, per_round=fcfg.per_round, selection=fcfg.selection,
         first_selection=fcfg.first_selection, large_batch=fcfg.large_batch, max_episode_steps=episode_steps,
         batch_size=cfg.reward.batch_size, max_epochs=cfg.reward.max_epochs,
-        target_accuracy=cfg.reward.target_accuracy, seed=cfg.seed,
+        target_accuracy=cfg.reward.target_accuracy, seed=seeds["feedback"],
     )

@@ -41,6 +41,7 @@ from metrics import MetricsLog
 from reward_learning import keep_freed_memory, make_feedback, make_reward_learning
 from sac_agent import SACAgent
 from torchrl_annopref import ResetCritic, StateEntropyReward
+from torchrl_annopref.seeding import spawn_seeds
 
 
 def run(cfg: DictConfig) -> dict:
@@ -86,7 +87,8 @@ def run(cfg: DictConfig) -> dict:
         state = checkpointer.load(cfg, agent, entropy_reward, feedback, replay_buffer)
         torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
     if state["random_return"] is None:
-        state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps, cfg.seed)
+        state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps,
+                                                      spawn_seeds(cfg.seed, "random_policy")["random_policy"])
     torchrl_logger.info(f"a uniformly random policy's true return: {state['random_return']:.1f} "
                         f"({cfg.eval.episodes} episodes, the reference for eval/return)")
 

@@ -24,6 +24,7 @@ from sac_agent import SACAgent  # noqa: E402
 from sac_annopref import run  # noqa: E402
 
 from torchrl_annopref import PreferenceBuffer, ResetCritic, RewardModelTransform  # noqa: E402
+from torchrl_annopref.seeding import spawn_seeds  # noqa: E402
 
 # walker-walk with an action repeat of 20: episodes of 50 steps, so a few hundred steps hold several.
 TINY = [
@@ -113,7 +114,7 @@ def test_tiny_run(tmp_path, method):
     assert torch.isfinite(torch.tensor(summary["eval/return"]))
     cfg = tiny_cfg(tmp_path)
     assert summary["random/return"] == random_policy_return(cfg.env, cfg.eval.episodes, max_episode_steps(cfg.env),
-                                                            seed=cfg.seed)
+                                                            seed=spawn_seeds(cfg.seed, "random_policy")["random_policy"])
     header, *rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert "eval/return" in header and len(rows) >= 3
     if method == "sac":
@@ -138,6 +139,25 @@ def test_with_reward_standardize_sac_sees_the_final_reward_standardised_by_the_b
     # Every transition, stored before the last reward update (relabelled) or after it (written by the env):
     torch.testing.assert_close(stored["next", "reward"], (raw - stats["reward_loc"]) / stats["reward_scale"],
                                rtol=1e-4, atol=1e-5)
+
+
+def test_the_reward_learning_parts_draw_from_independent_streams(tmp_path):
+    from reward_learning import make_feedback
+
+    cfg = tiny_cfg(tmp_path)
+    ensemble, loss, optimizer = make_reward_learning(*env_dims(cfg.env), cfg, cfg.seed)
+    feedback = make_feedback(cfg, tmp_path, loss, optimizer, None, RewardModelTransform(ensemble), 50, *env_dims(cfg.env))
+    generators = {"loss": loss.generator, "pool": feedback.query_pool.generator, "teacher": feedback.teacher.generator,
+                  "oracle": feedback.oracle.generator, "feedback": feedback.generator}
+    draws = {name: torch.rand(4, generator=torch.Generator().set_state(g.get_state())) for name, g in generators.items()}
+    firsts = [tuple(d.tolist()) for d in draws.values()]
+    assert len(set(firsts)) == len(firsts)  # no two parts draw the same numbers
+    seeds = spawn_seeds(cfg.seed, "query_pool", "teacher", "explanations", "feedback")
+    assert feedback.generator.initial_seed() == seeds["feedback"]
+    # the same root seed gives the same streams
+    again = make_feedback(tiny_cfg(tmp_path / "again"), tmp_path / "again", loss, optimizer, None,
+                          RewardModelTransform(ensemble), 50, *env_dims(cfg.env))
+    assert torch.equal(again.teacher.generator.get_state(), feedback.teacher.generator.get_state())
 
 
 def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
