@@ -340,6 +340,8 @@ def test_integrated_gradients_options_reach_captum():
     expected = integrated_gradients(critic, x, n_steps=32).abs().sum((-2, -1)).reshape(2, 2, 3)  # both segments at once
     assert torch.equal(scores, expected)
     two = IntegratedGradientsOracle(critic, n_steps=2, method="riemann_left").step_scores(td)
+    assert torch.equal(two, integrated_gradients(critic, x, n_steps=2, method="riemann_left").abs().sum((-2, -1))
+                       .reshape(2, 2, 3))
     assert not torch.allclose(two, scores, atol=1e-4)
 
 
@@ -397,6 +399,8 @@ def test_oracle_draws_only_what_it_needs_from_its_generator():
 
 def test_ground_truth_scores_are_centred_on_each_pairs_mean():
     td = queries(n=4, T=6, preference=[1.0, 0.0, 0.5, 1.0])
+    for i, s in enumerate(("segment_0", "segment_1")):  # pairs and segments at different reward levels
+        td[s, "env_reward"] += torch.tensor([0.0, 2.0, -1.0, 5.0])[:, None] + i
     scores = GroundTruthOracle().step_scores(td)
     for n, y in enumerate([1.0, 0.0, 0.5, 1.0]):
         r0, r1 = td["segment_0", "env_reward"][n], td["segment_1", "env_reward"][n]
@@ -445,6 +449,16 @@ def test_random_marks_place_each_segments_mark_uniformly_and_independently():
     # consecutive rows are independent: the pair of positions is uniform over T * T
     pairs = torch.bincount(position[0::2] * T + position[1::2], minlength=T * T).float() / (n // 2)
     assert (pairs - 1 / T**2).abs().max() < 4.5 * math.sqrt((1 / T**2) / (n // 2))
+
+
+def test_random_marks_of_a_single_query_move_uniformly():
+    # one query at a time (N = 1): the step order is drawn per row, whatever the batch size
+    td = TensorDict({s: {"explanation": torch.zeros(1, 8, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
+                     for s in ("segment_0", "segment_1")}, batch_size=[1])
+    marks = RandomMarks(seed=2)
+    position = torch.stack([marks(td.clone())["segment_1", "explanation"][0].float().argmax() for _ in range(800)])
+    counts = torch.bincount(position, minlength=8).float() / 800
+    assert (counts - 1 / 8).abs().max() < 4.5 * math.sqrt((1 / 8) * (7 / 8) / 800)
 
 
 def test_spans_in_double_precision_resolve_differences_below_float32():
