@@ -213,10 +213,14 @@ def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: flo
                                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
                     assert holder.stdout.readline().strip() == "ready"
                     # connected on the client's side; wait until the server has accepted them too
-                    wait_until = time.time() + 30
-                    while _proc_stats(server.pid)["server_fds"] < min(idle, max_connections or 2048) and \
-                            time.time() < wait_until:
-                        time.sleep(0.05)
+                    # (all of them, or as many as its cap keeps: the count stops growing)
+                    seen, steady, wait_until = -1, 0, time.time() + 30
+                    while steady < 5 and time.time() < wait_until:
+                        fds = _proc_stats(server.pid)["server_fds"]
+                        if fds >= idle:
+                            break
+                        seen, steady = fds, steady + 1 if fds == seen else 0
+                        time.sleep(0.1)
                     time.sleep(0.5)
                 outs = [{"latency": [], "at": [], "errors": [], "ran_out": False} for _ in range(labellers)]
                 end = time.perf_counter() + seconds

@@ -240,12 +240,16 @@ def test_label_answered_while_idle_connections_flood_past_the_cap(queue, qids):
 
 @pytest.mark.slow
 def test_label_p99_with_1000_idle_connections(tmp_path):
-    """The benchmark's goal at full size (about 40 s): 1,000 idle connections held, label p99 < 100 ms."""
+    """The benchmark's goal at full size (about 80 s): 1,000 idle connections held open, kept so by
+    reopening what the server closes; 4 labellers at one answer per second each get every label in,
+    p99 under 100 ms (the documented figure; 250 here, for a machine shared with other jobs)."""
     from benchmarks.bench_human_load import run_benchmark
 
-    result = run_benchmark(tmp_path, labellers=4, idle=1000, seconds=4.0)
-    assert result["with idle"]["errors"] == 0 and result["with idle"]["held"] >= 990
-    assert result["with idle"]["p99_ms"] < 250, result  # 100 ms is the documented goal; slack for a shared box
+    result = run_benchmark(tmp_path, labellers=4, idle=1000, seconds=10.0, rounds=2, pause=1.0)
+    idle = result["with idle"]
+    assert idle["errors"] == 0 and idle["held"] >= 990 and idle["reopened"] > 0, idle
+    assert idle["labels"] >= 0.8 * result["no idle"]["labels"], result
+    assert idle["p99_ms"] < 250, result
 
 
 # -- the log under a flood ---------------------------------------------------------------------
