@@ -170,7 +170,12 @@ def read_metrics(path: Path, run: Run) -> None:
 def method_label(cfg: dict) -> str:
     """The run's method; for ``method=annopref`` named after its loss variant or control, so the
     variants of docs/results.md are told apart (``structural-only``, ``annopref-contribution``,
-    ``+random-marks``)."""
+    ``+random-marks``); `` (standardized reward)`` where SAC saw the standardised learned reward."""
+    suffix = " (standardized reward)" if cfg.get("reward.standardize") and cfg["method"] != "sac" else ""
+    return _loss_label(cfg) + suffix
+
+
+def _loss_label(cfg: dict) -> str:
     method = str(cfg["method"])
     if method != "annopref":
         return method

@@ -350,6 +350,10 @@ def test_wandb_sweep_runs_the_same_grid():
     ({"method": "annopref", "reward.explanation": "contribution", "feedback.oracle": "random"},
      "annopref-contribution+random-marks"),
     ({"method": "annopref", "feedback.oracle": "random"}, "annopref+random-marks"),
+    ({"method": "annopref", "reward.explanation": "contribution", "reward.standardize": True},
+     "annopref-contribution (standardized reward)"),
+    ({"method": "pebble", "reward.standardize": True}, "pebble (standardized reward)"),
+    ({"method": "sac", "reward.standardize": True}, "sac"),
 ])
 def test_loss_variants_and_controls_get_their_own_label(overrides, label):
     cfg = {"reward.annotation_coef": 0.25, "reward.structural_scope": "annotated", "reward.explanation": "saliency",
