@@ -46,7 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 IDLE_PAYLOADS = {
     "nothing": b"",
     "head": b"GET /api/status HTTP/1.1\r\nHost: localhost\r\n",
-    "body": b"POST /api/undo HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nContent-Length: 64\r\n\r\n{",
+    "body": b"POST /api/undo HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+            b"Content-Length: 64\r\n\r\n{",
 }
 
 
@@ -304,8 +305,9 @@ def main(argv=None) -> None:
           f"{f'; {args.pause:g} s pause after each answer' if args.pause else ''}")
     with tempfile.TemporaryDirectory(dir="/dev/shm" if args.tmpfs else None) as tmp:
         res = run_benchmark(tmp, labellers=args.labellers, idle=args.idle, seconds=args.seconds, rounds=args.rounds,
-                            idle_mode=args.idle_mode, pause=args.pause, plain=args.plain_uvicorn, server_fd_limit=args.server_fd_limit,
-                            max_connections=args.max_connections, request_timeout=args.request_timeout)
+                            idle_mode=args.idle_mode, pause=args.pause, plain=args.plain_uvicorn,
+                            server_fd_limit=args.server_fd_limit, max_connections=args.max_connections,
+                            request_timeout=args.request_timeout)
     a, b = res["no idle"], res["with idle"]
     rows = [("labels/s", "labels_per_s", "{:.1f}"), ("label POST p50 (ms)", "p50_ms", "{:.1f}"),
             ("label POST p99 (ms)", "p99_ms", "{:.1f}"), ("label POST max (ms)", "max_ms", "{:.1f}"),

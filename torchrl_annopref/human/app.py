@@ -22,8 +22,9 @@ host (else 403): a form or a script on another site cannot label or undo.
 :func:`server_config` is the uvicorn configuration to serve the app with (and
 :func:`run_server` runs it, as the command line does): every
 connection must deliver a complete request within ``request_timeout`` seconds,
-at most ``max_connections`` are open at a time (the one idle longest is closed
-to make room), and the server's log is rate-limited (:class:`RateLimitFilter`).
+at most ``max_connections`` are open at a time (one waiting for a request is
+closed to make room, those never answered first), and the server's log is
+rate-limited (:class:`RateLimitFilter`).
 """
 
 from __future__ import annotations
