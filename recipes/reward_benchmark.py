@@ -515,6 +515,12 @@ def plot_labels_curves(rows, conditions, tasks, path: Path) -> None:
     plt.close(fig)
 
 
+def _results_of(command: str) -> list[str]:
+    """The arguments of a benchmark command that decide its results (not ``--workers``)."""
+    words = command.replace("--workers=", "--workers ").split()
+    return [w for i, w in enumerate(words) if w != "--workers" and (i == 0 or words[i - 1] != "--workers")]
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--grid", choices=sorted(GRIDS), default="default")
@@ -548,7 +554,7 @@ def main(argv=None) -> None:
     else:
         given = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--resume"]
         command = " ".join(["python recipes/reward_benchmark.py", *given])
-        if args.resume and command_file.exists() and command_file.read_text() != command:
+        if args.resume and command_file.exists() and _results_of(command_file.read_text()) != _results_of(command):
             parser.error(f"--resume: {args.out} holds the results of `{command_file.read_text()}`, not of `{command}`")
         args.out.mkdir(parents=True, exist_ok=True)
         command_file.write_text(command)

@@ -216,3 +216,10 @@ def test_a_resumed_grid_keeps_its_rows_and_runs_only_the_missing_jobs(tmp_path):
     assert sorted((r["condition"], r["seed"]) for r in stored) == [("contribution", 0), ("contribution", 1),
                                                                     ("pebble", 0), ("pebble", 1)]
     assert len(rows) == 4 and rows[0]["accuracy"] == pytest.approx(first[0]["accuracy"])
+
+
+def test_resume_refuses_another_grid_but_not_another_worker_count():
+    assert rb._results_of("python recipes/reward_benchmark.py --grid protocol --workers 1 --out x") == \
+        rb._results_of("python recipes/reward_benchmark.py --grid protocol --workers=2 --out x")
+    assert rb._results_of("python recipes/reward_benchmark.py --grid protocol --out x") != \
+        rb._results_of("python recipes/reward_benchmark.py --grid protocol --paper-model --out x")
