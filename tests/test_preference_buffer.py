@@ -482,3 +482,173 @@ def test_query_ids_are_stored_only_when_distinct_new_strings(ids):
         with pytest.raises((TypeError, ValueError), match="query_ids|already stored"):
             buf.extend(make_queries(2, seed=1), query_ids=ids)
         assert buf.query_ids == ["a"]
+
+
+# -- the index's values, the data file's layout and the boundaries, with their exact messages -------------
+def _problem(path: Path, file: str, problem: str) -> str:
+    """The whole message a damaged store raises: the file, the problem, what was (not) done."""
+    return (f"{path / file} {problem}. The PreferenceBuffer was not loaded and nothing was changed: "
+            "restore the file, or move the folder away to start a new store.")
+
+
+SCHEMA = {"segment_length": 6, "observation_dim": 4, "action_dim": 2, "env_reward": False}
+BAD_INDEX = [  # (what the index records, the exact problem)
+    ({"length": True}, "has length=True, expected int"),
+    ({"capacity": 2.5}, "has capacity=2.5, expected int"),
+    ({"data_sha256": 7}, "has data_sha256=7, expected str or NoneType"),
+    ({"format": True}, "has format True; this version of torchrl-annopref reads formats 1 and 2 (was it written by a newer one?)"),
+    ({"length": -1}, "records length -1 and capacity 10"),
+    ({"capacity": 0, "length": 0, "schema": None, "data": None}, "records length 0 and capacity 0"),
+    ({"schema": None}, "records 3 rows but no schema"),
+    ({"length": 0, "data": None}, "records 0 rows but a schema"),
+    ({"schema": {**SCHEMA, "segment_length": 0}}, "has the schema {'segment_length': 0, 'observation_dim': 4, 'action_dim': 2, "
+     "'env_reward': False}, expected positive ints"),
+    ({"schema": {**SCHEMA, "env_reward": 0}}, "has the schema {'segment_length': 6, 'observation_dim': 4, 'action_dim': 2, "
+     "'env_reward': 0}, expected positive ints"),
+    ({"data": None}, "names the data file None for 3 rows"),
+]
+
+
+@pytest.mark.parametrize("change, problem", BAD_INDEX, ids=[str(c[0]) for c in BAD_INDEX])
+def test_an_index_with_a_wrong_value_is_refused_with_the_whole_message(tmp_path, change, problem):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    path = tmp_path / "b"
+    PreferenceBuffer(10, path=path).extend(make_queries(3), query_ids=["a", "b", "c"])
+    _rewrite_index(path, {**_index(path), **change})
+    before = snapshot(path)
+    with pytest.raises(PreferenceStoreError) as raised:
+        PreferenceBuffer.load(path)
+    message = str(raised.value)
+    if problem.endswith("expected positive ints"):  # the key list that follows is not pinned (see docs/mutation_testing.md)
+        assert message.startswith(f"{path / 'preference_buffer.json'} {problem} ")
+        assert message.endswith(_problem(path, "preference_buffer.json", "")[len(str(path / "preference_buffer.json")) + 1:])
+    else:
+        assert message == _problem(path, "preference_buffer.json", problem)
+    assert snapshot(path) == before
+
+
+class _NotATensor:  # anything torch.load(weights_only=True) must refuse to unpickle
+    pass
+
+
+BAD_DATA = [  # (how the data file's content is changed, checksums made to match; the exact problem)
+    (lambda c: c.__setitem__("extra", 1), "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')"),
+    (lambda c: c.__setitem__("tensors", [1]), "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')"),
+    (lambda c: c.__setitem__("query_ids", ("a", "b", "c")), "holds query ids that are not 3 strings or None"),
+    (lambda c: c.__setitem__("query_ids", ["a", "", None]), "holds query ids that are not 3 strings or None"),
+    (lambda c: c.__setitem__("query_ids", ["a", "b", "a"]), "holds a query id twice"),
+    (lambda c: c.__setitem__("query_ids", ["a", _NotATensor(), None]), "cannot be read by torch.load (UnpicklingError)"),
+    (_set_tensor("preference", [0.0, 1.0, 1.0]), "holds 'preference' as list, expected torch.float32"),
+    (_set_tensor("annotated", torch.tensor(True)), "holds 'annotated' with shape (), but preference_buffer.json records 3 rows"),
+    (_set_tensor("preference", torch.tensor([0.0, 0.7, 1.0])),
+     "holds values a PreferenceBuffer refuses: 'preference' must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got [0.699999988079071]"),
+]
+
+
+@pytest.mark.parametrize("mutate, problem", BAD_DATA, ids=[c[1][:40] + str(i) for i, c in enumerate(BAD_DATA)])
+def test_a_data_file_with_a_wrong_layout_is_refused_with_the_whole_message(tmp_path, mutate, problem):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    path = tmp_path / "b"
+    PreferenceBuffer(10, path=path).extend(make_queries(3), query_ids=["a", "b", "c"])
+    meta = _index(path)  # _rewrite_data, but with torch.save's pickler for the object that is no tensor
+    content = torch.load(path / meta["data"], weights_only=True)
+    mutate(content)
+    data = io.BytesIO()
+    torch.save(content, data)
+    (path / meta["data"]).write_bytes(data.getvalue())
+    _rewrite_index(path, {**meta, "data_bytes": len(data.getvalue()), "data_sha256": hashlib.sha256(data.getvalue()).hexdigest()})
+    before = snapshot(path)
+    with pytest.raises(PreferenceStoreError) as raised:
+        PreferenceBuffer(10, path=path)
+    assert str(raised.value) == _problem(path, "labels-00000001.pt", problem)
+    assert snapshot(path) == before
+
+
+def test_the_smallest_and_fullest_stores_load_exactly(tmp_path):
+    empty = PreferenceBuffer(3)
+    empty.save(tmp_path / "empty")  # an empty store: no data file, length 0, no schema
+    assert sorted(p.name for p in (tmp_path / "empty").iterdir()) == ["preference_buffer.json"]
+    assert {k: v for k, v in _index(tmp_path / "empty").items() if k != "meta_sha256"} == {
+        "format": 2, "capacity": 3, "length": 0, "schema": None, "data": None, "data_bytes": 0, "data_sha256": None}
+    loaded = PreferenceBuffer.load(tmp_path / "empty")
+    assert len(loaded) == 0 and loaded.segment_length is None and loaded.num_annotated == 0 and loaded.query_ids == []
+    one = PreferenceBuffer(1, path=tmp_path / "one")  # capacity 1, filled, one step per segment
+    q = make_queries(1, T=1)
+    one.extend(q, query_ids=["only"])
+    again = PreferenceBuffer(1, path=tmp_path / "one")
+    assert _equal(again[:], q) and again.query_ids == ["only"] and again.segment_length == 1
+    with pytest.raises(ValueError, match=r"^PreferenceBuffer is full: 1 of 1 queries stored, cannot add 1 more\. Create a larger buffer\.$"):
+        again.extend(make_queries(1, T=1, seed=1))
+    full = PreferenceBuffer(4, path=tmp_path / "full")
+    full.extend(make_queries(4))  # exactly to capacity: allowed
+    assert len(PreferenceBuffer(4, path=tmp_path / "full")) == 4
+    old = make_queries(1)
+    write_format_1(tmp_path / "v1", old, 5)  # a format-1 store of one row
+    assert _equal(PreferenceBuffer.load(tmp_path / "v1")[:], old)
+
+
+def test_each_save_writes_the_next_data_file_its_checksums_and_removes_the_previous_one(tmp_path):
+    path = tmp_path / "b"
+    buf = PreferenceBuffer(10, path=path)
+    for i in range(3):
+        buf.extend(make_queries(1, seed=i), query_ids=[f"q{i}"])
+    assert sorted(p.name for p in path.iterdir()) == ["labels-00000003.pt", "preference_buffer.json"]
+    meta, blob = _index(path), (path / "labels-00000003.pt").read_bytes()
+    content = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    assert content == {"format": 2, "capacity": 10, "length": 3, "schema": SCHEMA, "data": "labels-00000003.pt",
+                       "data_bytes": len(blob), "data_sha256": hashlib.sha256(blob).hexdigest()}
+    assert meta["meta_sha256"] == hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    stored = torch.load(io.BytesIO(blob), weights_only=True)
+    assert stored["query_ids"] == ["q0", "q1", "q2"]
+    assert torch.equal(stored["tensors"]["segment_1/action"], buf[:]["segment_1", "action"])
+
+
+def test_the_stored_files_get_the_users_umask(tmp_path):
+    import os
+
+    umask = os.umask(0o022)
+    try:
+        buf = PreferenceBuffer(10, path=tmp_path / "b")
+        buf.extend(make_queries(1))
+        buf.extend(make_queries(1, seed=1))  # the in-place path too
+        modes = {p.name: p.stat().st_mode & 0o777 for p in (tmp_path / "b").iterdir()}
+    finally:
+        os.umask(umask)
+    assert modes == {"labels-00000002.pt": 0o644, "preference_buffer.json": 0o644}
+
+
+def test_sample_and_iterate_follow_the_generator_and_the_order(tmp_path):
+    buf = PreferenceBuffer(10)
+    q = make_queries(7)
+    buf.extend(q)
+    expected = torch.randint(7, (5,), generator=torch.Generator().manual_seed(3))
+    assert _equal(buf.sample(5, generator=torch.Generator().manual_seed(3)), q[expected])
+    order = torch.randperm(7, generator=torch.Generator().manual_seed(4))
+    assert _equal(torch.cat(list(buf.iterate(3, generator=torch.Generator().manual_seed(4)))), q[order])
+    assert _equal(torch.cat(list(buf.iterate(3, shuffle=False))), q)
+    with pytest.raises(RuntimeError, match=r"^cannot sample from an empty PreferenceBuffer\.$"):
+        PreferenceBuffer(3).sample(2)
+
+
+def test_fsync_tree_fsyncs_every_file_then_its_folder(tmp_path, monkeypatch):
+    import os
+
+    from torchrl_annopref.data.durable import fsync_tree
+
+    (tmp_path / "tree" / "inner").mkdir(parents=True)
+    for name in ("a.bin", "inner/b.bin", "inner/c.bin"):
+        (tmp_path / "tree" / name).write_bytes(b"x")
+    synced, real_fsync = [], os.fsync
+
+    def recording_fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    fsync_tree(tmp_path / "tree")
+    tree = tmp_path / "tree"
+    assert sorted(synced) == sorted(str(p) for p in [tree, tree / "a.bin", tree / "inner", tree / "inner/b.bin", tree / "inner/c.bin"])
+    assert synced.index(str(tree / "inner")) > max(synced.index(str(tree / "inner" / n)) for n in ("b.bin", "c.bin"))
+    assert synced[-1] == str(tree)  # the top folder last, once everything in it is durable
