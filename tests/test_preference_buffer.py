@@ -240,7 +240,7 @@ def test_save_refuses_a_folder_that_holds_something_else(tmp_path):
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     buf = PreferenceBuffer(5)
     buf.extend(make_queries(1))
-    with pytest.raises(ValueError, match="holds no PreferenceBuffer.*refusing to write over it"):
+    with pytest.raises(ValueError, match=r"mine exists and holds no PreferenceBuffer \(preference_buffer.json is missing\): refusing to write over it; give another path\.$"):
         buf.save(tmp_path / "mine")
     assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
     (tmp_path / "empty").mkdir()
@@ -652,3 +652,29 @@ def test_fsync_tree_fsyncs_every_file_then_its_folder(tmp_path, monkeypatch):
     assert sorted(synced) == sorted(str(p) for p in [tree, tree / "a.bin", tree / "inner", tree / "inner/b.bin", tree / "inner/c.bin"])
     assert synced.index(str(tree / "inner")) > max(synced.index(str(tree / "inner" / n)) for n in ("b.bin", "c.bin"))
     assert synced[-1] == str(tree)  # the top folder last, once everything in it is durable
+
+
+def test_write_file_writes_every_byte_when_the_kernel_takes_a_few_at_a_time(tmp_path, monkeypatch):
+    import os
+
+    from torchrl_annopref.data.durable import write_file
+
+    calls, real_write = [], os.write
+
+    def short_write(fd, data):  # a pipe, a signal or a full disk may write fewer bytes than asked
+        calls.append(len(data))
+        assert len(calls) < 100, "write_file keeps rewriting the same bytes"
+        return real_write(fd, bytes(data[:7]))
+
+    monkeypatch.setattr(os, "write", short_write)
+    write_file(tmp_path / "f", bytes(range(50)))
+    monkeypatch.undo()
+    assert (tmp_path / "f").read_bytes() == bytes(range(50)) and calls == [50, 43, 36, 29, 22, 15, 8, 1]
+
+
+def test_repr_names_the_size_capacity_and_schema():
+    buf = PreferenceBuffer(5)
+    assert repr(buf) == "PreferenceBuffer(len=0, capacity=5, schema=None)"
+    buf.extend(make_queries(2, T=3))
+    assert repr(buf) == ("PreferenceBuffer(len=2, capacity=5, schema={'segment_length': 3, 'observation_dim': 4, "
+                         "'action_dim': 2, 'env_reward': False})")
