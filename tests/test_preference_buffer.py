@@ -293,7 +293,8 @@ DAMAGED = [  # (what is damaged, how, the error's file, its message)
     ("index a list", lambda p: (p / "preference_buffer.json").write_text("[2]"), "preference_buffer.json",
      "holds a JSON list, not an object"),
     ("index edited", lambda p: (p / "preference_buffer.json").write_text(
-        json.dumps({**_index(p), "length": 2})), "preference_buffer.json", r"does not match its own sha256"),
+        json.dumps({**_index(p), "length": 2})), "preference_buffer.json",
+     r"does not match its own sha256 \(meta_sha256\): it was changed after it was written\. The PreferenceBuffer"),
     ("index of a newer format", lambda p: _rewrite_index(p, {**_index(p), "format": 3}), "preference_buffer.json",
      "has format 3; this version of torchrl-annopref reads formats 1 and 2"),
     ("index lacks a key", lambda p: _rewrite_index(p, {k: v for k, v in _index(p).items() if k != "capacity"}),
@@ -360,7 +361,7 @@ DAMAGED_FORMAT_1 = [
     ("preferences truncated to 0 bytes", lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(b""),
      "replay_buffer/storage/preference.memmap", r"is 0 bytes, expected 40 \(torch.float32 \[10\]\): truncated"),
     ("observations missing", lambda p: (p / "replay_buffer/storage/segment_1/observation.memmap").unlink(),
-     "replay_buffer/storage/segment_1/observation.memmap", "is missing"),
+     "replay_buffer/storage/segment_1/observation.memmap", r"observation\.memmap is missing\. The PreferenceBuffer"),
     ("preferences random bytes", lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(
         torch.tensor([0.5, 1e25, 3.0] + [0.0] * 7).numpy().tobytes()),
      "replay_buffer/storage", r"'preference' must be 0, 0.5 or 1.*e\+24"),
@@ -678,3 +679,45 @@ def test_repr_names_the_size_capacity_and_schema():
     buf.extend(make_queries(2, T=3))
     assert repr(buf) == ("PreferenceBuffer(len=2, capacity=5, schema={'segment_length': 3, 'observation_dim': 4, "
                          "'action_dim': 2, 'env_reward': False})")
+
+
+def test_format_1_rows_and_dtypes_are_checked_against_the_index(tmp_path):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    full = make_queries(4)
+    write_format_1(tmp_path / "full", full, 4)  # every row of the storage in use
+    assert _equal(PreferenceBuffer(4, path=tmp_path / "full")[:], full)
+    write_format_1(tmp_path / "short", make_queries(3), 3)  # the index records more rows than the storage holds
+    meta = json.loads((tmp_path / "short" / "preference_buffer.json").read_text())
+    (tmp_path / "short" / "preference_buffer.json").write_text(json.dumps({**meta, "capacity": 10, "length": 5}))
+    with pytest.raises(PreferenceStoreError) as raised:
+        PreferenceBuffer(10, path=tmp_path / "short")
+    assert str(raised.value) == _problem(tmp_path / "short", "replay_buffer/storage", "holds (3,) rows, preference_buffer.json records 5")
+    storage_meta = tmp_path / "full" / "replay_buffer" / "storage" / "meta.json"
+    entries = json.loads(storage_meta.read_text())
+    storage_meta.write_text(json.dumps({**entries, "preference": {**entries["preference"], "dtype": "torch.float99"}}))
+    with pytest.raises(PreferenceStoreError) as raised:
+        PreferenceBuffer(4, path=tmp_path / "full")
+    assert str(raised.value) == _problem(tmp_path / "full", "replay_buffer/storage/meta.json", "gives 'preference' the dtype 'torch.float99'")
+
+
+def test_a_first_save_into_new_folders_and_after_a_failed_one(tmp_path, monkeypatch):
+    import os
+
+    nested = tmp_path / "runs" / "seed-0" / "labels"  # folders that do not exist yet are made
+    PreferenceBuffer(5, path=nested).extend(make_queries(1))
+    assert len(PreferenceBuffer(5, path=nested)) == 1
+    real_replace = os.replace
+
+    def killed(source, destination):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(os, "replace", killed)
+    buf = PreferenceBuffer(5, path=tmp_path / "b")
+    with pytest.raises(OSError, match="Input/output"):
+        buf.extend(make_queries(1))
+    left = [p.name for p in tmp_path.iterdir() if p.name.startswith(".b.tmp-")]
+    assert len(left) == 1 and re.fullmatch(r"\.b\.tmp-[0-9a-f]{12}", left[0]) and not (tmp_path / "b").exists()
+    monkeypatch.setattr(os, "replace", real_replace)
+    buf.extend(make_queries(1))  # the next save commits and removes what the failed one left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b", "runs"]
