@@ -721,3 +721,31 @@ def test_a_first_save_into_new_folders_and_after_a_failed_one(tmp_path, monkeypa
     monkeypatch.setattr(os, "replace", real_replace)
     buf.extend(make_queries(1))  # the next save commits and removes what the failed one left
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b", "runs"]
+
+
+def test_refused_input_gets_its_whole_message_and_the_buffer_keeps_float32():
+    buf = PreferenceBuffer(20)
+    buf.extend(make_queries(4), query_ids=["a", "b", "c", "d"])
+    cases = [  # (queries, ids, error, the whole message)
+        ({"preference": torch.zeros(2)}, None, TypeError, "queries must be a TensorDict, got dict."),
+        (make_queries(0), None, ValueError, "queries is empty."),
+        (make_queries(2), "cd", TypeError, "query_ids must be a sequence of strings, got one string."),
+        (make_queries(9), ["a0", "c0", "c0", "d0", "d0", "e0", "e0", "f0", "f0"], ValueError, "query_ids repeat ['c0', 'd0', 'e0']."),
+        (make_queries(4), ["d", "c", "b", "a"], ValueError, "queries ['a', 'b', 'c'] are already stored: a label is stored once."),
+        (_bad(lambda q: q.set(("segment_0", "observation"), torch.zeros(3, 6, 4, dtype=torch.int64))), None, TypeError,
+         "('segment_0', 'observation') must be a floating-point tensor, got dtype torch.int64."),
+        (_bad(lambda q: q.set(("segment_1", "explanation"), torch.zeros(3, 6))), None, TypeError,
+         "('segment_1', 'explanation') must be a bool mask, got dtype torch.float32."),
+        (_bad(lambda q: q.set(("segment_0", "explanation"), torch.zeros(3, 5, dtype=torch.bool))), None, ValueError,
+         "('segment_0', 'explanation') must be [N, T] = [3, 6] (one mark per segment step), got shape (3, 5)."),
+    ]
+    for queries, ids, error, message in cases:
+        with pytest.raises(error) as raised:
+            buf.extend(queries, query_ids=ids)
+        assert str(raised.value) == message
+    assert len(buf) == 4
+    q = make_queries(1, seed=1)
+    q["segment_0", "observation"] = q["segment_0", "observation"].double() / 3  # stored as float32, rounded once
+    buf.extend(q)
+    stored = buf[4:]["segment_0", "observation"]
+    assert stored.dtype == torch.float32 and torch.equal(stored, q["segment_0", "observation"].float())
