@@ -521,11 +521,9 @@ def test_an_index_with_a_wrong_value_is_refused_with_the_whole_message(tmp_path,
     with pytest.raises(PreferenceStoreError) as raised:
         PreferenceBuffer.load(path)
     message = str(raised.value)
-    if problem.endswith("expected positive ints"):  # the key list that follows is not pinned (see docs/mutation_testing.md)
-        assert message.startswith(f"{path / 'preference_buffer.json'} {problem} ")
-        assert message.endswith(_problem(path, "preference_buffer.json", "")[len(str(path / "preference_buffer.json")) + 1:])
-    else:
-        assert message == _problem(path, "preference_buffer.json", problem)
+    if problem.endswith("expected positive ints"):  # the message goes on to name the int keys and the bool one
+        problem += " ['action_dim', 'observation_dim', 'segment_length'] and a bool env_reward"
+    assert message == _problem(path, "preference_buffer.json", problem)
     assert snapshot(path) == before
 
 

@@ -351,7 +351,8 @@ def _read_meta(file: Path) -> dict:
         raise _damaged(file, f"records {length} rows but {'no' if schema is None else 'a'} schema")
     if schema is not None and (set(schema) != set(_SCHEMA_KEYS) or not all(
             type(schema[k]) is t and (t is bool or schema[k] > 0) for k, t in _SCHEMA_KEYS.items())):
-        raise _damaged(file, f"has the schema {schema}, expected positive ints {sorted(_SCHEMA_KEYS)[1:]} and a bool env_reward")
+        raise _damaged(file, f"has the schema {schema}, expected positive ints "
+                       f"{sorted(k for k, t in _SCHEMA_KEYS.items() if t is int)} and a bool env_reward")
     data = meta.get("data")
     if version == 2 and ((data is None) != (length == 0) or (data is not None and not _DATA_RE.match(data))):
         raise _damaged(file, f"names the data file {data!r} for {length} rows")
