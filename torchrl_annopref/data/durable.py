@@ -38,24 +38,24 @@ def write_file(path: str | os.PathLike, data: bytes | memoryview) -> None:
         os.close(fd)
 
 
-def fsync_folder(path: str | os.PathLike) -> None:
-    """fsyncs the folder ``path``, which makes its entries (new files, renames, removals) durable."""
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+def _fsync(path: str | os.PathLike, flags: int = os.O_RDONLY) -> None:
+    fd = os.open(path, flags)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
 
 
+def fsync_folder(path: str | os.PathLike) -> None:
+    """fsyncs the folder ``path``, which makes its entries (new files, renames, removals) durable."""
+    _fsync(path, os.O_RDONLY | os.O_DIRECTORY)
+
+
 def fsync_tree(path: str | os.PathLike) -> None:
     """fsyncs every file and folder under ``path`` (and ``path``): for a folder another library wrote."""
     for folder, _, files in os.walk(path, topdown=False):
         for name in files:
-            fd = os.open(os.path.join(folder, name), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            _fsync(os.path.join(folder, name))
         fsync_folder(folder)
 
 
