@@ -45,6 +45,7 @@ CONDITIONS = sorted(p.stem for p in (RECIPES / "rl_condition").glob("*.yaml"))
 FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", "steps", "minutes", "run_dir"]
 #: (condition, baseline) pairs the report compares, paired by seed.
 COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random"),
+               ("contribution_standardized", "contribution"),
                ("contribution_50labels", "pebble"), ("paper", "pebble")]
 
 

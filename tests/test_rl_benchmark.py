@@ -20,18 +20,21 @@ from metrics import CSV_FIELDS  # noqa: E402
 from test_config_schema import compose_recipe  # noqa: E402
 
 
-def test_the_grid_is_two_tasks_five_conditions_five_seeds_of_50k_steps():
+def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
     tasks, seeds = rlb.sweep_grid()
     assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
-    assert rlb.CONDITIONS == ["contribution", "contribution_50labels", "contribution_random", "paper", "pebble"]
+    assert rlb.CONDITIONS == ["contribution", "contribution_50labels", "contribution_random", "contribution_standardized",
+                              "paper", "pebble"]
 
 
 @pytest.mark.parametrize("condition, expected", [
     ("pebble", {"method": "pebble", "feedback.max": 100}),
     ("contribution", {"method": "annopref", "reward.explanation": "contribution", "reward.structural_coef": 0.0,
-                      "feedback.max": 100, "feedback.oracle": "auto"}),
+                      "feedback.max": 100, "feedback.oracle": "auto", "reward.standardize": False}),
     ("contribution_50labels", {"method": "annopref", "reward.explanation": "contribution", "feedback.max": 50}),
     ("contribution_random", {"method": "annopref", "reward.explanation": "contribution", "feedback.oracle": "random"}),
+    ("contribution_standardized", {"method": "annopref", "reward.explanation": "contribution", "reward.standardize": True,
+                                   "feedback.max": 100}),
     ("paper", {"method": "annopref", "reward.explanation": "saliency", "reward.structural_coef": 0.1}),
 ])
 def test_each_condition_is_the_quick_preset_at_50k_steps_with_its_own_changes(condition, expected, tmp_path):

@@ -1,5 +1,5 @@
 # @package _global_
-# The RL benchmark: does a marked label save labels in RL? 2 tasks x 5 conditions x 5 seeds = 50 runs of
+# The RL benchmark: does a marked label save labels in RL? 2 tasks x 6 conditions x 5 seeds = 60 runs of
 # 50k agent steps at the quick preset's sizes (action repeat 4, 256x2 SAC nets, a 3 x 2x128 reward ensemble),
 # 100 labels in rounds of 20 (50 for contribution_50labels), oracle teacher.
 #   python recipes/rl_benchmark.py                                                # on this machine, 2 runs at a time
@@ -26,7 +26,7 @@ hydra:
   sweeper:
     params:
       env.name: walker-walk,cheetah-run
-      +rl_condition: pebble,contribution,contribution_50labels,contribution_random,paper
+      +rl_condition: pebble,contribution,contribution_50labels,contribution_random,contribution_standardized,paper
       seed: range(5)
   sweep:
     dir: runs/${sweep_name}
