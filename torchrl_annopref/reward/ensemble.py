@@ -78,6 +78,12 @@ class RewardModelEnsemble(TensorDictModuleBase):
     as :class:`tensordict.nn.EnsembleModule`) holding ``"member_reward"``
     ``[E, *B, 1]``.
 
+    Devices: the ensemble computes on its parameters' device (:attr:`device`, set with
+    ``.to()``). Observations and actions on another device are moved there, and rewards,
+    gradients and saliency maps come back on the ensemble's device (docs/device.md);
+    :meth:`rewards_from_input` and :meth:`reward_and_input_gradient` take x on that device,
+    as :meth:`concat_inputs` returns it.
+
     Args:
         observation_dim: size of the observation vector.
         action_dim: size of the action vector.
@@ -157,6 +163,11 @@ class RewardModelEnsemble(TensorDictModuleBase):
             self.biases.append(nn.Parameter(b))
 
     @property
+    def device(self) -> torch.device:
+        """Where the members compute: the device of their parameters."""
+        return self.weights[0].device
+
+    @property
     def input_dim(self) -> int:
         """Size of x = concat(observation, action)."""
         return self.observation_dim + self.action_dim
@@ -217,7 +228,11 @@ class RewardModelEnsemble(TensorDictModuleBase):
 
     # -- public API ----------------------------------------------------------
     def concat_inputs(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """x = concat(observation, action) ``[*B, obs_dim + act_dim]``, with shape checks."""
+        """x = concat(observation, action) ``[*B, obs_dim + act_dim]``, with shape checks.
+
+        x is on the ensemble's :attr:`device` in its dtype, whatever the inputs' device:
+        so every reward and gradient below is computed, and returned, where the members are.
+        """
         if observation.shape[-1] != self.observation_dim or action.shape[-1] != self.action_dim:
             raise ValueError(
                 f"expected observation [..., {self.observation_dim}] and action [..., {self.action_dim}], "
@@ -229,8 +244,8 @@ class RewardModelEnsemble(TensorDictModuleBase):
                 "must share their batch dimensions."
             )
         # Envs may hand float64 actions to transforms (after DoubleToFloat's inverse).
-        dtype = self.weights[0].dtype
-        return torch.cat([observation.to(dtype), action.to(dtype)], dim=-1)
+        dtype, device = self.weights[0].dtype, self.weights[0].device
+        return torch.cat([observation.to(device, dtype), action.to(device, dtype)], dim=-1)
 
     def rewards_from_input(self, x: torch.Tensor) -> torch.Tensor:
         """Member rewards ``[E, *B]`` for inputs x ``[*B, D]``."""

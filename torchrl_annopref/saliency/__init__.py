@@ -8,6 +8,9 @@ step-level explanation ξ). Inputs are segments ``[*B, T, obs_dim]`` and
 The gradients come from :meth:`RewardModelEnsemble.reward_and_input_gradient`,
 which is differentiable with respect to the parameters, so these maps can be
 used inside a loss and trained through with a plain ``backward()``.
+
+Devices: the maps are computed and returned on the ensemble's device; inputs on
+another device are moved there (:meth:`RewardModelEnsemble.concat_inputs`).
 """
 
 from __future__ import annotations
@@ -50,7 +53,19 @@ def smoothgrad_saliency(
     Args:
         samples: K, the number of noisy copies (≥ 1).
         noise: noise scale relative to each feature's std over the segment.
-        generator: optional RNG for the noise.
+        generator: optional RNG for the noise. The noise is drawn on the generator's
+            device and moved to the ensemble's, so a seeded CPU generator gives the same
+            noise whatever device the ensemble is on. Without one it is drawn from the
+            global RNG of the ensemble's device (CPU and CUDA draws differ).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_annopref import RewardModelEnsemble
+        >>> model = RewardModelEnsemble(3, 2, num_cells=8, depth=1, seed=0)
+        >>> obs, act = torch.randn(4, 10, 3), torch.randn(4, 10, 2)
+        >>> xi = smoothgrad_saliency(model, obs, act, generator=torch.Generator().manual_seed(0))
+        >>> xi.shape, xi.device  # [E, *B, T], where the ensemble is
+        (torch.Size([3, 4, 10]), device(type='cpu'))
     """
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}.")
@@ -58,9 +73,9 @@ def smoothgrad_saliency(
         raise ValueError(f"noise must be >= 0, got {noise}.")
     x = model.concat_inputs(observation, action)
     scale = noise * x.detach().std(dim=-2, keepdim=True, correction=0)
-    eps = torch.randn(
-        (samples, *x.shape), generator=generator, dtype=x.dtype, device=x.device
-    )
+    # A generator only draws on its own device: draw there, then move the noise to x.
+    device = x.device if generator is None else generator.device
+    eps = torch.randn((samples, *x.shape), generator=generator, dtype=x.dtype, device=device).to(x.device)
     _, grad = model.reward_and_input_gradient(x + eps * scale)  # [E, K, *B, T, D]
     return _step_magnitude(grad.mean(1))
 
@@ -80,12 +95,13 @@ def integrated_gradients_saliency(
 
     Args:
         steps: S, the number of points on the path.
-        baseline: x0, broadcastable to ``[*B, T, D]``; zeros by default.
+        baseline: x0, broadcastable to ``[*B, T, D]``, on any device (moved to the
+            ensemble's); zeros by default.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}.")
     x = model.concat_inputs(observation, action)
-    x0 = torch.zeros_like(x) if baseline is None else baseline.expand_as(x)
+    x0 = torch.zeros_like(x) if baseline is None else baseline.to(x.device).expand_as(x)
     alphas = (torch.arange(steps, dtype=x.dtype, device=x.device) + 0.5) / steps
     alphas = alphas.view(steps, *([1] * x.ndim))
     _, grad = model.reward_and_input_gradient(x0 + alphas * (x - x0))  # [E, S, *B, T, D]
