@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from torchrl_annopref._utils import check_positive_int
 from torchrl_annopref.data.preference_buffer import PreferenceBuffer
+from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.annotated_preference import AnnotatedPreferenceLoss
 
 
@@ -45,6 +44,13 @@ def train_reward_model(
     weighted by their non-tied labels), plus ``loss`` (the total), ``epoch`` and
     ``updates`` (minibatch updates so far).
 
+    Devices: each minibatch is moved to the device of ``loss_module.reward_model``'s
+    parameters (not copied when it is there already, as with
+    ``PreferenceBuffer(..., device=that_device)``), and the epoch's metrics stay there
+    until the epoch ends: the only reads back to the host are one an epoch (for the
+    history and the early stop), plus whatever the loss itself reads. ``generator``
+    is a CPU generator: the minibatch order is the same on every device.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -71,29 +77,32 @@ def train_reward_model(
         raise ValueError(f"target_accuracy must be in (0, 1] or None, got {target_accuracy!r}.")
     if optimizer is None:
         optimizer = make_reward_optimizer(loss_module)
+    device = module_device(loss_module.reward_model)
     history, updates = [], 0
     for epoch in range(max_epochs):
-        sums: dict[str, float] = {}
-        weights: dict[str, float] = {}
+        # Weighted sums kept on the model's device in float64 (what Python floats were), read once an epoch.
+        sums: dict[str, torch.Tensor] = {}
+        weights: dict[str, torch.Tensor] = {}
         for batch in buffer.iterate(batch_size, generator=generator):
             if updates == max_updates:
                 break
             updates += 1
+            batch = to_device(batch, device)
             losses = loss_module(batch)
             total = sum(value for key, value in losses.items() if key.startswith("loss_"))
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             optimizer.step()
-            decisive = float((batch["preference"] != 0.5).sum())
-            scalars = {key: float(value.detach()) for key, value in losses.items()}
-            scalars["loss"] = float(total.detach())
+            decisive = (batch["preference"] != 0.5).sum()
+            scalars = dict(losses.items())
+            scalars["loss"] = total
             for key, value in scalars.items():
-                weight = decisive if key == "preference_accuracy" else float(batch.shape[0])
-                if math.isnan(value) or weight == 0:
-                    continue
-                sums[key] = sums.get(key, 0.0) + value * weight
-                weights[key] = weights.get(key, 0.0) + weight
-        metrics = {key: sums[key] / weights[key] for key in sums}
+                value = value.detach().to(device, torch.float64)
+                weight = decisive if key == "preference_accuracy" else batch.shape[0]
+                kept = ~value.isnan() & (weight != 0)  # a NaN (no decisive label) or a zero weight adds nothing
+                sums[key] = sums.get(key, 0.0) + torch.where(kept, value * weight, 0.0)
+                weights[key] = weights.get(key, 0.0) + kept.double() * weight
+        metrics = _epoch_means(sums, weights)
         metrics["epoch"], metrics["updates"] = epoch, updates
         history.append(metrics)
         if updates == max_updates:
@@ -101,3 +110,11 @@ def train_reward_model(
         if target_accuracy is not None and metrics.get("preference_accuracy", 0.0) >= target_accuracy:
             break
     return history
+
+
+def _epoch_means(sums: dict[str, torch.Tensor], weights: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Each key's weighted mean over the epoch, for the keys with some weight; one read from the device."""
+    if not sums:
+        return {}
+    values = torch.stack([torch.stack([sums[key], weights[key]]) for key in sums]).tolist()
+    return {key: total / weight for key, (total, weight) in zip(sums, values) if weight != 0}

@@ -23,6 +23,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_annopref._utils import check_positive_int
 from torchrl_annopref.data.durable import atomic_write, fsync_folder, write_file
+from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
 
 SEGMENT_KEYS = ("segment_0", "segment_1")
 _FORMAT_VERSION = 2
@@ -75,6 +76,11 @@ class PreferenceBuffer:
         capacity: maximum number of queries.
 
     Keyword Args:
+        device: where :meth:`sample` and :meth:`iterate` put their batches, e.g. the reward
+            model's device, so a training loop moves nothing. The labels themselves are kept
+            on the CPU (and on disk with ``path``) whatever ``device`` is: indexing
+            (``buffer[i]``) reads them there, and :meth:`extend` takes queries on any device.
+            Default ``None``: batches on the CPU.
         path: if given, every write is stored in the folder ``path`` before
             :meth:`extend` returns (atomically and durably: a crash at any point
             leaves the last complete copy, which opening ``path`` again reads), so
@@ -98,6 +104,13 @@ class PreferenceBuffer:
         >>> [len(minibatch) for minibatch in buf.iterate(32)]  # one shuffled epoch
         [32, 8]
 
+        Batches on the reward model's device (here the CPU; ``"cuda"`` on a GPU machine):
+
+        >>> on_device = PreferenceBuffer(100, device="cpu")
+        >>> _ = on_device.extend(queries)
+        >>> on_device.sample(8).device
+        device(type='cpu')
+
         Stored in a folder, with query ids:
 
         >>> import tempfile
@@ -110,8 +123,11 @@ class PreferenceBuffer:
         (2, ['q-a', 'q-b'])
     """
 
-    def __init__(self, capacity: int, *, path: str | os.PathLike | None = None):
+    def __init__(
+        self, capacity: int, *, path: str | os.PathLike | None = None, device: DEVICE_TYPING | None = None
+    ):
         check_positive_int("capacity", capacity)
+        self._device = checked_device(device, "device")
         self._set(capacity, None, None, [])
         self.path = None if path is None else Path(path)
         if self.path is not None:
@@ -137,6 +153,11 @@ class PreferenceBuffer:
 
     def __len__(self) -> int:
         return len(self._rb)
+
+    @property
+    def device(self) -> torch.device | None:
+        """The device of the batches :meth:`sample` and :meth:`iterate` return (``None``: the CPU)."""
+        return self._device
 
     @property
     def segment_length(self) -> int | None:
@@ -206,7 +227,7 @@ class PreferenceBuffer:
         if len(self) == 0:
             raise RuntimeError("cannot sample from an empty PreferenceBuffer.")
         index = torch.randint(len(self), (batch_size,), generator=generator)
-        return self[index]
+        return self._batch(index)
 
     def iterate(
         self,
@@ -218,7 +239,12 @@ class PreferenceBuffer:
         """One epoch over the stored queries in minibatches of ``batch_size`` (the last may be smaller)."""
         order = torch.randperm(len(self), generator=generator) if shuffle else torch.arange(len(self))
         for start in range(0, len(self), batch_size):
-            yield self[order[start : start + batch_size]]
+            yield self._batch(order[start : start + batch_size])
+
+    def _batch(self, index: torch.Tensor) -> TensorDictBase:
+        """The stored rows ``index`` as a batch on :attr:`device`."""
+        rows = self[index]
+        return rows if self._device is None else to_device(rows, self._device)
 
     # -- persistence -----------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
@@ -229,17 +255,20 @@ class PreferenceBuffer:
         _write_store(Path(path), self._capacity, self._schema, self[:] if len(self) else None, list(self._query_ids))
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> PreferenceBuffer:
+    def load(cls, path: str | os.PathLike, *, device: DEVICE_TYPING | None = None) -> PreferenceBuffer:
         """Loads a buffer written by :meth:`save` (checked as ``path=`` is); later writes are not saved unless ``path`` is set.
+
+        ``device`` is the new buffer's batch device, as in the constructor.
 
         Raises :class:`FileNotFoundError` if nothing is stored at ``path`` and
         :class:`PreferenceStoreError` if what is stored there is damaged.
         """
+        device = checked_device(device, "device")
         stored = _read_store(Path(path))
         if stored is None:
             raise FileNotFoundError(f"no PreferenceBuffer at {path} (no {_META_FILE}).")
         buffer = cls.__new__(cls)
-        buffer.path = None
+        buffer.path, buffer._device = None, device
         buffer._set(*stored)
         return buffer
 
@@ -469,6 +498,7 @@ def _validated(queries: TensorDictBase, stored_schema: dict | None) -> tuple[Ten
     n = queries.shape[0]
     if n == 0:
         raise ValueError("queries is empty.")
+    queries = to_device(queries, torch.device("cpu"))  # labels are stored on the CPU, whatever device they come from
     out = TensorDict({}, batch_size=[n])
     dims = {}
     with_reward = []
