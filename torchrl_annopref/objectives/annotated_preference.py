@@ -5,10 +5,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
-from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
 from torchrl.objectives import LossModule
 
+from torchrl_annopref.objectives.functional import (
+    bradley_terry_logits,
+    contribution_annotation_loss,
+    preference_accuracy,
+    preference_loss,
+    saliency_annotation_loss,
+    saliency_marked_share,
+    structural_loss,
+)
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 from torchrl_annopref.saliency import SALIENCY_METHODS, segment_saliency
 
@@ -20,24 +28,32 @@ EXPLANATION_MODES = ("saliency", "contribution")
 class AnnotatedPreferenceLoss(LossModule):
     """L_total = L_preference + α1 · L_annotation + α2 · L_structural, averaged over members.
 
+    Each term is one function of :mod:`torchrl_annopref.objectives.functional`,
+    where its equation and shapes are written out; :meth:`forward` composes them.
     For member m, segment σ of T steps and x_t = concat(s_t, a_t):
 
-    - R_m(σ) = Σ_t r_m(x_t); P_m(σ1 ≻ σ0) = sigmoid(R_m(σ1) − R_m(σ0)).
+    - R_m(σ) = Σ_t r_m(x_t); P_m(σ1 ≻ σ0) = sigmoid(R_m(σ1) − R_m(σ0))
+      (:func:`~torchrl_annopref.objectives.bradley_terry_logits`).
     - L_preference: soft cross-entropy between the label y = P(σ1 ≻ σ0) and
-      P_m, averaged over pairs (the PEBBLE / B-Pref reward loss).
+      P_m, averaged over pairs, the PEBBLE / B-Pref reward loss
+      (:func:`~torchrl_annopref.objectives.preference_loss`).
     - ξ_m(σ)_t: per-step saliency of r_m (SmoothGrad by default, see
       :mod:`torchrl_annopref.saliency`).
     - L_annotation = (1/2N) Σ_{annotated pairs, both segments} Σ_t BCE(sigmoid(logit_t), ẽ_t)
       with ẽ = e(1 − ε) + ε/2 (label smoothing ε) and logit = ξ (``"raw"``, the
-      paper) or ξ standardised over the segment's steps (``"standardized"``).
-    - L_structural = (1/2N) Σ_{annotated pairs, both segments} ‖ξ(σ)‖₁.
+      paper) or ξ standardised over the segment's steps (``"standardized"``)
+      (:func:`~torchrl_annopref.objectives.saliency_annotation_loss`).
+    - L_structural = (1/2N) Σ_{annotated pairs, both segments} ‖ξ(σ)‖₁
+      (:func:`~torchrl_annopref.objectives.structural_loss`).
 
     With ``explanation="contribution"`` the annotation term reads the marks
     against the reward itself instead of its saliency: each step's learned
     reward, centred on the pair's mean and signed towards the preferred segment
     (its magnitude for a 0.5 label), standardised over the segment's steps, is
-    the logit that the step was marked. The marks then ask the steps they point
-    at to carry the preference, in the very sum the Bradley–Terry model compares.
+    the logit that the step was marked
+    (:func:`~torchrl_annopref.objectives.contribution_annotation_loss`). The
+    marks then ask the steps they point at to carry the preference, in the very
+    sum the Bradley–Terry model compares.
 
     N counts the annotated pairs of the batch; queries without explanations
     contribute to the preference term only, unless ``structural_scope="all"``,
@@ -46,18 +62,25 @@ class AnnotatedPreferenceLoss(LossModule):
     both coefficients 0 no saliency is computed and the loss is exactly the
     PEBBLE loss.
 
-    Reads a batch ``[N]`` of :class:`~torchrl_annopref.PreferenceBuffer`
-    queries: ``(segment_i, observation)`` ``[N, T, obs]``, ``(segment_i,
-    action)`` ``[N, T, act]``, ``(segment_i, explanation)`` ``[N, T]`` bool,
-    ``annotated`` ``[N]`` bool and ``preference`` ``[N]``. Key names can be
-    changed with :meth:`set_keys`.
+    Reads a batch ``[*B]`` (usually ``[N]``) of
+    :class:`~torchrl_annopref.PreferenceBuffer` queries: ``(segment_i,
+    observation)`` ``[*B, T, obs]``, ``(segment_i, action)`` ``[*B, T, act]``,
+    ``(segment_i, explanation)`` ``[*B, T]`` bool, ``annotated`` ``[*B]`` bool
+    and ``preference`` ``[*B]``. Several batch dims are flattened into one (the
+    loss of a ``[2, 3]`` batch is that of its ``[6]`` flattening). A batch on
+    another device than the ensemble's is moved to the ensemble's. Key names
+    are changed with :meth:`set_keys`, which :attr:`in_keys` follows; assigning
+    ``in_keys`` directly raises.
 
     Returns a TensorDict with ``loss_preference``, ``loss_annotation`` and
     ``loss_structural`` (already weighted: their sum is L_total) and detached
     diagnostics: ``preference_accuracy`` (members' agreement with the
-    non-tied labels; NaN if all are ties) and, when saliency is computed,
-    ``saliency_mean`` (mean ξ_t) and ``saliency_marked_share`` (the share of
-    saliency mass that falls on marked steps).
+    non-tied labels; NaN if all are ties) and, when the options compute
+    saliency (``annotation_coef > 0`` with ``explanation="saliency"``, or
+    ``structural_coef > 0``), ``saliency_mean`` (mean ξ_t) and
+    ``saliency_marked_share`` (the share of saliency mass that falls on marked
+    steps), over the pairs the saliency terms cover (NaN for a batch without
+    any). :attr:`out_keys` lists exactly these keys.
 
     Args:
         reward_model: the ensemble to train (shared, not copied).
@@ -76,6 +99,29 @@ class AnnotatedPreferenceLoss(LossModule):
         explanation: ``"saliency"`` (default, the paper) or ``"contribution"``:
             what the annotation term compares the marks with.
         generator: RNG for the SmoothGrad noise (global RNG if None).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
+        >>> g = torch.Generator().manual_seed(0)
+        >>> segment = lambda: {"observation": torch.randn(4, 10, 3, generator=g),
+        ...                    "action": torch.randn(4, 10, 2, generator=g),
+        ...                    "explanation": torch.rand(4, 10, generator=g) < 0.2}
+        >>> queries = TensorDict({"segment_0": segment(), "segment_1": segment(),
+        ...                       "annotated": torch.ones(4, dtype=torch.bool),
+        ...                       "preference": torch.tensor([1.0, 0.0, 0.5, 1.0])}, batch_size=[4])
+        >>> loss = AnnotatedPreferenceLoss(RewardModelEnsemble(3, 2, num_cells=[16], seed=0), saliency="gradient")
+        >>> out = loss(queries)
+        >>> sorted(out.keys()) == sorted(loss.out_keys)
+        True
+        >>> loss.out_keys
+        ['loss_preference', 'loss_annotation', 'loss_structural', 'preference_accuracy', 'saliency_mean', 'saliency_marked_share']
+        >>> total = sum(value for key, value in out.items() if key.startswith("loss_"))
+        >>> total.backward()
+        >>> loss.set_keys(preference="label")
+        >>> loss.in_keys[-1]
+        'label'
     """
 
     @dataclass
@@ -144,6 +190,7 @@ class AnnotatedPreferenceLoss(LossModule):
             "integrated_gradients": {"steps": ig_steps},
         }
         self._saliency_options = saliency_options[saliency]
+        self._out_keys = None  # derived from the options until select_out_keys sets it
 
     @property
     def functional(self) -> bool:
@@ -154,20 +201,37 @@ class AnnotatedPreferenceLoss(LossModule):
         pass
 
     @property
-    def in_keys(self):
+    def in_keys(self) -> list[NestedKey]:
+        """The entries :meth:`forward` reads, derived from the tensor keys (see :meth:`set_keys`)."""
         k = self.tensor_keys
         segment_keys = [
-            (seg, leaf) if isinstance(seg, str) else (*seg, leaf)
-            for seg in (k.segment_0, k.segment_1)
-            for leaf in (k.observation, k.action, k.explanation)
+            unravel_key((seg, leaf)) for seg in (k.segment_0, k.segment_1) for leaf in (k.observation, k.action, k.explanation)
         ]
-        return [*segment_keys, k.annotated, k.preference]
+        return [*segment_keys, unravel_key(k.annotated), unravel_key(k.preference)]
 
     @in_keys.setter
     def in_keys(self, value):
-        pass  # derived from tensor_keys
+        fields = ", ".join(f"{name}=..." for name in self._AcceptedKeys.__dataclass_fields__)
+        raise AttributeError(
+            f"{type(self).__name__}.in_keys is derived from its tensor keys and cannot be assigned; "
+            f"rename the entries it reads with set_keys({fields})."
+        )
 
-    out_keys = ["loss_preference", "loss_annotation", "loss_structural", "preference_accuracy"]
+    @property
+    def _computes_saliency(self) -> bool:
+        return (self.annotation_coef > 0 and self.explanation == "saliency") or self.structural_coef > 0
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The entries :meth:`forward` writes: the saliency diagnostics only where saliency is computed."""
+        if self._out_keys is not None:  # set by select_out_keys
+            return self._out_keys
+        keys = ["loss_preference", "loss_annotation", "loss_structural", "preference_accuracy"]
+        return keys + ["saliency_mean", "saliency_marked_share"] if self._computes_saliency else keys
+
+    @out_keys.setter
+    def out_keys(self, value):
+        self._out_keys = unravel_key_list(list(value))
 
     def _pair(self, tensordict: TensorDictBase, leaf: NestedKey) -> torch.Tensor:
         """Stacks a per-segment entry of both segments along dim 1: ``[N, 2, ...]``."""
@@ -181,71 +245,63 @@ class AnnotatedPreferenceLoss(LossModule):
             options["generator"] = self.generator
         return segment_saliency(self.reward_model, observation, action, self.saliency, **options)
 
-    @staticmethod
-    def _standardized(x: torch.Tensor) -> torch.Tensor:
-        """``x`` standardised over its last (step) dimension."""
-        return (x - x.mean(-1, keepdim=True)) / (x.std(-1, keepdim=True, correction=0) + 1e-6)
-
-    def _mark_bce(self, logits: torch.Tensor, marks: torch.Tensor) -> torch.Tensor:
-        """Σ_t BCE(sigmoid(logit_t), smoothed mark_t), averaged over members and segments."""
-        target = marks * (1 - self.label_smoothing) + self.label_smoothing / 2
-        bce = F.binary_cross_entropy_with_logits(logits, target.expand_as(logits), reduction="none")
-        return bce.sum(-1).mean()
-
-    @staticmethod
-    def _contributions(rewards: torch.Tensor, preference: torch.Tensor) -> torch.Tensor:
-        """Per-step rewards ``[E, N, 2, T]`` centred on the pair's mean, signed towards the label."""
-        centred = rewards - rewards.mean((-2, -1), keepdim=True)
-        toward = torch.stack([1 - 2 * preference, 2 * preference - 1], -1)[..., None]  # [N, 2, 1]
-        return torch.where((preference == 0.5)[:, None, None], centred.abs(), centred * toward)
+    def _queries(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The entries read, on the ensemble's device, as one batch dim ``[N]`` (a ``[*B]`` batch is flattened)."""
+        for key in (self.tensor_keys.annotated, self.tensor_keys.preference):
+            shape = tensordict.get(key).shape
+            if shape != tensordict.batch_size:
+                raise ValueError(
+                    f"{key!r} must hold one value per query, shape [*B] = {list(tensordict.batch_size)} "
+                    f"(the batch size), got {list(shape)}; a batch of N queries has batch_size [N]."
+                )
+        device = next(self.reward_model.parameters()).device
+        return tensordict.select(*self.in_keys).to(device).reshape(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The loss terms of a batch ``[*B]`` of queries (see the class docstring)."""
         k = self.tensor_keys
+        tensordict = self._queries(tensordict)
         observation = self._pair(tensordict, k.observation)  # [N, 2, T, obs]
         action = self._pair(tensordict, k.action)
-        preference = tensordict.get(k.preference).to(observation.dtype)  # [N]
+        marks = self._pair(tensordict, k.explanation)  # [N, 2, T]
+        annotated = tensordict.get(k.annotated)  # [N]
+        preference = tensordict.get(k.preference).to(observation.dtype)
 
         rewards = self.reward_model.member_rewards(observation, action)  # [E, N, 2, T]
         returns = rewards.sum(-1)
-        logits = returns[..., 1] - returns[..., 0]  # [E, N]
-        loss_preference = F.binary_cross_entropy_with_logits(logits, preference.expand_as(logits))
-
-        decisive = preference != 0.5
-        with torch.no_grad():
-            correct = (logits[:, decisive] > 0) == (preference[decisive] > 0.5)
-            accuracy = correct.float().mean() if decisive.any() else torch.tensor(float("nan"))
-
+        logits = bradley_terry_logits(returns[..., 0], returns[..., 1])  # [E, N]
+        loss_preference = preference_loss(logits, preference)
         zero = loss_preference.new_zeros(())
         out = {
             "loss_preference": loss_preference,
             "loss_annotation": zero,
             "loss_structural": zero,
-            "preference_accuracy": accuracy,
+            "preference_accuracy": preference_accuracy(logits, preference),
         }
-        annotated = tensordict.get(k.annotated)
-        marks = self._pair(tensordict, k.explanation).to(rewards.dtype)  # [N, 2, T]
         if self.annotation_coef > 0 and self.explanation == "contribution" and annotated.any():
-            contributions = self._contributions(rewards[:, annotated], preference[annotated])
-            out["loss_annotation"] = self.annotation_coef * self._mark_bce(
-                self._standardized(contributions), marks[annotated]
+            out["loss_annotation"] = self.annotation_coef * contribution_annotation_loss(
+                rewards[:, annotated], marks[annotated], preference[annotated], label_smoothing=self.label_smoothing
             )
-        annotate_saliency = self.annotation_coef > 0 and self.explanation == "saliency"
-        scope = annotated
-        if self.structural_coef > 0 and self.structural_scope == "all":
-            scope = torch.ones_like(annotated)
-        if (annotate_saliency or self.structural_coef > 0) and scope.any():
-            index = scope.nonzero().squeeze(-1)
-            xi = self.saliency_map(observation[index], action[index])  # [E, Ns, 2, T]
-            marked, scope_marks = annotated[index], marks[index]
-            if annotate_saliency and marked.any():
-                xi_marked = xi[:, marked]
-                explanation_logits = xi_marked if self.logits == "raw" else self._standardized(xi_marked)
-                out["loss_annotation"] = self.annotation_coef * self._mark_bce(
-                    explanation_logits, scope_marks[marked]
-                )
-            if self.structural_coef > 0:
-                out["loss_structural"] = self.structural_coef * xi.sum(-1).mean()
-            with torch.no_grad():
-                out["saliency_mean"] = xi.mean()
-                out["saliency_marked_share"] = (xi * scope_marks).sum() / xi.sum().clamp_min(1e-12)
+        if self._computes_saliency:
+            # the pairs the saliency terms cover: the annotated ones, or all for structural_scope="all"
+            covered = annotated
+            if self.structural_coef > 0 and self.structural_scope == "all":
+                covered = torch.ones_like(annotated)
+            # NaN when the batch has no covered pair, so that the keys do not depend on the batch
+            out["saliency_mean"], out["saliency_marked_share"] = zero.new_full((), float("nan")), zero.new_full((), float("nan"))
+            if covered.any():
+                xi = self.saliency_map(observation[covered], action[covered])  # [E, N_covered, 2, T]
+                marked, covered_marks = annotated[covered], marks[covered]
+                if self.annotation_coef > 0 and self.explanation == "saliency" and marked.any():
+                    out["loss_annotation"] = self.annotation_coef * saliency_annotation_loss(
+                        xi[:, marked],
+                        covered_marks[marked],
+                        label_smoothing=self.label_smoothing,
+                        standardize=self.logits == "standardized",
+                    )
+                if self.structural_coef > 0:
+                    out["loss_structural"] = self.structural_coef * structural_loss(xi)
+                with torch.no_grad():
+                    out["saliency_mean"] = xi.mean()
+                    out["saliency_marked_share"] = saliency_marked_share(xi, covered_marks)
         return TensorDict(out, batch_size=[])
