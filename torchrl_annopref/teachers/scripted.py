@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from torchrl_annopref._utils import make_generator
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.objectives.functional import bradley_terry_probability
 
 __all__ = ["PRESETS", "ScriptedTeacher", "myopic_returns"]
 
@@ -69,7 +70,9 @@ class ScriptedTeacher(TensorDictModuleBase):
        only while ``thres_skip > 0``.
     2. **myopic**: the returns used by steps 3–4 weight step t of T by
        ``gamma ** (T - 1 - t)`` (recent steps count most).
-    3. **stochastic** (``beta > 0``): label ~ Bernoulli(sigmoid(beta (G1' - G0')));
+    3. **stochastic** (``beta > 0``): label ~ Bernoulli(sigmoid(beta (G1' - G0'))), the
+       Bradley–Terry model the reward is learned with
+       (:func:`~torchrl_annopref.objectives.bradley_terry_probability`);
        **deterministic** (``beta <= 0``): label = 1 if G1' > G0' else 0.
     4. **mistake**: the label is flipped with probability ``eps_mistake``.
     5. **equal**: label = 0.5 where ``|G0 - G1| < thres_equal`` (undiscounted
@@ -230,7 +233,7 @@ class ScriptedTeacher(TensorDictModuleBase):
 
         d0, d1 = myopic_returns(r0, self.gamma), myopic_returns(r1, self.gamma)
         if self.beta > 0:
-            p1 = torch.sigmoid(self.beta * (d1 - d0))
+            p1 = bradley_terry_probability(d0, d1, beta=self.beta)
             preference = (self._rand(n, p1.device) < p1).to(torch.float32)
         else:
             preference = (d1 > d0).to(torch.float32)
