@@ -15,6 +15,7 @@ from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 
 from torchrl_annopref._utils import check_positive_int, make_generator
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
 
 __all__ = ["TrajectoryBuffer"]
 
@@ -59,7 +60,14 @@ class TrajectoryBuffer:
             states :class:`~torchrl_annopref.human.DMCPhysicsState` records, which
             the labelling app needs to render a clip). Default none.
         generator (torch.Generator, optional) / seed (int, optional): the
-            sampling RNG, as in :class:`~torchrl_annopref.ScriptedTeacher`.
+            sampling RNG, as in :class:`~torchrl_annopref.ScriptedTeacher`. A CPU
+            generator: the same draws whatever ``device`` is.
+        device (DEVICE_TYPING, optional): where the episodes are stored, and so the
+            device of the segments :meth:`sample` returns. Default ``None``: the device
+            of the transitions handed to :meth:`extend` (all of them on one device).
+            ``"cpu"`` keeps the pool off a GPU whatever the collector yields; query
+            selection scores CPU segments with an ensemble on a GPU by moving them
+            there (:func:`~torchrl_annopref.select_queries`).
 
     Floating-point observations, actions and rewards are stored as float32.
 
@@ -84,9 +92,11 @@ class TrajectoryBuffer:
         extra_keys: Sequence[NestedKey] = (),
         generator: torch.Generator | None = None,
         seed: int | None = None,
+        device: DEVICE_TYPING | None = None,
     ):
         for name, value in (("max_episodes", max_episodes), ("segment_length", segment_length)):
             check_positive_int(name, value)
+        self.device = checked_device(device, "device")
         if not done_keys:
             raise ValueError("done_keys must name at least one done flag.")
         self.max_episodes = max_episodes
@@ -167,7 +177,10 @@ class TrajectoryBuffer:
                 raise KeyError(f"transitions lack the extra key {key!r}; they have {_keys(transitions)}.")
             values[key] = transitions.get(key)  # as is: physics states must replay exactly
         # A copy: collectors may hand out the same buffers again on the next iteration.
-        return TensorDict(values, batch_size=transitions.batch_size).clone()
+        return self._stored(TensorDict(values, batch_size=transitions.batch_size)).clone()
+
+    def _stored(self, steps: TensorDict) -> TensorDict:
+        return steps if self.device is None else to_device(steps, self.device)
 
     def _done(self, transitions: TensorDictBase) -> torch.Tensor:
         present = [k for k in self.done_keys if k in transitions.keys(include_nested=True)]
@@ -255,9 +268,9 @@ class TrajectoryBuffer:
 
     def load_state(self, state: dict) -> None:
         """Restores :meth:`state`."""
-        self._finished = deque(_from_dict(ep) for ep in state["finished"])
+        self._finished = deque(self._stored(_from_dict(ep)) for ep in state["finished"])
         ongoing = state["ongoing"]
-        self._ongoing = None if ongoing is None else [[_from_dict(c) for c in s] for s in ongoing]
+        self._ongoing = None if ongoing is None else [[self._stored(_from_dict(c)) for c in s] for s in ongoing]
         self.generator.set_state(state["rng_state"])
         self._storage = None
 

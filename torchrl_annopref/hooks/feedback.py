@@ -63,6 +63,15 @@ class PreferenceFeedback(TrainerHookBase):
     Labels already in ``preference_buffer`` when the component is built are earlier
     labels: trained on from the first round, not counted as queries of this run.
 
+    Devices: the reward model computes where ``loss.reward_model``'s parameters are, and
+    everything it reads is moved there: segments scored for selection, minibatches of
+    reward training, replay-buffer chunks being relabelled (the rewards go back to the
+    storage's device). The query pool, the preference buffer and the replay buffer may
+    so stay on the CPU whatever device the model and the collector use
+    (``TrajectoryBuffer(device="cpu")`` keeps GPU collector batches out of GPU memory;
+    ``PreferenceBuffer(device=model_device)`` hands the trainer batches already there).
+    The random generators are CPU generators (docs/device.md).
+
     Args:
         query_pool: the recent episodes queries are drawn from.
         loss: the reward loss; its ``reward_model`` is the ensemble trained and used

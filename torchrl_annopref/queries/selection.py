@@ -11,6 +11,11 @@ per-step rewards over the segment:
   Bernoulli entropy H(P_m).
 - ``"predictive_entropy"``: the entropy of the members' mean, H(mean_m P_m).
 - ``"uniform"``: no score; a uniformly random subset.
+
+Devices: the candidates may be on any device (a query pool on the CPU): the ensemble
+moves the segments it scores to its own device, the scores are on the ensemble's
+device, and the chosen indices come back on the CPU, so the queries are taken
+from the candidates where they are (docs/device.md).
 """
 
 from __future__ import annotations
@@ -41,7 +46,9 @@ def member_preference_logits(candidates: TensorDictBase, ensemble) -> torch.Tens
         candidates: queries ``[N]`` with ``("segment_i", "observation")``
             ``[N, T, obs_dim]`` and ``("segment_i", "action")`` ``[N, T, act_dim]``.
         ensemble: has ``member_rewards(observation, action) -> [E, *B]``, as
-            :class:`~torchrl_annopref.RewardModelEnsemble`.
+            :class:`~torchrl_annopref.RewardModelEnsemble` (which moves the segments to its device).
+
+    Returns the logits on the ensemble's device.
     """
     with torch.no_grad():
         returns = [
@@ -97,9 +104,9 @@ def select_indices(
     *,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """Indices ``[num_queries]`` of the chosen candidates, highest score first.
+    """Indices ``[num_queries]`` (on the CPU) of the chosen candidates, highest score first.
 
-    ``"uniform"`` draws a random subset (with ``generator``) and ignores
+    ``"uniform"`` draws a random subset (with ``generator``, a CPU generator) and ignores
     ``ensemble``, which may then be ``None``.
     """
     _check(method, num_queries)
@@ -119,7 +126,7 @@ def select_queries(
     *,
     generator: torch.Generator | None = None,
 ) -> TensorDictBase:
-    """The ``num_queries`` candidates ``[num_queries]`` that ``method`` ranks highest.
+    """The ``num_queries`` candidates ``[num_queries]`` that ``method`` ranks highest, on the candidates' device.
 
     Args:
         candidates: query TensorDict ``[N]`` (see :func:`member_preference_logits`).

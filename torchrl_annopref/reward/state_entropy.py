@@ -27,6 +27,13 @@ class StateEntropyReward(TensorDictModuleBase):
     statistics are buffers: they are in :meth:`state_dict` and on the module's
     device, and updating them reads nothing back to the host.
 
+    Devices: distances are computed on the device of the states handed in (a SAC
+    batch on the GPU: on the GPU), the reference states are moved there
+    ``chunk`` at a time (a replay buffer on the CPU stays there), and the reward is
+    written on that device. The running statistics stay on the module's device
+    (``.to()``); a module elsewhere than the states copies the batch's distances to
+    it and the std back, each call: keep both on one device.
+
     Args:
         reference: where the reference states come from: a TorchRL
             :class:`~torchrl.data.ReplayBuffer` (its stored ``observation_key``
@@ -86,10 +93,11 @@ class StateEntropyReward(TensorDictModuleBase):
         """``d_k`` ``[B]`` of ``states`` ``[B, D]`` against ``reference`` ``[M, D]`` (M > k)."""
         if reference.shape[0] <= self.k:
             raise ValueError(f"StateEntropyReward needs more than k={self.k} reference states, got {reference.shape[0]}.")
-        reference = reference.to(states.device, states.dtype)
         k = self.k + 1  # the state itself is among the references, at distance 0
+        # Moved a chunk at a time: a CPU replay buffer's states never sit on the GPU all at once.
         nearest = torch.cat(
-            [torch.cdist(states, part).topk(min(k, part.shape[0]), dim=1, largest=False).values
+            [torch.cdist(states, part.to(states.device, states.dtype)).topk(min(k, part.shape[0]), dim=1,
+                                                                           largest=False).values
              for part in reference.split(self.chunk)],
             dim=1,
         )
@@ -103,7 +111,7 @@ class StateEntropyReward(TensorDictModuleBase):
         self._update(distance)
         # Population std of all distances so far; 1 until two have been seen, as PEBBLE.
         std = torch.where(self.count > 1, (self.m2 / self.count.clamp_min(1)).sqrt(), torch.ones_like(self.m2))
-        reward = distance / std.clamp_min(1e-8).to(distance.dtype)
+        reward = distance / std.clamp_min(1e-8).to(distance.device, distance.dtype)
         return tensordict.set(self.out_keys[0], reward.reshape(*states.shape[:-1], 1))
 
     def _update(self, x: torch.Tensor) -> None:

@@ -12,6 +12,7 @@ from torchrl.data import Composite, ListStorage, ReplayBuffer, TensorStorage, Un
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
+from torchrl_annopref.device import to_device
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 
 
@@ -60,6 +61,19 @@ class RewardModelTransform(Transform):
     its entropy bonus; Bradley–Terry leaves the reward's offset and scale free, so
     this discards nothing the labels say. The buffers are in the transform's
     ``state_dict`` and shared with its clones.
+
+    Devices: the ensemble computes where its parameters are, and the transform moves
+    observations and actions there and writes the rewards back on the device of the
+    tensordict it was handed (nothing is copied when both are on one device). So a
+    replay buffer on the CPU is relabelled by an ensemble on a GPU chunk by chunk, and
+    an ensemble moved on its own (``loss.to("cuda")``) keeps serving a CPU env. Note
+    that the ensemble is a submodule of the transform: TorchRL moves a transform to
+    its env's device when it is appended (``env.append_transform``) and when a
+    collector moves its env (``env_device``), and the ensemble, shared with the
+    loss, moves with it; to keep it on another device than the env, move it after
+    the collector is built. The standardisation buffers are the transform's: they
+    follow its ``.to()`` and are applied on the tensordict's device. Specs keep the
+    env's device (docs/device.md).
 
     Args:
         reward_model: the ensemble.
@@ -153,9 +167,11 @@ class RewardModelTransform(Transform):
 
     @torch.no_grad()
     def learned_reward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Ensemble mean and std of the reward, each ``[*B, 1]``."""
-        rewards = self.reward_model.member_rewards(observation, action)  # [E, *B]
-        return rewards.mean(0).unsqueeze(-1), rewards.std(0, correction=0).unsqueeze(-1)
+        """Ensemble mean and std of the reward, each ``[*B, 1]``, on ``observation``'s device
+        (computed on the ensemble's), not standardised."""
+        rewards = self.reward_model.member_rewards(observation, action)  # [E, *B], on the ensemble's device
+        mean, std = rewards.mean(0).unsqueeze(-1), rewards.std(0, correction=0).unsqueeze(-1)
+        return to_device(mean, observation.device), to_device(std, observation.device)
 
     def _move_true_reward(self, next_step: TensorDictBase) -> None:
         true_reward = next_step.get(self._reward_key, None)
@@ -171,7 +187,8 @@ class RewardModelTransform(Transform):
             self._move_true_reward(next_step)
         mean, std = self.learned_reward(step.get(self.in_keys[0]), step.get(self.in_keys[1]))
         if self.standardize:
-            mean, std = (mean - self.reward_loc) / self.reward_scale, std / self.reward_scale
+            loc, scale = to_device(self.reward_loc, mean.device), to_device(self.reward_scale, mean.device)
+            mean, std = (mean - loc) / scale, std / scale
         next_step.set(self._reward_key, mean.to(next_step.get(self._env_reward_key).dtype))
         next_step.set(self._reward_std_key, std)
 
@@ -263,7 +280,7 @@ class RewardModelTransform(Transform):
         """``reward_loc`` / ``reward_scale``: mean and std of the learned reward over ``storage``."""
         tensor_storage = isinstance(storage, TensorStorage)
         rows = storage.shape[0] if tensor_storage else len(storage)  # a [rows, num_envs] storage: by rows
-        total = total_sq = torch.zeros((), dtype=torch.float64, device=self.reward_loc.device)
+        total = total_sq = 0.0  # tensors on the storage's device from the first chunk on
         count = 0
         for start in range(0, rows, batch_size):
             index = slice(start, min(start + batch_size, rows))
@@ -272,7 +289,7 @@ class RewardModelTransform(Transform):
             total, total_sq, count = total + mean.sum(), total_sq + mean.square().sum(), count + mean.numel()
         loc = total / count
         std = (total_sq / count - loc.square()).clamp_min(0).sqrt()
-        self.reward_loc.copy_(loc)
+        self.reward_loc.copy_(loc)  # copy_ crosses devices: the buffers stay where the transform is
         self.reward_scale.copy_(torch.where(std > 1e-8, std, torch.ones_like(std)))  # a constant reward: only centred
 
     def _relabel_tensor_storage(self, storage: TensorStorage, batch_size: int) -> int:
