@@ -8,6 +8,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
 from torchrl.objectives import LossModule
 
+from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.functional import (
     bradley_terry_logits,
     contribution_annotation_loss,
@@ -254,8 +255,7 @@ class AnnotatedPreferenceLoss(LossModule):
                     f"{key!r} must hold one value per query, shape [*B] = {list(tensordict.batch_size)} "
                     f"(the batch size), got {list(shape)}; a batch of N queries has batch_size [N]."
                 )
-        device = next(self.reward_model.parameters()).device
-        return tensordict.select(*self.in_keys).to(device).reshape(-1)
+        return to_device(tensordict.select(*self.in_keys), module_device(self.reward_model)).reshape(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The loss terms of a batch ``[*B]`` of queries (see the class docstring)."""
