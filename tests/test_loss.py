@@ -341,3 +341,97 @@ def test_contribution_signs_follow_soft_labels(ens):
     soft["preference"] = torch.tensor([0.4, 0.6, 0.45, 0.9])
     hard["preference"] = torch.tensor([0.0, 1.0, 0.0, 1.0])
     assert loss(soft)["loss_annotation"].item() == pytest.approx(loss(hard)["loss_annotation"].item(), rel=1e-4)
+
+
+# -- keys, batch shapes, devices ------------------------------------------------------
+
+
+def test_in_keys_follow_set_keys_and_refuse_a_direct_assignment(ens):
+    loss = AnnotatedPreferenceLoss(ens)
+    assert loss.in_keys == [
+        ("segment_0", "observation"), ("segment_0", "action"), ("segment_0", "explanation"),
+        ("segment_1", "observation"), ("segment_1", "action"), ("segment_1", "explanation"),
+        "annotated", "preference",
+    ]
+    loss.set_keys(segment_1=("pair", "right"), explanation="marks")
+    assert ("pair", "right", "marks") in loss.in_keys and ("segment_0", "marks") in loss.in_keys
+    with pytest.raises(AttributeError, match=r"in_keys is derived from its tensor keys .* set_keys\(segment_0=\.\.\."):
+        loss.in_keys = ["preference"]
+    assert "annotated" in loss.in_keys  # unchanged
+
+
+@pytest.mark.parametrize(
+    "kwargs, saliency",
+    [
+        ({"annotation_coef": 0, "structural_coef": 0}, False),
+        ({"explanation": "contribution", "structural_coef": 0}, False),
+        ({"explanation": "contribution"}, True),
+        ({}, True),
+        ({"structural_coef": 0}, True),
+        ({"annotation_coef": 0, "structural_scope": "all"}, True),
+    ],
+)
+@pytest.mark.parametrize("annotated", [True, False])
+def test_out_keys_are_the_keys_of_every_output(ens, kwargs, saliency, annotated):
+    """The saliency diagnostics are listed whenever the options compute saliency, and written for every
+    batch then: NaN for a batch with no pair the saliency terms cover."""
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient", **kwargs)
+    out = loss(make_queries(4, T, OBS, ACT, seed=16, annotated=annotated))
+    assert sorted(out.keys()) == sorted(loss.out_keys)
+    assert ("saliency_mean" in loss.out_keys) == saliency
+    covered = annotated or kwargs.get("structural_scope") == "all"
+    if saliency:
+        assert math.isnan(out["saliency_mean"].item()) == (not covered)
+        assert math.isnan(out["saliency_marked_share"].item()) == (not covered)
+
+
+def test_select_out_keys_filters_the_output(ens):
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient").select_out_keys("loss_preference", "saliency_mean")
+    assert list(loss(make_queries(4, T, OBS, ACT, seed=17)).keys()) == ["loss_preference", "saliency_mean"]
+
+
+@pytest.mark.parametrize("kwargs", [{"structural_scope": "all"}, {"explanation": "contribution"}])
+def test_a_batch_of_any_shape_gives_the_loss_of_its_flattening(ens, kwargs):
+    batch = make_queries(6, T, OBS, ACT, seed=18)
+    batch["annotated"][1] = False
+    loss = AnnotatedPreferenceLoss(ens, saliency="smoothgrad", smoothgrad_samples=4, **kwargs)
+    results = []
+    for shaped in (batch, batch.reshape(2, 3), batch.reshape(3, 1, 2)):
+        loss.generator = torch.Generator().manual_seed(0)
+        ens.zero_grad()
+        out = loss(shaped)
+        _total(out).backward()
+        results.append((out, [p.grad.clone() for p in ens.parameters()]))
+    (flat, flat_grads), *others = results
+    for out, grads in others:
+        for key in flat.keys():
+            torch.testing.assert_close(out[key], flat[key], rtol=0, atol=0)
+        for a, b in zip(grads, flat_grads):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # a single query (batch size []) is a batch of one
+    single = loss(batch[0])
+    torch.testing.assert_close(single["loss_preference"], loss(batch[:1])["loss_preference"])
+
+
+@pytest.mark.parametrize("key", ["preference", "annotated"])
+def test_a_per_query_entry_of_the_wrong_shape_is_refused_by_name(ens, key):
+    batch = make_queries(4, T, OBS, ACT, seed=19)
+    batch = batch.set(key, batch[key][:, None]) if key == "annotated" else batch.set(key, batch[key].expand(2, 4).T)
+    with pytest.raises(ValueError, match=rf"^'{key}' must hold one value per query, shape \[\*B\] = \[4\] "
+                                         rf"\(the batch size\), got \[4, (1|2)\]"):
+        AnnotatedPreferenceLoss(ens)(batch)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device")
+def test_a_batch_on_another_device_is_moved_to_the_ensembles(ens):
+    batch = make_queries(4, T, OBS, ACT, seed=20)
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient")
+    reference = loss(batch)
+    ens.cuda()
+    for data in (batch, batch.cuda()):
+        out = loss(data)
+        for key in reference.keys():
+            assert out[key].device.type == "cuda", key
+            torch.testing.assert_close(out[key].cpu(), reference[key], rtol=1e-5, atol=1e-6)
+    loss.reward_model.cpu()
+    assert loss(batch.cuda())["loss_preference"].device.type == "cpu"

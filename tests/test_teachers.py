@@ -365,3 +365,14 @@ def test_bad_inputs_are_named_exactly():
     for preset in ("skip", "equal"):
         with pytest.raises(RuntimeError, match=f"^{re.escape(message)}$"):
             ScriptedTeacher.from_preset(preset)(make_queries(torch.zeros(3, 4), torch.zeros(3, 4)))
+
+
+def test_a_stochastic_teacher_draws_from_the_bradley_terry_model_the_loss_learns():
+    """One model of preference for teacher and reward: its draw is uniform < P(σ1 ≻ σ0) of objectives."""
+    from torchrl_annopref.objectives import bradley_terry_probability
+
+    g = torch.Generator().manual_seed(4)
+    r0, r1 = torch.randn(300, 6, generator=g), torch.randn(300, 6, generator=g)
+    labels = ScriptedTeacher(beta=0.7, gamma=0.9, seed=5)(make_queries(r0, r1))["preference"]
+    p1 = bradley_terry_probability(myopic_returns(r0, 0.9), myopic_returns(r1, 0.9), beta=0.7)
+    assert torch.equal(labels, (torch.rand(300, generator=torch.Generator().manual_seed(5)) < p1).float())
