@@ -117,7 +117,8 @@ class AnnotatedPreferenceLoss(LossModule):
         >>> sorted(out.keys()) == sorted(loss.out_keys)
         True
         >>> loss.out_keys
-        ['loss_preference', 'loss_annotation', 'loss_structural', 'preference_accuracy', 'saliency_mean', 'saliency_marked_share']
+        ['loss_preference', 'loss_annotation', 'loss_structural', 'preference_accuracy',
+         'saliency_mean', 'saliency_marked_share']
         >>> total = sum(value for key, value in out.items() if key.startswith("loss_"))
         >>> total.backward()
         >>> loss.set_keys(preference="label")
@@ -206,7 +207,9 @@ class AnnotatedPreferenceLoss(LossModule):
         """The entries :meth:`forward` reads, derived from the tensor keys (see :meth:`set_keys`)."""
         k = self.tensor_keys
         segment_keys = [
-            unravel_key((seg, leaf)) for seg in (k.segment_0, k.segment_1) for leaf in (k.observation, k.action, k.explanation)
+            unravel_key((seg, leaf))
+            for seg in (k.segment_0, k.segment_1)
+            for leaf in (k.observation, k.action, k.explanation)
         ]
         return [*segment_keys, unravel_key(k.annotated), unravel_key(k.preference)]
 
@@ -283,25 +286,37 @@ class AnnotatedPreferenceLoss(LossModule):
                 rewards[:, annotated], marks[annotated], preference[annotated], label_smoothing=self.label_smoothing
             )
         if self._computes_saliency:
-            # the pairs the saliency terms cover: the annotated ones, or all for structural_scope="all"
-            covered = annotated
-            if self.structural_coef > 0 and self.structural_scope == "all":
-                covered = torch.ones_like(annotated)
-            # NaN when the batch has no covered pair, so that the keys do not depend on the batch
-            out["saliency_mean"], out["saliency_marked_share"] = zero.new_full((), float("nan")), zero.new_full((), float("nan"))
-            if covered.any():
-                xi = self.saliency_map(observation[covered], action[covered])  # [E, N_covered, 2, T]
-                marked, covered_marks = annotated[covered], marks[covered]
-                if self.annotation_coef > 0 and self.explanation == "saliency" and marked.any():
-                    out["loss_annotation"] = self.annotation_coef * saliency_annotation_loss(
-                        xi[:, marked],
-                        covered_marks[marked],
-                        label_smoothing=self.label_smoothing,
-                        standardize=self.logits == "standardized",
-                    )
-                if self.structural_coef > 0:
-                    out["loss_structural"] = self.structural_coef * structural_loss(xi)
-                with torch.no_grad():
-                    out["saliency_mean"] = xi.mean()
-                    out["saliency_marked_share"] = saliency_marked_share(xi, covered_marks)
+            out.update(self._saliency_terms(observation, action, marks, annotated))
         return TensorDict(out, batch_size=[])
+
+    def _saliency_terms(
+        self, observation: torch.Tensor, action: torch.Tensor, marks: torch.Tensor, annotated: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """The saliency-based loss terms and diagnostics, over the pairs they cover.
+
+        Those are the annotated pairs, or every pair for the structural term with
+        ``structural_scope="all"``. The diagnostics are NaN for a batch without a
+        covered pair, so that the output keys do not depend on the batch.
+        """
+        covered = annotated
+        if self.structural_coef > 0 and self.structural_scope == "all":
+            covered = torch.ones_like(annotated)
+        if not covered.any():
+            nan = torch.full((), float("nan"), dtype=observation.dtype, device=observation.device)
+            return {"saliency_mean": nan, "saliency_marked_share": nan.clone()}
+        xi = self.saliency_map(observation[covered], action[covered])  # [E, N_covered, 2, T]
+        marked, covered_marks = annotated[covered], marks[covered]
+        out = {}
+        if self.annotation_coef > 0 and self.explanation == "saliency" and marked.any():
+            out["loss_annotation"] = self.annotation_coef * saliency_annotation_loss(
+                xi[:, marked],
+                covered_marks[marked],
+                label_smoothing=self.label_smoothing,
+                standardize=self.logits == "standardized",
+            )
+        if self.structural_coef > 0:
+            out["loss_structural"] = self.structural_coef * structural_loss(xi)
+        with torch.no_grad():
+            out["saliency_mean"] = xi.mean()
+            out["saliency_marked_share"] = saliency_marked_share(xi, covered_marks)
+        return out
