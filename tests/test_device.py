@@ -30,8 +30,8 @@ from torchrl_annopref import (
     train_reward_model,
 )
 from torchrl_annopref.device import checked_device, module_device, to_device
-from torchrl_annopref.queries import disagreement_scores, select_indices, select_queries
-from torchrl_annopref.saliency import integrated_gradients_saliency, smoothgrad_saliency
+from torchrl_annopref.queries import disagreement_scores, member_preference_logits, select_indices, select_queries
+from torchrl_annopref.saliency import integrated_gradients_saliency, segment_saliency, smoothgrad_saliency
 
 CPU = torch.device("cpu")
 META = torch.device("meta")
@@ -264,6 +264,26 @@ def test_training_reads_the_device_once_an_epoch():
     assert reads == Counter({"tolist": 3})
 
 
+def test_compiled_training_step_equals_eager():
+    """The paper's loss (SmoothGrad saliency, annotation and structural terms) compiled: same losses
+    and parameters as eager to float rounding, the same noise drawn from the loss's generator."""
+    from torch._dynamo.utils import counters
+
+    buffer = _buffer(24)
+    eager_history, eager_params = _train(buffer, batch_size=8, max_epochs=2)
+    counters.clear()
+    compiled_history, compiled_params = _train(buffer, batch_size=8, max_epochs=2, compile=True)
+    assert counters["stats"]["unique_graphs"] > 0  # Dynamo did capture graphs
+    assert len(compiled_history) == 2 and compiled_history[-1]["updates"] == 6
+    for eager, compiled in zip(eager_history, compiled_history):
+        assert compiled.keys() == eager.keys()
+        assert compiled == pytest.approx(eager, rel=1e-5, abs=1e-6)
+    for a, b in zip(eager_params, compiled_params):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    with pytest.raises(TypeError, match=r"^compile must be a bool, got 'yes'.$"):
+        train_reward_model(AnnotatedPreferenceLoss(_ensemble()), buffer, compile="yes")
+
+
 @cuda
 def test_training_a_cuda_model_on_a_cpu_buffer():
     model = _ensemble().cuda()
@@ -296,7 +316,23 @@ def test_preference_buffer_stores_cuda_queries_on_cpu():
     assert _leaf_devices(on_gpu.sample(2)) == {on_gpu.device} and _leaf_devices(on_gpu[:]) == {CPU}
 
 
-# -- saliency ------------------------------------------------------------------------------------
+# -- the ensemble, its saliency and query scores --------------------------------------------------
+@pytest.mark.parametrize("method", ["smoothgrad", "gradient", "integrated_gradients"])
+def test_an_ensemble_elsewhere_computes_on_its_device(method):
+    """CPU segments, generator and baseline with an ensemble on another device: results on the ensemble's."""
+    model = _ensemble().to("meta")
+    assert model.device == META
+    obs, act = torch.randn(3, 7, 4), torch.randn(3, 7, 2)
+    assert model.concat_inputs(obs, act).device == META
+    assert model.member_rewards(obs, act).device == META
+    options = {"smoothgrad": {"generator": torch.Generator().manual_seed(0)}, "gradient": {},
+               "integrated_gradients": {"baseline": torch.randn(6), "steps": 3}}[method]
+    xi = segment_saliency(model, obs, act, method, **options)
+    assert xi.device == META and xi.shape == (3, 3, 7)
+    logits = member_preference_logits(make_queries(5), model)
+    assert logits.device == META and logits.shape == (3, 5)
+
+
 def test_smoothgrad_noise_is_drawn_from_the_generator_as_documented():
     model = _ensemble()
     obs, act = torch.randn(3, 7, 4), torch.randn(3, 7, 2)

@@ -31,6 +31,7 @@ def train_reward_model(
     target_accuracy: float | None = 0.97,
     max_updates: int | None = None,
     generator: torch.Generator | None = None,
+    compile: bool = False,
 ) -> list[dict[str, float]]:
     """Trains for shuffled epochs until the epoch's training accuracy reaches ``target_accuracy``.
 
@@ -50,6 +51,17 @@ def train_reward_model(
     until the epoch ends: the only reads back to the host are one an epoch (for the
     history and the early stop), plus whatever the loss itself reads. ``generator``
     is a CPU generator: the minibatch order is the same on every device.
+
+    ``compile=True`` runs the loss under :func:`torch.compile` (Inductor), its backward
+    compiled with it by AOTAutograd; the optimiser's step stays eager. Every explanation
+    compiles: the saliency maps' input gradients are written out
+    (:meth:`~torchrl_annopref.RewardModelEnsemble.reward_and_input_gradient`), so no
+    double backward is needed. Random draws stay eager (``fallback_random``), so a
+    compiled run draws the SmoothGrad noise an eager one draws and gives its losses and
+    parameters to float rounding. The loss branches on its batch (annotated queries or
+    not), so it runs as a few compiled pieces, compiled anew for new minibatch shapes
+    (past ``torch._dynamo.config.recompile_limit``, those pieces run eagerly).
+    The first minibatches pay the compilation.
 
     Examples:
         >>> import torch
@@ -75,8 +87,12 @@ def train_reward_model(
         check_positive_int("max_updates", max_updates)
     if target_accuracy is not None and not 0 < target_accuracy <= 1:
         raise ValueError(f"target_accuracy must be in (0, 1] or None, got {target_accuracy!r}.")
+    if not isinstance(compile, bool):
+        raise TypeError(f"compile must be a bool, got {compile!r}.")
     if optimizer is None:
         optimizer = make_reward_optimizer(loss_module)
+    # fallback_random: the noise is drawn eagerly, as without compile (same draws, same losses).
+    forward = torch.compile(loss_module, options={"fallback_random": True}) if compile else loss_module
     device = module_device(loss_module.reward_model)
     history, updates = [], 0
     for epoch in range(max_epochs):
@@ -88,7 +104,7 @@ def train_reward_model(
                 break
             updates += 1
             batch = to_device(batch, device)
-            losses = loss_module(batch)
+            losses = forward(batch)
             total = sum(value for key, value in losses.items() if key.startswith("loss_"))
             optimizer.zero_grad(set_to_none=True)
             total.backward()
