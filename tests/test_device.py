@@ -107,7 +107,7 @@ def test_preference_buffer_device_is_validated_by_name():
     assert PreferenceBuffer(8, device="cpu").device == CPU
 
 
-def test_preference_buffer_cpu_device_gives_the_same_batches_without_copies():
+def test_preference_buffer_cpu_device_gives_the_same_batches():
     plain, on_cpu = _buffer(), _buffer(device="cpu")
     a = plain.sample(16, generator=torch.Generator().manual_seed(3))
     b = on_cpu.sample(16, generator=torch.Generator().manual_seed(3))
