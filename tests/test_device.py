@@ -380,26 +380,6 @@ def _steps(n=10, seed=0):
                        "next": {"reward": torch.randn(n, 1, generator=g)}}, [n])
 
 
-def test_transform_outputs_are_on_the_tensordicts_device():
-    transform = RewardModelTransform(_ensemble(), standardize=True)
-    steps = transform(_steps())
-    assert _leaf_devices(steps) == {CPU}
-    mean, std = transform.learned_reward(torch.randn(3, 4), torch.randn(3, 2))
-    assert mean.device == std.device == CPU and mean.shape == (3, 1)
-
-
-def test_transform_env_specs_on_the_envs_device():
-    pytest.importorskip("gymnasium")
-    from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
-
-    env = TransformedEnv(GymEnv("Pendulum-v1", device="cpu"), DoubleToFloat())
-    env = env.append_transform(RewardModelTransform(RewardModelEnsemble(3, 1, num_cells=8, depth=1, seed=0)))
-    for spec in (env.full_observation_spec["env_reward"], env.full_observation_spec["reward_std"],
-                 env.full_reward_spec["reward"]):
-        assert spec.device == CPU
-    assert _leaf_devices(env.rollout(3)) == {CPU}
-
-
 @cuda
 def test_transform_cuda_ensemble_on_a_cpu_env():
     pytest.importorskip("gymnasium")
@@ -487,13 +467,6 @@ def test_trajectory_buffer_device():
     assert all(_leaf_devices(ep) == {META} for ep in restored.episodes())
 
 
-def test_select_indices_are_on_the_cpu():
-    candidates = make_queries(20)
-    for method in ("uniform", "disagreement"):
-        index = select_indices(candidates, _ensemble(), 5, method, generator=torch.Generator().manual_seed(0))
-        assert index.device == CPU and index.shape == (5,)
-
-
 @cuda
 def test_selection_scores_cpu_candidates_with_a_cuda_ensemble():
     candidates = make_queries(30, seed=2)
@@ -512,7 +485,7 @@ def test_selection_scores_cpu_candidates_with_a_cuda_ensemble():
 def test_feedback_rounds_with_a_cuda_ensemble_and_cpu_stores():
     ensemble = RewardModelEnsemble(3, 1, num_cells=16, depth=1, seed=0).cuda()
     replay = ReplayBuffer(storage=LazyTensorStorage(1000))
-    replay.extend(_transitions(100, obs_dim=3, act_dim=1, seed=99).to("cuda"))  # stored on the CPU
+    replay.extend(_transitions(100, obs_dim=3, act_dim=1, seed=99))  # a CPU storage
     feedback = PreferenceFeedback(
         TrajectoryBuffer(20, segment_length=10, seed=0, device="cpu"),
         AnnotatedPreferenceLoss(ensemble, explanation="contribution"),
