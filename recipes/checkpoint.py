@@ -22,9 +22,11 @@ REPLAY_KEYS = (
 )
 
 
-def make_replay_buffer(cfg) -> ReplayBuffer:
-    """A uniform replay buffer on a CPU ``LazyTensorStorage`` (store transitions' ``REPLAY_KEYS``)."""
-    return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size), batch_size=cfg.optim.batch_size)
+def make_replay_buffer(cfg, device=None) -> ReplayBuffer:
+    """A uniform replay buffer on a ``LazyTensorStorage`` on ``device`` (default: the CPU); it stores
+    transitions' ``REPLAY_KEYS``, flat (``[num_envs, T]`` batches reshaped to ``[num_envs * T]``)."""
+    storage = LazyTensorStorage(cfg.replay_buffer.size, device="cpu" if device is None else device)
+    return ReplayBuffer(storage=storage, batch_size=cfg.optim.batch_size)
 
 
 # A run's replay buffer is saved to a new folder under run_dir/replay_buffer each time, and the
@@ -80,7 +82,9 @@ class Checkpointer:
 
     A checkpoint holds the loop's counters (``state``), the agent, the state-entropy
     statistics, the feedback component (counters, query pool, reward model, every
-    generator), the global torch RNG and the name of its replay-buffer folder. The
+    generator), the global torch RNG (and CUDA's, where it is in use) and the name of its
+    replay-buffer folder. It is loaded onto the CPU and copied into each part on its own
+    device, so a run saved on a GPU resumes on a CPU and the other way round. The
     checkpoint file is replaced atomically after its replay folder is complete, so a
     run killed while saving resumes from the previous checkpoint and its intact buffer.
     A replay buffer unchanged since the last save (same step, same number of feedback
@@ -102,7 +106,8 @@ class Checkpointer:
             self.saved_replay, self._saved_at = save_replay_buffer(replay_buffer, self.run_dir), saved_at
         checkpoint = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
                       "feedback": None if feedback is None else feedback.state_dict(),
-                      "torch_rng": torch.get_rng_state(), "replay_buffer": self.saved_replay}
+                      "torch_rng": torch.get_rng_state(), "replay_buffer": self.saved_replay,
+                      "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None}
         data = io.BytesIO()
         torch.save(checkpoint, data)
         atomic_write(self.path, data.getbuffer())  # commits it with its replay folder
@@ -110,7 +115,8 @@ class Checkpointer:
 
     def load(self, cfg, agent, entropy_reward, feedback, replay_buffer: ReplayBuffer) -> dict:
         """Restores the parts and the replay buffer in place; returns the loop's counters."""
-        checkpoint = torch.load(self.path, weights_only=False)
+        # Onto the CPU first: a run saved on a GPU resumes anywhere, each part copies its state to its own device.
+        checkpoint = torch.load(self.path, weights_only=False, map_location="cpu")
         if "critic_reset" in checkpoint["state"]:  # a counter of the loop before PreferenceFeedback held them
             raise ValueError(f"{self.path} was written before the recipe ran on PreferenceFeedback: resume it with "
                              "that version, or start the run again in a new run_dir.")
@@ -119,6 +125,8 @@ class Checkpointer:
         if feedback is not None:
             feedback.load_state_dict(checkpoint["feedback"])
         torch.set_rng_state(checkpoint["torch_rng"])
+        if checkpoint.get("cuda_rng") is not None and torch.cuda.device_count() == len(checkpoint["cuda_rng"]):
+            torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
         load_replay_buffer(cfg, self.run_dir, checkpoint, replay_buffer)
         self.saved_replay, self._saved_at = checkpoint["replay_buffer"], (checkpoint["state"]["step"],
                                                                           feedback.rounds if feedback else 0)

@@ -7,6 +7,7 @@ defaults:
 method: annopref          # annopref | pebble | sac (sac: the true reward, an upper reference)
 seed: 0                   # network, replay and label seed
 threads: null             # torch CPU threads; null: torch's default (1 helps on a shared 2-core CPU)
+device: auto              # auto (CUDA where present, else CPU) | cpu | cuda | cuda:N: networks, replay storage, reward model, env tensors
 keep_freed_memory: true   # glibc keeps freed memory for reuse: annotated reward batches 1.3-1.5x faster
 run_dir: runs/${env.name}/${method}/seed${seed}
 resume: false             # true: continue the run in run_dir from its checkpoint; auto: continue if there is one
@@ -16,13 +17,15 @@ env:
   backend: dm_control     # dm_control | gym
   name: walker-walk       # dm_control: domain-task; gym: a gymnasium id (e.g. Walker2d-v5)
   frame_skip: 1
+  num_envs: 1             # copies of the task stepped together; >1 needs collector.frames_per_batch a multiple of it
+  batched: parallel       # num_envs > 1: parallel (TorchRL ParallelEnv, a process each) | serial (SerialEnv, one process)
   seed: 1000              # training env seed, separate from the network seed (the paper)
   eval_seed: 2000         # the evaluation env is seeded separately
   score_max: 1000         # normalised score = return / score_max (DMC: 1000); null: none
 
 collector:
   total_frames: 2_000_000
-  frames_per_batch: 1     # env steps between update bursts (PEBBLE: 1)
+  frames_per_batch: 1     # env steps (over all envs) between update bursts (PEBBLE: 1, i.e. env.num_envs)
   init_random_frames: 1000    # PEBBLE's num_seed_steps: uniform random actions
   unsup_frames: 9000      # PEBBLE's num_unsup_steps: state-entropy pre-training
 
@@ -39,6 +42,7 @@ optim:
   tau: 0.005
   fast_update: true       # SACLoss's maths without its TensorDict plumbing + fused Adam: same update, ~1.4x faster on CPU
   compile: false          # fast_update under torch.compile (needs a C++ compiler on CPU): ~1.25x more; its own random stream
+  compile_mode: default   # torch.compile mode: default | reduce-overhead (CUDA graphs on a GPU; as default on CPU)
 
 replay_buffer:
   size: 1_000_000

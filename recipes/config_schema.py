@@ -15,10 +15,11 @@ import os
 from pathlib import Path
 from typing import Annotated, Literal
 
+import torch
 from omegaconf import DictConfig, OmegaConf
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from envs import max_episode_steps
+from envs import BATCHED_ENVS, max_episode_steps
 from reward_learning import METHODS, ORACLES
 from torchrl_annopref.human.queue import DB_FILE, HUMAN_DIR, QueryQueue
 from torchrl_annopref.objectives.annotated_preference import EXPLANATION_MODES, LOGIT_MODES, STRUCTURAL_SCOPES
@@ -33,7 +34,7 @@ NonNegativeFloat = Annotated[float, Field(ge=0)]
 Probability = Annotated[float, Field(ge=0, le=1)]
 
 #: Keys a resumed run may change; any other difference from the stored config is refused.
-RESUMABLE_KEYS = ("resume", "threads", "keep_freed_memory", "logger", "stop_after", "collector.total_frames",
+RESUMABLE_KEYS = ("resume", "threads", "device", "keep_freed_memory", "logger", "stop_after", "collector.total_frames",
                   "run_dir", "expert_out", "hydra")
 #: What in a run directory shows that a run was there (``human``: the labelling queue, once it holds queries).
 RUN_MARKERS = ("checkpoint.pt", "preferences", "human", "metrics.csv")
@@ -52,6 +53,8 @@ class EnvConfig(_Section):
     backend: Literal["dm_control", "gym"]
     name: Annotated[str, Field(min_length=1)]
     frame_skip: PositiveInt
+    num_envs: PositiveInt
+    batched: Literal[tuple(BATCHED_ENVS)]
     seed: NonNegativeInt
     eval_seed: NonNegativeInt
     score_max: PositiveFloat | None
@@ -78,6 +81,7 @@ class OptimConfig(_Section):
     tau: Annotated[float, Field(gt=0, le=1)]
     fast_update: bool
     compile: bool
+    compile_mode: Literal["default", "reduce-overhead"]
 
 
 class ReplayBufferConfig(_Section):
@@ -169,6 +173,7 @@ class RecipeConfig(_Section):
     method: Literal[METHODS]
     seed: NonNegativeInt
     threads: PositiveInt | None
+    device: Annotated[str, Field(pattern=r"^(auto|cpu|cuda(:\d+)?)$")]
     keep_freed_memory: bool
     run_dir: Annotated[str, Field(min_length=1)]
     resume: Literal[False, True, "auto"]
@@ -207,6 +212,13 @@ def validate_config(cfg: DictConfig) -> int:
     return episode_steps
 
 
+def resolve_device(name: str) -> torch.device:
+    """The device of a checked ``cfg.device``: ``auto`` is the first CUDA device where there is one, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
 def _describe(error: dict) -> str:
     key = ".".join(str(part) for part in error["loc"])
     if error["type"] == "missing":
@@ -223,10 +235,19 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
         domain, _, task = env.name.partition("-")
         if (domain, task) not in suite.ALL_TASKS:
             problems.append(f"env.name: {env.name!r} is not a dm_control suite task (domain-task, e.g. walker-walk)")
-    if episode_steps % collector.frames_per_batch:
-        problems.append(f"collector.frames_per_batch: {collector.frames_per_batch} must divide the episode length "
-                        f"({episode_steps} steps): rounds, evaluations and checkpoints happen at batch ends "
+    if collector.frames_per_batch % env.num_envs:
+        problems.append(f"collector.frames_per_batch: {collector.frames_per_batch} must be a multiple of env.num_envs "
+                        f"({env.num_envs}): a batch holds the same number of steps of every env")
+    elif episode_steps % (collector.frames_per_batch // env.num_envs):
+        per_env = "" if env.num_envs == 1 else f" / env.num_envs {env.num_envs} steps per env"
+        problems.append(f"collector.frames_per_batch: {collector.frames_per_batch}{per_env} must divide the episode "
+                        f"length ({episode_steps} steps): rounds, evaluations and checkpoints happen at batch ends "
                         "that end an episode")
+    if cfg.device.startswith("cuda"):
+        index = int(cfg.device.partition(":")[2] or 0)
+        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
+            problems.append(f"device: {cfg.device!r} is not available here ({torch.cuda.device_count()} CUDA "
+                            "device(s)); device=auto takes CUDA where there is one, else the CPU")
     if int(collector.frames_per_batch * cfg.optim.utd_ratio) < 1:
         problems.append(f"optim.utd_ratio: {cfg.optim.utd_ratio} x collector.frames_per_batch "
                         f"{collector.frames_per_batch} makes no update per batch")

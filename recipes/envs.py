@@ -2,30 +2,38 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import CatTensors, Compose, DMControlEnv, DoubleToFloat, EnvBase, GymEnv, StepCounter, TransformedEnv
+from torchrl.envs import (
+    CatTensors, Compose, DMControlEnv, DoubleToFloat, EnvBase, GymEnv, ParallelEnv, SerialEnv, StepCounter, TransformedEnv,
+)
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
 from torchrl_annopref.human import DMCPhysicsState
 
 
-def make_base_env(env_cfg) -> TransformedEnv:
+#: ``env.batched``: the TorchRL batched env that runs ``env.num_envs`` copies of the task.
+BATCHED_ENVS = {"parallel": ParallelEnv, "serial": SerialEnv}
+
+
+def make_base_env(env_cfg, device: torch.device | str = "cpu") -> TransformedEnv:
     """The task with TorchRL's standard transforms: one float32 ``"observation"``, a step counter.
 
     ``env_cfg.backend`` is ``dm_control`` (``env_cfg.name`` = ``domain-task``, e.g.
     ``walker-walk``; the observation dict is concatenated) or ``gym`` (a gymnasium id).
+    The physics run on the CPU; ``device`` is where the env's tensors are put.
     """
     if env_cfg.backend == "dm_control":
         domain, task = env_cfg.name.split("-", 1)
-        base = DMControlEnv(domain, task, frame_skip=env_cfg.frame_skip)
+        base = DMControlEnv(domain, task, frame_skip=env_cfg.frame_skip, device=device)
         obs_keys = [k for k in base.observation_spec.keys() if k != "pixels"]
         transforms = [CatTensors(in_keys=obs_keys, out_key="observation"), DoubleToFloat()]
     elif env_cfg.backend == "gym":
-        base = GymEnv(env_cfg.name, frame_skip=env_cfg.frame_skip)
+        base = GymEnv(env_cfg.name, frame_skip=env_cfg.frame_skip, device=device)
         transforms = [DoubleToFloat()]
     else:
         raise ValueError(f"env.backend must be 'dm_control' or 'gym', got {env_cfg.backend!r}.")
@@ -34,23 +42,37 @@ def make_base_env(env_cfg) -> TransformedEnv:
 
 def make_env(
     env_cfg, seed: int, reward_model: RewardModelEnsemble | None = None, *, standardize_reward: bool = False,
-    record_physics: bool = False,
+    record_physics: bool = False, num_envs: int = 1, device: torch.device | str = "cpu",
 ) -> TransformedEnv:
-    """A seeded env; with ``reward_model`` its ``("next", "reward")`` is the learned one.
+    """A seeded env on ``device``; with ``reward_model`` its ``("next", "reward")`` is the learned one.
 
-    The :class:`~torchrl_annopref.RewardModelTransform` goes last (outermost), so the
-    true reward is kept as ``("next", "env_reward")``; ``standardize_reward`` is its
-    ``standardize`` (the replay buffer's statistics). ``record_physics`` adds dm_control's
-    physics state as ``"physics"`` at every step, which the labelling app renders clips from.
+    ``num_envs > 1`` runs that many copies of the task in ``env_cfg.batched``'s TorchRL
+    batched env (``ParallelEnv``: a worker process each; ``SerialEnv``: one process), each
+    seeded apart from ``seed``; its batch size is ``[num_envs]``. The
+    :class:`~torchrl_annopref.RewardModelTransform` goes last (outermost, in this process,
+    where the ensemble is trained), so the true reward is kept as ``("next", "env_reward")``;
+    ``standardize_reward`` is its ``standardize`` (the replay buffer's statistics).
+    ``record_physics`` adds dm_control's physics state as ``"physics"`` at every step, which
+    the labelling app renders clips from.
     """
-    env = make_base_env(env_cfg)
-    if record_physics:
-        if env_cfg.backend != "dm_control":
-            raise ValueError("feedback.teacher=human renders clips from dm_control: env.backend must be dm_control.")
-        env.append_transform(DMCPhysicsState())
+    if record_physics and env_cfg.backend != "dm_control":
+        raise ValueError("feedback.teacher=human renders clips from dm_control: env.backend must be dm_control.")
+    if num_envs == 1:
+        env = make_task_env(env_cfg, record_physics, device)
+    else:  # the copies on the CPU, where their physics are; the batched env puts their tensors on device
+        make_copy = functools.partial(make_task_env, env_cfg, record_physics, "cpu")
+        env = TransformedEnv(BATCHED_ENVS[env_cfg.batched](num_envs, make_copy, device=device))
     if reward_model is not None:
         env.append_transform(RewardModelTransform(reward_model, standardize=standardize_reward))
     env.set_seed(seed)
+    return env
+
+
+def make_task_env(env_cfg, record_physics: bool, device) -> TransformedEnv:
+    """One copy of the task (:func:`make_base_env`), with dm_control's physics state when ``record_physics``."""
+    env = make_base_env(env_cfg, device)
+    if record_physics:
+        env.append_transform(DMCPhysicsState())
     return env
 
 

@@ -37,6 +37,8 @@ class MetricsLog:
             id_file.write_text(self.wandb.experiment.id)
 
     def __call__(self, step: int, metrics: dict) -> None:
+        """Writes ``metrics`` (numbers or one-element tensors, read here) at ``step``."""
+        metrics = {k: float(v) for k, v in metrics.items()}
         row = {k: v for k, v in metrics.items() if k in CSV_FIELDS}
         with self.path.open("a", newline="") as f:
             csv.DictWriter(f, CSV_FIELDS).writerow({"step": step, **row})

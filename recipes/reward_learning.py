@@ -45,15 +45,16 @@ def keep_freed_memory() -> bool:
     return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**30))
 
 
-def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int):
-    """The ensemble, its loss (the PEBBLE loss for ``method=pebble``) and its optimiser; their
-    random streams are children of ``seed``."""
+def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int, device=None):
+    """The ensemble (on ``device``, default the CPU), its loss (the PEBBLE loss for ``method=pebble``)
+    and its optimiser; their random streams are children of ``seed``, drawn on the CPU (the same
+    initial ensemble and SmoothGrad noise on every device)."""
     rcfg = cfg.reward
     seeds = spawn_seeds(seed, "reward_model", "reward_loss")
     ensemble = RewardModelEnsemble(
         obs_dim, act_dim, num_members=rcfg.num_members, num_cells=rcfg.num_cells, depth=rcfg.depth,
         seed=seeds["reward_model"],
-    )
+    ).to(device)
     annotated = cfg.method == "annopref"
     loss = AnnotatedPreferenceLoss(
         ensemble,

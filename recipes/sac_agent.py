@@ -31,13 +31,18 @@ class SACNetworks(NamedTuple):
     distribution_kwargs: dict
 
 
-def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec) -> SACNetworks:
-    """TorchRL's SAC actor (tanh-normal) and one Q network, ReLU MLPs.
+def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec, device=None) -> SACNetworks:
+    """TorchRL's SAC actor (tanh-normal) and one Q network, ReLU MLPs, on ``device``
+    (default: ``action_spec``'s).
 
     The MLPs have the layout of :func:`torchrl_annopref.teachers.build_expert_networks`,
     so an expert checkpoint is their state dicts.
     """
-    actor_mlp = MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=list(num_cells), activation_class=nn.ReLU)
+    device = action_spec.device if device is None else torch.device(device)
+    if action_spec.device != device:
+        action_spec = action_spec.to(device)
+    actor_mlp = MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=list(num_cells), activation_class=nn.ReLU,
+                    device=device)
     policy_net = nn.Sequential(actor_mlp, NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1))
     distribution_kwargs = {"low": action_spec.space.low, "high": action_spec.space.high}
     actor = ProbabilisticActor(
@@ -49,7 +54,8 @@ def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec) -> SAC
         default_interaction_type=ExplorationType.RANDOM,
         return_log_prob=False,
     )
-    q_mlp = MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(num_cells), activation_class=nn.ReLU)
+    q_mlp = MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(num_cells), activation_class=nn.ReLU,
+                device=device)
     qvalue = ValueOperator(q_mlp, in_keys=["observation", "action"])
     return SACNetworks(actor, qvalue, policy_net, actor_mlp, q_mlp, TanhNormal, dict(distribution_kwargs))
 
@@ -96,10 +102,13 @@ class FusedSACLoss:
 
     ``compile=True`` runs it under ``torch.compile`` (Inductor; random draws left to
     eager so they stay SACLoss's), with the Q nets' ReLUs as :class:`ReLUKeepingOutput`
-    so the compiled backward saves float activations, not bool masks.
+    so the compiled backward saves float activations, not bool masks; ``cudagraphs=True``
+    adds Inductor's CUDA graphs (``mode="reduce-overhead"``), which replay the update's
+    kernels on a GPU in one launch and leave CPU tensors to the plain compiled code.
     """
 
-    def __init__(self, loss: SACLoss, networks: SACNetworks, target_updater: SoftUpdate, compile: bool = False):
+    def __init__(self, loss: SACLoss, networks: SACNetworks, target_updater: SoftUpdate, compile: bool = False,
+                 cudagraphs: bool = False):
         if loss.value_network_params is not None or loss.loss_function != "l2" or loss.reduction != "mean" \
                 or loss.skip_done_states or loss.delay_actor or loss.fixed_alpha or loss.min_log_alpha is not None \
                 or loss.max_log_alpha is not None:
@@ -139,8 +148,11 @@ class FusedSACLoss:
         self.soft_weight = 1 - target_updater.eps
         self._relu = ReLUKeepingOutput.apply if compile else torch.relu  # eager's own relu is faster eager
         self._losses = self._plain_losses
+        self.cudagraphs = compile and cudagraphs
         if compile:
-            self._losses = torch.compile(self._plain_losses, options={"fallback_random": True})
+            # torch.compile takes a mode or options, not both: "reduce-overhead" is the triton.cudagraphs option.
+            options = {"fallback_random": True, "triton.cudagraphs": self.cudagraphs}
+            self._losses = torch.compile(self._plain_losses, options=options)
 
     def _policy(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, scale = self.actor_net(observation)
@@ -179,6 +191,8 @@ class FusedSACLoss:
                 "entropy": -log_prob.detach().mean()}
 
     def __call__(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        if self.cudagraphs:  # a new step: the graph's outputs of the last one may be overwritten
+            torch.compiler.cudagraph_mark_step_begin()
         nxt = batch["next"]
         return self._losses(batch[self.obs_key], batch[self.keys.action], nxt[self.obs_key], nxt[self.keys.reward],
                             nxt[self.keys.terminated])
@@ -222,8 +236,8 @@ class SACAgent:
     ``SoftUpdate.step`` and for-loop Adam, as TorchRL's SAC example runs them.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, action_spec, cfg):
-        self.networks = make_sac_networks(obs_dim, act_dim, cfg.network.num_cells, action_spec)
+    def __init__(self, obs_dim: int, act_dim: int, action_spec, cfg, device=None):
+        self.networks = make_sac_networks(obs_dim, act_dim, cfg.network.num_cells, action_spec, device)
         self.actor = self.networks.actor
         self.loss = SACLoss(
             self.actor,
@@ -238,7 +252,8 @@ class SACAgent:
         self.target_updater = SoftUpdate(self.loss, tau=cfg.optim.tau)
         self.cfg = cfg
         self.fused_loss = FusedSACLoss(self.loss, self.networks, self.target_updater,
-                                       compile=bool(cfg.optim.get("compile", False))) \
+                                       compile=bool(cfg.optim.get("compile", False)),
+                                       cudagraphs=cfg.optim.get("compile_mode", "default") == "reduce-overhead") \
             if cfg.optim.get("fast_update", False) else None
         self._make_optimizer()
 
@@ -262,7 +277,8 @@ class SACAgent:
             self.target_updater.step()
             return out.detach()
         self.fused_loss.update_targets()
-        return TensorDict({k: v.detach() for k, v in out.items()}, [])
+        # cloned: a CUDA graph's outputs are overwritten by its next replay, and these are read at log time
+        return TensorDict({k: v.detach().clone() for k, v in out.items()}, [])
 
     def act(self, td: TensorDictBase) -> TensorDictBase:
         """Writes the exploration policy's ``"action"`` into ``td``."""

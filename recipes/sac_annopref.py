@@ -35,7 +35,7 @@ from torchrl._utils import logger as torchrl_logger
 from torchrl.collectors import Collector
 
 from checkpoint import REPLAY_KEYS, Checkpointer, StopRun, make_replay_buffer
-from config_schema import check_run_dir, validate_config
+from config_schema import check_run_dir, resolve_device, validate_config
 from envs import env_dims, evaluate, make_env, random_policy_return
 from metrics import MetricsLog
 from reward_learning import keep_freed_memory, make_feedback, make_reward_learning
@@ -59,20 +59,22 @@ def run(cfg: DictConfig) -> dict:
     if cfg.keep_freed_memory:
         keep_freed_memory()
     torch.manual_seed(cfg.seed)
+    device = resolve_device(cfg.device)
 
     # Environments: the training env carries the learned reward; the eval env only the true one.
     obs_dim, act_dim = env_dims(cfg.env)
     ensemble = loss_reward = optim_reward = None
     if learned:
-        ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
+        ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed, device)
     env = make_env(cfg.env, cfg.env.seed, ensemble, standardize_reward=cfg.reward.standardize,
-                   record_physics=learned and cfg.feedback.teacher == "human")
-    eval_env = make_env(cfg.env, cfg.env.eval_seed)
+                   record_physics=learned and cfg.feedback.teacher == "human", num_envs=cfg.env.num_envs,
+                   device=device)
+    eval_env = make_env(cfg.env, cfg.env.eval_seed, device=device)
     reward_key = ("next", "env_reward") if learned else ("next", "reward")
 
-    # Agent, replay buffer, and the PEBBLE pieces.
-    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
-    replay_buffer = make_replay_buffer(cfg)
+    # Agent, replay buffer, and the PEBBLE pieces, all on the run's device.
+    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg, device)
+    replay_buffer = make_replay_buffer(cfg, device)
     entropy_reward = StateEntropyReward(replay_buffer, k=cfg.pebble.knn_k)
     feedback = None
     if learned:
@@ -118,28 +120,29 @@ def run(cfg: DictConfig) -> dict:
     log = MetricsLog(cfg, run_dir, resume)
     collector = Collector(env, agent.act, frames_per_batch=cfg.collector.frames_per_batch,
                           total_frames=total_frames - state["step"], init_random_frames=max(0, init_frames - state["step"]),
-                          trust_policy=True, track_traj_ids=False)
+                          trust_policy=True, track_traj_ids=False, device=device)
     updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
     pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
     episode = EpisodeReturns(reward_key)
+    episode_end = EpisodeEnds(cfg.env, episode_steps)
     start_time, start_step, next_log = time.time(), state["step"], state["step"] + cfg.logger.log_every
     metrics = between_episodes(state["step"]) if resume else {}  # a checkpoint is taken at an episode end
 
-    for batch in collector:
-        replay_buffer.extend(batch.select(*REPLAY_KEYS, strict=False))
+    for batch in collector:  # [T] for one env, [num_envs, T] for a batched one
+        replay_buffer.extend(batch.select(*REPLAY_KEYS, strict=False).reshape(-1))
         if feedback is not None:
             feedback.extend(batch)
         state["step"] = step = state["step"] + batch.numel()
         pbar.update(batch.numel())
-        metrics.update(episode.add(batch))
-        if batch["next", "done"][-1].item() or step >= total_frames:
+        episode.add(batch)
+        if episode_end(batch, step) or step >= total_frames:
             metrics.update(between_episodes(step))
         if step >= init_frames:  # SAC: on the state-entropy reward until the first learned one, then on that
             for _ in range(updates_per_batch):
                 sample = replay_buffer.sample()
                 out = agent.update(entropy_reward(sample) if learned and feedback.reward_updates == 0 else sample)
         if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
-            log(step, {**metrics, **loss_metrics(out), "fps": (step - start_step) / (time.time() - start_time),
+            log(step, {**metrics, **episode.read(), **loss_metrics(out), "fps": (step - start_step) / (time.time() - start_time),
                        "time": time.time() - start_time})
             metrics, next_log = {}, step + cfg.logger.log_every
         if stop_frames is not None and step >= stop_frames:
@@ -148,7 +151,7 @@ def run(cfg: DictConfig) -> dict:
     collector.shutdown(close_env=False)
     pbar.close()
     save_checkpoint()
-    env.close()
+    env.close(raise_if_closed=False)  # a batched env's workers may be shut down with the collector
     eval_env.close()
     summary = {"step": state["step"], "start_step": start_step, **last_eval, "random/return": state["random_return"]}
     if feedback is not None:
@@ -158,21 +161,62 @@ def run(cfg: DictConfig) -> dict:
 
 
 class EpisodeReturns:
-    """The running episode's true and learned returns; each finished episode's, as train metrics."""
+    """The true and learned returns of the training episodes, summed on the batches' device.
+
+    :meth:`add` takes every collector batch and reads nothing back to the host; :meth:`read`
+    (at log time) gives the mean returns of the episodes finished since the last read.
+    """
 
     def __init__(self, reward_key):
-        self.reward_key, self.true, self.learned = reward_key, 0.0, 0.0
+        self.reward_key = reward_key
+        self.running = self.finished = None  # [2, num_envs] returns so far; [3] sums (true, learned, count)
 
-    def add(self, batch) -> dict:
-        """Adds a one-env batch ``[T]``; returns the metrics of the last episode that ended in it."""
-        out = {}
-        for true, learned, done in zip(batch[self.reward_key].flatten().tolist(),
-                                       batch["next", "reward"].flatten().tolist(), batch["next", "done"].flatten().tolist()):
-            self.true, self.learned = self.true + true, self.learned + learned
-            if done:
-                out = {"train/return": self.true, "train/learned_return": self.learned}
-                self.true = self.learned = 0.0
-        return out
+    def add(self, batch) -> None:
+        """Adds a batch ``[T]`` (one env) or ``[num_envs, T]``; episodes may end anywhere in it."""
+        steps = torch.stack([batch[self.reward_key], batch["next", "reward"]]).reshape(2, -1, batch.shape[-1])
+        done = batch["next", "done"].reshape(-1, batch.shape[-1])
+        if self.running is None:
+            self.running = steps.new_zeros(steps.shape[:2])
+            self.finished = steps.new_zeros(3)
+        for t in range(steps.shape[-1]):
+            self.running += steps[..., t]
+            ended = done[:, t]
+            self.finished[:2] += (self.running * ended).sum(-1)
+            self.finished[2] += ended.sum()
+            self.running *= ~ended
+
+    def read(self) -> dict:
+        """``train/return`` and ``train/learned_return``: means over the episodes finished since the last read."""
+        if self.finished is None:
+            return {}
+        true, learned, count = self.finished.tolist()  # the one host read, at log time
+        self.finished.zero_()
+        return {"train/return": true / count, "train/learned_return": learned / count} if count else {}
+
+
+class EpisodeEnds:
+    """Whether a collector batch ends an episode, read from the device only where it must be.
+
+    dm_control's tasks end at their time limit only, so their episodes end at known step
+    counts (all envs of a batched env together, the config's ``frames_per_batch`` dividing the
+    episode): the done flag is read once per episode, to check that. gymnasium's may end
+    early: its flags are read after every batch, and an episode end is when any env ended one.
+    """
+
+    def __init__(self, env_cfg, episode_steps: int):
+        self.fixed_length = env_cfg.backend == "dm_control"
+        self.frames_per_episode = episode_steps * env_cfg.num_envs
+
+    def __call__(self, batch, step: int) -> bool:
+        last = batch["next", "done"][..., -1, :]  # every env's flag at the batch's last step
+        if not self.fixed_length:
+            return bool(last.any())
+        if step % self.frames_per_episode:
+            return False
+        if not bool(last.all()):
+            raise RuntimeError(f"an episode did not end at step {step}, where dm_control's time limit ends it: the "
+                               "env ended one early (a physics error?) and its episodes are off the step count")
+        return True
 
 
 def loss_metrics(out) -> dict:
