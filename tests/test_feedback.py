@@ -178,6 +178,37 @@ def test_labels_stored_before_a_crash_are_used_not_asked_again(tmp_path):
     assert asked == [] and metrics["feedback/labels"] == 20 and metrics["feedback/queries"] == 20
 
 
+def test_a_round_resumed_from_its_stored_labels_goes_on_as_the_uninterrupted_run(tmp_path):
+    whole = make_feedback(tmp_path / "whole", max_queries=40)
+    feed(whole, 200)
+
+    def until_due(fb, start):
+        while not fb.round_due:
+            fb.extend(collector_batch(start, 10))
+            start += 10
+        return start
+
+    def crash(fb, metrics):
+        raise KeyboardInterrupt("killed after storing the labels")
+
+    feedback = make_feedback(tmp_path / "resumed", max_queries=40)
+    start = until_due(feedback, 0)
+    feedback.run_round()
+    start = until_due(feedback, start)
+    saved = feedback.state_dict()  # round 2 is due: the recipe checkpoints here
+    feedback.register_callback("labelled", crash)
+    with pytest.raises(KeyboardInterrupt):
+        feedback.run_round()  # stores round 2's labels, then dies before training
+    resumed = make_feedback(tmp_path / "resumed", max_queries=40)
+    resumed.load_state_dict(saved)
+    resumed.run_round()  # round 2 from its stored labels
+    for start in range(start, 200, 10):
+        resumed(collector_batch(start, 10))
+    assert resumed.queries_asked == whole.queries_asked == 40
+    a, b = whole.preference_buffer[:], resumed.preference_buffer[:]
+    assert (a == b).all()  # rounds 3 and 4 drew what the uninterrupted run drew, none of round 2's again
+
+
 def test_a_teacher_that_stores_its_labels_is_not_stored_twice():
     class StoringTeacher:
         def __init__(self):

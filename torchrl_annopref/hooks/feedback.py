@@ -15,6 +15,7 @@ from torchrl_annopref.data import PreferenceBuffer, TrajectoryBuffer
 from torchrl_annopref.objectives import AnnotatedPreferenceLoss
 from torchrl_annopref.queries import SELECTION_METHODS, sample_queries
 from torchrl_annopref.reward import RewardModelTransform
+from torchrl_annopref.teachers import ScriptedTeacher
 from torchrl_annopref.training import make_reward_optimizer, train_reward_model
 
 __all__ = ["PreferenceFeedback"]
@@ -56,7 +57,9 @@ class PreferenceFeedback(TrainerHookBase):
     5. relabels ``replay_buffer`` in place with the new reward model.
 
     Labels stored by a run that died after step 3 and before its state was saved are
-    used by the resumed run's next round instead of being asked again. Callbacks
+    used by the resumed run's next round instead of being asked again (a scripted
+    teacher's round is drawn again and dropped, so every random stream goes on as in
+    an uninterrupted run). Callbacks
     registered for ``"labelled"`` run after step 3, those for ``"round_end"`` after
     step 5; each is called as ``fn(feedback, metrics)`` (PEBBLE resets the critic at
     the end of the first round that trains the reward: ``feedback.reward_updates == 1``).
@@ -254,10 +257,16 @@ class PreferenceFeedback(TrainerHookBase):
         if self.done:
             raise RuntimeError(f"the feedback budget is spent: {self.queries_asked} of {self.max_queries} queries asked.")
         asked = min(self.per_round, self.max_queries - self.queries_asked)
-        if len(self.preference_buffer) == self.labels_counted:  # else: a run stored this round and died; use its labels
+        stores_itself = getattr(self.teacher, "buffer", None) is self.preference_buffer
+        if len(self.preference_buffer) == self.labels_counted:
             labelled = self._label(asked)
-            if len(labelled) and getattr(self.teacher, "buffer", None) is not self.preference_buffer:
+            if len(labelled) and not stores_itself:
                 self.preference_buffer.extend(labelled)
+        elif not stores_itself:
+            # A run stored this round's labels and died: they are used, not asked again, and the round's draws
+            # are made again and dropped, so the streams go on as the dead run's did (else the next round repeats
+            # this round's draws and asks some of its queries twice). Only a scripted teacher labels again.
+            self._label(asked, simulated_only=True)
         self.queries_asked += asked
         self.labels_counted = len(self.preference_buffer)
         self.rounds += 1
@@ -275,7 +284,9 @@ class PreferenceFeedback(TrainerHookBase):
         self._run_callbacks("round_end", metrics)
         return metrics
 
-    def _label(self, num_queries: int) -> TensorDictBase:
+    def _label(self, num_queries: int, simulated_only: bool = False) -> TensorDictBase | None:
+        """Draws ``num_queries`` queries, labels and marks them; ``simulated_only``: draws them, and labels
+        and marks them only with a :class:`~torchrl_annopref.ScriptedTeacher` (returns None otherwise)."""
         if hasattr(self.teacher, "update_thresholds") and self.query_pool.episode_returns().numel():
             episode_steps = self.max_episode_steps or max(len(ep) for ep in self.query_pool.episodes())
             self.teacher.update_thresholds(
@@ -283,6 +294,8 @@ class PreferenceFeedback(TrainerHookBase):
             )
         method = self.first_selection if self.rounds == 0 else self.selection
         queries = sample_queries(self.query_pool, self.reward_model, num_queries, method, large_batch=self.large_batch)
+        if simulated_only and not isinstance(self.teacher, ScriptedTeacher):
+            return None
         labelled = self.teacher(queries)
         return labelled if self.oracle is None or not len(labelled) else self.oracle(labelled)
 

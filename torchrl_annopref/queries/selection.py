@@ -24,6 +24,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.objectives.functional import bradley_terry_logits
 
 __all__ = [
     "SELECTION_METHODS",
@@ -55,7 +56,7 @@ def member_preference_logits(candidates: TensorDictBase, ensemble) -> torch.Tens
             ensemble.member_rewards(candidates.get((s, "observation")), candidates.get((s, "action"))).sum(-1)
             for s in SEGMENT_KEYS
         ]
-    return returns[1] - returns[0]
+    return bradley_terry_logits(returns[0], returns[1])
 
 
 def _bernoulli_entropy(logit: torch.Tensor) -> torch.Tensor:
