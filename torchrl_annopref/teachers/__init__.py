@@ -1,19 +1,16 @@
 """Simulated trainers: B-Pref scripted teachers and step-level explanation oracles."""
 
-from torchrl_annopref.teachers.explanations import (
+from torchrl_annopref.teachers.attribution import integrated_gradients
+from torchrl_annopref.teachers.expert import (
     EXPERT_CHECKPOINT_KEYS,
-    ExplanationOracle,
-    GroundTruthOracle,
-    IntegratedGradientsOracle,
-    MarkRestrictions,
-    RandomMarks,
     build_expert_networks,
-    integrated_gradients,
     load_expert_actor,
     load_expert_checkpoint,
     load_expert_critic,
     save_expert_checkpoint,
 )
+from torchrl_annopref.teachers.marks import MarkRestrictions, RandomMarks
+from torchrl_annopref.teachers.oracles import ExplanationOracle, GroundTruthOracle, IntegratedGradientsOracle
 from torchrl_annopref.teachers.scripted import PRESETS, ScriptedTeacher, myopic_returns
 
 __all__ = [

@@ -1,0 +1,82 @@
+"""Integrated Gradients (captum) of a network at every step of a batch of segments."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from captum.attr import IntegratedGradients
+
+__all__ = ["integrated_gradients"]
+
+
+def integrated_gradients(
+    model: Callable[[torch.Tensor], torch.Tensor],
+    inputs: torch.Tensor,
+    *,
+    baseline: str | torch.Tensor = "zeros",
+    n_steps: int = 32,
+    method: str = "gausslegendre",
+    internal_batch_size: int | None = 8,
+    output_indices: Sequence[int] | None = None,
+) -> torch.Tensor:
+    """Integrated Gradients (captum) of ``model`` at every step of ``inputs``.
+
+    Every step is explained separately: its attribution integrates the
+    gradient of ``model`` at that step along the straight path from the
+    step's baseline to the step's input.
+
+    Args:
+        model: maps a batch of step inputs ``[M, D]`` to ``[M]`` or ``[M, K]``,
+            each row independently of the others (eval mode).
+        inputs: ``[N, T, D]``, one row per step of each segment.
+
+    Keyword Args:
+        baseline: ``"zeros"``, ``"mean"`` (each segment's mean over its steps) or
+            a tensor broadcastable to ``inputs``.
+        n_steps, method: as :meth:`captum.attr.IntegratedGradients.attribute`.
+        internal_batch_size: points of the path evaluated at once, each covering
+            all N·T steps; bounds memory. Default 8; ``None`` evaluates all
+            ``n_steps`` at once.
+        output_indices: outputs to explain when the model has K > 1; default all.
+
+    Returns:
+        attributions ``[N, T, K', D]``, K' the number of explained outputs (1 for
+        a model with one output). Completeness: summed over D they approximate
+        ``model(x) - model(baseline)`` at each step.
+    """
+    if inputs.ndim != 3:
+        raise ValueError(f"inputs must have shape [N, T, D], got {tuple(inputs.shape)}.")
+    if isinstance(baseline, str):
+        if baseline == "zeros":
+            base = torch.zeros_like(inputs)
+        elif baseline == "mean":
+            base = inputs.mean(1, keepdim=True).expand_as(inputs)
+        else:
+            raise ValueError(f"baseline must be 'zeros', 'mean' or a tensor, got {baseline!r}.")
+    else:
+        base = torch.as_tensor(baseline, dtype=inputs.dtype, device=inputs.device).expand_as(inputs)
+    N, T, D = inputs.shape
+    # All N*T steps form one captum example, explaining the sum of their outputs.
+    # Each step's output depends on that step's input only, so the gradient of
+    # the sum at a step is that step's own gradient and the attributions are
+    # exactly the per-step ones; captum then differentiates n_steps scalars
+    # rather than n_steps * N * T (it unbinds outputs into scalars).
+    x = inputs.detach().reshape(1, N * T, D)
+    base = base.detach().reshape(1, N * T, D)
+
+    def outputs(z):
+        out = model(z.reshape(-1, D))
+        return out.reshape(z.shape[0], z.shape[1], -1)
+
+    with torch.no_grad():
+        num_outputs = outputs(x[:, :1]).shape[-1]
+    targets = range(num_outputs) if output_indices is None else list(output_indices)
+    attributions = []
+    with torch.enable_grad():
+        for j in targets:
+            ig = IntegratedGradients(lambda z, j=j: outputs(z)[..., j].sum(1))
+            attributions.append(
+                ig.attribute(x, baselines=base, n_steps=n_steps, method=method, internal_batch_size=internal_batch_size)
+            )
+    return torch.stack(attributions, -2).reshape(N, T, len(attributions), D).detach()

@@ -1,0 +1,209 @@
+"""Simulated step-level explanations: which timesteps of each segment a trainer marks.
+
+An explanation oracle scores every step of both segments of a query, and a
+:class:`~torchrl_annopref.teachers.MarkRestrictions` turns the scores into marks.
+Two scorers:
+
+- :class:`IntegratedGradientsOracle`: per-step attribution magnitude of a
+  pre-trained expert's critic Q(s, a) (the paper's oracle), or of its actor.
+- :class:`GroundTruthOracle`: how much each step's true reward separates the
+  pair; needs no expert.
+
+The expert is stored in the checkpoint format of
+:func:`~torchrl_annopref.teachers.save_expert_checkpoint`.
+``docs/teachers.md`` explains how a mask is made, step by step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_annopref._utils import make_generator
+from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.teachers.attribution import integrated_gradients
+from torchrl_annopref.teachers.marks import MarkRestrictions, _probability
+
+__all__ = ["ExplanationOracle", "GroundTruthOracle", "IntegratedGradientsOracle"]
+
+
+class ExplanationOracle(TensorDictModuleBase):
+    """Base of the simulated explainers: scores steps, then marks them.
+
+    Subclasses implement :meth:`step_scores`. Calling the oracle on queries
+    ``[N]`` writes, in place, ``("segment_i", "explanation")`` ``[N, T]`` bool
+    for both segments and ``"annotated"`` ``[N]`` bool, and returns the queries.
+
+    Args:
+        restrictions (MarkRestrictions, optional): how scores become marks.
+            Default: ``MarkRestrictions()`` (10% of the steps, top scores).
+
+    Keyword Args:
+        annotation_prob (float): probability that a query is annotated at all;
+            unannotated ones get all-False masks. Default 1.
+        generator (torch.Generator, optional) / seed (int, optional): the RNG
+            of misses, strays and ``annotation_prob``.
+        explanation_key (NestedKey): per-segment output key. Default ``"explanation"``.
+        annotated_key (NestedKey): default ``"annotated"``.
+    """
+
+    def __init__(
+        self,
+        restrictions: MarkRestrictions | None = None,
+        *,
+        annotation_prob: float = 1.0,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        explanation_key: NestedKey = "explanation",
+        annotated_key: NestedKey = "annotated",
+    ):
+        super().__init__()
+        self.restrictions = MarkRestrictions() if restrictions is None else restrictions
+        self.annotation_prob = _probability("annotation_prob", annotation_prob)
+        self.generator = make_generator(generator, seed)
+        self.explanation_keys = [unravel_key((s, explanation_key)) for s in SEGMENT_KEYS]
+        self.annotated_key = unravel_key(annotated_key)
+        self.in_keys = []  # set by subclasses
+        self.out_keys = [*self.explanation_keys, self.annotated_key]
+
+    def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
+        """Importance of every step, ``[2, N, T]`` (segment_0 then segment_1)."""
+        raise NotImplementedError
+
+    def forward(self, queries: TensorDictBase) -> TensorDictBase:
+        for key in self.in_keys:
+            if key not in queries.keys(include_nested=True):
+                raise KeyError(f"{type(self).__name__} needs {key!r}; the queries have {_keys(queries)}.")
+        scores = self.step_scores(queries)
+        marks = self.restrictions(scores, self.generator)
+        n = queries.batch_size[0]
+        annotated = torch.ones(n, dtype=torch.bool, device=marks.device)
+        if self.annotation_prob < 1:
+            annotated = (torch.rand(n, generator=self.generator) < self.annotation_prob).to(marks.device)
+        marks = marks & annotated[:, None]
+        for key, mask in zip(self.explanation_keys, marks):
+            queries.set(key, mask)
+        queries.set(self.annotated_key, annotated)
+        return queries
+
+
+class GroundTruthOracle(ExplanationOracle):
+    """Marks the steps whose true reward most separates the pair.
+
+    With m the mean true reward over all 2T steps of the pair, the score of step
+    t of segment i is ``r_t - m`` if segment i is the preferred one,
+    ``m - r_t`` if it is the other, and ``|r_t - m|`` for both when the label is
+    0.5. So the preferred segment's marks fall on its best steps and the other's
+    on its worst: the steps that explain the label. The marks follow the given
+    label, mistaken or not, as a trainer's would.
+
+    Reads ``("segment_i", reward_key)`` ``[N, T]`` and ``preference_key`` ``[N]``
+    (label the queries with a :class:`~torchrl_annopref.ScriptedTeacher` first).
+    Arguments as :class:`ExplanationOracle`, plus ``reward_key`` (default
+    ``"env_reward"``) and ``preference_key`` (default ``"preference"``).
+    """
+
+    def __init__(
+        self,
+        restrictions: MarkRestrictions | None = None,
+        *,
+        reward_key: NestedKey = "env_reward",
+        preference_key: NestedKey = "preference",
+        **kwargs,
+    ):
+        super().__init__(restrictions, **kwargs)
+        self.reward_keys = [unravel_key((s, reward_key)) for s in SEGMENT_KEYS]
+        self.preference_key = unravel_key(preference_key)
+        self.in_keys = [*self.reward_keys, self.preference_key]
+
+    def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
+        rewards = torch.stack([_squeeze_last(queries.get(k)) for k in self.reward_keys])  # [2, N, T]
+        preference = queries.get(self.preference_key).reshape(-1)
+        centred = rewards - rewards.mean(dim=(0, 2), keepdim=True)
+        # +1 for the preferred segment, -1 for the other; 0 marks "equal".
+        sign = torch.stack([1 - 2 * preference, 2 * preference - 1]).to(rewards.dtype)[..., None]
+        return torch.where(sign == 0, centred.abs(), sign * centred)
+
+
+class IntegratedGradientsOracle(ExplanationOracle):
+    """Marks the steps where a pre-trained expert's attributions are largest (the paper's oracle).
+
+    The score of a step is ``Σ_outputs Σ_features |IG|`` of ``model`` at that
+    step (:func:`integrated_gradients`). The scores do not depend on the label.
+
+    Args:
+        model: the expert network, mapping a batch of steps ``[M, D]`` to
+            ``[M, 1]``/``[M]`` (critic) or ``[M, K]`` (actor). For
+            ``inputs="observation_action"`` (default) it is the critic Q and
+            x_t = concat(s_t, a_t), as
+            :func:`~torchrl_annopref.teachers.load_expert_critic` returns; for
+            ``inputs="observation"`` it is the actor and x_t = s_t, as
+            :func:`~torchrl_annopref.teachers.load_expert_actor` returns.
+        restrictions: as :class:`ExplanationOracle`.
+
+    Keyword Args:
+        inputs (str): ``"observation_action"`` or ``"observation"``.
+        baseline, n_steps, method, internal_batch_size, output_indices: as
+            :func:`integrated_gradients`. Defaults: zeros, 32, gausslegendre, 8.
+        observation_key, action_key: per-segment keys. Defaults ``"observation"``, ``"action"``.
+        annotation_prob, generator, seed, explanation_key, annotated_key: as
+            :class:`ExplanationOracle`.
+    """
+
+    def __init__(
+        self,
+        model: Callable[[torch.Tensor], torch.Tensor],
+        restrictions: MarkRestrictions | None = None,
+        *,
+        inputs: str = "observation_action",
+        baseline: str | torch.Tensor = "zeros",
+        n_steps: int = 32,
+        method: str = "gausslegendre",
+        internal_batch_size: int | None = 8,
+        output_indices: Sequence[int] | None = None,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        **kwargs,
+    ):
+        super().__init__(restrictions, **kwargs)
+        if inputs not in ("observation_action", "observation"):
+            raise ValueError(f"inputs must be 'observation_action' or 'observation', got {inputs!r}.")
+        if isinstance(baseline, str) and baseline not in ("zeros", "mean"):
+            raise ValueError(f"baseline must be 'zeros', 'mean' or a tensor, got {baseline!r}.")
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+            raise ValueError(f"n_steps must be a positive int, got {n_steps!r}.")
+        self.model = model
+        self.inputs = inputs
+        self.baseline = baseline
+        self.n_steps = n_steps
+        self.method = method
+        self.internal_batch_size = internal_batch_size
+        self.output_indices = output_indices
+        keys = [observation_key] + ([action_key] if inputs == "observation_action" else [])
+        self.segment_input_keys = [[unravel_key((s, k)) for k in keys] for s in SEGMENT_KEYS]
+        self.in_keys = [k for keys_ in self.segment_input_keys for k in keys_]
+
+    def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
+        x = torch.stack([torch.cat([queries.get(k) for k in keys], -1) for keys in self.segment_input_keys])
+        two, N, T, D = x.shape
+        attributions = integrated_gradients(
+            self.model,
+            x.reshape(two * N, T, D),
+            baseline=self.baseline,
+            n_steps=self.n_steps,
+            method=self.method,
+            internal_batch_size=self.internal_batch_size,
+            output_indices=self.output_indices,
+        )
+        return attributions.abs().sum(dim=(-2, -1)).reshape(two, N, T)
+
+
+def _squeeze_last(x: torch.Tensor) -> torch.Tensor:
+    return x.squeeze(-1) if x.ndim == 3 and x.shape[-1] == 1 else x
+
+
+def _keys(td: TensorDictBase) -> list[str]:
+    return sorted(map(str, td.keys(include_nested=True, leaves_only=True)))
