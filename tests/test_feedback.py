@@ -228,6 +228,37 @@ def test_a_teacher_that_stores_its_labels_is_not_stored_twice():
     assert len(feedback.preference_buffer) == 10
 
 
+def test_the_state_dict_loads_with_weights_only_and_holds_the_teachers_and_the_oracles(tmp_path):
+    feedback = make_feedback(tmp_path)
+    feed(feedback, 40)  # one round
+    torch.save(feedback.state_dict(), tmp_path / "feedback.pt")
+    saved = torch.load(tmp_path / "feedback.pt", weights_only=True)
+    assert saved["version"] == 2 and list(saved["teacher"]) == list(saved["oracle"]) == ["_extra_state"]
+    make_feedback(tmp_path).load_state_dict(saved)
+
+
+def test_a_state_of_version_1_is_read_and_a_later_version_refused(tmp_path):
+    def noisy(seed):  # its labels draw from its generator
+        return make_feedback(tmp_path / "resumed", seed=seed, teacher=ScriptedTeacher.from_preset("noisy", seed=seed))
+
+    whole = make_feedback(tmp_path / "whole", teacher=ScriptedTeacher.from_preset("noisy", seed=0))
+    feed(whole, 120)
+    first = noisy(0)
+    feed(first, 50)
+    legacy = first.state_dict()  # as version 1 wrote it: ScriptedTeacher.state(), the oracle's generators
+    del legacy["version"]
+    legacy["teacher"] = legacy["teacher"]["_extra_state"]
+    legacy["oracle_generators"] = [legacy.pop("oracle")["_extra_state"]["rng_state"]]
+    resumed = noisy(5)
+    resumed.load_state_dict(legacy)
+    for start in range(50, 120, 10):
+        resumed(collector_batch(start, 10))
+    assert resumed.rounds == whole.rounds == 3
+    assert (whole.preference_buffer[:] == resumed.preference_buffer[:]).all()
+    with pytest.raises(ValueError, match="has version 3; .* reads versions 1 and 2"):
+        noisy(0).load_state_dict({**first.state_dict(), "version": 3})
+
+
 def test_load_state_dict_refuses_a_state_of_another_buffer():
     feedback = make_feedback()
     feed(feedback, 40)

@@ -141,7 +141,7 @@ def test_state_round_trip():
     buffer = TrajectoryBuffer(10, 5, seed=0)
     buffer.extend(collected([8, 9], trailing_open=3))
     restored = TrajectoryBuffer(10, 5, seed=1)
-    restored.load_state(buffer.state())
+    restored.load_state_dict(buffer.state_dict())
     more = collected([4], first_id=2)
     restored.extend(more)  # continues the running episode
     buffer.extend(more)

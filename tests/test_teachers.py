@@ -185,12 +185,12 @@ def test_seeded_and_resumable():
     first = teacher()
     first(batches[0].clone())
     resumed = ScriptedTeacher(beta=1.0, eps_mistake=0.2, eps_equal=0.1, seed=999)
-    resumed.load_state(first.state())
+    resumed.load_state_dict(first.state_dict())
     assert resumed.thres_equal == straight.thres_equal
     assert all(torch.equal(resumed(b.clone())["preference"], y) for b, y in zip(batches[1:], labels[1:]))
     other = ScriptedTeacher(beta=2.0, seed=0)
     with pytest.raises(ValueError, match="parameters"):
-        other.load_state(first.state())
+        other.load_state_dict(first.state_dict())
     generator = torch.Generator().manual_seed(123)
     assert torch.equal(
         ScriptedTeacher(beta=1.0, generator=generator)(batches[0].clone())["preference"],

@@ -258,16 +258,17 @@ class TrajectoryBuffer:
         )
 
     # -- checkpointing ---------------------------------------------------------
-    def state(self) -> dict:
-        """Episodes, running chunks and RNG state, for a checkpoint."""
+    def state_dict(self) -> dict:
+        """Episodes, running chunks and RNG state, for a checkpoint (plain dicts of tensors:
+        ``torch.load(weights_only=True)`` reads them back)."""
         return {
             "finished": [ep.to_dict() for ep in self._finished],
             "ongoing": None if self._ongoing is None else [[c.to_dict() for c in s] for s in self._ongoing],
             "rng_state": self.generator.get_state(),
         }
 
-    def load_state(self, state: dict) -> None:
-        """Restores :meth:`state`."""
+    def load_state_dict(self, state: dict) -> None:
+        """Restores :meth:`state_dict`; the buffer then samples what the saved one would have."""
         self._finished = deque(self._stored(_from_dict(ep)) for ep in state["finished"])
         ongoing = state["ongoing"]
         self._ongoing = None if ongoing is None else [[self._stored(_from_dict(c)) for c in s] for s in ongoing]

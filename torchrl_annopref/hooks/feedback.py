@@ -21,6 +21,7 @@ from torchrl_annopref.training import make_reward_optimizer, train_reward_model
 __all__ = ["PreferenceFeedback"]
 
 EVENTS = ("labelled", "round_end")
+_STATE_VERSION = 2  # 2: the teacher's and the oracle's state_dict (1: ScriptedTeacher.state(), oracle generators)
 
 
 class PreferenceFeedback(TrainerHookBase):
@@ -306,24 +307,34 @@ class PreferenceFeedback(TrainerHookBase):
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self) -> dict:
         """Counters, the query pool, the reward model and its optimiser, the reward transform's
-        standardisation statistics, and every random generator (this component's, the loss's,
-        the teacher's and the oracle's). The labels themselves live in the durable preference buffer."""
+        standardisation statistics, the loss's random generators and the ``state_dict()`` of the
+        teacher and of the oracle (their generators and thresholds; ``None`` for one without). The
+        labels themselves live in the durable preference buffer."""
         return {
+            "version": _STATE_VERSION,
             "frames": self.frames, "next_round": self.next_round, "rounds": self.rounds,
             "queries_asked": self.queries_asked, "labels_counted": self.labels_counted,
             "reward_updates": self.reward_updates,
             "generator": self.generator.get_state(),
-            "query_pool": self.query_pool.state(),
+            "query_pool": self.query_pool.state_dict(),
             "reward_model": self.reward_model.state_dict(),
             "reward_standardization": _own_buffers(self.reward_transform),
             "optimizer": self.optimizer.state_dict(),
+            # The loss keeps its generator as a plain attribute, outside its own state_dict.
             "loss_generators": [g.get_state() for g in _generators(self.loss)],
-            "teacher": self.teacher.state() if hasattr(self.teacher, "state") else None,
-            "oracle_generators": [g.get_state() for g in _generators(self.oracle)],
+            "teacher": self.teacher.state_dict() if hasattr(self.teacher, "state_dict") else None,
+            "oracle": self.oracle.state_dict() if hasattr(self.oracle, "state_dict") else None,
         }
 
     def load_state_dict(self, state_dict: dict) -> None:
-        """Restores :meth:`state_dict`; a later round then draws what the saved run would have."""
+        """Restores :meth:`state_dict`; a later round then draws what the saved run would have.
+
+        Also reads the state of version 1 (before the teacher and the oracle had ``state_dict``).
+        """
+        version = state_dict.get("version", 1)
+        if version not in (1, _STATE_VERSION):
+            raise ValueError(f"this PreferenceFeedback state has version {version}; this version of "
+                             f"torchrl-annopref reads versions 1 and {_STATE_VERSION}.")
         if state_dict["labels_counted"] > len(self.preference_buffer):
             raise ValueError(
                 f"this state counted {state_dict['labels_counted']} stored labels but the preference buffer holds "
@@ -333,19 +344,20 @@ class PreferenceFeedback(TrainerHookBase):
             setattr(self, key, state_dict[key])
         self.generator.set_state(state_dict["generator"])
         self._pending = []  # batches of the run before the load
-        self._query_pool.load_state(state_dict["query_pool"])
+        self._query_pool.load_state_dict(state_dict["query_pool"])
         self.reward_model.load_state_dict(state_dict["reward_model"])
         for name, value in state_dict["reward_standardization"].items():
             getattr(self.reward_transform, name).copy_(value)  # in place: the transform's clones share them
         self.optimizer.load_state_dict(state_dict["optimizer"])
-        if hasattr(self.teacher, "load_state"):
-            self.teacher.load_state(state_dict["teacher"])
-        for part, module in (("loss", self.loss), ("oracle", self.oracle)):
-            generators, states = _generators(module), state_dict[f"{part}_generators"]
-            if len(generators) != len(states):
-                raise ValueError(f"the saved {part} had {len(states)} random generator(s), this one has {len(generators)}.")
-            for generator, saved in zip(generators, states):
-                generator.set_state(saved)
+        _set_states("loss", _generators(self.loss), state_dict["loss_generators"])
+        if hasattr(self.teacher, "load_state_dict"):
+            saved = state_dict["teacher"]
+            # Version 1 held ScriptedTeacher.state(), the extra state of its state_dict now.
+            self.teacher.load_state_dict({"_extra_state": saved} if version == 1 else saved)
+        if version == 1:  # the oracle's generators, in module order
+            _set_states("oracle", _generators(self.oracle), state_dict["oracle_generators"])
+        elif hasattr(self.oracle, "load_state_dict"):
+            self.oracle.load_state_dict(state_dict["oracle"])
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(frames={self.frames}, rounds={self.rounds}, queries_asked={self.queries_asked}"
@@ -355,6 +367,13 @@ class PreferenceFeedback(TrainerHookBase):
 def _own_buffers(module: nn.Module) -> dict[str, torch.Tensor]:
     """``module``'s buffers, without its submodules' (the transform's, not its ensemble's)."""
     return {name: buffer.clone() for name, buffer in module.named_buffers(recurse=False)}
+
+
+def _set_states(part: str, generators: list[torch.Generator], states: list[torch.Tensor]) -> None:
+    if len(generators) != len(states):
+        raise ValueError(f"the saved {part} had {len(states)} random generator(s), this one has {len(generators)}.")
+    for generator, saved in zip(generators, states):
+        generator.set_state(saved)
 
 
 def _generators(module) -> list[torch.Generator]:

@@ -161,7 +161,18 @@ class RandomMarks(TensorDictModuleBase):
     without replacement; ``"annotated"`` is unchanged. Apply it after an oracle.
 
     Keyword Args:
-        generator / seed: the RNG. explanation_key: default ``"explanation"``.
+        generator / seed: the RNG; its state is in :meth:`state_dict`.
+        explanation_key: default ``"explanation"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref.teachers import RandomMarks
+        >>> mask = torch.zeros(3, 10, dtype=torch.bool)
+        >>> mask[:, :4] = True
+        >>> queries = TensorDict({"segment_0": {"explanation": mask}, "segment_1": {"explanation": mask}}, [3])
+        >>> RandomMarks(seed=0)(queries)["segment_0", "explanation"].sum(-1).tolist()  # as many, elsewhere
+        [4, 4, 4]
     """
 
     def __init__(
@@ -185,3 +196,10 @@ class RandomMarks(TensorDictModuleBase):
             ranks = order.argsort(-1).to(mask.device)
             queries.set(key, ranks < counts)
         return queries
+
+    def get_extra_state(self) -> dict:
+        """The generator's state, in ``state_dict()`` under ``"_extra_state"``."""
+        return {"rng_state": self.generator.get_state()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.generator.set_state(state["rng_state"])

@@ -45,7 +45,8 @@ class ExplanationOracle(TensorDictModuleBase):
         annotation_prob (float): probability that a query is annotated at all;
             unannotated ones get all-False masks. Default 1.
         generator (torch.Generator, optional) / seed (int, optional): the RNG
-            of misses, strays and ``annotation_prob``.
+            of misses, strays and ``annotation_prob``; its state is in
+            :meth:`state_dict` (under ``"_extra_state"``), beside the scorer's weights.
         explanation_key (NestedKey): per-segment output key. Default ``"explanation"``.
         annotated_key (NestedKey): default ``"annotated"``.
     """
@@ -89,6 +90,14 @@ class ExplanationOracle(TensorDictModuleBase):
         queries.set(self.annotated_key, annotated)
         return queries
 
+    # In state_dict() under "_extra_state", beside the scorer's weights (an expert critic that is a module).
+    def get_extra_state(self) -> dict:
+        """The generator's state: what a resume needs beyond the parameters."""
+        return {"rng_state": self.generator.get_state()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.generator.set_state(state["rng_state"])
+
 
 class GroundTruthOracle(ExplanationOracle):
     """Marks the steps whose true reward most separates the pair.
@@ -104,6 +113,18 @@ class GroundTruthOracle(ExplanationOracle):
     (label the queries with a :class:`~torchrl_annopref.ScriptedTeacher` first).
     Arguments as :class:`ExplanationOracle`, plus ``reward_key`` (default
     ``"env_reward"``) and ``preference_key`` (default ``"preference"``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref import GroundTruthOracle, MarkRestrictions
+        >>> queries = TensorDict({"segment_0": {"env_reward": torch.arange(10.0).expand(2, 10)},
+        ...     "segment_1": {"env_reward": torch.ones(2, 10)}, "preference": torch.zeros(2)}, [2])
+        >>> oracle = GroundTruthOracle(MarkRestrictions(fraction=0.2), seed=0)
+        >>> oracle(queries)["segment_0", "explanation"][0].nonzero().flatten().tolist()  # its best steps
+        [8, 9]
+        >>> list(oracle.state_dict())  # the generator's state
+        ['_extra_state']
     """
 
     def __init__(

@@ -111,6 +111,15 @@ class ScriptedTeacher(TensorDictModuleBase):
         ...      "segment_1": {"env_reward": torch.ones(4, 50)}}, batch_size=[4])
         >>> teacher(queries)["preference"].shape
         torch.Size([4])
+
+        The state_dict carries the thresholds and the generator, so a resumed teacher
+        draws what this one would:
+
+        >>> resumed = ScriptedTeacher.from_preset("mistake", seed=1)
+        >>> resumed.load_state_dict(teacher.state_dict())
+        <All keys matched successfully>
+        >>> torch.equal(resumed(queries.clone())["preference"], teacher(queries.clone())["preference"])
+        True
     """
 
     def __init__(
@@ -251,9 +260,11 @@ class ScriptedTeacher(TensorDictModuleBase):
         """Labels ``queries`` and returns the kept ones (see :meth:`label`)."""
         return self.label(queries)[0]
 
-    def state(self) -> dict:
-        """What a checkpoint needs to resume this teacher exactly: parameters,
-        margin, thresholds and the generator's state."""
+    # nn.Module's state_dict() stores this under "_extra_state" and load_state_dict() hands it back, so
+    # torch.save(teacher.state_dict()) resumes the teacher, also inside another module.
+    def get_extra_state(self) -> dict:
+        """What a resume needs: the parameters (to refuse another teacher's state), margin,
+        thresholds and the generator's state."""
         return {
             "config": self.config,
             "margin": self.margin,
@@ -262,8 +273,8 @@ class ScriptedTeacher(TensorDictModuleBase):
             "rng_state": self.generator.get_state(),
         }
 
-    def load_state(self, state: dict) -> None:
-        """Restores :meth:`state`; refuses a state saved by a teacher with other parameters."""
+    def set_extra_state(self, state: dict) -> None:
+        """Restores :meth:`get_extra_state`; refuses a state saved by a teacher with other parameters."""
         if state["config"] != self.config:
             raise ValueError(
                 f"the saved teacher had parameters {state['config']}, this one has {self.config}."
