@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorStorage
 
 from torchrl_annopref._utils import check_positive_int
 from torchrl_annopref.data.durable import atomic_write, fsync_folder, write_file
@@ -43,7 +43,7 @@ class PreferenceStoreError(ValueError):
 
 
 class PreferenceBuffer:
-    """Stores labelled queries as a TensorDict of batch ``[N]``.
+    """Stores labelled queries as a TensorDict of batch ``[N]`` in a TorchRL storage.
 
     Each query holds, for ``i`` in ``{0, 1}``:
 
@@ -70,12 +70,30 @@ class PreferenceBuffer:
     write raises a :class:`ValueError`, :class:`KeyError` or :class:`TypeError`
     naming the field and leaves the buffer unchanged. Labels are expensive, so
     a write that would exceed ``capacity`` is refused rather than overwriting
-    old labels.
+    old labels, and :meth:`loads` and :meth:`load_state_dict` only fill an empty buffer.
+
+    Reading follows :class:`~torchrl.data.ReplayBuffer`: :meth:`sample` draws a batch with
+    replacement, of the constructor's ``batch_size`` unless given one. Iterating the buffer
+    (``for batch in buffer``) is one shuffled epoch, ``iterate()``: every stored query once, in
+    minibatches of ``batch_size`` (the last may be smaller), as a ``ReplayBuffer`` with a
+    ``SamplerWithoutReplacement(drop_last=False)`` iterates. :meth:`state_dict` and :meth:`dumps`
+    hold the labels and their query ids; ``batch_size`` and ``device`` say how the buffer is
+    read and are not stored.
 
     Args:
-        capacity: maximum number of queries.
+        capacity: maximum number of queries. It may be left out when ``storage`` is given
+            (its ``max_size``); given with it, the two must agree.
 
     Keyword Args:
+        storage: the TorchRL storage the rows are kept in: an empty, not yet initialised
+            :class:`~torchrl.data.TensorStorage` on the CPU, e.g. a
+            :class:`~torchrl.data.LazyMemmapStorage` to keep them in memory-mapped files
+            rather than in RAM. It is written only through this buffer. Default:
+            ``LazyTensorStorage(capacity)``. Any other storage is refused by name, and so is one
+            whose files would lie inside ``path`` (the store's folder holds only its own files).
+        batch_size: the size of the batches of :meth:`sample` and :meth:`iterate` when they
+            are given none, and of the minibatches of ``iter(buffer)``. Default ``None``: they
+            must be given one, and iterating the buffer raises.
         device: where :meth:`sample` and :meth:`iterate` put their batches, e.g. the reward
             model's device, so a training loop moves nothing. The labels themselves are kept
             on the CPU (and on disk with ``path``) whatever ``device`` is: indexing
@@ -87,6 +105,7 @@ class PreferenceBuffer:
             no acknowledged label is lost. A buffer stored at ``path`` is loaded,
             checksums and values checked: a damaged store raises
             :class:`PreferenceStoreError` naming the file, and is left as it is.
+            ``storage`` keeps the rows in memory (or memory-mapped files); ``path`` makes them durable.
 
     Examples:
         >>> import torch
@@ -96,13 +115,25 @@ class PreferenceBuffer:
         ...            "explanation": torch.rand(40, 50) < 0.1}
         >>> queries = TensorDict({"segment_0": segment, "segment_1": segment, "annotated": torch.ones(40, dtype=torch.bool),
         ...                       "preference": torch.ones(40)}, [40])
-        >>> buf = PreferenceBuffer(100)
+        >>> buf = PreferenceBuffer(100, batch_size=32)
         >>> buf.extend(queries).shape                # the stored rows
         torch.Size([40])
-        >>> buf.sample(32, generator=torch.Generator().manual_seed(0))["segment_0", "observation"].shape
+        >>> buf.sample()["segment_0", "observation"].shape  # the default batch size
         torch.Size([32, 50, 3])
-        >>> [len(minibatch) for minibatch in buf.iterate(32)]  # one shuffled epoch
+        >>> buf.sample(8, generator=torch.Generator().manual_seed(0)).shape
+        torch.Size([8])
+        >>> [len(minibatch) for minibatch in buf]    # one shuffled epoch, as buf.iterate()
         [32, 8]
+        >>> [len(minibatch) for minibatch in buf.iterate(16, shuffle=False)]
+        [16, 16, 8]
+
+        Another TorchRL storage, and a copy through the state dict:
+
+        >>> from torchrl.data import LazyMemmapStorage
+        >>> on_memmap = PreferenceBuffer(storage=LazyMemmapStorage(100))
+        >>> on_memmap.load_state_dict(buf.state_dict())
+        >>> len(on_memmap), on_memmap.capacity, type(on_memmap.storage).__name__
+        (40, 100, 'LazyMemmapStorage')
 
         Batches on the reward model's device (here the CPU; ``"cuda"`` on a GPU machine):
 
@@ -121,30 +152,36 @@ class PreferenceBuffer:
         >>> again = PreferenceBuffer(100, path=path)  # e.g. after a restart
         >>> len(again), again.query_ids
         (2, ['q-a', 'q-b'])
+        >>> copy = tempfile.mkdtemp() + "/copy"
+        >>> again.dumps(copy)                        # the same format, elsewhere
+        >>> restored = PreferenceBuffer(100)
+        >>> restored.loads(copy)
+        >>> restored.query_ids
+        ['q-a', 'q-b']
     """
 
     def __init__(
-        self, capacity: int, *, path: str | os.PathLike | None = None, device: DEVICE_TYPING | None = None
+        self,
+        capacity: int | None = None,
+        *,
+        storage: TensorStorage | None = None,
+        batch_size: int | None = None,
+        path: str | os.PathLike | None = None,
+        device: DEVICE_TYPING | None = None,
     ):
-        check_positive_int("capacity", capacity)
         self._device = checked_device(device, "device")
-        self._set(capacity, None, None, [])
+        if batch_size is not None:
+            check_positive_int("batch_size", batch_size)
+        self._batch_size = batch_size
         self.path = None if path is None else Path(path)
+        self._rb = ReplayBuffer(storage=_checked_storage(capacity, storage, self.path))
+        self._capacity = self._rb.storage.max_size
+        self._schema, self._query_ids = None, []
         if self.path is not None:
             stored = _read_store(self.path)
             if stored is not None:
-                if stored[0] != capacity:
-                    raise ValueError(
-                        f"the PreferenceBuffer at {self.path} has capacity {stored[0]}, "
-                        f"not {capacity}; pass the stored capacity or another path."
-                    )
-                self._set(*stored)
-
-    def _set(self, capacity: int, schema: dict | None, rows: TensorDictBase | None, query_ids: list) -> None:
-        self._capacity, self._schema, self._query_ids = capacity, schema, query_ids
-        self._rb = ReplayBuffer(storage=LazyTensorStorage(capacity))
-        if rows is not None:
-            self._rb.extend(rows)
+                self._check_capacity(self.path, stored[0])
+                self._hold(*stored[1:])
 
     # -- size ------------------------------------------------------------------
     @property
@@ -153,6 +190,16 @@ class PreferenceBuffer:
 
     def __len__(self) -> int:
         return len(self._rb)
+
+    @property
+    def storage(self) -> TensorStorage:
+        """The TorchRL storage holding the rows (read it; write through :meth:`extend`)."""
+        return self._rb.storage
+
+    @property
+    def batch_size(self) -> int | None:
+        """The default size of :meth:`sample`'s and :meth:`iterate`'s batches (``None``: none)."""
+        return self._batch_size
 
     @property
     def device(self) -> torch.device | None:
@@ -182,21 +229,8 @@ class PreferenceBuffer:
         (in memory and on disk) is unchanged.
         """
         queries, schema = _validated(queries, self._schema)
-        n = queries.shape[0]
-        ids = self._checked_ids(query_ids, n)
-        if len(self) + n > self._capacity:
-            raise ValueError(
-                f"PreferenceBuffer is full: {len(self)} of {self._capacity} queries stored, "
-                f"cannot add {n} more. Create a larger buffer."
-            )
-        if self.path is not None:  # on disk first: memory never holds a label the store lacks
-            rows = torch.cat([self[:], queries]) if len(self) else queries
-            _write_store(self.path, self._capacity, schema, rows, self._query_ids + ids)
-        start = len(self)
-        self._rb.extend(queries)
-        self._schema = schema
-        self._query_ids = self._query_ids + ids
-        return torch.arange(start, start + n)
+        ids = self._checked_ids(query_ids, queries.shape[0])
+        return self._append(queries, schema, ids)
 
     def _checked_ids(self, query_ids, n: int) -> list:
         if query_ids is None:
@@ -216,14 +250,51 @@ class PreferenceBuffer:
             raise ValueError(f"queries {sorted(stored)[:3]} are already stored: a label is stored once.")
         return ids
 
+    def _append(self, rows: TensorDictBase, schema: dict, ids: list) -> torch.Tensor:
+        """Stores validated ``rows`` and their ``ids``: on disk first (with ``path``), then in memory."""
+        n = rows.shape[0]
+        if len(self) + n > self._capacity:
+            raise ValueError(
+                f"PreferenceBuffer is full: {len(self)} of {self._capacity} queries stored, "
+                f"cannot add {n} more. Create a larger buffer."
+            )
+        if self.path is not None:  # on disk first: memory never holds a label the store lacks
+            everything = torch.cat([self[:], rows]) if len(self) else rows
+            _write_store(self.path, self._capacity, schema, everything, self._query_ids + ids)
+        start = len(self)
+        self._hold(schema, rows, ids)
+        return torch.arange(start, start + n)
+
+    def _hold(self, schema: dict | None, rows: TensorDictBase | None, ids: list) -> None:
+        """Appends ``rows`` in memory only: they are stored already, or there is no ``path``."""
+        if rows is not None:
+            self._rb.extend(rows)
+            self._schema = schema
+            self._query_ids = self._query_ids + ids
+
+    def _check_capacity(self, path, capacity: int) -> None:
+        if capacity != self._capacity:
+            raise ValueError(
+                f"the PreferenceBuffer at {path} has capacity {capacity}, "
+                f"not {self._capacity}; pass the stored capacity or another path."
+            )
+
+    def _check_empty(self, operation: str) -> None:
+        if len(self):
+            raise RuntimeError(
+                f"{operation} would replace the {len(self)} labels this PreferenceBuffer holds, and labels "
+                f"are never overwritten: {operation} into an empty buffer."
+            )
+
     # -- reading ---------------------------------------------------------------
     def __getitem__(self, index) -> TensorDictBase:
         if isinstance(index, slice):
             index = torch.arange(len(self))[index]
         return self._rb[index]
 
-    def sample(self, batch_size: int, *, generator: torch.Generator | None = None) -> TensorDictBase:
-        """``batch_size`` queries drawn uniformly with replacement."""
+    def sample(self, batch_size: int | None = None, *, generator: torch.Generator | None = None) -> TensorDictBase:
+        """``batch_size`` queries (default: the constructor's) drawn uniformly with replacement, on :attr:`device`."""
+        batch_size = self._resolved_batch_size(batch_size)
         if len(self) == 0:
             raise RuntimeError("cannot sample from an empty PreferenceBuffer.")
         index = torch.randint(len(self), (batch_size,), generator=generator)
@@ -231,49 +302,151 @@ class PreferenceBuffer:
 
     def iterate(
         self,
-        batch_size: int,
+        batch_size: int | None = None,
         *,
         shuffle: bool = True,
         generator: torch.Generator | None = None,
     ) -> Iterator[TensorDictBase]:
-        """One epoch over the stored queries in minibatches of ``batch_size`` (the last may be smaller)."""
+        """One epoch over the stored queries in minibatches of ``batch_size`` (default: the constructor's;
+        the last may be smaller), on :attr:`device`. The order is drawn when this is called."""
+        batch_size = self._resolved_batch_size(batch_size)
         order = torch.randperm(len(self), generator=generator) if shuffle else torch.arange(len(self))
-        for start in range(0, len(self), batch_size):
-            yield self._batch(order[start : start + batch_size])
+        return (self._batch(order[start : start + batch_size]) for start in range(0, len(order), batch_size))
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        """``iterate()``: one shuffled epoch in minibatches of the constructor's ``batch_size``."""
+        return self.iterate()
+
+    def _resolved_batch_size(self, batch_size: int | None) -> int:
+        if batch_size is None:
+            if self._batch_size is None:
+                raise RuntimeError(
+                    "this PreferenceBuffer has no batch_size: pass one to sample() or iterate(), or build "
+                    "it with PreferenceBuffer(..., batch_size=...) (which iterating the buffer needs)."
+                )
+            return self._batch_size
+        check_positive_int("batch_size", batch_size)
+        return batch_size
 
     def _batch(self, index: torch.Tensor) -> TensorDictBase:
         """The stored rows ``index`` as a batch on :attr:`device`."""
         rows = self[index]
         return rows if self._device is None else to_device(rows, self._device)
 
-    # -- persistence -----------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> None:
-        """Writes the buffer to the folder ``path`` atomically and durably (exact round trip with :meth:`load`).
+    # -- state and persistence -------------------------------------------------
+    def state_dict(self) -> dict:
+        """The stored labels: ``{"capacity": int, "labels": nested dict of CPU tensors [N, ...] (None while
+        empty), "query_ids": [N] str or None}``; plain types, so ``torch.load(weights_only=True)`` reads it."""
+        return {"capacity": self._capacity, "labels": self[:].to_dict() if len(self) else None,
+                "query_ids": list(self._query_ids)}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Fills this empty buffer with a :meth:`state_dict`'s labels, validated as :meth:`extend` validates
+        queries (and stored at ``path`` first, if set). The capacities must agree."""
+        self._check_empty("load_state_dict")
+        if not isinstance(state_dict, dict) or set(state_dict) != {"capacity", "labels", "query_ids"}:
+            raise ValueError("state_dict must be a PreferenceBuffer.state_dict(): a dict of 'capacity', 'labels' "
+                             f"and 'query_ids', got {sorted(state_dict) if isinstance(state_dict, dict) else state_dict!r}.")
+        if state_dict["capacity"] != self._capacity:
+            raise ValueError(f"the state_dict is of a PreferenceBuffer of capacity {state_dict['capacity']!r}, "
+                             f"not {self._capacity}; load it into a buffer of that capacity.")
+        labels, ids = state_dict["labels"], state_dict["query_ids"]
+        if not isinstance(ids, list) or (labels is None) != (len(ids) == 0):
+            raise ValueError("the state_dict's query_ids must be a list of one id (a string or None) per row of its labels.")
+        if labels is None:
+            return
+        rows, schema = _validated(TensorDict(labels, batch_size=[len(ids)]), None)
+        named = [i for i in ids if i is not None]
+        self._checked_ids(named, len(named))
+        self._append(rows, schema, ids)
+
+    def dumps(self, path: str | os.PathLike) -> None:
+        """Writes the buffer to the folder ``path`` in the store's format, atomically and durably, as
+        ``path=`` stores it (exact round trip with :meth:`loads` and :meth:`load`).
 
         A store already at ``path`` is replaced; an existing folder that holds something else is refused.
         """
         _write_store(Path(path), self._capacity, self._schema, self[:] if len(self) else None, list(self._query_ids))
 
-    @classmethod
-    def load(cls, path: str | os.PathLike, *, device: DEVICE_TYPING | None = None) -> PreferenceBuffer:
-        """Loads a buffer written by :meth:`save` (checked as ``path=`` is); later writes are not saved unless ``path`` is set.
+    def save(self, path: str | os.PathLike) -> None:
+        """Alias of :meth:`dumps`."""
+        self.dumps(path)
 
-        ``device`` is the new buffer's batch device, as in the constructor.
+    def loads(self, path: str | os.PathLike) -> None:
+        """Fills this empty buffer with the store at ``path`` (written by :meth:`dumps` or ``path=``), checked as
+        opening a store is; the capacities must agree. With ``path`` set, the labels are stored there first.
 
         Raises :class:`FileNotFoundError` if nothing is stored at ``path`` and
         :class:`PreferenceStoreError` if what is stored there is damaged.
         """
-        device = checked_device(device, "device")
-        stored = _read_store(Path(path))
-        if stored is None:
-            raise FileNotFoundError(f"no PreferenceBuffer at {path} (no {_META_FILE}).")
-        buffer = cls.__new__(cls)
-        buffer.path, buffer._device = None, device
-        buffer._set(*stored)
+        self._check_empty("loads")
+        capacity, schema, rows, ids = _stored(path)
+        self._check_capacity(path, capacity)
+        if rows is not None:
+            self._append(rows, schema, ids)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        *,
+        storage: TensorStorage | None = None,
+        batch_size: int | None = None,
+        device: DEVICE_TYPING | None = None,
+    ) -> PreferenceBuffer:
+        """A new buffer holding the store at ``path`` (checked as ``path=`` is), of the stored capacity;
+        later writes are not saved (unlike ``path=``). ``storage``, ``batch_size`` and ``device`` are the
+        constructor's. Raises as :meth:`loads`.
+        """
+        checked_device(device, "device")  # refused before anything is read
+        capacity, schema, rows, ids = _stored(path)
+        buffer = cls(capacity if storage is None else None, storage=storage, batch_size=batch_size, device=device)
+        buffer._check_capacity(path, capacity)
+        buffer._hold(schema, rows, ids)
         return buffer
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(len={len(self)}, capacity={self._capacity}, schema={self._schema})"
+
+
+def _checked_storage(capacity: int | None, storage: TensorStorage | None, path: Path | None) -> TensorStorage:
+    """``storage``, or a new ``LazyTensorStorage(capacity)``; refuses one a PreferenceBuffer cannot keep its labels in."""
+    if capacity is not None:
+        check_positive_int("capacity", capacity)
+    if storage is None:
+        if capacity is None:
+            raise TypeError("PreferenceBuffer needs a capacity or a storage.")
+        return LazyTensorStorage(capacity)
+    name = type(storage).__name__
+    if not isinstance(storage, TensorStorage):
+        raise TypeError(f"storage must be a TorchRL TensorStorage (such as LazyTensorStorage or LazyMemmapStorage), "
+                        f"got {name}: the labels are stored as one TensorDict of fixed shapes.")
+    if storage.initialized or len(storage):
+        raise ValueError(f"storage must be empty and not initialised (a lazy storage), got a {name} holding "
+                         f"{len(storage)} rows: a PreferenceBuffer holds only the labels it checked.")
+    if storage.ndim != 1:
+        raise ValueError(f"storage must have ndim=1 (queries are [N]), got a {name} with ndim={storage.ndim}.")
+    if str(storage.device) not in ("cpu", "auto"):
+        raise ValueError(f"storage must keep its rows on the CPU, got a {name} on {storage.device}: labels are "
+                         "stored on the CPU; device= puts the batches of sample() and iterate() on another device.")
+    check_positive_int("the storage's max_size", storage.max_size)
+    if capacity is not None and capacity != storage.max_size:
+        raise ValueError(f"capacity {capacity} and the {name}'s max_size {storage.max_size} differ: give one of them.")
+    scratch = getattr(storage, "scratch_dir", None)
+    if path is not None and scratch is not None:
+        folder, scratch = Path(os.path.realpath(path)), Path(os.path.realpath(scratch))
+        if scratch == folder or folder in scratch.parents:
+            raise ValueError(f"the {name}'s scratch_dir {scratch} is inside path {folder}: its files, written in place, "
+                             "are not part of the store's commit; give a scratch_dir outside path.")
+    return storage
+
+
+def _stored(path: str | os.PathLike) -> tuple[int, dict | None, TensorDictBase | None, list]:
+    """The store at ``path`` as :func:`_read_store` reads it; a missing one is an error."""
+    stored = _read_store(Path(path))
+    if stored is None:
+        raise FileNotFoundError(f"no PreferenceBuffer at {path} (no {_META_FILE}).")
+    return stored
 
 
 # -- the stored folder (docs/label_store.md) -----------------------------------------------
