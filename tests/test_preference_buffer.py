@@ -747,3 +747,213 @@ def test_refused_input_gets_its_whole_message_and_the_buffer_keeps_float32():
     buf.extend(q)
     stored = buf[4:]["segment_0", "observation"]
     assert stored.dtype == torch.float32 and torch.equal(stored, q["segment_0", "observation"].float())
+
+
+# -- TorchRL's conventions: storage, batch_size, iteration, state_dict, dumps/loads -----------------
+def test_state_dict_round_trip_is_exact_and_loads_only_into_an_empty_buffer(tmp_path):
+    buf = PreferenceBuffer(10)
+    buf.extend(make_queries(3, env_reward=True), query_ids=["a", "b", "c"])
+    buf.extend(make_queries(2, seed=1, env_reward=True))  # rows without ids
+    file = tmp_path / "state.pt"
+    torch.save(buf.state_dict(), file)
+    state = torch.load(file, weights_only=True)  # plain types only
+    assert state["capacity"] == 10 and state["query_ids"] == ["a", "b", "c", None, None]
+    again = PreferenceBuffer(10)
+    again.load_state_dict(state)
+    assert _equal(again[:], buf[:]) and again.query_ids == buf.query_ids and repr(again) == repr(buf)
+    with pytest.raises(ValueError, match="schema"):  # the schema came back with the rows
+        again.extend(make_queries(1, T=5, env_reward=True))
+    with pytest.raises(ValueError, match=r"\['a'\] are already stored"):  # and the ids
+        again.extend(make_queries(1, seed=2, env_reward=True), query_ids=["a"])
+    durable = PreferenceBuffer(10, path=tmp_path / "b")  # stored at path before it is in memory
+    durable.load_state_dict(state)
+    reopened = PreferenceBuffer(10, path=tmp_path / "b")
+    assert _equal(reopened[:], buf[:]) and reopened.query_ids == buf.query_ids
+    empty = PreferenceBuffer(10)
+    empty.load_state_dict(PreferenceBuffer(10).state_dict())
+    assert len(empty) == 0 and empty.segment_length is None
+
+    before = snapshot(tmp_path / "b")
+    with pytest.raises(RuntimeError) as raised:
+        reopened.load_state_dict(state)
+    assert str(raised.value) == ("load_state_dict would replace the 5 labels this PreferenceBuffer holds, and labels "
+                                 "are never overwritten: load_state_dict into an empty buffer.")
+    assert snapshot(tmp_path / "b") == before and len(reopened) == 5
+    labels = state["labels"]
+    for bad, error, message in [
+        ({**state, "capacity": 20}, ValueError, r"^the state_dict is of a PreferenceBuffer of capacity 20, not 10; "),
+        ({**state, "extra": 1}, ValueError, r"^state_dict must be a PreferenceBuffer.state_dict\(\)"),
+        ({**state, "query_ids": ["a", "a", None, None, None]}, ValueError, r"query_ids repeat \['a'\]"),
+        ({**state, "query_ids": ["a", 3, None, None, None]}, TypeError, "non-empty strings, got 3"),
+        ({**state, "query_ids": []}, ValueError, "one id .* per row"),
+        ({**state, "labels": {**labels, "preference": torch.tensor([0.0, 0.3, 1.0, 1.0, 1.0])}}, ValueError,
+         r"'preference' must be 0, 0.5 or 1"),
+    ]:
+        target = PreferenceBuffer(10, path=tmp_path / "refused")
+        with pytest.raises(error, match=message):
+            target.load_state_dict(bad)
+        assert len(target) == 0 and not (tmp_path / "refused").exists()
+
+
+def test_dumps_and_loads_round_trip_through_the_store_format(tmp_path):
+    buf = PreferenceBuffer(10)
+    buf.extend(make_queries(4, env_reward=True), query_ids=["a", "b", "c", "d"])
+    buf.dumps(tmp_path / "dumped")
+    buf.save(tmp_path / "saved")  # the alias writes the same bytes
+    files = {name: {p.name: p.read_bytes() for p in (tmp_path / name).iterdir()} for name in ("dumped", "saved")}
+    assert files["dumped"] == files["saved"] and sorted(files["dumped"]) == ["labels-00000001.pt", "preference_buffer.json"]
+    again = PreferenceBuffer(10)
+    again.loads(tmp_path / "dumped")
+    assert _equal(again[:], buf[:]) and again.query_ids == buf.query_ids and repr(again) == repr(buf)
+    durable = PreferenceBuffer(10, path=tmp_path / "durable")
+    durable.loads(tmp_path / "dumped")  # stored at its own path too
+    assert _equal(PreferenceBuffer(10, path=tmp_path / "durable")[:], buf[:])
+    with pytest.raises(RuntimeError, match=r"^loads would replace the 4 labels this PreferenceBuffer holds"):
+        again.loads(tmp_path / "saved")
+    with pytest.raises(ValueError, match=r"^the PreferenceBuffer at .*dumped has capacity 10, not 20; "):
+        PreferenceBuffer(20).loads(tmp_path / "dumped")
+    with pytest.raises(FileNotFoundError, match="no PreferenceBuffer at"):
+        PreferenceBuffer(10).loads(tmp_path / "nothing")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match="refusing to write over it"):  # dumps refuses what save refuses
+        buf.dumps(tmp_path / "mine")
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
+
+
+@pytest.mark.parametrize("damage, file, message", [c[1:] for c in DAMAGED], ids=[c[0] for c in DAMAGED])
+def test_loads_refuses_a_damaged_store_as_opening_it_does(tmp_path, damage, file, message):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    path = tmp_path / "b"
+    buf = PreferenceBuffer(10)
+    buf.extend(make_queries(3), query_ids=["a", "b", "c"])
+    buf.dumps(path)
+    damage(path)
+    before = snapshot(path)
+    target = PreferenceBuffer(10, path=tmp_path / "target")
+    with pytest.raises(PreferenceStoreError, match=message) as raised:
+        target.loads(path)
+    assert str(raised.value).startswith(str(path / file if file != "b" else path))
+    assert len(target) == 0 and snapshot(path) == before and not (tmp_path / "target").exists()
+
+
+def test_a_default_batch_size_serves_sample_iterate_and_iteration():
+    buf = PreferenceBuffer(10, batch_size=4)
+    buf.extend(make_queries(7))
+    assert buf.batch_size == 4 and buf.sample().batch_size == (4,) and buf.sample(2).batch_size == (2,)
+    expected = torch.randint(7, (4,), generator=torch.Generator().manual_seed(3))
+    assert _equal(buf.sample(generator=torch.Generator().manual_seed(3)), buf[expected])
+    assert [len(b) for b in buf.iterate()] == [4, 3] and [len(b) for b in buf.iterate(5)] == [5, 2]
+    assert [len(b) for b in buf] == [4, 3]
+    none = PreferenceBuffer(10)
+    none.extend(make_queries(2))
+    message = ("this PreferenceBuffer has no batch_size: pass one to sample() or iterate(), or build "
+               "it with PreferenceBuffer(..., batch_size=...) (which iterating the buffer needs).")
+    for read in (none.sample, none.iterate, lambda: iter(none), lambda: list(none)):
+        with pytest.raises(RuntimeError) as raised:
+            read()
+        assert str(raised.value) == message
+    for bad in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match=rf"^batch_size must be a positive int, got {bad!r}\.$"):
+            PreferenceBuffer(10, batch_size=bad)
+        with pytest.raises(ValueError, match=r"^batch_size must be a positive int"):
+            buf.sample(bad)
+        with pytest.raises(ValueError, match=r"^batch_size must be a positive int"):
+            buf.iterate(bad)
+    with pytest.raises(RuntimeError, match=r"^cannot sample from an empty PreferenceBuffer\.$"):
+        PreferenceBuffer(3, batch_size=2).sample()
+    assert list(PreferenceBuffer(3, batch_size=2)) == []  # an empty epoch
+
+
+def _first_values(batches) -> list[float]:
+    """Rows told apart by their first observation value (random normals: distinct)."""
+    return [float(v) for b in batches for v in b["segment_0", "observation"][:, 0, 0]]
+
+
+def test_iterating_the_buffer_gives_every_label_once_per_pass_in_a_new_order():
+    buf = PreferenceBuffer(20, batch_size=3)
+    buf.extend(make_queries(10))
+    stored = sorted(_first_values([buf[:]]))
+    orders = []
+    for _ in range(3):
+        batches = list(buf)
+        assert [len(b) for b in batches] == [3, 3, 3, 1]
+        assert sorted(_first_values(batches)) == stored  # each label exactly once
+        orders.append(_first_values(batches))
+    assert len({tuple(o) for o in orders}) == 3  # shuffled anew each pass
+    torch.manual_seed(5)
+    by_iter = _first_values(buf)
+    torch.manual_seed(5)
+    assert by_iter == _first_values(buf.iterate())  # iter(buffer) is iterate() with the default batch size
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 12), st.integers(1, 15), st.booleans())
+def test_every_epoch_covers_every_label_exactly_once(n, batch_size, shuffle):
+    buf = PreferenceBuffer(12, batch_size=batch_size)
+    buf.extend(make_queries(n, seed=n))
+    batches = list(buf.iterate(shuffle=shuffle))
+    assert [len(b) for b in batches] == [batch_size] * (n // batch_size) + ([n % batch_size] if n % batch_size else [])
+    assert sorted(_first_values(batches)) == sorted(_first_values([buf[:]]))
+
+
+def test_another_torchrl_storage_holds_the_labels(tmp_path):
+    from torchrl.data import LazyMemmapStorage, LazyTensorStorage
+
+    q = make_queries(6, env_reward=True)
+    plain = PreferenceBuffer(10)
+    plain.extend(q)
+    memmap = PreferenceBuffer(storage=LazyMemmapStorage(10, scratch_dir=tmp_path / "scratch"))  # capacity from the storage
+    assert memmap.capacity == 10 and isinstance(memmap.storage, LazyMemmapStorage)
+    memmap.extend(q, query_ids=[f"q{i}" for i in range(6)])
+    assert _equal(memmap[:], plain[:]) and memmap.num_annotated == plain.num_annotated
+    assert _equal(memmap.sample(5, generator=torch.Generator().manual_seed(1)),
+                  plain.sample(5, generator=torch.Generator().manual_seed(1)))
+    assert any((tmp_path / "scratch").rglob("*.memmap"))  # the rows are in its files
+    durable = PreferenceBuffer(10, storage=LazyMemmapStorage(10), path=tmp_path / "b")  # memmap rows, durable store
+    durable.extend(q)
+    assert _equal(PreferenceBuffer(10, path=tmp_path / "b")[:], q)
+    reopened = PreferenceBuffer(storage=LazyTensorStorage(10, device="auto"), path=tmp_path / "b")
+    assert _equal(reopened[:], q)
+    loaded = PreferenceBuffer.load(tmp_path / "b", storage=LazyMemmapStorage(10), batch_size=2)
+    assert _equal(loaded[:], q) and isinstance(loaded.storage, LazyMemmapStorage) and loaded.batch_size == 2
+    with pytest.raises(ValueError, match=r"^the PreferenceBuffer at .*b has capacity 10, not 12; "):
+        PreferenceBuffer.load(tmp_path / "b", storage=LazyMemmapStorage(12))
+    with pytest.raises(ValueError, match=r"^the PreferenceBuffer at .*b has capacity 10, not 12; "):
+        PreferenceBuffer(storage=LazyTensorStorage(12), path=tmp_path / "b")
+
+
+def test_a_storage_a_preference_buffer_cannot_use_is_refused_by_name(tmp_path):
+    from tensordict import TensorDict
+    from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ListStorage, TensorStorage
+
+    used = LazyTensorStorage(10)
+    ReplayBuffer(storage=used).extend(make_queries(2))
+    cases = [  # (capacity, storage, path, error, the whole message)
+        (None, None, None, TypeError, "PreferenceBuffer needs a capacity or a storage."),
+        (10, ListStorage(10), None, TypeError, "storage must be a TorchRL TensorStorage (such as LazyTensorStorage or "
+         "LazyMemmapStorage), got ListStorage: the labels are stored as one TensorDict of fixed shapes."),
+        (None, used, None, ValueError, "storage must be empty and not initialised (a lazy storage), got a LazyTensorStorage "
+         "holding 2 rows: a PreferenceBuffer holds only the labels it checked."),
+        (None, TensorStorage(TensorDict({"x": torch.zeros(10)}, [10])), None, ValueError,
+         "storage must be empty and not initialised (a lazy storage), got a TensorStorage holding 10 rows: "
+         "a PreferenceBuffer holds only the labels it checked."),
+        (None, LazyTensorStorage(10, ndim=2), None, ValueError,
+         "storage must have ndim=1 (queries are [N]), got a LazyTensorStorage with ndim=2."),
+        (None, LazyTensorStorage(10, device="meta"), None, ValueError,
+         "storage must keep its rows on the CPU, got a LazyTensorStorage on meta: labels are stored on the CPU; "
+         "device= puts the batches of sample() and iterate() on another device."),
+        (12, LazyTensorStorage(10), None, ValueError,
+         "capacity 12 and the LazyTensorStorage's max_size 10 differ: give one of them."),
+        (0, LazyTensorStorage(10), None, ValueError, "capacity must be a positive int, got 0."),
+        (None, LazyMemmapStorage(10, scratch_dir=tmp_path / "b" / "rows"), tmp_path / "b", ValueError,
+         f"the LazyMemmapStorage's scratch_dir {tmp_path / 'b' / 'rows'} is inside path {tmp_path / 'b'}: its files, "
+         "written in place, are not part of the store's commit; give a scratch_dir outside path."),
+    ]
+    for capacity, storage, path, error, message in cases:
+        with pytest.raises(error) as raised:
+            PreferenceBuffer(capacity, storage=storage, path=path)
+        assert str(raised.value) == message
+    assert not (tmp_path / "b").exists()
+    assert PreferenceBuffer(10, storage=LazyTensorStorage(10)).capacity == 10  # agreeing is fine
