@@ -12,10 +12,12 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_annopref.teachers import (
+    ORACLES,
     GroundTruthOracle,
     IntegratedGradientsOracle,
     MarkRestrictions,
     RandomMarks,
+    make_explanation_oracle,
     build_expert_networks,
     integrated_gradients,
     load_expert_actor,
@@ -535,3 +537,27 @@ def test_bad_inputs_are_named_exactly():
         with pytest.raises(ValueError, match=re.escape(f"n_steps must be a positive int, got {n_steps!r}.")):
             IntegratedGradientsOracle(small_critic(), n_steps=n_steps)
     assert IntegratedGradientsOracle(small_critic(), n_steps=1).n_steps == 1
+
+
+def test_the_factory_builds_each_kind_with_its_own_streams():
+    noisy = MarkRestrictions(fraction=0.3, miss_prob=0.3, stray_prob=0.1)
+
+    def marks(oracle):
+        out = oracle(queries(seed=1, preference=torch.tensor([0.0, 1.0, 0.5, 1.0, 0.0, 1.0])))
+        return torch.stack([out["segment_0", "explanation"], out["segment_1", "explanation"]])
+
+    assert ORACLES == ("ground_truth", "ig", "random", "none")
+    assert make_explanation_oracle("none") is None
+    truth = make_explanation_oracle("ground_truth", noisy, seed=3)
+    assert type(truth) is GroundTruthOracle and truth.restrictions is noisy
+    assert torch.equal(marks(truth), marks(GroundTruthOracle(noisy, seed=3)))
+    ig = make_explanation_oracle("ig", noisy, seed=3, critic=small_critic())
+    assert type(ig) is IntegratedGradientsOracle and torch.equal(
+        marks(ig), marks(IntegratedGradientsOracle(small_critic(), noisy, seed=3)))
+    control = make_explanation_oracle("random", noisy, seed=3, random_marks_seed=4)
+    expected = nn.Sequential(GroundTruthOracle(noisy, seed=3), RandomMarks(seed=4))
+    assert torch.equal(marks(control), marks(expected))
+    with pytest.raises(ValueError, match=re.escape("kind='ig' needs the expert's critic (load_expert_critic).")):
+        make_explanation_oracle("ig")
+    with pytest.raises(ValueError, match=re.escape(f"kind must be one of {ORACLES}, got 'oracle'.")):
+        make_explanation_oracle("oracle")

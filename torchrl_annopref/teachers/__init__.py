@@ -10,7 +10,13 @@ from torchrl_annopref.teachers.expert import (
     save_expert_checkpoint,
 )
 from torchrl_annopref.teachers.marks import MarkRestrictions, RandomMarks
-from torchrl_annopref.teachers.oracles import ExplanationOracle, GroundTruthOracle, IntegratedGradientsOracle
+from torchrl_annopref.teachers.oracles import (
+    ORACLES,
+    ExplanationOracle,
+    GroundTruthOracle,
+    IntegratedGradientsOracle,
+    make_explanation_oracle,
+)
 from torchrl_annopref.teachers.scripted import PRESETS, ScriptedTeacher, myopic_returns
 
 __all__ = [
@@ -22,6 +28,8 @@ __all__ = [
     "GroundTruthOracle",
     "IntegratedGradientsOracle",
     "RandomMarks",
+    "ORACLES",
+    "make_explanation_oracle",
     "integrated_gradients",
     "EXPERT_CHECKPOINT_KEYS",
     "build_expert_networks",

@@ -21,13 +21,17 @@ from collections.abc import Callable, Sequence
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
+from torch import nn
 
 from torchrl_annopref._utils import make_generator
 from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
 from torchrl_annopref.teachers.attribution import integrated_gradients
-from torchrl_annopref.teachers.marks import MarkRestrictions, _probability
+from torchrl_annopref.teachers.marks import MarkRestrictions, RandomMarks, _probability
 
-__all__ = ["ExplanationOracle", "GroundTruthOracle", "IntegratedGradientsOracle"]
+__all__ = ["ORACLES", "ExplanationOracle", "GroundTruthOracle", "IntegratedGradientsOracle", "make_explanation_oracle"]
+
+#: The kinds of :func:`make_explanation_oracle`.
+ORACLES = ("ground_truth", "ig", "random", "none")
 
 
 class ExplanationOracle(TensorDictModuleBase):
@@ -220,6 +224,61 @@ class IntegratedGradientsOracle(ExplanationOracle):
             output_indices=self.output_indices,
         )
         return attributions.abs().sum(dim=(-2, -1)).reshape(two, N, T)
+
+
+def make_explanation_oracle(
+    kind: str,
+    restrictions: MarkRestrictions | None = None,
+    *,
+    seed: int | None = None,
+    random_marks_seed: int | None = None,
+    critic: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> nn.Module | None:
+    """The simulated explainer of one of :data:`ORACLES`, called on labelled queries ``[N]``.
+
+    - ``"ground_truth"``: :class:`GroundTruthOracle` (reads ``("segment_i", "env_reward")``
+      and ``"preference"``);
+    - ``"ig"``: :class:`IntegratedGradientsOracle` of ``critic`` (reads
+      ``("segment_i", "observation")`` and ``("segment_i", "action")``);
+    - ``"random"``: the random-marks control, the ground-truth oracle's count of marks at
+      random steps (``nn.Sequential`` of it and :class:`RandomMarks`);
+    - ``"none"``: ``None``, no step is marked.
+
+    Each writes ``("segment_i", "explanation")`` ``[N, T]`` bool and ``"annotated"`` ``[N]``.
+
+    Args:
+        kind: one of :data:`ORACLES`.
+        restrictions: how scores become marks. Default ``MarkRestrictions()``.
+
+    Keyword Args:
+        seed (int, optional): the oracle's generator (misses and strays).
+        random_marks_seed (int, optional): the generator of :class:`RandomMarks` (``"random"``);
+            give it a stream of its own, not ``seed``.
+        critic: the expert critic Q of ``"ig"``, ``[M, obs_dim + act_dim] -> [M, 1]``, e.g.
+            :func:`~torchrl_annopref.teachers.load_expert_critic`'s.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_annopref.teachers import make_explanation_oracle
+        >>> queries = TensorDict({"segment_0": {"env_reward": torch.randn(4, 20)},
+        ...     "segment_1": {"env_reward": torch.randn(4, 20)}, "preference": torch.ones(4)}, [4])
+        >>> oracle = make_explanation_oracle("random", seed=0, random_marks_seed=1)
+        >>> oracle(queries)["segment_1", "explanation"].sum(-1).tolist()  # 10% of the steps, at random
+        [2, 2, 2, 2]
+        >>> make_explanation_oracle("none") is None
+        True
+    """
+    if kind not in ORACLES:
+        raise ValueError(f"kind must be one of {ORACLES}, got {kind!r}.")
+    if kind == "none":
+        return None
+    if kind == "ig":
+        if critic is None:
+            raise ValueError("kind='ig' needs the expert's critic (load_expert_critic).")
+        return IntegratedGradientsOracle(critic, restrictions, seed=seed)
+    oracle = GroundTruthOracle(restrictions, seed=seed)
+    return nn.Sequential(oracle, RandomMarks(seed=random_marks_seed)) if kind == "random" else oracle
 
 
 def _squeeze_last(x: torch.Tensor) -> torch.Tensor:
