@@ -44,10 +44,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
+from reward_learning import METHODS  # noqa: E402
 from torchrl_annopref.evaluation import AGGREGATES, bootstrap_ci, mean, probability_of_improvement  # noqa: E402
+from torchrl_annopref.teachers import PRESETS  # noqa: E402
 
-TEACHERS = ("oracle", "noisy", "mistake", "skip", "equal", "myopic")  # B-Pref's presets, in the paper's order
-METHODS = ("annopref", "pebble", "sac")
+TEACHERS = tuple(PRESETS)  # B-Pref's presets, in the paper's order
 AGGREGATE_LABELS = {"mean": "mean", "median": "median", "iqm": "IQM", "optimality_gap": "optimality gap"}
 # Config keys that differ between the runs of one grid by design; any other difference is reported.
 PER_RUN_KEYS = {"run_dir", "expert_out", "seed", "env.seed", "env.eval_seed", "env.name", "feedback.teacher",

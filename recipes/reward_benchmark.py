@@ -39,7 +39,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torch import nn
 
 from reward_dataset import load_trajectories
 from torchrl_annopref import (
@@ -52,13 +51,7 @@ from torchrl_annopref import (
     train_reward_model,
 )
 from torchrl_annopref.evaluation import bootstrap_ci
-from torchrl_annopref.teachers import (
-    GroundTruthOracle,
-    IntegratedGradientsOracle,
-    MarkRestrictions,
-    RandomMarks,
-    load_expert_critic,
-)
+from torchrl_annopref.teachers import PRESETS, MarkRestrictions, load_expert_critic, make_explanation_oracle
 
 DATA = Path(__file__).resolve().parent / "data" / "reward_benchmark"
 SEGMENT_LENGTH = 50
@@ -112,7 +105,7 @@ ABLATIONS = {  # the costliest first
     "contribution a2=0.1": Condition({**CONTRIBUTION, "structural_coef": 0.1}),
 }
 ALL_CONDITIONS = {**CONDITIONS, **ABLATIONS}
-TEACHERS = ("oracle", "noisy", "mistake", "skip", "equal", "myopic")
+TEACHERS = tuple(PRESETS)  # B-Pref's, "oracle" first
 TEACHER_CONDITIONS = ("pebble", "paper", "contribution")
 
 
@@ -231,19 +224,24 @@ class TaskData:
 
 
 # -- one run ------------------------------------------------------------------------------
-def make_oracle(kind: str, task: TaskData, seed: int, obs_dim: int, act_dim: int):
+#: ``Condition.marks``: the library's oracle kind and its restrictions.
+MARKS = {
+    "none": ("none", None),
+    "oracle": ("ground_truth", MarkRestrictions(fraction=0.1)),
+    "random": ("random", MarkRestrictions(fraction=0.1)),
+    "humanlike": ("ground_truth", MarkRestrictions(fraction=0.1, num_spans=2, miss_prob=0.2, stray_prob=0.02)),
+    "ig": ("ig", MarkRestrictions(fraction=0.1)),
+}
+
+
+def make_oracle(marks: str, task: TaskData, seed: int, obs_dim: int, act_dim: int):
     """The explainer that writes the marks of a condition, or None for ``marks="none"``."""
-    restrictions = MarkRestrictions(fraction=0.1)
-    if kind == "humanlike":
-        restrictions = MarkRestrictions(fraction=0.1, num_spans=2, miss_prob=0.2, stray_prob=0.02)
-    if kind == "none":
-        return None
+    kind, restrictions = MARKS[marks]
+    critic = None
     if kind == "ig":
         critic = load_expert_critic(DATA / f"{task.env['name']}_expert.pt", observation_dim=obs_dim,
                                     action_dim=act_dim, env_name=task.env["name"])
-        return IntegratedGradientsOracle(critic, restrictions, seed=seed)
-    oracle = GroundTruthOracle(restrictions, seed=seed)
-    return nn.Sequential(oracle, RandomMarks(seed=seed + 1)) if kind == "random" else oracle
+    return make_explanation_oracle(kind, restrictions, seed=seed, random_marks_seed=seed + 1, critic=critic)
 
 
 def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float, float]:

@@ -6,12 +6,9 @@ import ctypes
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
-    GroundTruthOracle,
-    IntegratedGradientsOracle,
     MarkRestrictions,
     PreferenceBuffer,
     PreferenceFeedback,
@@ -22,11 +19,13 @@ from torchrl_annopref import (
 )
 from torchrl_annopref.human import HumanTeacher
 from torchrl_annopref.seeding import spawn_seeds
-from torchrl_annopref.teachers import RandomMarks, load_expert_critic
+from torchrl_annopref.teachers import ORACLES as ORACLE_KINDS
+from torchrl_annopref.teachers import load_expert_critic, make_explanation_oracle
 
+#: ``method``: the recipe's methods, in the order results list them.
 METHODS = ("annopref", "pebble", "sac")
-#: ``feedback.oracle``: who marks the steps of a scripted teacher's labels (make_explanation_oracle).
-ORACLES = ("auto", "ground_truth", "ig", "random", "none")
+#: ``feedback.oracle``: who marks the steps of a scripted teacher's labels (make_oracle).
+ORACLES = ("auto", *ORACLE_KINDS)
 
 
 def keep_freed_memory() -> bool:
@@ -73,12 +72,12 @@ def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int, device=None
     return ensemble, loss, optimizer
 
 
-def make_explanation_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
+def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
     """The simulated explainer of ``method=annopref``: a callable on labelled queries, or None.
 
     ``feedback.oracle``: ``auto`` (``ig`` when ``feedback.expert_path`` is set, else
-    ``ground_truth``), ``ground_truth``, ``ig``, ``random`` (ground-truth counts at
-    random steps: the random-marks control) or ``none``. Its random streams are children of ``seed``.
+    ``ground_truth``), or one of :func:`~torchrl_annopref.teachers.make_explanation_oracle`'s
+    kinds, with ``feedback.marks`` as its restrictions. Its random streams are children of ``seed``.
     """
     fcfg = cfg.feedback
     kind = fcfg.oracle
@@ -91,17 +90,13 @@ def make_explanation_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
         miss_prob=fcfg.marks.miss_prob, stray_prob=fcfg.marks.stray_prob,
     )
     seeds = spawn_seeds(seed, "oracle", "random_marks")
+    critic = None
     if kind == "ig":
         if not fcfg.expert_path:
             raise ValueError("feedback.oracle=ig needs feedback.expert_path (train one with recipes/train_expert.py).")
         critic = load_expert_critic(fcfg.expert_path, observation_dim=obs_dim, action_dim=act_dim, env_name=cfg.env.name)
-        return IntegratedGradientsOracle(critic, restrictions, seed=seeds["oracle"])
-    if kind in ("ground_truth", "random"):
-        oracle = GroundTruthOracle(restrictions, seed=seeds["oracle"])
-        if kind == "random":
-            return nn.Sequential(oracle, RandomMarks(seed=seeds["random_marks"]))
-        return oracle
-    raise ValueError(f"feedback.oracle must be one of {ORACLES}; got {kind!r}.")
+    return make_explanation_oracle(kind, restrictions, seed=seeds["oracle"], random_marks_seed=seeds["random_marks"],
+                                   critic=critic)
 
 
 def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer, seed: int):
@@ -134,7 +129,7 @@ def make_feedback(cfg, run_dir, loss: AnnotatedPreferenceLoss, optimizer, replay
                             seed=seeds["query_pool"], extra_keys=["physics"] if human else ())
     return PreferenceFeedback(
         pool, loss, preferences, make_teacher(cfg, run_dir, preferences, seeds["teacher"]),
-        oracle=None if human else make_explanation_oracle(cfg, obs_dim, act_dim, seeds["explanations"]),
+        oracle=None if human else make_oracle(cfg, obs_dim, act_dim, seeds["explanations"]),
         optimizer=optimizer, replay_buffer=replay_buffer, reward_transform=reward_transform,
         start_frames=cfg.collector.init_random_frames + cfg.collector.unsup_frames, every=fcfg.every,
         max_queries=fcfg.max, per_round=fcfg.per_round, selection=fcfg.selection,
