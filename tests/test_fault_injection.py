@@ -1,7 +1,8 @@
 """Killed at every file operation: the label store's save, the recipe's checkpoint, the queue's commit.
 
-Each scenario runs one operation (a buffer's ``extend``, ``Checkpointer.save``, ``QueryQueue.consume``
-into a buffer, a feedback round and its checkpoint) in a forked child that SIGKILLs itself at its
+Each scenario runs one operation (a buffer's ``extend``, ``loads`` and ``load_state_dict`` into a durable
+buffer, ``dumps``, ``Checkpointer.save``, ``QueryQueue.consume`` into a buffer, a feedback round and its
+checkpoint) in a forked child that SIGKILLs itself at its
 k-th file operation, for k = 1, 2, ... until the operation completes before reaching k. After every
 kill the state is reopened as the recipe does (``PreferenceBuffer(capacity, path=...)``,
 ``QueryQueue(run_dir)``, ``Checkpointer.load``) and checked: every acknowledged label is there exactly
@@ -177,9 +178,14 @@ def counts_against(stored: TensorDict | None, expected: TensorDict) -> tuple[int
 
 
 # -- the label store ----------------------------------------------------------------------------
-def _store_sweep(tmp_path, template, stored_before, name):
-    """Extends the store at ``template/labels`` holding ``stored_before`` (None: no store yet) by one batch."""
-    new = make_queries(5, seed=11, env_reward=True)
+def _new_labels():
+    return make_queries(5, seed=11, env_reward=True)
+
+
+def _store_sweep(tmp_path, template, stored_before, name, write=lambda buffer, new: buffer.extend(new)):
+    """``write(buffer, new)`` (default: ``extend``) on the store at ``template/labels`` holding ``stored_before``
+    (None: no store yet), ``new`` one batch."""
+    new = _new_labels()
     after = new if stored_before is None else rows_of(stored_before, new)
     later = make_queries(2, seed=12, env_reward=True)
     totals = {"lost": 0, "duplicated": 0}
@@ -206,7 +212,7 @@ def _store_sweep(tmp_path, template, stored_before, name):
         return outcome
 
     outcomes = sweep(tmp_path, template,
-                     lambda case: PreferenceBuffer(CAPACITY, path=case / "labels").extend(new), check)
+                     lambda case: write(PreferenceBuffer(CAPACITY, path=case / "labels"), new), check)
     assert outcomes[-1] == "new copy" and "previous copy" in outcomes
     report(name, outcomes, **totals)
     assert totals == {"lost": 0, "duplicated": 0}
@@ -224,6 +230,66 @@ def test_a_save_killed_anywhere_leaves_the_previous_or_the_new_copy(tmp_path):
 def test_the_first_save_killed_anywhere_leaves_no_store_or_the_new_one(tmp_path):
     (tmp_path / "template").mkdir()
     _store_sweep(tmp_path, tmp_path / "template", None, "PreferenceBuffer.extend (first save)")
+
+
+def test_loads_into_a_durable_buffer_killed_anywhere_leaves_no_store_or_the_new_one(tmp_path):
+    source = PreferenceBuffer(CAPACITY)  # written here, outside the copies the child works on
+    source.extend(_new_labels())
+    source.dumps(tmp_path / "source")
+    (tmp_path / "template").mkdir()
+    _store_sweep(tmp_path, tmp_path / "template", None, "PreferenceBuffer.loads into a durable buffer",
+                 lambda buffer, new: buffer.loads(tmp_path / "source"))
+
+
+def test_load_state_dict_into_a_durable_buffer_killed_anywhere_leaves_no_store_or_the_new_one(tmp_path):
+    source = PreferenceBuffer(CAPACITY)
+    source.extend(_new_labels())
+    state = source.state_dict()
+    (tmp_path / "template").mkdir()
+    _store_sweep(tmp_path, tmp_path / "template", None, "PreferenceBuffer.load_state_dict into a durable buffer",
+                 lambda buffer, new: buffer.load_state_dict(state))
+
+
+def _dumps_sweep(tmp_path, template, before, name):
+    """``dumps`` of a buffer of 9 labels to ``template/copy``, which holds ``before`` (None: nothing)."""
+    buffer = PreferenceBuffer(CAPACITY)
+    buffer.extend(rows_of(make_queries(4, seed=21), make_queries(5, seed=22)), query_ids=[f"q{i}" for i in range(9)])
+
+    def check(case, completed):
+        try:
+            stored = PreferenceBuffer.load(case / "copy")
+        except FileNotFoundError:
+            assert before is None and not completed
+            outcome = "no copy"
+        else:
+            if before is not None and same(stored[:], before):
+                assert not completed, "a completed dumps must be stored"
+                outcome = "previous copy"
+            else:
+                assert same(stored[:], buffer[:]) and stored.query_ids == buffer.query_ids, "neither copy"
+                outcome = "new copy"
+        buffer.dumps(case / "copy")  # dumping again completes and leaves only the store's files
+        assert same(PreferenceBuffer.load(case / "copy")[:], buffer[:])
+        assert os.listdir(case) == ["copy"], f"leftovers beside the copy: {os.listdir(case)}"
+        data = sorted(os.listdir(case / "copy"))
+        assert len(data) == 2 and data[1] == "preference_buffer.json" and data[0].startswith("labels-"), data
+        return outcome
+
+    outcomes = sweep(tmp_path, template, lambda case: buffer.dumps(case / "copy"), check)
+    assert outcomes[-1] == "new copy" and len(set(outcomes)) == 2
+    report(name, outcomes, lost=0, duplicated=0)
+
+
+def test_dumps_killed_anywhere_leaves_no_copy_or_the_new_one(tmp_path):
+    (tmp_path / "template").mkdir()
+    _dumps_sweep(tmp_path, tmp_path / "template", None, "PreferenceBuffer.dumps (new folder)")
+
+
+def test_dumps_over_a_store_killed_anywhere_leaves_the_previous_or_the_new_copy(tmp_path):
+    old = PreferenceBuffer(CAPACITY)
+    old.extend(make_queries(3, seed=23))
+    old.dumps(tmp_path / "template" / "copy")
+    _dumps_sweep(tmp_path, tmp_path / "template", old[:], "PreferenceBuffer.dumps (over a store of 3)")
 
 
 @pytest.mark.slow  # a one-time upgrade, 30-odd kill points through TorchRL's many files: ~10 s
@@ -406,7 +472,9 @@ def test_a_round_and_its_checkpoint_killed_anywhere_ask_and_store_nothing_twice(
         outcome = ("round checkpointed" if "rounds" in state else
                    "labels stored, round not checkpointed" if found == 8 else "before the labels")
         assert not completed or outcome == "round checkpointed"
-        assert CountingTeacher.calls == (1 if outcome == "before the labels" else 0), "a stored round was asked again"
+        # Unless the round is checkpointed, the scripted teacher is called once: to label it, or, when its labels
+        # were stored, to make its draws again and drop them (PreferenceFeedback); what is stored is checked below.
+        assert CountingTeacher.calls == (0 if outcome == "round checkpointed" else 1)
         lost, duplicated = counts_against(buffer[:], uninterrupted)
         totals["lost"] += lost
         totals["duplicated"] += duplicated
@@ -461,6 +529,18 @@ def test_every_save_fsyncs_its_bytes_before_the_commit_and_the_folder_after(tmp_
     folder = next((tmp_path / "run" / "replay_buffer").iterdir())
     assert_committed_durably(synced, tmp_path / "run" / "checkpoint.pt", [
         tmp_path / "run" / ".checkpoint.pt.tmp", folder.parent, *sorted(folder.rglob("*"))])
+
+
+def test_dumps_fsyncs_its_bytes_before_the_commit_and_the_folder_after(tmp_path, synced):
+    buffer = PreferenceBuffer(CAPACITY)
+    buffer.extend(make_queries(2))
+    buffer.dumps(tmp_path / "copy")  # a new folder, built beside it and renamed onto it
+    tmp = Path(next(e[1] for e in synced if e[0] == "replace"))
+    assert_committed_durably(synced, tmp_path / "copy", [tmp / "labels-00000001.pt", tmp / "preference_buffer.json", tmp])
+    synced.clear()
+    buffer.dumps(tmp_path / "copy")  # over the store: the next data file, then the index replaced
+    assert_committed_durably(synced, tmp_path / "copy" / "preference_buffer.json",
+                             [tmp_path / "copy" / "labels-00000002.pt", tmp_path / "copy" / ".preference_buffer.json.tmp"])
 
 
 def test_consume_marks_what_the_buffer_already_holds_without_storing_it_again(tmp_path):
