@@ -44,6 +44,19 @@ def integrated_gradients(
         attributions ``[N, T, K', D]``, K' the number of explained outputs (1 for
         a model with one output). Completeness: summed over D they approximate
         ``model(x) - model(baseline)`` at each step.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from torchrl_annopref.teachers import integrated_gradients
+        >>> model = nn.Linear(3, 1)
+        >>> x = torch.randn(2, 5, 3)  # 2 segments of 5 steps
+        >>> attributions = integrated_gradients(model, x, n_steps=8)
+        >>> attributions.shape
+        torch.Size([2, 5, 1, 3])
+        >>> gap = model(x) - model(torch.zeros_like(x))  # completeness, exact for a linear model
+        >>> torch.allclose(attributions.sum(-1), gap, atol=1e-5)
+        True
     """
     if inputs.ndim != 3:
         raise ValueError(f"inputs must have shape [N, T, D], got {tuple(inputs.shape)}.")

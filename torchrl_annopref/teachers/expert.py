@@ -61,6 +61,20 @@ def save_expert_checkpoint(
 
     ``config`` must be a plain dict (ints, floats, strings, lists) so that the
     checkpoint loads with ``torch.load(weights_only=True)``.
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from torchrl_annopref.teachers import build_expert_networks, load_expert_critic, save_expert_checkpoint
+        >>> actor, critic = build_expert_networks(3, 2, {"num_cells": [16]})
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> path = f"{tmp.name}/expert.pt"
+        >>> save_expert_checkpoint(path, actor=actor, critic=critic, config={"num_cells": [16]},
+        ...                        env_name="walker-walk", observation_dim=3, action_dim=2)
+        >>> q = load_expert_critic(path, observation_dim=3, action_dim=2, env_name="walker-walk")
+        >>> q(torch.zeros(4, 3 + 2)).shape
+        torch.Size([4, 1])
+        >>> tmp.cleanup()
     """
     torch.save(
         {
