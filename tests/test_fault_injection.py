@@ -6,8 +6,9 @@ checkpoint) in a forked child that SIGKILLs itself at its
 k-th file operation, for k = 1, 2, ... until the operation completes before reaching k. After every
 kill the state is reopened as the recipe does (``PreferenceBuffer(capacity, path=...)``,
 ``QueryQueue(run_dir)``, ``Checkpointer.load``) and checked: every acknowledged label is there exactly
-once, nothing of the interrupted write half-appears, the resumed operation stores and asks nothing
-twice, and the next save leaves no leftovers. Each scenario prints its figures (``-s`` shows them;
+once, nothing of the interrupted write half-appears, the resumed operation stores nothing twice (nor
+asks a stored label's teacher again, beyond a scripted round drawn and dropped), and the next save
+leaves no leftovers. Each scenario prints its figures (``-s`` shows them;
 docs/label_store.md quotes them).
 
 Counted as file operations (wrapped in the child only): ``os.open`` for writing, ``os.write`` (a
