@@ -1,4 +1,9 @@
-"""Simulated trainers: B-Pref scripted teachers and step-level explanation oracles."""
+"""Simulated trainers: B-Pref scripted teachers and step-level explanation oracles.
+
+One module per job: ``scripted`` (the teachers), ``oracles`` (the explainers and their factory),
+``marks`` (how scores become marks; the random-marks control), ``attribution`` (per-step
+Integrated Gradients) and ``expert`` (the checkpoint of the expert an IG oracle explains).
+"""
 
 from torchrl_annopref.teachers.attribution import integrated_gradients
 from torchrl_annopref.teachers.expert import (
