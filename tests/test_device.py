@@ -463,7 +463,7 @@ def test_trajectory_buffer_device():
     queries = on_meta.sample(3)
     assert _leaf_devices(queries) == {META} and queries["segment_1", "action"].shape == (3, 4, 2)
     restored = TrajectoryBuffer(5, 4, seed=0, device="meta")
-    restored.load_state(plain.state())
+    restored.load_state_dict(plain.state_dict())
     assert all(_leaf_devices(ep) == {META} for ep in restored.episodes())
 
 
