@@ -27,6 +27,8 @@ Loops (``--loops``, comma-separated):
 - ``annopref-paperloss``: ``method=annopref`` with the paper's annotated loss
   (SmoothGrad saliency at the preset's K, α1 0.25, α2 0.1) instead of the
   preset's ``contribution`` loss.
+- ``sac-4envs``, ``annopref-4envs``: the same on four copies of the task (``env.num_envs=4`` in a
+  ``SerialEnv``, ``collector.frames_per_batch=4``: one update per collected transition, as before).
 - ``sac-eager``, ``annopref-eager``: the same with ``optim.compile=false``;
   ``sac-slow``, ``annopref-slow``: with ``optim.fast_update=false`` too (the
   update as SACLoss, SoftUpdate and for-loop Adam compute it, as before).
@@ -74,10 +76,12 @@ RECIPES = HERE.parent / "recipes"
 # The paper's annotated loss (SmoothGrad saliency, alpha_1 0.25, alpha_2 0.1) at the quick preset's K = 4
 # and standardised logits (the paper's raw logits do not learn at this scale, docs/recipe.md).
 PAPER_LOSS = ["reward.explanation=saliency", "reward.annotation_coef=0.25", "reward.structural_coef=0.1"]
+# Four copies of the task in one process (SerialEnv, so each loop keeps to its one core), a step of each per batch.
+BATCHED = ["env.num_envs=4", "env.batched=serial", "collector.frames_per_batch=4"]
 VARIANTS = {"": [], "eager": ["optim.compile=false"], "slow": ["optim.fast_update=false", "optim.compile=false"],
-            "paperloss": PAPER_LOSS}
+            "paperloss": PAPER_LOSS, "4envs": BATCHED}
 LOOPS = ("example", "example-compile", "sac", "pebble", "annopref", "sac-eager", "annopref-eager", "sac-slow",
-         "annopref-slow", "annopref-paperloss")
+         "annopref-slow", "annopref-paperloss", "sac-4envs", "annopref-4envs")
 LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
 
 
@@ -344,7 +348,8 @@ def main():
                                  ("sac-eager", "example"), ("annopref-eager", "example"), ("sac", "sac-eager"),
                                  ("sac", "sac-slow"), ("annopref", "annopref-slow"), ("sac-slow", "example"),
                                  ("annopref-slow", "example"), ("example-compile", "example"),
-                                 ("annopref", "example-compile")]
+                                 ("annopref", "example-compile"), ("sac-4envs", "example"), ("annopref-4envs", "example"),
+                                 ("sac-4envs", "sac"), ("annopref-4envs", "annopref")]
              if a in loops and b in loops]
     for a, b in pairs:
         ratios = [fps(a, r) / fps(b, r) for r in range(args.rounds)]
