@@ -65,12 +65,11 @@ class ReLUKeepingOutput(torch.autograd.Function):
 
     Under ``torch.compile``, AOTAutograd's min-cut partitioner saves a built-in ReLU's mask
     as a bool tensor where the backward needs no activations (the actor loss's pass through
-    the detached Q nets), and Inductor's CPU code stores bool tensors slowly: with built-in
-    ReLUs, or with this Function masking by ``where(output > 0, ...)``, the compiled update
-    was no faster than eager (28.8 and 29.0 ms against 28.0 ms at 256x2, batch 256, one
-    thread, 2026-12-16). This backward multiplies by ``sign(output)``, a float in {0, 1}, so
-    the cheapest tensor to save is the float output itself (23.3 ms): the same gradient as
-    ``threshold_backward`` for finite incoming gradients.
+    the detached Q nets), and Inductor's CPU code stores bool tensors slowly, which made the
+    compiled update no faster than eager (docs/benchmarks.md, "The compiled update"). This
+    backward multiplies by ``sign(output)``, a float in {0, 1}, so the cheapest tensor to
+    save is the float output itself: the same gradient as ``threshold_backward`` for finite
+    incoming gradients.
     """
 
     @staticmethod
@@ -214,8 +213,8 @@ class FusedSACLoss:
 
     @torch.no_grad()
     def update_targets(self) -> None:
-        # One lerp_ per parameter (six at two hidden layers): 0.07-0.15 ms at 256x2, about one foreach call's
-        # time, where SoftUpdate.step's TensorDict walk took 0.6-1.1 ms (one thread, 2026-12-16).
+        # One lerp_ per parameter (six at two hidden layers): SoftUpdate.step walks TensorDicts to do the same,
+        # which costs several times the arithmetic at these sizes (docs/benchmarks.md, "The compiled update").
         for target, source in self.soft_pairs:
             target.lerp_(source, self.soft_weight)
 
