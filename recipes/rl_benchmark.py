@@ -7,7 +7,8 @@
 
 The grid is ``recipes/sweeps/rl_benchmark.yaml`` (tasks, seeds, the 50k-step quick-preset run)
 and its conditions are ``recipes/rl_condition/*.yaml``: PEBBLE, the ``contribution`` loss with 100
-and with 50 labels, its random-marks control and the paper's loss. Each run is
+and with 50 labels, its random-marks control, the same loss with the reward SAC sees standardised,
+and the paper's loss. Each run is
 ``python recipes/sac_annopref.py +sweeps=rl_benchmark +rl_condition=C env.name=T seed=S
 resume=auto``, in ``runs/rl_benchmark/T/C/seedS``; a run that was stopped continues from its
 checkpoint. As each run ends, one row is appended to ``--csv``
