@@ -54,16 +54,19 @@ def test_cuda_is_refused_where_there_is_none(tmp_path):
         validate_config(tiny_cfg(tmp_path, "device=cuda:0"))
 
 
-@pytest.mark.parametrize("batched", ["serial", "parallel"])
-def test_a_batched_env_with_the_learned_reward_passes_check_env_specs(tmp_path, batched):
+@pytest.mark.parametrize("batched, record_physics", [("serial", True), ("parallel", False)])
+def test_a_batched_env_with_the_learned_reward_passes_check_env_specs(tmp_path, batched, record_physics):
     cfg = tiny_cfg(tmp_path, "env.num_envs=2", f"env.batched={batched}", "collector.frames_per_batch=2")
     ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
-    env = make_env(cfg.env, 0, ensemble, num_envs=2)
+    env = make_env(cfg.env, 0, ensemble, num_envs=2, record_physics=record_physics)
     try:
         assert env.batch_size == torch.Size([2])
         check_env_specs(env)
         td = env.rollout(3)
         assert td.batch_size == torch.Size([2, 3])
+        if record_physics:  # the labelling app's clips: each copy's physics state at every step
+            assert td["next", "physics"].shape == (2, 3, 18)
+            assert not torch.equal(td["physics"][0], td["physics"][1])
         # The learned reward of each step is the ensemble's mean; the true one is kept beside it.
         with torch.no_grad():
             mean = ensemble.member_rewards(td["observation"], td["action"]).mean(0)
