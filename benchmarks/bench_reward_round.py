@@ -38,7 +38,7 @@ from _common import interleaved, machine_line, paired_ratio, summary  # noqa: E4
 from reward_learning import keep_freed_memory  # noqa: E402
 
 from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, train_reward_model  # noqa: E402
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS  # noqa: E402
+from torchrl_annopref import PreferenceKeys  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 OBS, ACT, T = 24, 6, 50
@@ -54,7 +54,7 @@ VARIANTS = {
 def labelled_queries(n: int, generator: torch.Generator) -> TensorDict:
     td = TensorDict({"preference": (torch.rand(n, generator=generator) < 0.5).float(),
                      "annotated": torch.ones(n, dtype=torch.bool)}, batch_size=[n])
-    for seg in SEGMENT_KEYS:
+    for seg in PreferenceKeys().segments:
         td[seg, "observation"] = torch.randn(n, T, OBS, generator=generator)
         td[seg, "action"] = torch.rand(n, T, ACT, generator=generator) * 2 - 1
         td[seg, "explanation"] = torch.rand(n, T, generator=generator) < 0.1

@@ -1,6 +1,6 @@
 """torchrl-annopref: preference-based RL with step-level explanations, on TorchRL."""
 
-from torchrl_annopref.data import PreferenceBuffer, TrajectoryBuffer
+from torchrl_annopref.data import PreferenceBuffer, PreferenceKeys, TrajectoryBuffer
 from torchrl_annopref.hooks import PreferenceFeedback, ResetCritic
 from torchrl_annopref.objectives import AnnotatedPreferenceLoss
 from torchrl_annopref.queries import sample_queries, select_queries
@@ -22,6 +22,7 @@ __all__ = [
     "MarkRestrictions",
     "PreferenceBuffer",
     "PreferenceFeedback",
+    "PreferenceKeys",
     "ResetCritic",
     "RewardModelEnsemble",
     "RewardModelTransform",

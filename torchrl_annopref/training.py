@@ -109,7 +109,7 @@ def train_reward_model(
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             optimizer.step()
-            decisive = (batch["preference"] != 0.5).sum()
+            decisive = (batch.get(loss_module.tensor_keys.preference) != 0.5).sum()
             scalars = dict(losses.items())
             scalars["loss"] = total
             for key, value in scalars.items():

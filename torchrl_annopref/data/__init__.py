@@ -1,4 +1,5 @@
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS, PreferenceBuffer, PreferenceStoreError
+from torchrl_annopref.data.keys import PreferenceKeys
+from torchrl_annopref.data.preference_buffer import PreferenceBuffer, PreferenceStoreError
 from torchrl_annopref.data.segments import TrajectoryBuffer
 
-__all__ = ["SEGMENT_KEYS", "PreferenceBuffer", "PreferenceStoreError", "TrajectoryBuffer"]
+__all__ = ["PreferenceBuffer", "PreferenceKeys", "PreferenceStoreError", "TrajectoryBuffer"]

@@ -18,14 +18,15 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, unravel_key
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorStorage
 
 from torchrl_annopref._utils import check_positive_int
 from torchrl_annopref.data.durable import atomic_write, fsync_folder, write_file
+from torchrl_annopref.data.keys import PreferenceKeys
 from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
 
-SEGMENT_KEYS = ("segment_0", "segment_1")
+_CANONICAL = PreferenceKeys()  # the names rows are kept under, in the storage and on disk
 _FORMAT_VERSION = 2
 _META_FILE = "preference_buffer.json"
 _DATA_RE = re.compile(r"^labels-(\d{8})\.pt$")
@@ -58,7 +59,7 @@ class PreferenceBuffer:
     ``"preference"``                          [N] float32   P(σ1 ≻ σ0) in {0, 0.5, 1}
     ========================================  ============  ==============================
 
-    and, beside the TensorDict, an optional query id (:attr:`query_ids`): the labelling
+    (the default names: ``keys`` renames them, see below) and, beside the TensorDict, an optional query id (:attr:`query_ids`): the labelling
     app's id of a human label, by which a label is stored at most once.
 
     The first write fixes the schema (T, obs, act and whether ``env_reward``
@@ -85,6 +86,12 @@ class PreferenceBuffer:
             (its ``max_size``); given with it, the two must agree.
 
     Keyword Args:
+        keys: the names of the entries of a query (:class:`~torchrl_annopref.PreferenceKeys`):
+            :meth:`extend` reads them and every read (indexing, :meth:`sample`, :meth:`iterate`)
+            returns them. Default ``PreferenceKeys()``, the names above. The rows are kept in
+            :attr:`storage`, in the folder at ``path``, in :meth:`state_dict` and :meth:`dumps`
+            under the canonical names whatever ``keys`` is, so a store written with one schema is
+            read with another (docs/keys.md).
         storage: the TorchRL storage the rows are kept in: an empty, not yet initialised
             :class:`~torchrl.data.TensorStorage` on the CPU, e.g. a
             :class:`~torchrl.data.LazyMemmapStorage` to keep them in memory-mapped files
@@ -168,7 +175,9 @@ class PreferenceBuffer:
         batch_size: int | None = None,
         path: str | os.PathLike | None = None,
         device: DEVICE_TYPING | None = None,
+        keys: PreferenceKeys | None = None,
     ):
+        self._keys = _checked_keys(keys)
         self._device = checked_device(device, "device")
         if batch_size is not None:
             check_positive_int("batch_size", batch_size)
@@ -192,8 +201,13 @@ class PreferenceBuffer:
         return len(self._rb)
 
     @property
+    def keys(self) -> PreferenceKeys:
+        """The names of the entries :meth:`extend` reads and the reads return."""
+        return self._keys
+
+    @property
     def storage(self) -> TensorStorage:
-        """The TorchRL storage holding the rows (read it; write through :meth:`extend`)."""
+        """The TorchRL storage holding the rows, under the canonical names (read it; write through :meth:`extend`)."""
         return self._rb.storage
 
     @property
@@ -212,7 +226,7 @@ class PreferenceBuffer:
 
     @property
     def num_annotated(self) -> int:
-        return int(self[:]["annotated"].sum()) if len(self) else 0
+        return int(self._rows(slice(None))["annotated"].sum()) if len(self) else 0
 
     @property
     def query_ids(self) -> list[str | None]:
@@ -228,7 +242,7 @@ class PreferenceBuffer:
         set the new copy is on disk when this returns; if writing it fails, the buffer
         (in memory and on disk) is unchanged.
         """
-        queries, schema = _validated(queries, self._schema)
+        queries, schema = _validated(queries, self._schema, self._keys)
         ids = self._checked_ids(query_ids, queries.shape[0])
         return self._append(queries, schema, ids)
 
@@ -259,7 +273,7 @@ class PreferenceBuffer:
                 f"cannot add {n} more. Create a larger buffer."
             )
         if self.path is not None:  # on disk first: memory never holds a label the store lacks
-            everything = torch.cat([self[:], rows]) if len(self) else rows
+            everything = torch.cat([self._rows(slice(None)), rows]) if len(self) else rows
             _write_store(self.path, self._capacity, schema, everything, self._query_ids + ids)
         start = len(self)
         self._hold(schema, rows, ids)
@@ -288,6 +302,10 @@ class PreferenceBuffer:
 
     # -- reading ---------------------------------------------------------------
     def __getitem__(self, index) -> TensorDictBase:
+        return _CANONICAL.rename(self._rows(index), self._keys)
+
+    def _rows(self, index) -> TensorDictBase:
+        """The stored rows ``index`` under the canonical names."""
         if isinstance(index, slice):
             index = torch.arange(len(self))[index]
         return self._rb[index]
@@ -337,7 +355,7 @@ class PreferenceBuffer:
     def state_dict(self) -> dict:
         """The stored labels: ``{"capacity": int, "labels": nested dict of CPU tensors [N, ...] (None while
         empty), "query_ids": [N] str or None}``; plain types, so ``torch.load(weights_only=True)`` reads it."""
-        return {"capacity": self._capacity, "labels": self[:].to_dict() if len(self) else None,
+        return {"capacity": self._capacity, "labels": self._rows(slice(None)).to_dict() if len(self) else None,
                 "query_ids": list(self._query_ids)}
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -355,7 +373,7 @@ class PreferenceBuffer:
             raise ValueError("the state_dict's query_ids must be a list of one id (a string or None) per row of its labels.")
         if labels is None:
             return
-        rows, schema = _validated(TensorDict(labels, batch_size=[len(ids)]), None)
+        rows, schema = _validated(TensorDict(labels, batch_size=[len(ids)]), None, _CANONICAL)
         named = [i for i in ids if i is not None]
         self._checked_ids(named, len(named))
         self._append(rows, schema, ids)
@@ -366,7 +384,8 @@ class PreferenceBuffer:
 
         A store already at ``path`` is replaced; an existing folder that holds something else is refused.
         """
-        _write_store(Path(path), self._capacity, self._schema, self[:] if len(self) else None, list(self._query_ids))
+        _write_store(Path(path), self._capacity, self._schema, self._rows(slice(None)) if len(self) else None,
+                     list(self._query_ids))
 
     def save(self, path: str | os.PathLike) -> None:
         """Alias of :meth:`dumps`."""
@@ -393,20 +412,31 @@ class PreferenceBuffer:
         storage: TensorStorage | None = None,
         batch_size: int | None = None,
         device: DEVICE_TYPING | None = None,
+        keys: PreferenceKeys | None = None,
     ) -> PreferenceBuffer:
         """A new buffer holding the store at ``path`` (checked as ``path=`` is), of the stored capacity;
-        later writes are not saved (unlike ``path=``). ``storage``, ``batch_size`` and ``device`` are the
-        constructor's. Raises as :meth:`loads`.
+        later writes are not saved (unlike ``path=``). ``storage``, ``batch_size``, ``device`` and ``keys``
+        are the constructor's. Raises as :meth:`loads`.
         """
         checked_device(device, "device")  # refused before anything is read
+        _checked_keys(keys)
         capacity, schema, rows, ids = _stored(path)
-        buffer = cls(capacity if storage is None else None, storage=storage, batch_size=batch_size, device=device)
+        buffer = cls(capacity if storage is None else None, storage=storage, batch_size=batch_size, device=device,
+                     keys=keys)
         buffer._check_capacity(path, capacity)
         buffer._hold(schema, rows, ids)
         return buffer
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(len={len(self)}, capacity={self._capacity}, schema={self._schema})"
+
+
+def _checked_keys(keys: PreferenceKeys | None) -> PreferenceKeys:
+    if keys is None:
+        return _CANONICAL
+    if not isinstance(keys, PreferenceKeys):
+        raise TypeError(f"keys must be a PreferenceKeys, got {type(keys).__name__}.")
+    return keys
 
 
 def _checked_storage(capacity: int | None, storage: TensorStorage | None, path: Path | None) -> TensorStorage:
@@ -624,7 +654,7 @@ def _checked_rows(file: Path, tensors: dict, meta: dict) -> TensorDictBase:
     """The stored rows as a TensorDict, refused unless exactly what :meth:`PreferenceBuffer.extend` would store."""
     schema, n = meta["schema"], meta["length"]
     expected = {"preference": torch.float32, "annotated": torch.bool}
-    for seg in SEGMENT_KEYS:
+    for seg in _CANONICAL.segments:
         expected.update({f"{seg}/observation": torch.float32, f"{seg}/action": torch.float32,
                          f"{seg}/explanation": torch.bool})
         if schema["env_reward"]:
@@ -640,7 +670,7 @@ def _checked_rows(file: Path, tensors: dict, meta: dict) -> TensorDictBase:
             raise _damaged(file, f"holds {key!r} with shape {tuple(value.shape)}, but {_META_FILE} records {n} rows")
         rows.set(tuple(key.split("/")), value)
     try:
-        rows, _ = _validated(rows, schema)
+        rows, _ = _validated(rows, schema, _CANONICAL)
     except (ValueError, KeyError, TypeError) as e:
         raise _damaged(file, f"holds values a PreferenceBuffer refuses: {e}") from None
     return rows
@@ -660,8 +690,11 @@ def _as_tuple(key) -> tuple:
     return key if isinstance(key, tuple) else (key,)
 
 
-def _validated(queries: TensorDictBase, stored_schema: dict | None) -> tuple[TensorDictBase, dict]:
-    """``queries`` checked as a whole and in the stored layout, and their schema; raises naming the field."""
+def _validated(
+    queries: TensorDictBase, stored_schema: dict | None, keys: PreferenceKeys
+) -> tuple[TensorDictBase, dict]:
+    """``queries`` (named by ``keys``) checked as a whole, in the stored layout (the canonical names), and
+    their schema; raises naming the field."""
     if not isinstance(queries, TensorDictBase):
         raise TypeError(f"queries must be a TensorDict, got {type(queries).__name__}.")
     if queries.batch_dims != 1:
@@ -673,80 +706,83 @@ def _validated(queries: TensorDictBase, stored_schema: dict | None) -> tuple[Ten
         raise ValueError("queries is empty.")
     queries = to_device(queries, torch.device("cpu"))  # labels are stored on the CPU, whatever device they come from
     out = TensorDict({}, batch_size=[n])
-    dims = {}
+    dims = []
     with_reward = []
     with_explanation = []
-    for seg in SEGMENT_KEYS:
-        obs = _get(queries, (seg, "observation"))
-        act = _get(queries, (seg, "action"))
+    for seg, root in zip(_CANONICAL.segments, keys.segments):
+        given = {field: unravel_key((root, getattr(keys, field)))
+                 for field in ("observation", "action", "explanation", "env_reward")}
+        obs = _get(queries, given["observation"], keys)
+        act = _get(queries, given["action"], keys)
         for name, value in (("observation", obs), ("action", act)):
-            key = (seg, name)
+            key = given[name]
             _check_float(key, value)
             if value.ndim != 3:
                 raise ValueError(f"{key} must be [N, T, {name}_dim], got shape {tuple(value.shape)}.")
             _check_finite(key, value)
-            out[key] = value.to(torch.float32)
+            out[seg, name] = value.to(torch.float32)
         if obs.shape[1] != act.shape[1]:
             raise ValueError(
-                f"{seg}: observation has {obs.shape[1]} steps but action has {act.shape[1]}."
+                f"{root}: observation has {obs.shape[1]} steps but action has {act.shape[1]}."
             )
-        dims[seg] = (obs.shape[1], obs.shape[2], act.shape[2])
-        explanation = queries.get((seg, "explanation"), None)
+        dims.append((obs.shape[1], obs.shape[2], act.shape[2]))
+        key = given["explanation"]
+        explanation = queries.get(key, None)
         with_explanation.append(explanation is not None)
         if explanation is None:
             explanation = torch.zeros(n, obs.shape[1], dtype=torch.bool)
         elif explanation.dtype != torch.bool:
             raise TypeError(
-                f"{(seg, 'explanation')} must be a bool mask, got dtype {explanation.dtype}."
+                f"{key} must be a bool mask, got dtype {explanation.dtype}."
             )
         elif tuple(explanation.shape) != (n, obs.shape[1]):
             raise ValueError(
-                f"{(seg, 'explanation')} must be [N, T] = [{n}, {obs.shape[1]}] "
+                f"{key} must be [N, T] = [{n}, {obs.shape[1]}] "
                 f"(one mark per segment step), got shape {tuple(explanation.shape)}."
             )
         out[seg, "explanation"] = explanation
-        reward = queries.get((seg, "env_reward"), None)
+        key = given["env_reward"]
+        reward = queries.get(key, None)
         with_reward.append(reward is not None)
         if reward is not None:
-            key = (seg, "env_reward")
             _check_float(key, reward)
             if tuple(reward.shape) != (n, obs.shape[1]):
                 raise ValueError(
                     f"{key} must be [N, T] = [{n}, {obs.shape[1]}], got shape {tuple(reward.shape)}."
                 )
             _check_finite(key, reward)
-            out[key] = reward.to(torch.float32)
-    if dims["segment_0"] != dims["segment_1"]:
+            out[seg, "env_reward"] = reward.to(torch.float32)
+    if dims[0] != dims[1]:
         raise ValueError(
-            "segment_0 and segment_1 must have the same (T, obs_dim, act_dim), got "
-            f"{dims['segment_0']} and {dims['segment_1']}."
+            f"{keys.segment_0} and {keys.segment_1} must have the same (T, obs_dim, act_dim), got "
+            f"{dims[0]} and {dims[1]}."
         )
     if with_reward[0] != with_reward[1]:
-        raise KeyError("env_reward must be given for both segments or for neither.")
+        raise KeyError(f"{keys.env_reward} must be given for both segments or for neither.")
     if with_explanation[0] != with_explanation[1]:
-        raise KeyError("explanation must be given for both segments or for neither.")
+        raise KeyError(f"{keys.explanation} must be given for both segments or for neither.")
 
-    preference = _get(queries, "preference")
-    _check_float("preference", preference)
+    preference = _get(queries, keys.preference, keys)
+    _check_float(keys.preference, preference)
     if tuple(preference.shape) != (n,):
-        raise ValueError(f"'preference' must be [N] = [{n}], got shape {tuple(preference.shape)}.")
-    _check_finite("preference", preference)
+        raise ValueError(f"{keys.preference!r} must be [N] = [{n}], got shape {tuple(preference.shape)}.")
+    _check_finite(keys.preference, preference)
     allowed = (preference == 0) | (preference == 0.5) | (preference == 1)
     if not allowed.all():
         bad = preference[~allowed][:5].tolist()
-        raise ValueError(f"'preference' must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got {bad}.")
+        raise ValueError(f"{keys.preference!r} must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got {bad}.")
     out["preference"] = preference.to(torch.float32)
 
-    annotated = queries.get("annotated", None)
+    annotated = queries.get(keys.annotated, None)
     if annotated is None:
         annotated = torch.full((n,), with_explanation[0], dtype=torch.bool)
     elif annotated.dtype != torch.bool or tuple(annotated.shape) != (n,):
         raise TypeError(
-            f"'annotated' must be a bool tensor [N] = [{n}], got {annotated.dtype} {tuple(annotated.shape)}."
+            f"{keys.annotated!r} must be a bool tensor [N] = [{n}], got {annotated.dtype} {tuple(annotated.shape)}."
         )
     out["annotated"] = annotated
 
-    T, obs_dim, act_dim = dims["segment_0"]
+    T, obs_dim, act_dim = dims[0]
     schema = {
         "segment_length": T,
         "observation_dim": obs_dim,
@@ -761,10 +797,11 @@ def _validated(queries: TensorDictBase, stored_schema: dict | None) -> tuple[Ten
     return out, schema
 
 
-def _get(td: TensorDictBase, key):
+def _get(td: TensorDictBase, key, keys: PreferenceKeys):
     value = td.get(key, None)
     if value is None:
-        raise KeyError(f"queries lack the required entry {key!r}.")
+        hint = "" if keys == _CANONICAL else f" (the buffer's keys are {keys})"
+        raise KeyError(f"queries lack the required entry {key!r}{hint}.")
     return value
 
 

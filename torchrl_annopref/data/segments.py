@@ -14,7 +14,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 
 from torchrl_annopref._utils import check_positive_int, make_generator
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.data.keys import PreferenceKeys
 from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
 
 __all__ = ["TrajectoryBuffer"]
@@ -45,8 +45,14 @@ class TrajectoryBuffer:
         segment_length (int): default T of sampled segments. Default 50 (the paper).
 
     Keyword Args:
-        observation_key (NestedKey): default ``"observation"``; values ``[*, obs_dim]``.
-        action_key (NestedKey): default ``"action"``; values ``[*, act_dim]``.
+        keys (PreferenceKeys, optional): the names of the entries of the queries
+            :meth:`sample` builds (segment roots, and the per-step ``observation``,
+            ``action`` and ``env_reward`` inside them), and of the steps of :meth:`episodes`.
+            Default ``PreferenceKeys()`` (docs/keys.md).
+        observation_key (NestedKey): where the transitions hold the observation, default
+            ``keys.observation``; values ``[*, obs_dim]``.
+        action_key (NestedKey): where they hold the action, default ``keys.action``;
+            values ``[*, act_dim]``.
         reward_key (NestedKey): the *true* reward of step t, default
             ``("next", "reward")``; ``[*]`` or ``[*, 1]``. Use
             ``("next", "env_reward")`` behind a ``RewardModelTransform``.
@@ -84,8 +90,9 @@ class TrajectoryBuffer:
         max_episodes: int = 100,
         segment_length: int = 50,
         *,
-        observation_key: NestedKey = "observation",
-        action_key: NestedKey = "action",
+        keys: PreferenceKeys | None = None,
+        observation_key: NestedKey | None = None,
+        action_key: NestedKey | None = None,
         reward_key: NestedKey = ("next", "reward"),
         done_keys: Sequence[NestedKey] = _DONE_KEYS,
         include_ongoing: bool = True,
@@ -101,8 +108,9 @@ class TrajectoryBuffer:
             raise ValueError("done_keys must name at least one done flag.")
         self.max_episodes = max_episodes
         self.segment_length = segment_length
-        self.observation_key = unravel_key(observation_key)
-        self.action_key = unravel_key(action_key)
+        self.keys = PreferenceKeys() if keys is None else keys
+        self.observation_key = unravel_key(self.keys.observation if observation_key is None else observation_key)
+        self.action_key = unravel_key(self.keys.action if action_key is None else action_key)
         self.reward_key = unravel_key(reward_key)
         self.done_keys = [unravel_key(k) for k in done_keys]
         self.include_ongoing = include_ongoing
@@ -172,12 +180,15 @@ class TrajectoryBuffer:
                 f"the reward at {self.reward_key!r} must have shape [*batch] or [*batch, 1], "
                 f"got {tuple(reward.shape)}."
             )
+        steps = TensorDict({}, batch_size=transitions.batch_size)
+        for name, value in values.items():
+            steps.set(getattr(self.keys, name), value)
         for key in self.extra_keys:
             if key not in transitions.keys(include_nested=True):
                 raise KeyError(f"transitions lack the extra key {key!r}; they have {_keys(transitions)}.")
-            values[key] = transitions.get(key)  # as is: physics states must replay exactly
+            steps.set(key, transitions.get(key))  # as is: physics states must replay exactly
         # A copy: collectors may hand out the same buffers again on the next iteration.
-        return self._stored(TensorDict(values, batch_size=transitions.batch_size)).clone()
+        return self._stored(steps).clone()
 
     def _stored(self, steps: TensorDict) -> TensorDict:
         return steps if self.device is None else to_device(steps, self.device)
@@ -193,7 +204,8 @@ class TrajectoryBuffer:
     def episodes(self) -> list[TensorDict]:
         """Stored episodes, oldest first, running ones last (when ``include_ongoing``).
 
-        Each is a TensorDict ``[L]`` with ``"observation"``, ``"action"`` and ``"env_reward"``.
+        Each is a TensorDict ``[L]`` with the entries ``keys.observation``, ``keys.action`` and
+        ``keys.env_reward`` (default ``"observation"``, ``"action"``, ``"env_reward"``), and the extra keys.
         """
         out = list(self._finished)
         if self.include_ongoing and self._ongoing is not None:
@@ -207,7 +219,8 @@ class TrajectoryBuffer:
 
     def episode_returns(self) -> torch.Tensor:
         """True returns ``[num_finished]`` of the stored finished episodes, oldest first."""
-        return torch.stack([ep["env_reward"].sum() for ep in self._finished]) if self._finished else torch.zeros(0)
+        reward = self.keys.env_reward
+        return torch.stack([ep.get(reward).sum() for ep in self._finished]) if self._finished else torch.zeros(0)
 
     def mean_episode_return(self, last: int = 10) -> float:
         """Mean true return of the ``last`` finished episodes (B-Pref's margin uses 10)."""
@@ -237,10 +250,10 @@ class TrajectoryBuffer:
         """Samples ``num_pairs`` segment pairs.
 
         Returns:
-            a query TensorDict ``[num_pairs]`` with, for ``i`` in {0, 1},
-            ``("segment_i", "observation")`` ``[N, T, obs_dim]``,
-            ``("segment_i", "action")`` ``[N, T, act_dim]`` and
-            ``("segment_i", "env_reward")`` ``[N, T]``.
+            a query TensorDict ``[num_pairs]`` with, for ``i`` in {0, 1} and the names of
+            :attr:`keys` (these are the defaults), ``("segment_i", "observation")``
+            ``[N, T, obs_dim]``, ``("segment_i", "action")`` ``[N, T, act_dim]``,
+            ``("segment_i", "env_reward")`` ``[N, T]`` and the extra keys.
         """
         check_positive_int("num_pairs", num_pairs)
         T = self.segment_length if segment_length is None else segment_length
@@ -253,9 +266,10 @@ class TrajectoryBuffer:
         start = window - (ends[episode] - windows[episode])
         index = (offsets[episode] + start).unsqueeze(-1) + torch.arange(T)  # [2, N, T]
         segments = storage[index.to(storage.device)]
-        return TensorDict(
-            {name: segments[i] for i, name in enumerate(SEGMENT_KEYS)}, batch_size=[num_pairs]
-        )
+        queries = TensorDict({}, batch_size=[num_pairs])
+        for root, segment in zip(self.keys.segments, segments):
+            queries.set(root, segment)
+        return queries
 
     # -- checkpointing ---------------------------------------------------------
     def state_dict(self) -> dict:
@@ -287,4 +301,4 @@ def _keys(td: TensorDictBase) -> list[str]:
 
 
 def _from_dict(steps: dict) -> TensorDict:
-    return TensorDict(steps, batch_size=steps["env_reward"].shape)
+    return TensorDict(steps, batch_size=[]).auto_batch_size_(batch_dims=1)

@@ -5,13 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, unravel_key
 from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_annopref._utils import check_positive_int, make_generator
-from torchrl_annopref.data import PreferenceBuffer, TrajectoryBuffer
+from torchrl_annopref.data import PreferenceBuffer, PreferenceKeys, TrajectoryBuffer
 from torchrl_annopref.objectives import AnnotatedPreferenceLoss
 from torchrl_annopref.queries import SELECTION_METHODS, sample_queries
 from torchrl_annopref.reward import RewardModelTransform
@@ -76,6 +76,12 @@ class PreferenceFeedback(TrainerHookBase):
     ``PreferenceBuffer(device=model_device)`` hands the trainer batches already there).
     The random generators are CPU generators (docs/device.md).
 
+    Keys: queries are named by the query pool's schema, ``query_pool.keys``
+    (:class:`~torchrl_annopref.PreferenceKeys`); the loss, the preference buffer, the
+    teacher and the oracle must use the same one (each ``keys=``), which is checked here:
+    a component with another schema is refused by name. The default reward transform
+    reads the transitions' observation and action where the pool does (docs/keys.md).
+
     Args:
         query_pool: the recent episodes queries are drawn from.
         loss: the reward loss; its ``reward_model`` is the ensemble trained and used
@@ -91,8 +97,8 @@ class PreferenceFeedback(TrainerHookBase):
         optimizer: of the reward model. Default: :func:`~torchrl_annopref.make_reward_optimizer`.
         replay_buffer: relabelled after each reward update (any TorchRL storage
             :meth:`~torchrl_annopref.RewardModelTransform.relabel_replay_buffer` accepts).
-        reward_transform: the transform that relabels; default one with the standard keys
-            over ``loss.reward_model``.
+        reward_transform: the transform that relabels; default one over ``loss.reward_model``
+            reading ``query_pool.observation_key`` and ``query_pool.action_key``.
         start_frames (int): frames before the first round. Default 0.
         every (int): frames between rounds. Default 20,000 (the paper).
         max_queries (int): queries asked in all (B-Pref's total feedback). Default 700.
@@ -164,12 +170,16 @@ class PreferenceFeedback(TrainerHookBase):
                 raise ValueError(f"{name} must be one of {SELECTION_METHODS}, got {value!r}.")
         if not 0 < target_accuracy <= 1:
             raise ValueError(f"target_accuracy must be in (0, 1], got {target_accuracy!r}.")
+        _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle)
         self._query_pool, self._pending = query_pool, []  # batches not moved into the pool yet
         self.loss, self.preference_buffer = loss, preference_buffer
         self.teacher, self.oracle = teacher, oracle
         self.optimizer = make_reward_optimizer(loss) if optimizer is None else optimizer
         self.replay_buffer = replay_buffer
-        self.reward_transform = RewardModelTransform(loss.reward_model) if reward_transform is None else reward_transform
+        if reward_transform is None:
+            reward_transform = RewardModelTransform(loss.reward_model, observation_key=query_pool.observation_key,
+                                                    action_key=query_pool.action_key)
+        self.reward_transform = reward_transform
         self.every, self.max_queries, self.per_round = every, max_queries, per_round
         self.selection, self.first_selection, self.large_batch = selection, first_selection, large_batch
         self.max_episode_steps = max_episode_steps
@@ -362,6 +372,21 @@ class PreferenceFeedback(TrainerHookBase):
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(frames={self.frames}, rounds={self.rounds}, queries_asked={self.queries_asked}"
                 f"/{self.max_queries}, labels={self.labels_counted}, next_round={self.next_round})")
+
+
+def _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle) -> None:
+    """Refuses a component whose :class:`PreferenceKeys` differ from the query pool's, naming it and the field."""
+    keys = query_pool.keys
+    named = [("the loss", {name: getattr(loss.tensor_keys, name) for name in loss._AcceptedKeys.__dataclass_fields__})]
+    parts = [("the preference buffer", preference_buffer), ("the teacher", teacher)]
+    parts += [("the oracle", m) for m in (oracle.modules() if isinstance(oracle, nn.Module) else [oracle])]
+    named += [(who, vars(part.keys)) for who, part in parts if isinstance(getattr(part, "keys", None), PreferenceKeys)]
+    for who, fields in named:
+        differ = {name: (value, getattr(keys, name)) for name, value in fields.items()
+                  if unravel_key(value) != getattr(keys, name)}
+        if differ:
+            raise ValueError(f"{who} names the query entries differently from the query pool (theirs, the pool's): "
+                             f"{differ}; build every component with the same keys=PreferenceKeys(...).")
 
 
 def _own_buffers(module: nn.Module) -> dict[str, torch.Tensor]:

@@ -23,9 +23,12 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_annopref.data.keys import PreferenceKeys
+
 __all__ = ["QueryQueue", "Label", "QueryConflict", "QUERY_ID_RE", "CHOICES", "parse_preference"]
 
-SEGMENTS = ("segment_0", "segment_1")
+_CANONICAL = PreferenceKeys()  # the names in the database, which the app reads
+SEGMENTS = _CANONICAL.segments
 HUMAN_DIR = "human"
 DB_FILE = "queue.sqlite"
 #: query ids are 32 lowercase hex digits (uuid4); anything else is refused before any lookup.
@@ -146,12 +149,24 @@ class QueryQueue:
             ``"walker-walk"`` (a dm_control suite ``domain-task``).
         fps: playback rate the page uses for published queries (default 20,
             about real time for DMC's 0.025 s control step at action repeat 2).
+        keys: the names of the entries of the queries :meth:`publish` takes and
+            :meth:`consume` returns (:class:`~torchrl_annopref.PreferenceKeys`; default
+            ``PreferenceKeys()``). The database holds the canonical names whatever ``keys``
+            is, since the app, another process, reads them (docs/keys.md).
 
     Trainer side: :meth:`publish`, :meth:`consume`, :meth:`counts`.
     App side: :meth:`pending_ids`, :meth:`get`, :meth:`add_label`, :meth:`undo_last`.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, *, env_name: str | None = None, fps: float = 20.0):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        *,
+        env_name: str | None = None,
+        fps: float = 20.0,
+        keys: PreferenceKeys | None = None,
+    ):
+        self.keys = _CANONICAL if keys is None else keys
         self.run_dir = Path(run_dir)
         self.dir = self.run_dir / HUMAN_DIR
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -195,6 +210,10 @@ class QueryQueue:
         """
         if not isinstance(queries, TensorDictBase) or queries.batch_dims != 1 or queries.shape[0] == 0:
             raise ValueError("queries must be a non-empty TensorDict with batch [N].")
+        if self.keys != _CANONICAL:  # named as given here: the checks below name the canonical entries
+            self.keys.check(queries, [k for f in ("observation", "action") for k in self.keys.segment_entries(f)],
+                            "QueryQueue.publish")
+            queries = self.keys.rename(queries, _CANONICAL)
         n = queries.shape[0]
         T = None
         for seg in SEGMENTS:
@@ -235,8 +254,8 @@ class QueryQueue:
         """Returns the labels not consumed yet, each exactly once, as a TensorDict ``[n]``.
 
         The result is in the PreferenceBuffer layout (observation, action,
-        explanation, optional env_reward, ``annotated``, ``preference``) and may
-        have ``n == 0``. Skipped queries are never returned. ``query_ids``
+        explanation, optional env_reward, ``annotated``, ``preference``, named by
+        ``keys``) and may have ``n == 0``. Skipped queries are never returned. ``query_ids``
         restricts to those ids.
 
         With ``buffer`` (a :class:`~torchrl_annopref.PreferenceBuffer`, ideally
@@ -264,7 +283,7 @@ class QueryQueue:
                 rows = [r for r in rows if r[0] in wanted]
             if max_labels is not None:
                 rows = rows[:max_labels]
-            out = self._labelled_td(rows)
+            out = _CANONICAL.rename(self._labelled_td(rows), self.keys)
             if buffer is not None and rows:
                 buffer.extend(out, query_ids=[r[0] for r in rows])  # durable before the commit below
             now = time.time()

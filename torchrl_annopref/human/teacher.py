@@ -7,6 +7,7 @@ import time
 
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_annopref.data.keys import PreferenceKeys
 from torchrl_annopref.human.queue import QueryQueue
 
 __all__ = ["HumanTeacher"]
@@ -39,6 +40,7 @@ class HumanTeacher:
             a trainer killed between the buffer's save and the queue's commit stores no label
             twice (:meth:`QueryQueue.consume`).
         fps: playback rate the page uses.
+        keys: the names of the queries' entries, as :class:`QueryQueue`'s (default ``PreferenceKeys()``).
     """
 
     def __init__(
@@ -52,12 +54,17 @@ class HumanTeacher:
         poll_interval: float = 1.0,
         buffer=None,
         fps: float = 20.0,
+        keys: PreferenceKeys | None = None,
     ):
-        self.queue = QueryQueue(run_dir, env_name=env_name, fps=fps)
+        self.queue = QueryQueue(run_dir, env_name=env_name, fps=fps, keys=keys)
         self.wait, self.timeout, self.min_labels = wait, timeout, min_labels
         self.poll_interval = poll_interval
         self.buffer = buffer
         self.last_query_ids: list[str] = []
+
+    @property
+    def keys(self) -> PreferenceKeys:
+        return self.queue.keys
 
     def publish(self, queries: TensorDictBase) -> list[str]:
         self.last_query_ids = self.queue.publish(queries)

@@ -8,6 +8,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
 from torchrl.objectives import LossModule
 
+from torchrl_annopref.data.keys import PreferenceKeys
 from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.functional import (
     bradley_terry_logits,
@@ -24,6 +25,7 @@ from torchrl_annopref.saliency import SALIENCY_METHODS, segment_saliency
 LOGIT_MODES = ("raw", "standardized")
 STRUCTURAL_SCOPES = ("annotated", "all")
 EXPLANATION_MODES = ("saliency", "contribution")
+_DEFAULT_KEYS = PreferenceKeys()
 
 
 class AnnotatedPreferenceLoss(LossModule):
@@ -70,8 +72,10 @@ class AnnotatedPreferenceLoss(LossModule):
     and ``preference`` ``[*B]``. Several batch dims are flattened into one (the
     loss of a ``[2, 3]`` batch is that of its ``[6]`` flattening). A batch on
     another device than the ensemble's is moved to the ensemble's. Key names
-    are changed with :meth:`set_keys`, which :attr:`in_keys` follows; assigning
-    ``in_keys`` directly raises.
+    are those of the schema ``keys`` (:class:`~torchrl_annopref.PreferenceKeys`,
+    the names above by default), and are changed one at a time with
+    :meth:`set_keys`, which :attr:`in_keys` follows; assigning ``in_keys``
+    directly raises.
 
     Returns a TensorDict with ``loss_preference``, ``loss_annotation`` and
     ``loss_structural`` (already weighted: their sum is L_total) and detached
@@ -100,6 +104,9 @@ class AnnotatedPreferenceLoss(LossModule):
         explanation: ``"saliency"`` (default, the paper) or ``"contribution"``:
             what the annotation term compares the marks with.
         generator: RNG for the SmoothGrad noise (global RNG if None).
+        keys: the schema of the queries read (its roots, ``observation``, ``action``,
+            ``explanation``, ``annotated`` and ``preference``), as
+            ``set_keys(**those fields)``. Default ``PreferenceKeys()``.
 
     Examples:
         >>> import torch
@@ -124,11 +131,20 @@ class AnnotatedPreferenceLoss(LossModule):
         >>> loss.set_keys(preference="label")
         >>> loss.in_keys[-1]
         'label'
+
+        Every key of a renamed schema at once:
+
+        >>> from torchrl_annopref import PreferenceKeys
+        >>> renamed = AnnotatedPreferenceLoss(loss.reward_model, keys=PreferenceKeys(observation="obs", action="act"))
+        >>> renamed.in_keys[:3]
+        [('segment_0', 'obs'), ('segment_0', 'act'), ('segment_0', 'explanation')]
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys; change them with :meth:`set_keys`.
+        """Configurable tensordict keys; change them with :meth:`set_keys` (or ``keys=``).
+
+        The defaults are :class:`~torchrl_annopref.PreferenceKeys`'s.
 
         Attributes:
             segment_0, segment_1: roots of the two segments of a query.
@@ -137,13 +153,13 @@ class AnnotatedPreferenceLoss(LossModule):
             preference: P(segment_1 ≻ segment_0), ``[N]``.
         """
 
-        segment_0: NestedKey = "segment_0"
-        segment_1: NestedKey = "segment_1"
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        explanation: NestedKey = "explanation"
-        annotated: NestedKey = "annotated"
-        preference: NestedKey = "preference"
+        segment_0: NestedKey = _DEFAULT_KEYS.segment_0
+        segment_1: NestedKey = _DEFAULT_KEYS.segment_1
+        observation: NestedKey = _DEFAULT_KEYS.observation
+        action: NestedKey = _DEFAULT_KEYS.action
+        explanation: NestedKey = _DEFAULT_KEYS.explanation
+        annotated: NestedKey = _DEFAULT_KEYS.annotated
+        preference: NestedKey = _DEFAULT_KEYS.preference
 
     default_keys = _AcceptedKeys
 
@@ -162,8 +178,13 @@ class AnnotatedPreferenceLoss(LossModule):
         structural_scope: str = "annotated",
         explanation: str = "saliency",
         generator: torch.Generator | None = None,
+        keys: PreferenceKeys | None = None,
     ):
         super().__init__()
+        if keys is not None:
+            if not isinstance(keys, PreferenceKeys):
+                raise TypeError(f"keys must be a PreferenceKeys, got {type(keys).__name__}.")
+            self.set_keys(**{name: getattr(keys, name) for name in self._AcceptedKeys.__dataclass_fields__})
         if saliency not in SALIENCY_METHODS:
             raise ValueError(f"saliency={saliency!r} is not one of {SALIENCY_METHODS}.")
         if logits not in LOGIT_MODES:
@@ -251,6 +272,14 @@ class AnnotatedPreferenceLoss(LossModule):
 
     def _queries(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The entries read, on the ensemble's device, as one batch dim ``[N]`` (a ``[*B]`` batch is flattened)."""
+        present = tensordict.keys(include_nested=True)
+        missing = [key for key in self.in_keys if key not in present]
+        if missing:
+            raise KeyError(
+                f"{type(self).__name__} reads {missing[0]!r}, which the batch lacks (it has "
+                f"{sorted(map(str, tensordict.keys(True, True)))}); name the entries with keys=PreferenceKeys(...) "
+                "or set_keys(...)."
+            )
         for key in (self.tensor_keys.annotated, self.tensor_keys.preference):
             shape = tensordict.get(key).shape
             if shape != tensordict.batch_size:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.data.keys import PreferenceKeys
 from torchrl_annopref.objectives.functional import bradley_terry_logits
 
 __all__ = [
@@ -40,7 +40,9 @@ __all__ = [
 SELECTION_METHODS = ("uniform", "disagreement", "entropy", "predictive_entropy")
 
 
-def member_preference_logits(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+def member_preference_logits(
+    candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None
+) -> torch.Tensor:
     """R_m(σ1) − R_m(σ0) for every member and pair, ``[E, N]``.
 
     Args:
@@ -49,12 +51,18 @@ def member_preference_logits(candidates: TensorDictBase, ensemble) -> torch.Tens
         ensemble: has ``member_rewards(observation, action) -> [E, *B]``, as
             :class:`~torchrl_annopref.RewardModelEnsemble` (which moves the segments to its device).
 
+    Keyword Args:
+        keys (PreferenceKeys, optional): the names of those entries. Default ``PreferenceKeys()``.
+
     Returns the logits on the ensemble's device.
     """
+    keys = PreferenceKeys() if keys is None else keys
+    observations, actions = keys.segment_entries("observation"), keys.segment_entries("action")
+    keys.check(candidates, observations + actions, "query selection")
     with torch.no_grad():
         returns = [
-            ensemble.member_rewards(candidates.get((s, "observation")), candidates.get((s, "action"))).sum(-1)
-            for s in SEGMENT_KEYS
+            ensemble.member_rewards(candidates.get(obs), candidates.get(act)).sum(-1)
+            for obs, act in zip(observations, actions)
         ]
     return bradley_terry_logits(returns[0], returns[1])
 
@@ -65,19 +73,19 @@ def _bernoulli_entropy(logit: torch.Tensor) -> torch.Tensor:
     return -(p * torch.nn.functional.logsigmoid(logit) + (1 - p) * torch.nn.functional.logsigmoid(-logit))
 
 
-def disagreement_scores(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+def disagreement_scores(candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
     """Std across members of P_m(σ1 ≻ σ0), ``[N]``."""
-    return torch.sigmoid(member_preference_logits(candidates, ensemble)).std(0, correction=0)
+    return torch.sigmoid(member_preference_logits(candidates, ensemble, keys=keys)).std(0, correction=0)
 
 
-def entropy_scores(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+def entropy_scores(candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
     """B-Pref's entropy: mean over members of H(P_m(σ1 ≻ σ0)), ``[N]``."""
-    return _bernoulli_entropy(member_preference_logits(candidates, ensemble)).mean(0)
+    return _bernoulli_entropy(member_preference_logits(candidates, ensemble, keys=keys)).mean(0)
 
 
-def predictive_entropy_scores(candidates: TensorDictBase, ensemble) -> torch.Tensor:
+def predictive_entropy_scores(candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
     """Entropy of the ensemble's mean prediction, H(mean_m P_m), ``[N]``."""
-    p = torch.sigmoid(member_preference_logits(candidates, ensemble)).mean(0)
+    p = torch.sigmoid(member_preference_logits(candidates, ensemble, keys=keys)).mean(0)
     # p is an average of sigmoids, so it is never exactly 0 or 1 unless it saturates.
     p = p.clamp(torch.finfo(p.dtype).tiny, 1 - torch.finfo(p.dtype).eps)
     return -(p * p.log() + (1 - p) * (1 - p).log())
@@ -104,11 +112,13 @@ def select_indices(
     method: str = "disagreement",
     *,
     generator: torch.Generator | None = None,
+    keys: PreferenceKeys | None = None,
 ) -> torch.Tensor:
     """Indices ``[num_queries]`` (on the CPU) of the chosen candidates, highest score first.
 
     ``"uniform"`` draws a random subset (with ``generator``, a CPU generator) and ignores
-    ``ensemble``, which may then be ``None``.
+    ``ensemble``, which may then be ``None``. ``keys`` names the segments' entries scored
+    (default ``PreferenceKeys()``).
     """
     _check(method, num_queries)
     n = candidates.batch_size[0]
@@ -116,7 +126,7 @@ def select_indices(
         raise ValueError(f"cannot select num_queries={num_queries} from {n} candidates.")
     if method == "uniform":
         return torch.randperm(n, generator=generator)[:num_queries]
-    return _SCORES[method](candidates, ensemble).topk(num_queries).indices.cpu()
+    return _SCORES[method](candidates, ensemble, keys=keys).topk(num_queries).indices.cpu()
 
 
 def select_queries(
@@ -126,6 +136,7 @@ def select_queries(
     method: str = "disagreement",
     *,
     generator: torch.Generator | None = None,
+    keys: PreferenceKeys | None = None,
 ) -> TensorDictBase:
     """The ``num_queries`` candidates ``[num_queries]`` that ``method`` ranks highest, on the candidates' device.
 
@@ -137,8 +148,9 @@ def select_queries(
 
     Keyword Args:
         generator: RNG of ``"uniform"``.
+        keys (PreferenceKeys, optional): the names of the candidates' entries. Default ``PreferenceKeys()``.
     """
-    return candidates[select_indices(candidates, ensemble, num_queries, method, generator=generator)]
+    return candidates[select_indices(candidates, ensemble, num_queries, method, generator=generator, keys=keys)]
 
 
 def sample_queries(
@@ -149,6 +161,7 @@ def sample_queries(
     *,
     large_batch: int = 10,
     segment_length: int | None = None,
+    keys: PreferenceKeys | None = None,
 ) -> TensorDictBase:
     """Samples candidates from ``buffer`` and selects ``num_queries`` of them (B-Pref's scheme).
 
@@ -166,6 +179,9 @@ def sample_queries(
     Keyword Args:
         large_batch (int): candidate pool size as a multiple of ``num_queries``. Default 10 (B-Pref).
         segment_length (int, optional): forwarded to ``buffer.sample``.
+        keys (PreferenceKeys, optional): the names of the sampled queries' entries; default
+            ``buffer.keys`` (the schema a :class:`~torchrl_annopref.TrajectoryBuffer` builds
+            queries with), else ``PreferenceKeys()``.
     """
     _check(method, num_queries)
     if isinstance(large_batch, bool) or not isinstance(large_batch, int) or large_batch < 1:
@@ -173,4 +189,5 @@ def sample_queries(
     if method == "uniform":
         return buffer.sample(num_queries, segment_length)
     candidates = buffer.sample(large_batch * num_queries, segment_length)
-    return select_queries(candidates, ensemble, num_queries, method)
+    keys = getattr(buffer, "keys", None) if keys is None else keys
+    return select_queries(candidates, ensemble, num_queries, method, keys=keys)

@@ -11,11 +11,11 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_annopref._utils import make_generator
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 
 __all__ = ["MarkRestrictions", "RandomMarks"]
 
@@ -162,7 +162,9 @@ class RandomMarks(TensorDictModuleBase):
 
     Keyword Args:
         generator / seed: the RNG; its state is in :meth:`state_dict`.
-        explanation_key: default ``"explanation"``.
+        keys (PreferenceKeys, optional): the names of the segment roots and of ``explanation``,
+            read and written. Default ``PreferenceKeys()``.
+        explanation_key (NestedKey, optional): a shorthand that renames ``keys``'s ``explanation``.
 
     Examples:
         >>> import torch
@@ -180,11 +182,13 @@ class RandomMarks(TensorDictModuleBase):
         *,
         generator: torch.Generator | None = None,
         seed: int | None = None,
-        explanation_key: NestedKey = "explanation",
+        keys: PreferenceKeys | None = None,
+        explanation_key: NestedKey | None = None,
     ):
         super().__init__()
         self.generator = make_generator(generator, seed)
-        self.in_keys = [unravel_key((s, explanation_key)) for s in SEGMENT_KEYS]
+        self.keys = resolve_keys(keys, explanation=explanation_key)
+        self.in_keys = self.keys.segment_entries("explanation")
         self.out_keys = list(self.in_keys)
 
     def forward(self, queries: TensorDictBase) -> TensorDictBase:

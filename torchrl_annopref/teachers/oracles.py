@@ -19,12 +19,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from torchrl_annopref._utils import make_generator
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.teachers.attribution import integrated_gradients
 from torchrl_annopref.teachers.marks import MarkRestrictions, RandomMarks, _probability
 
@@ -51,8 +51,11 @@ class ExplanationOracle(TensorDictModuleBase):
         generator (torch.Generator, optional) / seed (int, optional): the RNG
             of misses, strays and ``annotation_prob``; its state is in
             :meth:`state_dict` (under ``"_extra_state"``), beside the scorer's weights.
-        explanation_key (NestedKey): per-segment output key. Default ``"explanation"``.
-        annotated_key (NestedKey): default ``"annotated"``.
+        keys (PreferenceKeys, optional): the names of the entries read and written (the
+            segment roots, ``explanation`` and ``annotated``, and what the scorer reads).
+            Default ``PreferenceKeys()``.
+        explanation_key, annotated_key (NestedKey, optional): shorthands that rename ``keys``'s
+            ``explanation`` and ``annotated``.
     """
 
     def __init__(
@@ -62,15 +65,17 @@ class ExplanationOracle(TensorDictModuleBase):
         annotation_prob: float = 1.0,
         generator: torch.Generator | None = None,
         seed: int | None = None,
-        explanation_key: NestedKey = "explanation",
-        annotated_key: NestedKey = "annotated",
+        keys: PreferenceKeys | None = None,
+        explanation_key: NestedKey | None = None,
+        annotated_key: NestedKey | None = None,
     ):
         super().__init__()
         self.restrictions = MarkRestrictions() if restrictions is None else restrictions
         self.annotation_prob = _probability("annotation_prob", annotation_prob)
         self.generator = make_generator(generator, seed)
-        self.explanation_keys = [unravel_key((s, explanation_key)) for s in SEGMENT_KEYS]
-        self.annotated_key = unravel_key(annotated_key)
+        self.keys = resolve_keys(keys, explanation=explanation_key, annotated=annotated_key)
+        self.explanation_keys = self.keys.segment_entries("explanation")
+        self.annotated_key = self.keys.annotated
         self.in_keys = []  # set by subclasses
         self.out_keys = [*self.explanation_keys, self.annotated_key]
 
@@ -79,9 +84,7 @@ class ExplanationOracle(TensorDictModuleBase):
         raise NotImplementedError
 
     def forward(self, queries: TensorDictBase) -> TensorDictBase:
-        for key in self.in_keys:
-            if key not in queries.keys(include_nested=True):
-                raise KeyError(f"{type(self).__name__} needs {key!r}; the queries have {_keys(queries)}.")
+        self.keys.check(queries, self.in_keys, type(self).__name__)
         scores = self.step_scores(queries)
         marks = self.restrictions(scores, self.generator)
         n = queries.batch_size[0]
@@ -113,10 +116,11 @@ class GroundTruthOracle(ExplanationOracle):
     on its worst: the steps that explain the label. The marks follow the given
     label, mistaken or not, as a trainer's would.
 
-    Reads ``("segment_i", reward_key)`` ``[N, T]`` and ``preference_key`` ``[N]``
-    (label the queries with a :class:`~torchrl_annopref.ScriptedTeacher` first).
-    Arguments as :class:`ExplanationOracle`, plus ``reward_key`` (default
-    ``"env_reward"``) and ``preference_key`` (default ``"preference"``).
+    Reads ``("segment_i", "env_reward")`` ``[N, T]`` and ``"preference"`` ``[N]``, or
+    the names ``keys`` gives them (label the queries with a
+    :class:`~torchrl_annopref.ScriptedTeacher` first). Arguments as :class:`ExplanationOracle`,
+    plus the shorthands ``reward_key`` and ``preference_key`` that rename ``keys``'s
+    ``env_reward`` and ``preference``.
 
     Examples:
         >>> import torch
@@ -135,13 +139,15 @@ class GroundTruthOracle(ExplanationOracle):
         self,
         restrictions: MarkRestrictions | None = None,
         *,
-        reward_key: NestedKey = "env_reward",
-        preference_key: NestedKey = "preference",
+        keys: PreferenceKeys | None = None,
+        reward_key: NestedKey | None = None,
+        preference_key: NestedKey | None = None,
         **kwargs,
     ):
-        super().__init__(restrictions, **kwargs)
-        self.reward_keys = [unravel_key((s, reward_key)) for s in SEGMENT_KEYS]
-        self.preference_key = unravel_key(preference_key)
+        super().__init__(restrictions, keys=resolve_keys(keys, env_reward=reward_key, preference=preference_key),
+                         **kwargs)
+        self.reward_keys = self.keys.segment_entries("env_reward")
+        self.preference_key = self.keys.preference
         self.in_keys = [*self.reward_keys, self.preference_key]
 
     def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
@@ -173,9 +179,9 @@ class IntegratedGradientsOracle(ExplanationOracle):
         inputs (str): ``"observation_action"`` or ``"observation"``.
         baseline, n_steps, method, internal_batch_size, output_indices: as
             :func:`integrated_gradients`. Defaults: zeros, 32, gausslegendre, 8.
-        observation_key, action_key: per-segment keys. Defaults ``"observation"``, ``"action"``.
-        annotation_prob, generator, seed, explanation_key, annotated_key: as
-            :class:`ExplanationOracle`.
+        annotation_prob, generator, seed, keys: as :class:`ExplanationOracle`; ``keys`` also
+            names the ``observation`` and ``action`` read, which ``observation_key`` and
+            ``action_key`` rename.
     """
 
     def __init__(
@@ -189,11 +195,13 @@ class IntegratedGradientsOracle(ExplanationOracle):
         method: str = "gausslegendre",
         internal_batch_size: int | None = 8,
         output_indices: Sequence[int] | None = None,
-        observation_key: NestedKey = "observation",
-        action_key: NestedKey = "action",
+        keys: PreferenceKeys | None = None,
+        observation_key: NestedKey | None = None,
+        action_key: NestedKey | None = None,
         **kwargs,
     ):
-        super().__init__(restrictions, **kwargs)
+        super().__init__(restrictions, keys=resolve_keys(keys, observation=observation_key, action=action_key),
+                         **kwargs)
         if inputs not in ("observation_action", "observation"):
             raise ValueError(f"inputs must be 'observation_action' or 'observation', got {inputs!r}.")
         if isinstance(baseline, str) and baseline not in ("zeros", "mean"):
@@ -207,8 +215,8 @@ class IntegratedGradientsOracle(ExplanationOracle):
         self.method = method
         self.internal_batch_size = internal_batch_size
         self.output_indices = output_indices
-        keys = [observation_key] + ([action_key] if inputs == "observation_action" else [])
-        self.segment_input_keys = [[unravel_key((s, k)) for k in keys] for s in SEGMENT_KEYS]
+        fields = ["observation", "action"] if inputs == "observation_action" else ["observation"]
+        self.segment_input_keys = [list(keys) for keys in zip(*map(self.keys.segment_entries, fields))]
         self.in_keys = [k for keys_ in self.segment_input_keys for k in keys_]
 
     def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
@@ -233,6 +241,7 @@ def make_explanation_oracle(
     seed: int | None = None,
     random_marks_seed: int | None = None,
     critic: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    keys: PreferenceKeys | None = None,
 ) -> nn.Module | None:
     """The simulated explainer of one of :data:`ORACLES`, called on labelled queries ``[N]``.
 
@@ -256,6 +265,8 @@ def make_explanation_oracle(
             give it a stream of its own, not ``seed``.
         critic: the expert critic Q of ``"ig"``, ``[M, obs_dim + act_dim] -> [M, 1]``, e.g.
             :func:`~torchrl_annopref.teachers.load_expert_critic`'s.
+        keys (PreferenceKeys, optional): the names of the entries read and written (the names
+            above are the defaults).
 
     Examples:
         >>> import torch
@@ -276,14 +287,10 @@ def make_explanation_oracle(
     if kind == "ig":
         if critic is None:
             raise ValueError("kind='ig' needs the expert's critic (load_expert_critic).")
-        return IntegratedGradientsOracle(critic, restrictions, seed=seed)
-    oracle = GroundTruthOracle(restrictions, seed=seed)
-    return nn.Sequential(oracle, RandomMarks(seed=random_marks_seed)) if kind == "random" else oracle
+        return IntegratedGradientsOracle(critic, restrictions, seed=seed, keys=keys)
+    oracle = GroundTruthOracle(restrictions, seed=seed, keys=keys)
+    return nn.Sequential(oracle, RandomMarks(seed=random_marks_seed, keys=keys)) if kind == "random" else oracle
 
 
 def _squeeze_last(x: torch.Tensor) -> torch.Tensor:
     return x.squeeze(-1) if x.ndim == 3 and x.shape[-1] == 1 else x
-
-
-def _keys(td: TensorDictBase) -> list[str]:
-    return sorted(map(str, td.keys(include_nested=True, leaves_only=True)))

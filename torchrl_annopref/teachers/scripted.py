@@ -13,11 +13,11 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_annopref._utils import make_generator
-from torchrl_annopref.data.preference_buffer import SEGMENT_KEYS
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.objectives.functional import bradley_terry_probability
 
 __all__ = ["PRESETS", "ScriptedTeacher", "myopic_returns"]
@@ -82,11 +82,11 @@ class ScriptedTeacher(TensorDictModuleBase):
     :meth:`update_thresholds`: ``thres_skip = eps_skip * margin`` and
     ``thres_equal = eps_equal * margin``.
 
-    Reads ``("segment_0", reward_key)`` and ``("segment_1", reward_key)``, each
+    Reads ``("segment_0", "env_reward")`` and ``("segment_1", "env_reward")``, each
     ``[N, T]`` (a trailing singleton ``[N, T, 1]`` is accepted). Calling the
     teacher returns the kept queries ``[N_kept]`` (skipped ones removed) with
-    ``preference_key`` ``[N_kept]`` float32 in {0., 0.5, 1.}; :meth:`label` also
-    returns which queries were kept.
+    ``"preference"`` ``[N_kept]`` float32 in {0., 0.5, 1.}; :meth:`label` also
+    returns which queries were kept. The names are those of ``keys``.
 
     Keyword Args:
         beta (float): rationality; ``<= 0`` is deterministic. Default -1 (oracle).
@@ -98,8 +98,10 @@ class ScriptedTeacher(TensorDictModuleBase):
             random draws. Takes precedence over ``seed``.
         seed (int, optional): seeds a private generator. With neither, the
             generator is seeded non-deterministically.
-        reward_key (NestedKey): per-segment true reward key. Default ``"env_reward"``.
-        preference_key (NestedKey): output key. Default ``"preference"``.
+        keys (PreferenceKeys, optional): the names of the queries' entries: the segment
+            roots, ``env_reward`` (read) and ``preference`` (written). Default ``PreferenceKeys()``.
+        reward_key, preference_key (NestedKey, optional): shorthands that rename ``keys``'s
+            ``env_reward`` and ``preference``.
 
     Examples:
         >>> import torch
@@ -132,8 +134,9 @@ class ScriptedTeacher(TensorDictModuleBase):
         eps_equal: float = 0.0,
         generator: torch.Generator | None = None,
         seed: int | None = None,
-        reward_key: NestedKey = "env_reward",
-        preference_key: NestedKey = "preference",
+        keys: PreferenceKeys | None = None,
+        reward_key: NestedKey | None = None,
+        preference_key: NestedKey | None = None,
     ):
         super().__init__()
         self.beta = _check_number("beta", beta)
@@ -142,9 +145,10 @@ class ScriptedTeacher(TensorDictModuleBase):
         self.eps_skip = _check_number("eps_skip", eps_skip, 0.0)
         self.eps_equal = _check_number("eps_equal", eps_equal, 0.0)
         self.generator = make_generator(generator, seed)
-        self.reward_key = reward_key
-        self.in_keys = [unravel_key((s, reward_key)) for s in SEGMENT_KEYS]
-        self.out_keys = [preference_key]
+        self.keys = resolve_keys(keys, env_reward=reward_key, preference=preference_key)
+        self.reward_key = self.keys.env_reward
+        self.in_keys = self.keys.segment_entries("env_reward")
+        self.out_keys = [self.keys.preference]
         self.margin: float | None = None
         self.thres_skip = 0.0
         self.thres_equal = 0.0
@@ -222,7 +226,7 @@ class ScriptedTeacher(TensorDictModuleBase):
         """Labels ``queries`` ``[N]``.
 
         Returns:
-            the kept queries ``[N_kept]`` (a new TensorDict) with ``"preference"``
+            the kept queries ``[N_kept]`` (a new TensorDict) with ``keys.preference``
             set, and the boolean mask ``[N]`` of kept queries.
         """
         if queries.batch_dims != 1:
