@@ -146,8 +146,8 @@ class PreferenceKeys:
 
 
 def resolve_keys(keys: PreferenceKeys | None, **fields: NestedKey | None) -> PreferenceKeys:
-    """``keys`` (default ``PreferenceKeys()``) with the ``fields`` that are not ``None`` renamed: what a
-    component's single-key shorthands (such as a teacher's ``reward_key``) override."""
+    """A component's schema: ``keys`` (checked; default ``PreferenceKeys()``) with the ``fields`` that are not
+    ``None`` renamed, for single-key shorthands such as a teacher's ``reward_key``."""
     if keys is None:
         keys = PreferenceKeys()
     elif not isinstance(keys, PreferenceKeys):

@@ -23,7 +23,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorStorage
 
 from torchrl_annopref._utils import check_positive_int
 from torchrl_annopref.data.durable import atomic_write, fsync_folder, write_file
-from torchrl_annopref.data.keys import PreferenceKeys
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
 
 _CANONICAL = PreferenceKeys()  # the names rows are kept under, in the storage and on disk
@@ -177,7 +177,7 @@ class PreferenceBuffer:
         device: DEVICE_TYPING | None = None,
         keys: PreferenceKeys | None = None,
     ):
-        self._keys = _checked_keys(keys)
+        self._keys = resolve_keys(keys)
         self._device = checked_device(device, "device")
         if batch_size is not None:
             check_positive_int("batch_size", batch_size)
@@ -419,7 +419,7 @@ class PreferenceBuffer:
         are the constructor's. Raises as :meth:`loads`.
         """
         checked_device(device, "device")  # refused before anything is read
-        _checked_keys(keys)
+        resolve_keys(keys)
         capacity, schema, rows, ids = _stored(path)
         buffer = cls(capacity if storage is None else None, storage=storage, batch_size=batch_size, device=device,
                      keys=keys)
@@ -429,14 +429,6 @@ class PreferenceBuffer:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(len={len(self)}, capacity={self._capacity}, schema={self._schema})"
-
-
-def _checked_keys(keys: PreferenceKeys | None) -> PreferenceKeys:
-    if keys is None:
-        return _CANONICAL
-    if not isinstance(keys, PreferenceKeys):
-        raise TypeError(f"keys must be a PreferenceKeys, got {type(keys).__name__}.")
-    return keys
 
 
 def _checked_storage(capacity: int | None, storage: TensorStorage | None, path: Path | None) -> TensorStorage:

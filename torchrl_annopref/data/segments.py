@@ -14,7 +14,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 
 from torchrl_annopref._utils import check_positive_int, make_generator
-from torchrl_annopref.data.keys import PreferenceKeys
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
 
 __all__ = ["TrajectoryBuffer"]
@@ -108,7 +108,7 @@ class TrajectoryBuffer:
             raise ValueError("done_keys must name at least one done flag.")
         self.max_episodes = max_episodes
         self.segment_length = segment_length
-        self.keys = PreferenceKeys() if keys is None else keys
+        self.keys = resolve_keys(keys)
         self.observation_key = unravel_key(self.keys.observation if observation_key is None else observation_key)
         self.action_key = unravel_key(self.keys.action if action_key is None else action_key)
         self.reward_key = unravel_key(reward_key)

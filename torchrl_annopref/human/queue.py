@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_annopref.data.keys import PreferenceKeys
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 
 __all__ = ["QueryQueue", "Label", "QueryConflict", "QUERY_ID_RE", "CHOICES", "parse_preference"]
 
@@ -166,7 +166,7 @@ class QueryQueue:
         fps: float = 20.0,
         keys: PreferenceKeys | None = None,
     ):
-        self.keys = _CANONICAL if keys is None else keys
+        self.keys = resolve_keys(keys)
         self.run_dir = Path(run_dir)
         self.dir = self.run_dir / HUMAN_DIR
         self.dir.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
 from torchrl.objectives import LossModule
 
-from torchrl_annopref.data.keys import PreferenceKeys
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.functional import (
     bradley_terry_logits,
@@ -182,8 +182,7 @@ class AnnotatedPreferenceLoss(LossModule):
     ):
         super().__init__()
         if keys is not None:
-            if not isinstance(keys, PreferenceKeys):
-                raise TypeError(f"keys must be a PreferenceKeys, got {type(keys).__name__}.")
+            keys = resolve_keys(keys)
             self.set_keys(**{name: getattr(keys, name) for name in self._AcceptedKeys.__dataclass_fields__})
         if saliency not in SALIENCY_METHODS:
             raise ValueError(f"saliency={saliency!r} is not one of {SALIENCY_METHODS}.")

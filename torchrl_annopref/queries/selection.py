@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_annopref.data.keys import PreferenceKeys
+from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.objectives.functional import bradley_terry_logits
 
 __all__ = [
@@ -56,7 +56,7 @@ def member_preference_logits(
 
     Returns the logits on the ensemble's device.
     """
-    keys = PreferenceKeys() if keys is None else keys
+    keys = resolve_keys(keys)
     observations, actions = keys.segment_entries("observation"), keys.segment_entries("action")
     keys.check(candidates, observations + actions, "query selection")
     with torch.no_grad():

@@ -216,7 +216,7 @@ class IntegratedGradientsOracle(ExplanationOracle):
         self.internal_batch_size = internal_batch_size
         self.output_indices = output_indices
         fields = ["observation", "action"] if inputs == "observation_action" else ["observation"]
-        self.segment_input_keys = [list(keys) for keys in zip(*map(self.keys.segment_entries, fields))]
+        self.segment_input_keys = [list(entries) for entries in zip(*map(self.keys.segment_entries, fields))]
         self.in_keys = [k for keys_ in self.segment_input_keys for k in keys_]
 
     def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
