@@ -73,7 +73,7 @@ def run(cfg: DictConfig) -> dict:
     reward_key = ("next", "env_reward") if learned else ("next", "reward")
 
     # Agent, replay buffer, and the PEBBLE pieces, all on the run's device.
-    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg, device)
+    agent = SACAgent(obs_dim, act_dim, env.action_spec_unbatched, cfg, device)  # one env's, also for a batched env
     replay_buffer = make_replay_buffer(cfg, device)
     entropy_reward = StateEntropyReward(replay_buffer, k=cfg.pebble.knn_k)
     feedback = None

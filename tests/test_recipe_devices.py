@@ -77,7 +77,9 @@ def test_a_batched_env_with_the_learned_reward_passes_check_env_specs(tmp_path, 
 
 
 def test_a_run_on_two_envs_collects_labels_and_trains_on_every_step(tmp_path):
-    summary = run(tiny_cfg(tmp_path, "env.num_envs=2", "env.batched=serial", "collector.frames_per_batch=2"))
+    # compiled: the update's shapes are traced, so an action spec of the batched env ([2, act]) would not pass
+    summary = run(tiny_cfg(tmp_path, "env.num_envs=2", "env.batched=serial", "collector.frames_per_batch=2",
+                           "optim.compile=true"))
     assert summary["step"] == 300
     buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
     assert summary["labels"] == len(buffer) == 12 and buffer.num_annotated == 12
