@@ -507,11 +507,11 @@ def test_restrictions_accept_one_step_and_unbatched_scores():
 def test_bad_inputs_are_named_exactly():
     for kwargs, message in [
         ({"fraction": None}, "give fraction or max_marks (or both) to fix how many steps are marked."),
-        ({"fraction": True}, "fraction must be in (0, 1], got True."),
-        ({"max_marks": True}, "max_marks must be a positive int or None, got True."),
-        ({"num_spans": 0}, "num_spans must be a positive int or None, got 0."),
-        ({"miss_prob": True}, "miss_prob must be a probability in [0, 1], got True."),
-        ({"stray_prob": 1.5}, "stray_prob must be a probability in [0, 1], got 1.5."),
+        ({"fraction": True}, "fraction must be a finite number, got True."),
+        ({"max_marks": True}, "max_marks must be a positive int, got True."),
+        ({"num_spans": 0}, "num_spans must be a positive int, got 0."),
+        ({"miss_prob": True}, "miss_prob must be a finite number, got True."),
+        ({"stray_prob": 1.5}, "stray_prob must be in [0, 1], got 1.5."),
     ]:
         with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
             MarkRestrictions(**kwargs)
@@ -521,7 +521,7 @@ def test_bad_inputs_are_named_exactly():
             MarkRestrictions()(scores)
     with pytest.raises(ValueError, match=r"^scores must be finite\.$"):
         MarkRestrictions()(torch.tensor([[0.0, float("inf")]]))
-    with pytest.raises(ValueError, match=re.escape("annotation_prob must be a probability in [0, 1], got 2.0.")):
+    with pytest.raises(ValueError, match=re.escape("annotation_prob must be in [0, 1], got 2.0.")):
         GroundTruthOracle(annotation_prob=2.0)
     td = queries(n=2, T=3)
     with pytest.raises(KeyError) as missing:

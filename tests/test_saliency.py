@@ -92,9 +92,9 @@ def test_unknown_method_and_bad_arguments(ens, segments):
     obs, act = segments
     with pytest.raises(ValueError, match="saliency method 'shap'"):
         segment_saliency(ens, obs, act, "shap")
-    with pytest.raises(ValueError, match="samples must be >= 1"):
+    with pytest.raises(ValueError, match="samples must be a positive int, got 0"):
         smoothgrad_saliency(ens, obs, act, samples=0)
-    with pytest.raises(ValueError, match="steps must be >= 1"):
+    with pytest.raises(ValueError, match="steps must be a positive int, got 0"):
         integrated_gradients_saliency(ens, obs, act, steps=0)
 
 

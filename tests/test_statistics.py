@@ -136,7 +136,7 @@ def test_bootstrap_defaults_and_arguments_reach_every_aggregate():
 @pytest.mark.parametrize("kwargs, message", [
     ({"confidence": 0.0}, "confidence must be in (0, 1), got 0.0."),
     ({"confidence": 1.0}, "confidence must be in (0, 1), got 1.0."),
-    ({"reps": 0}, "reps must be >= 1, got 0."),
+    ({"reps": 0}, "reps must be a positive int, got 0."),
 ])
 def test_bootstrap_refuses_bad_settings_by_name(kwargs, message):
     with pytest.raises(ValueError, match=re.escape(message)):

@@ -320,11 +320,11 @@ def test_extra_repr_names_the_five_parameters():
     "kwargs, message",
     [
         ({"beta": float("nan")}, "beta must be a finite number, got nan."),
-        ({"gamma": 0.0}, "gamma must be > 0.0, got 0.0."),
-        ({"gamma": 1.5}, "gamma must be <= 1.0, got 1.5."),
-        ({"eps_mistake": 1.5}, "eps_mistake must be <= 1.0, got 1.5."),
-        ({"eps_skip": -0.1}, "eps_skip must be >= 0.0, got -0.1."),
-        ({"eps_equal": -0.1}, "eps_equal must be >= 0.0, got -0.1."),
+        ({"gamma": 0.0}, "gamma must be in (0, 1], got 0.0."),
+        ({"gamma": 1.5}, "gamma must be in (0, 1], got 1.5."),
+        ({"eps_mistake": 1.5}, "eps_mistake must be in [0, 1], got 1.5."),
+        ({"eps_skip": -0.1}, "eps_skip must be >= 0, got -0.1."),
+        ({"eps_equal": -0.1}, "eps_equal must be >= 0, got -0.1."),
     ],
 )
 def test_bad_parameters_are_named_exactly(kwargs, message):

@@ -79,8 +79,8 @@ def test_epoch_metrics_are_minibatch_averages_weighted_by_size_and_by_decisive_l
 @pytest.mark.parametrize("kwargs, message", [
     ({"max_updates": 0}, "max_updates must be a positive int"),
     ({"max_epochs": 0}, "max_epochs must be a positive int"),
-    ({"target_accuracy": 0.0}, r"target_accuracy must be in \(0, 1\] or None, got 0.0"),
-    ({"target_accuracy": 1.5}, r"target_accuracy must be in \(0, 1\] or None, got 1.5"),
+    ({"target_accuracy": 0.0}, r"target_accuracy must be in \(0, 1\], got 0.0"),
+    ({"target_accuracy": 1.5}, r"target_accuracy must be in \(0, 1\], got 1.5"),
 ])
 def test_bad_arguments_are_refused_by_name(kwargs, message):
     buffer, loss, optimizer = setup()

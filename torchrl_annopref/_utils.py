@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -20,7 +22,37 @@ def make_generator(generator: torch.Generator | None = None, seed: int | None = 
     return generator
 
 
-def check_positive_int(name: str, value) -> None:
-    """Refuses anything but an int >= 1 (bools included), naming the argument."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}.")
+def check_int(name: str, value, low: int = 1) -> int:
+    """``value`` if it is an int >= ``low`` (a bool is not); else a ValueError naming the argument."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        wanted = "a positive int" if low == 1 else f"an int >= {low}"
+        raise ValueError(f"{name} must be {wanted}, got {value!r}.")
+    return value
+
+
+def check_number(name: str, value, low: float | None = None, high: float | None = None, *,
+                 low_open: bool = False, high_open: bool = False) -> float:
+    """``value`` as a float if it is a finite int or float (a bool is not) within the bounds given
+    (``low_open`` / ``high_open``: the bound itself excluded); else a ValueError naming the argument.
+
+    Examples:
+        >>> check_number("tau", 0.5, 0, 1, low_open=True)
+        0.5
+        >>> check_number("tau", 0, 0, 1, low_open=True)
+        Traceback (most recent call last):
+        ...
+        ValueError: tau must be in (0, 1], got 0.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}.")
+    below = low is not None and (value <= low if low_open else value < low)
+    above = high is not None and (value >= high if high_open else value > high)
+    if below or above:
+        if low is not None and high is not None:
+            wanted = f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+        elif low is not None:
+            wanted = f"{'>' if low_open else '>='} {low}"
+        else:
+            wanted = f"{'<' if high_open else '<='} {high}"
+        raise ValueError(f"{name} must be {wanted}, got {value!r}.")
+    return float(value)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_annopref._utils import check_positive_int
+from torchrl_annopref._utils import check_int, check_number
 from torchrl_annopref.data.preference_buffer import PreferenceBuffer
 from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.annotated_preference import AnnotatedPreferenceLoss
@@ -82,11 +82,11 @@ def train_reward_model(
     """
     if len(buffer) == 0:
         raise ValueError("the PreferenceBuffer is empty: label some queries first.")
-    check_positive_int("max_epochs", max_epochs)
+    check_int("max_epochs", max_epochs)
     if max_updates is not None:
-        check_positive_int("max_updates", max_updates)
-    if target_accuracy is not None and not 0 < target_accuracy <= 1:
-        raise ValueError(f"target_accuracy must be in (0, 1] or None, got {target_accuracy!r}.")
+        check_int("max_updates", max_updates)
+    if target_accuracy is not None:
+        check_number("target_accuracy", target_accuracy, 0, 1, low_open=True)
     if not isinstance(compile, bool):
         raise TypeError(f"compile must be a bool, got {compile!r}.")
     if optimizer is None:

@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase, unravel_key
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorStorage
 
-from torchrl_annopref._utils import check_positive_int
+from torchrl_annopref._utils import check_int
 from torchrl_annopref.data.durable import atomic_write, fsync_folder, write_file
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
@@ -180,7 +180,7 @@ class PreferenceBuffer:
         self._keys = resolve_keys(keys)
         self._device = checked_device(device, "device")
         if batch_size is not None:
-            check_positive_int("batch_size", batch_size)
+            check_int("batch_size", batch_size)
         self._batch_size = batch_size
         self.path = None if path is None else Path(path)
         self._rb = ReplayBuffer(storage=_checked_storage(capacity, storage, self.path))
@@ -343,7 +343,7 @@ class PreferenceBuffer:
                     "it with PreferenceBuffer(..., batch_size=...) (which iterating the buffer needs)."
                 )
             return self._batch_size
-        check_positive_int("batch_size", batch_size)
+        check_int("batch_size", batch_size)
         return batch_size
 
     def _batch(self, index: torch.Tensor) -> TensorDictBase:
@@ -434,7 +434,7 @@ class PreferenceBuffer:
 def _checked_storage(capacity: int | None, storage: TensorStorage | None, path: Path | None) -> TensorStorage:
     """``storage``, or a new ``LazyTensorStorage(capacity)``; refuses one a PreferenceBuffer cannot keep its labels in."""
     if capacity is not None:
-        check_positive_int("capacity", capacity)
+        check_int("capacity", capacity)
     if storage is None:
         if capacity is None:
             raise TypeError("PreferenceBuffer needs a capacity or a storage.")
@@ -451,7 +451,7 @@ def _checked_storage(capacity: int | None, storage: TensorStorage | None, path: 
     if str(storage.device) not in ("cpu", "auto"):
         raise ValueError(f"storage must keep its rows on the CPU, got a {name} on {storage.device}: labels are "
                          "stored on the CPU; device= puts the batches of sample() and iterate() on another device.")
-    check_positive_int("the storage's max_size", storage.max_size)
+    check_int("the storage's max_size", storage.max_size)
     if capacity is not None and capacity != storage.max_size:
         raise ValueError(f"capacity {capacity} and the {name}'s max_size {storage.max_size} differ: give one of them.")
     scratch = getattr(storage, "scratch_dir", None)

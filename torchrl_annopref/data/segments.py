@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 
-from torchrl_annopref._utils import check_positive_int, make_generator
+from torchrl_annopref._utils import check_int, make_generator
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import DEVICE_TYPING, checked_device, to_device
 
@@ -102,7 +102,7 @@ class TrajectoryBuffer:
         device: DEVICE_TYPING | None = None,
     ):
         for name, value in (("max_episodes", max_episodes), ("segment_length", segment_length)):
-            check_positive_int(name, value)
+            check_int(name, value)
         self.device = checked_device(device, "device")
         if not done_keys:
             raise ValueError("done_keys must name at least one done flag.")
@@ -224,7 +224,7 @@ class TrajectoryBuffer:
 
     def mean_episode_return(self, last: int = 10) -> float:
         """Mean true return of the ``last`` finished episodes (B-Pref's margin uses 10)."""
-        check_positive_int("last", last)
+        check_int("last", last)
         returns = self.episode_returns()
         if returns.numel() == 0:
             raise RuntimeError("no finished episode yet.")
@@ -255,9 +255,9 @@ class TrajectoryBuffer:
             ``[N, T, obs_dim]``, ``("segment_i", "action")`` ``[N, T, act_dim]``,
             ``("segment_i", "env_reward")`` ``[N, T]`` and the extra keys.
         """
-        check_positive_int("num_pairs", num_pairs)
+        check_int("num_pairs", num_pairs)
         T = self.segment_length if segment_length is None else segment_length
-        check_positive_int("segment_length", T)
+        check_int("segment_length", T)
         storage, offsets, windows = self._windows(T)
         # A uniform draw over all windows, mapped to (episode, start).
         window = torch.randint(int(windows.sum()), (2, num_pairs), generator=self.generator)

@@ -17,6 +17,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from torchrl_annopref._utils import check_int, check_number
+
 
 def _as_scores(scores) -> np.ndarray:
     scores = np.asarray(scores, dtype=float)
@@ -79,10 +81,8 @@ def bootstrap_ci(
     Each array is ``[runs, tasks]`` and resampled independently (two methods' runs are not
     paired). Returns ``(estimate, low, high)``.
     """
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}.")
-    if reps < 1:
-        raise ValueError(f"reps must be >= 1, got {reps}.")
+    check_number("confidence", confidence, 0, 1, low_open=True, high_open=True)
+    check_int("reps", reps)
     arrays = [_as_scores(a) for a in score_arrays]
     rng = np.random.default_rng(seed)
     task_index = [np.arange(a.shape[1])[None, :] for a in arrays]

@@ -10,7 +10,7 @@ from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.trainers import Trainer, TrainerHookBase
 
-from torchrl_annopref._utils import check_positive_int, make_generator
+from torchrl_annopref._utils import check_int, check_number, make_generator
 from torchrl_annopref.data import PreferenceBuffer, PreferenceKeys, TrajectoryBuffer
 from torchrl_annopref.objectives import AnnotatedPreferenceLoss
 from torchrl_annopref.queries import SELECTION_METHODS, sample_queries
@@ -160,16 +160,14 @@ class PreferenceFeedback(TrainerHookBase):
     ):
         for name, value in (("every", every), ("max_queries", max_queries), ("per_round", per_round),
                             ("large_batch", large_batch), ("batch_size", batch_size), ("max_epochs", max_epochs)):
-            check_positive_int(name, value)
-        if isinstance(start_frames, bool) or not isinstance(start_frames, int) or start_frames < 0:
-            raise ValueError(f"start_frames must be an int >= 0, got {start_frames!r}.")
+            check_int(name, value)
+        check_int("start_frames", start_frames, low=0)
         if max_episode_steps is not None:
-            check_positive_int("max_episode_steps", max_episode_steps)
+            check_int("max_episode_steps", max_episode_steps)
         for name, value in (("selection", selection), ("first_selection", first_selection)):
             if value not in SELECTION_METHODS:
                 raise ValueError(f"{name} must be one of {SELECTION_METHODS}, got {value!r}.")
-        if not 0 < target_accuracy <= 1:
-            raise ValueError(f"target_accuracy must be in (0, 1], got {target_accuracy!r}.")
+        check_number("target_accuracy", target_accuracy, 0, 1, low_open=True)
         _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle)
         self._query_pool, self._pending = query_pool, []  # batches not moved into the pool yet
         self.loss, self.preference_buffer = loss, preference_buffer

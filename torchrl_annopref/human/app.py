@@ -49,6 +49,7 @@ from pydantic import BaseModel, ConfigDict, StrictBool, StrictFloat, StrictStr, 
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
+from torchrl_annopref._utils import check_int, check_number
 from torchrl_annopref.human.queue import QUERY_ID_RE, QueryConflict, QueryQueue, parse_preference
 from torchrl_annopref.human.render import FrameCache, Renderer
 
@@ -558,13 +559,11 @@ def server_config(
     import uvicorn
     from uvicorn.config import LOGGING_CONFIG
 
-    if request_timeout <= 0:
-        raise ValueError(f"request_timeout must be > 0 seconds, got {request_timeout}.")
+    check_number("request_timeout", request_timeout, 0, low_open=True)
     if max_connections is None:
         soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
         max_connections = 2048 if soft == resource.RLIM_INFINITY else max(16, min(2048, soft - 2 * backlog - 256))
-    if max_connections < 1:
-        raise ValueError(f"max_connections must be >= 1, got {max_connections}.")
+    check_int("max_connections", max_connections)
     log_config = copy.deepcopy(LOGGING_CONFIG)
     log_config["filters"] = {"rate_limit": {"()": RateLimitFilter, "max_records": log_records[0],
                                             "interval": log_records[1]}}

@@ -8,6 +8,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
 from torchrl.objectives import LossModule
 
+from torchrl_annopref._utils import check_number
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.functional import (
@@ -193,10 +194,8 @@ class AnnotatedPreferenceLoss(LossModule):
         if structural_scope not in STRUCTURAL_SCOPES:
             raise ValueError(f"structural_scope={structural_scope!r} is not one of {STRUCTURAL_SCOPES}.")
         for name, value in (("annotation_coef", annotation_coef), ("structural_coef", structural_coef)):
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value}.")
-        if not 0 <= label_smoothing <= 1:
-            raise ValueError(f"label_smoothing must be in [0, 1], got {label_smoothing}.")
+            check_number(name, value, 0)
+        check_number("label_smoothing", label_smoothing, 0, 1)
         self.reward_model = reward_model
         self.annotation_coef = float(annotation_coef)
         self.structural_coef = float(structural_coef)

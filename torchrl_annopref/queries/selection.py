@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_annopref._utils import check_int
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.objectives.functional import bradley_terry_logits
 
@@ -101,8 +102,7 @@ _SCORES = {
 def _check(method: str, num_queries: int) -> None:
     if method not in SELECTION_METHODS:
         raise ValueError(f"method={method!r} is not a selection method; choose one of {SELECTION_METHODS}.")
-    if isinstance(num_queries, bool) or not isinstance(num_queries, int) or num_queries < 1:
-        raise ValueError(f"num_queries must be a positive int, got {num_queries!r}.")
+    check_int("num_queries", num_queries)
 
 
 def select_indices(
@@ -184,8 +184,7 @@ def sample_queries(
             queries with), else ``PreferenceKeys()``.
     """
     _check(method, num_queries)
-    if isinstance(large_batch, bool) or not isinstance(large_batch, int) or large_batch < 1:
-        raise ValueError(f"large_batch must be a positive int, got {large_batch!r}.")
+    check_int("large_batch", large_batch)
     if method == "uniform":
         return buffer.sample(num_queries, segment_length)
     candidates = buffer.sample(large_batch * num_queries, segment_length)

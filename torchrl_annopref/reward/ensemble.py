@@ -20,6 +20,8 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from torchrl_annopref._utils import check_int
+
 # Each activation with its backward: ``backward(g, z, y)`` = g · act'(z), where
 # z is the pre-activation and y = act(z). The fused ATen backward kernels do it
 # in one pass over memory and are themselves differentiable. For the piecewise-linear
@@ -131,8 +133,7 @@ class RewardModelEnsemble(TensorDictModuleBase):
             ("action_dim", action_dim),
             ("num_members", num_members),
         ):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}.")
+            check_int(name, value)
         if isinstance(num_cells, int):
             num_cells = [num_cells] * depth
         num_cells = list(num_cells)

@@ -9,7 +9,7 @@ from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import ReplayBuffer
 
-from torchrl_annopref._utils import check_positive_int
+from torchrl_annopref._utils import check_int
 
 __all__ = ["StateEntropyReward"]
 
@@ -69,8 +69,8 @@ class StateEntropyReward(TensorDictModuleBase):
         reward_key: NestedKey = ("next", "reward"),
     ):
         super().__init__()
-        check_positive_int("k", k)
-        check_positive_int("chunk", chunk)
+        check_int("k", k)
+        check_int("chunk", chunk)
         self.reference = reference
         self.k, self.chunk = k, chunk
         self.in_keys, self.out_keys = [observation_key], [reward_key]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_annopref._utils import check_int, check_number
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 
 SALIENCY_METHODS = ("smoothgrad", "gradient", "integrated_gradients")
@@ -67,10 +68,8 @@ def smoothgrad_saliency(
         >>> xi.shape, xi.device  # [E, *B, T], where the ensemble is
         (torch.Size([3, 4, 10]), device(type='cpu'))
     """
-    if samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples}.")
-    if noise < 0:
-        raise ValueError(f"noise must be >= 0, got {noise}.")
+    check_int("samples", samples)
+    check_number("noise", noise, 0)
     x = model.concat_inputs(observation, action)
     scale = noise * x.detach().std(dim=-2, keepdim=True, correction=0)
     # A generator only draws on its own device: draw there, then move the noise to x.
@@ -98,8 +97,7 @@ def integrated_gradients_saliency(
         baseline: x0, broadcastable to ``[*B, T, D]``, on any device (moved to the
             ensemble's); zeros by default.
     """
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}.")
+    check_int("steps", steps)
     x = model.concat_inputs(observation, action)
     x0 = torch.zeros_like(x) if baseline is None else baseline.to(x.device).expand_as(x)
     alphas = (torch.arange(steps, dtype=x.dtype, device=x.device) + 0.5) / steps

@@ -14,16 +14,10 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_annopref._utils import make_generator
+from torchrl_annopref._utils import check_int, check_number, make_generator
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 
 __all__ = ["MarkRestrictions", "RandomMarks"]
-
-
-def _probability(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}.")
-    return float(value)
 
 
 class MarkRestrictions:
@@ -59,18 +53,14 @@ class MarkRestrictions:
     ):
         if fraction is None and max_marks is None:
             raise ValueError("give fraction or max_marks (or both) to fix how many steps are marked.")
-        if fraction is not None and (
-            isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0.0 < fraction <= 1.0
-        ):
-            raise ValueError(f"fraction must be in (0, 1], got {fraction!r}.")
+        self.fraction = None if fraction is None else check_number("fraction", fraction, 0, 1, low_open=True)
         for name, value in (("max_marks", max_marks), ("num_spans", num_spans)):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"{name} must be a positive int or None, got {value!r}.")
-        self.fraction = None if fraction is None else float(fraction)
+            if value is not None:
+                check_int(name, value)
         self.max_marks = max_marks
         self.num_spans = num_spans
-        self.miss_prob = _probability("miss_prob", miss_prob)
-        self.stray_prob = _probability("stray_prob", stray_prob)
+        self.miss_prob = check_number("miss_prob", miss_prob, 0, 1)
+        self.stray_prob = check_number("stray_prob", stray_prob, 0, 1)
 
     def num_marks(self, segment_length: int) -> int:
         """k, the number of marks chosen in a segment of ``segment_length`` steps."""

@@ -23,10 +23,10 @@ from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from torchrl_annopref._utils import make_generator
+from torchrl_annopref._utils import check_int, check_number, make_generator
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.teachers.attribution import integrated_gradients
-from torchrl_annopref.teachers.marks import MarkRestrictions, RandomMarks, _probability
+from torchrl_annopref.teachers.marks import MarkRestrictions, RandomMarks
 
 __all__ = ["ORACLES", "ExplanationOracle", "GroundTruthOracle", "IntegratedGradientsOracle", "make_explanation_oracle"]
 
@@ -71,7 +71,7 @@ class ExplanationOracle(TensorDictModuleBase):
     ):
         super().__init__()
         self.restrictions = MarkRestrictions() if restrictions is None else restrictions
-        self.annotation_prob = _probability("annotation_prob", annotation_prob)
+        self.annotation_prob = check_number("annotation_prob", annotation_prob, 0, 1)
         self.generator = make_generator(generator, seed)
         self.keys = resolve_keys(keys, explanation=explanation_key, annotated=annotated_key)
         self.explanation_keys = self.keys.segment_entries("explanation")
@@ -206,8 +206,7 @@ class IntegratedGradientsOracle(ExplanationOracle):
             raise ValueError(f"inputs must be 'observation_action' or 'observation', got {inputs!r}.")
         if isinstance(baseline, str) and baseline not in ("zeros", "mean"):
             raise ValueError(f"baseline must be 'zeros', 'mean' or a tensor, got {baseline!r}.")
-        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
-            raise ValueError(f"n_steps must be a positive int, got {n_steps!r}.")
+        check_int("n_steps", n_steps)
         self.model = model
         self.inputs = inputs
         self.baseline = baseline

@@ -10,13 +10,11 @@ multiplies by ``eps`` a second time after its first feedback round. See
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_annopref._utils import make_generator
+from torchrl_annopref._utils import check_int, check_number, make_generator
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.objectives.functional import bradley_terry_probability
 
@@ -49,16 +47,6 @@ def myopic_returns(reward: torch.Tensor, gamma: float) -> torch.Tensor:
     T = reward.shape[-1]
     exponents = torch.arange(T - 1, -1, -1, device=reward.device, dtype=reward.dtype)
     return (reward * gamma**exponents).sum(-1)
-
-
-def _check_number(name: str, value, low: float | None = None, high: float | None = None, low_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}.")
-    if low is not None and (value <= low if low_open else value < low):
-        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value!r}.")
-    if high is not None and value > high:
-        raise ValueError(f"{name} must be <= {high}, got {value!r}.")
-    return float(value)
 
 
 class ScriptedTeacher(TensorDictModuleBase):
@@ -139,11 +127,11 @@ class ScriptedTeacher(TensorDictModuleBase):
         preference_key: NestedKey | None = None,
     ):
         super().__init__()
-        self.beta = _check_number("beta", beta)
-        self.gamma = _check_number("gamma", gamma, 0.0, 1.0, low_open=True)
-        self.eps_mistake = _check_number("eps_mistake", eps_mistake, 0.0, 1.0)
-        self.eps_skip = _check_number("eps_skip", eps_skip, 0.0)
-        self.eps_equal = _check_number("eps_equal", eps_equal, 0.0)
+        self.beta = check_number("beta", beta)
+        self.gamma = check_number("gamma", gamma, 0, 1, low_open=True)
+        self.eps_mistake = check_number("eps_mistake", eps_mistake, 0, 1)
+        self.eps_skip = check_number("eps_skip", eps_skip, 0)
+        self.eps_equal = check_number("eps_equal", eps_equal, 0)
         self.generator = make_generator(generator, seed)
         self.keys = resolve_keys(keys, env_reward=reward_key, preference=preference_key)
         self.reward_key = self.keys.env_reward
@@ -189,10 +177,9 @@ class ScriptedTeacher(TensorDictModuleBase):
             segment_length: T, steps per segment.
             max_episode_steps: the environment's episode length limit.
         """
-        mean_episode_return = _check_number("mean_episode_return", mean_episode_return)
+        mean_episode_return = check_number("mean_episode_return", mean_episode_return)
         for name, value in (("segment_length", segment_length), ("max_episode_steps", max_episode_steps)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}.")
+            check_int(name, value)
         self.margin = mean_episode_return * segment_length / max_episode_steps
         self.thres_skip = self.eps_skip * self.margin
         self.thres_equal = self.eps_equal * self.margin
