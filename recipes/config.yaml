@@ -8,7 +8,7 @@ method: annopref          # annopref | pebble | sac (sac: the true reward, an up
 seed: 0                   # network, replay and label seed
 threads: null             # torch CPU threads; null: torch's default (1 helps on a shared 2-core CPU)
 device: auto              # auto (CUDA where present, else CPU) | cpu | cuda | cuda:N: networks, replay storage, reward model, env tensors
-keep_freed_memory: true   # glibc keeps freed memory for reuse: annotated reward batches 1.3-1.5x faster
+keep_freed_memory: true   # glibc keeps freed memory for reuse instead of unmapping it (docs/benchmarks.md)
 run_dir: runs/${env.name}/${method}/seed${seed}
 resume: false             # true: continue the run in run_dir from its checkpoint; auto: continue if there is one
 expert_out: ${run_dir}/expert.pt  # where recipes/train_expert.py writes the expert
@@ -40,8 +40,8 @@ optim:
   alpha_init: 0.1         # PEBBLE's init_temperature
   gamma: 0.99
   tau: 0.005
-  fast_update: true       # SACLoss's maths without its TensorDict plumbing + fused Adam: same update, ~1.4x faster on CPU
-  compile: false          # fast_update under torch.compile (needs a C++ compiler on CPU): ~1.25x more; its own random stream
+  fast_update: true       # SACLoss's maths without its TensorDict plumbing + fused Adam: the same update, less overhead
+  compile: false          # fast_update under torch.compile (needs a C++ compiler on CPU); its own random stream
   compile_mode: default   # torch.compile mode: default | reduce-overhead (CUDA graphs on a GPU; as default on CPU)
 
 replay_buffer:

@@ -21,7 +21,7 @@ network:
   num_cells: [256, 256]
 optim:
   batch_size: 256
-  compile: true           # the update under torch.compile: ~1.23x faster here (docs/benchmarks.md)
+  compile: true           # the update under torch.compile: faster at these sizes (docs/benchmarks.md)
 replay_buffer:
   size: 100000
 reward:

@@ -55,8 +55,8 @@ _TORCH_MODULES = {
     "silu": nn.SiLU,
     "identity": nn.Identity,
 }
-# Matmuls whose output width is a multiple of the SIMD width run 1.2-1.5x faster
-# on CPU for large row counts (300 -> 304, docs/benchmarks.md). Hidden layers are
+# Matmuls whose output width is a multiple of the SIMD width run faster on CPU for
+# large row counts (300 -> 304, docs/benchmarks.md). Hidden layers are
 # padded at compute time with units whose in- and out-weights are constant zeros,
 # so the function and every gradient are unchanged. Below _PAD_MIN_ROWS rows the
 # cost of padding the weights outweighs the gain (one env step is one row).
