@@ -303,10 +303,12 @@ def test_same_seeds_same_run(tmp_path):
     )
 
 
-@pytest.mark.parametrize("compile", [False, True])
+@pytest.mark.parametrize("compile", [False, True, "reduce-overhead"])
 def test_fast_update_is_the_sacloss_update(tmp_path, compile):
-    """optim.fast_update (FusedSACLoss, fused Adam, lerp_ soft update) against SACLoss + SoftUpdate."""
-    cfg = tiny_cfg(tmp_path, f"optim.compile={compile}")
+    """optim.fast_update (FusedSACLoss, fused Adam, lerp_ soft update) against SACLoss + SoftUpdate; compiled,
+    and compiled with CUDA graphs (on a CPU: the compiled update without them)."""
+    mode = ["optim.compile_mode=reduce-overhead"] if compile == "reduce-overhead" else []
+    cfg = tiny_cfg(tmp_path, f"optim.compile={compile is not False}", *mode)
     obs_dim, act_dim = env_dims(cfg.env)
     env = make_env(cfg.env, 0)
     data = env.rollout(120, break_when_any_done=False)
