@@ -154,14 +154,19 @@ def _scores(rows, metric, condition, tasks) -> dict[str, dict[int, float]]:
 
 
 def _fmt(ci) -> str:
+    if np.isnan(ci[1]):
+        return f"{ci[0]:.3f} (1 seed)"
     return f"{ci[0]:.3f} [{ci[1]:.3f}, {ci[2]:.3f}]"
 
 
 def _mean_ci(columns: list[list[float]]) -> tuple[float, float, float] | None:
-    """Mean and stratified-bootstrap 95% interval over ``[seeds, tasks]`` (the same seed count per task)."""
+    """Mean and stratified-bootstrap 95% interval over ``[seeds, tasks]`` (the same seed count per task);
+    with one seed the mean and no interval (NaN bounds), with none ``None``."""
     n = min(len(c) for c in columns)
-    if n < 2:
+    if n == 0:
         return None
+    if n == 1:
+        return float(np.mean([c[0] for c in columns])), float("nan"), float("nan")
     return bootstrap_ci(lambda x: float(x.mean()), np.array([c[:n] for c in columns]).T)
 
 

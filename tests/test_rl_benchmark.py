@@ -165,6 +165,16 @@ def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(
     assert "| contribution − pebble | auc | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] |" in text
 
 
+def test_with_one_seed_the_report_gives_the_values_and_no_interval(tmp_path):
+    rows = [{"task": "walker-walk", "condition": c, "labels": 100, "seed": 0, "final_score": v, "auc": v / 2}
+            for c, v in (("pebble", 0.179), ("contribution", 0.285))]
+    rows.append({**rows[0], "seed": 1, "condition": "pebble"})  # a second pebble seed with no pair
+    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    assert "| contribution | 100 | 0.285 (1 seed) | 0.285 (1 seed) |" in text
+    assert "| pebble | 100 | 0.179 [0.179, 0.179] |" in text  # two seeds, both 0.179: an interval
+    assert "| contribution − pebble | final_score | 0.106 (1 seed) | 0.106 (1 seed) | 1.00 |" in text
+
+
 def test_analyze_names_a_methods_budgets_apart_when_they_differ(tmp_path):
     for condition, budget in (("contribution", 100), ("contribution_50labels", 50)):
         write_run(tmp_path / "walker-walk" / condition / "seed0", "walker-walk",
