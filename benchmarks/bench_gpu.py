@@ -8,15 +8,16 @@ Three measurements, in one run (under 10 minutes on one GPU at the defaults):
    ``paper K=16``, and its PEBBLE and ``contribution`` epochs for reference): seconds per epoch on
    ``--device`` and on the CPU.
 2. **The recipe at the paper's sizes** (SAC 1024x2, batch 512, the 3 x 300 x 3 reward ensemble with
-   the paper's loss, 70 labels a round): ``--frames`` agent steps of walker-walk, feedback rounds every
+   the paper's loss, 70 labels a round): ``--frames`` (10k) agent steps of walker-walk, feedback rounds every
    ``--every`` steps after the first 2000 (1000 random, 1000 state-entropy), for ``method=annopref``
    (with the annotated rounds) and ``method=sac`` (without them), each with the SAC update eager,
    compiled (``optim.compile``) and compiled with CUDA graphs (``optim.compile_mode=reduce-overhead``).
    Env steps/s is the run's own ``fps`` over its whole loop: collection, updates, rounds, evaluation.
-3. **The same short run on the CPU** (``--cpu-frames`` steps, eager) and on ``--device``, for the ratio.
+3. **The same short run on the CPU** (``--cpu-frames`` steps, ``--ratio-method``, eager) and on
+   ``--device``, for the ratio (the paper's update takes ~0.2 s on one CPU core: a short run).
 
     python benchmarks/bench_gpu.py                         # device=cuda
-    python benchmarks/bench_gpu.py --frames 4000 --cpu-frames 2500 --modes eager   # a quick look
+    python benchmarks/bench_gpu.py --frames 4000 --modes eager       # a quick look
 
 Without CUDA it refuses to start unless ``--device cpu`` is given (then the "GPU" rows are CPU rows,
 which is how the script is tested). The figures belong in docs/benchmarks.md with the card named.
@@ -53,7 +54,7 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def reward_epoch_seconds(device: torch.device, queries: int, epochs: int) -> dict[str, float]:
+def reward_epoch_seconds(device: torch.device, queries: int, epochs: int, warm_up: bool = True) -> dict[str, float]:
     """Median seconds per epoch of each of ``ROUND_VARIANTS`` on ``device`` (after one warm-up epoch)."""
     buffer = PreferenceBuffer(queries, device=device)
     buffer.extend(labelled_queries(queries, torch.Generator().manual_seed(0)))
@@ -62,13 +63,14 @@ def reward_epoch_seconds(device: torch.device, queries: int, epochs: int) -> dic
         ensemble = RewardModelEnsemble(OBS, ACT, seed=0).to(device)
         loss = AnnotatedPreferenceLoss(ensemble, generator=torch.Generator().manual_seed(0), **VARIANTS[name])
         times = []
-        for _ in range(epochs + 1):
+        for _ in range(epochs + warm_up):
             synchronize(device)
             start = time.perf_counter()
             train_reward_model(loss, buffer, max_epochs=1, generator=torch.Generator().manual_seed(1))
             synchronize(device)
             times.append(time.perf_counter() - start)
-        out[name] = sorted(times[1:])[len(times[1:]) // 2]
+        timed = times[int(warm_up):]
+        out[name] = sorted(timed)[len(timed) // 2]
     return out
 
 
@@ -94,9 +96,11 @@ def recipe_steps_per_second(device: torch.device, method: str, mode: str, frames
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--frames", type=int, default=20_000, help="agent steps of each recipe run on --device")
+    parser.add_argument("--frames", type=int, default=10_000, help="agent steps of each recipe run on --device")
     parser.add_argument("--every", type=int, default=5_000, help="steps between feedback rounds")
-    parser.add_argument("--cpu-frames", type=int, default=3_000, help="agent steps of the short run on both devices")
+    parser.add_argument("--cpu-frames", type=int, default=1_500, help="agent steps of the short run on both devices")
+    parser.add_argument("--ratio-method", default="sac", choices=["annopref", "pebble", "sac"],
+                        help="the short run's method (annopref needs --cpu-frames > 2000 for its first round)")
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     parser.add_argument("--methods", nargs="+", default=["annopref", "sac"], choices=["annopref", "pebble", "sac"])
     parser.add_argument("--queries", type=int, default=700)
@@ -113,7 +117,9 @@ def main() -> None:
 
     print(f"\n1. The paper's reward round ({args.queries} queries, 3 x 300 x 3, batch 32): s/epoch")
     on_device = reward_epoch_seconds(device, args.queries, args.epochs)
-    on_cpu = reward_epoch_seconds(torch.device("cpu"), args.queries, 1) if device.type != "cpu" else on_device
+    # One epoch, no warm-up, on the CPU: a K = 16 epoch there takes minutes on one core.
+    on_cpu = reward_epoch_seconds(torch.device("cpu"), args.queries, 1, warm_up=False) if device.type != "cpu" \
+        else on_device
     for name in ROUND_VARIANTS:
         print(f"  {name:<14} {device.type}: {on_device[name]:7.3f} s   cpu: {on_cpu[name]:7.3f} s   "
               f"cpu / {device.type}: {on_cpu[name] / on_device[name]:6.1f}x")
@@ -126,9 +132,10 @@ def main() -> None:
             hours = 2_000_000 / fps / 3600
             print(f"  {method:<9} {mode:<11} {fps:8.1f} steps/s ({wall:6.0f} s; 2M steps: {hours:5.1f} h)", flush=True)
 
-    print(f"\n3. The short run ({args.cpu_frames} steps, method=annopref, eager): {device.type} against the CPU")
-    fast, _ = recipe_steps_per_second(device, "annopref", "eager", args.cpu_frames, args.every, args.preset)
-    slow, _ = recipe_steps_per_second(torch.device("cpu"), "annopref", "eager", args.cpu_frames, args.every, args.preset)
+    print(f"\n3. The short run ({args.cpu_frames} steps, method={args.ratio_method}, eager): {device.type} against the CPU")
+    fast, _ = recipe_steps_per_second(device, args.ratio_method, "eager", args.cpu_frames, args.every, args.preset)
+    slow, _ = recipe_steps_per_second(torch.device("cpu"), args.ratio_method, "eager", args.cpu_frames, args.every,
+                                      args.preset)
     print(f"  {device.type}: {fast:.1f} steps/s, cpu: {slow:.1f} steps/s, {device.type} / cpu: {fast / slow:.1f}x")
     print(f"\ntotal {time.perf_counter() - start:.0f} s")
 

@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from envs import BATCHED_ENVS, max_episode_steps
 from reward_learning import METHODS, ORACLES
+from torchrl_annopref.device import checked_device
 from torchrl_annopref.human.queue import DB_FILE, HUMAN_DIR, QueryQueue
 from torchrl_annopref.objectives.annotated_preference import EXPLANATION_MODES, LOGIT_MODES, STRUCTURAL_SCOPES
 from torchrl_annopref.queries.selection import SELECTION_METHODS
@@ -213,10 +214,11 @@ def validate_config(cfg: DictConfig) -> int:
 
 
 def resolve_device(name: str) -> torch.device:
-    """The device of a checked ``cfg.device``: ``auto`` is the first CUDA device where there is one, else the CPU."""
+    """The device of a checked ``cfg.device``: ``auto`` is the first CUDA device where there is one, else the
+    CPU; ``cuda`` is ``cuda:0`` (with its index, as the modules on it report their device)."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    return checked_device(name, "device")
 
 
 def _describe(error: dict) -> str:
@@ -248,6 +250,9 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
         if not torch.cuda.is_available() or index >= torch.cuda.device_count():
             problems.append(f"device: {cfg.device!r} is not available here ({torch.cuda.device_count()} CUDA "
                             "device(s)); device=auto takes CUDA where there is one, else the CPU")
+    if cfg.optim.compile_mode != "default" and not (cfg.optim.compile and cfg.optim.fast_update):
+        problems.append(f"optim.compile_mode: {cfg.optim.compile_mode} needs optim.compile=true and "
+                        "optim.fast_update=true (it is a mode of the compiled update)")
     if int(collector.frames_per_batch * cfg.optim.utd_ratio) < 1:
         problems.append(f"optim.utd_ratio: {cfg.optim.utd_ratio} x collector.frames_per_batch "
                         f"{collector.frames_per_batch} makes no update per batch")

@@ -72,12 +72,13 @@ def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int, device=None
     return ensemble, loss, optimizer
 
 
-def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
+def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int, device=None):
     """The simulated explainer of ``method=annopref``: a callable on labelled queries, or None.
 
     ``feedback.oracle``: ``auto`` (``ig`` when ``feedback.expert_path`` is set, else
     ``ground_truth``), or one of :func:`~torchrl_annopref.teachers.make_explanation_oracle`'s
-    kinds, with ``feedback.marks`` as its restrictions. Its random streams are children of ``seed``.
+    kinds, with ``feedback.marks`` as its restrictions. Its random streams are children of ``seed``;
+    the IG oracle's expert critic is put on ``device``, where the queries are (default: the CPU).
     """
     fcfg = cfg.feedback
     kind = fcfg.oracle
@@ -94,7 +95,8 @@ def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int):
     if kind == "ig":
         if not fcfg.expert_path:
             raise ValueError("feedback.oracle=ig needs feedback.expert_path (train one with recipes/train_expert.py).")
-        critic = load_expert_critic(fcfg.expert_path, observation_dim=obs_dim, action_dim=act_dim, env_name=cfg.env.name)
+        critic = load_expert_critic(fcfg.expert_path, observation_dim=obs_dim, action_dim=act_dim,
+                                    env_name=cfg.env.name).to(device)
     return make_explanation_oracle(kind, restrictions, seed=seeds["oracle"], random_marks_seed=seeds["random_marks"],
                                    critic=critic)
 
@@ -117,19 +119,22 @@ def make_feedback(cfg, run_dir, loss: AnnotatedPreferenceLoss, optimizer, replay
                   episode_steps: int, obs_dim: int, act_dim: int) -> PreferenceFeedback:
     """PEBBLE's feedback rounds as ``cfg.feedback`` sets them: a :class:`~torchrl_annopref.PreferenceFeedback`.
 
-    The pool, the teacher, the oracle and the component draw from children of ``cfg.seed``.
-    The first round is due after the seed and state-entropy steps; the labels are kept in
+    The pool, the teacher, the oracle and the component draw from children of ``cfg.seed``. The pool
+    keeps its episodes on the reward model's device (where the collector's batches are; a resumed
+    run's are moved there too), the labels stay on the CPU. The first round is due after the seed and
+    state-entropy steps; the labels are kept in
     ``run_dir/preferences``; ``feedback.teacher=human`` serves the queries to the labelling app,
     whose clips need the physics states the pool then keeps, and whose people mark steps themselves.
     """
     fcfg, human = cfg.feedback, cfg.feedback.teacher == "human"
     seeds = spawn_seeds(cfg.seed, "query_pool", "teacher", "explanations", "feedback")
     preferences = PreferenceBuffer(fcfg.max, path=Path(run_dir) / "preferences")
+    device = loss.reward_model.device
     pool = TrajectoryBuffer(fcfg.max_episodes, fcfg.segment_length, reward_key=("next", "env_reward"),
-                            seed=seeds["query_pool"], extra_keys=["physics"] if human else ())
+                            seed=seeds["query_pool"], extra_keys=["physics"] if human else (), device=device)
     return PreferenceFeedback(
         pool, loss, preferences, make_teacher(cfg, run_dir, preferences, seeds["teacher"]),
-        oracle=None if human else make_oracle(cfg, obs_dim, act_dim, seeds["explanations"]),
+        oracle=None if human else make_oracle(cfg, obs_dim, act_dim, seeds["explanations"], device),
         optimizer=optimizer, replay_buffer=replay_buffer, reward_transform=reward_transform,
         start_frames=cfg.collector.init_random_frames + cfg.collector.unsup_frames, every=fcfg.every,
         max_queries=fcfg.max, per_round=fcfg.per_round, selection=fcfg.selection,

@@ -75,7 +75,7 @@ def run(cfg: DictConfig) -> dict:
     # Agent, replay buffer, and the PEBBLE pieces, all on the run's device.
     agent = SACAgent(obs_dim, act_dim, env.action_spec_unbatched, cfg, device)  # one env's, also for a batched env
     replay_buffer = make_replay_buffer(cfg, device)
-    entropy_reward = StateEntropyReward(replay_buffer, k=cfg.pebble.knn_k)
+    entropy_reward = StateEntropyReward(replay_buffer, k=cfg.pebble.knn_k).to(device)
     feedback = None
     if learned:
         feedback = make_feedback(cfg, run_dir, loss_reward, optim_reward, replay_buffer, env.transform[-1],
@@ -87,6 +87,8 @@ def run(cfg: DictConfig) -> dict:
     state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
     if resume:
         state = checkpointer.load(cfg, agent, entropy_reward, feedback, replay_buffer)
+        if feedback is not None:  # every env starts anew: steps of episodes cut by the checkpoint end there
+            feedback.query_pool.drop_running_episodes()
         torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
     if state["random_return"] is None:
         state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps,

@@ -501,3 +501,19 @@ def test_feedback_rounds_with_a_cuda_ensemble_and_cpu_stores():
     assert _leaf_devices(relabelled) == {CPU} and "env_reward" in relabelled["next"].keys()
     expected = RewardModelTransform(ensemble).learned_reward(relabelled["observation"], relabelled["action"])[0]
     torch.testing.assert_close(relabelled["next", "reward"], expected)
+
+
+@cuda
+def test_the_ig_oracle_runs_its_expert_where_it_is_and_marks_queries_on_theirs():
+    from torchrl_annopref import IntegratedGradientsOracle, MarkRestrictions
+
+    torch.manual_seed(0)
+    critic = torch.nn.Sequential(torch.nn.Linear(5, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))  # obs 3 + act 2
+    queries = make_queries(6, 4, 3, 2)
+    marks = {}
+    for where in ("cpu", "cuda"):
+        oracle = IntegratedGradientsOracle(critic, MarkRestrictions(fraction=0.25), seed=0)
+        out = oracle(queries.clone().to(where))
+        assert out["segment_0", "explanation"].device.type == where
+        marks[where] = out["segment_0", "explanation"].cpu()
+    assert torch.equal(marks["cpu"], marks["cuda"])

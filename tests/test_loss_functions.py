@@ -187,3 +187,14 @@ def test_saliency_marked_share_is_the_marked_mass_over_the_total():
                     marked += xi[m, n, i, t].item() if marks[n, i, t] else 0.0
     assert saliency_marked_share(xi, marks).item() == pytest.approx(marked / total, rel=1e-12)
     assert saliency_marked_share(torch.zeros(E, N, 2, T), marks).item() == 0  # no saliency: no NaN
+
+
+def test_preference_accuracy_takes_any_leading_dims():
+    from torchrl_annopref.objectives import preference_accuracy
+
+    logits = torch.tensor([[2.0, -1.0, 0.3, 0.0], [1.0, 1.0, -0.3, 0.0]])
+    preference = torch.tensor([1.0, 1.0, 0.5, 0.0])  # the tie left out; z = 0 prefers segment 0
+    # by hand: member 0 right on pairs 0 and 3, wrong on 1; member 1 right on 0, 1 and 3
+    assert preference_accuracy(logits, preference) == pytest.approx(5 / 6)
+    assert preference_accuracy(logits[0], preference) == pytest.approx(2 / 3)
+    assert preference_accuracy(logits.expand(2, 2, 4), preference) == pytest.approx(5 / 6)

@@ -29,7 +29,8 @@ cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA de
 def test_auto_is_cuda_where_there_is_one_else_the_cpu():
     assert resolve_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
     assert resolve_device("cpu") == torch.device("cpu")
-    assert resolve_device("cuda:1") == torch.device("cuda", 1)
+    if torch.cuda.is_available():
+        assert resolve_device("cuda") == torch.device("cuda", 0)  # with its index, as modules report theirs
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -38,6 +39,7 @@ def test_auto_is_cuda_where_there_is_one_else_the_cpu():
     (["env.num_envs=0"], "env.num_envs: Input should be greater than 0"),
     (["env.batched=threads"], "env.batched: Input should be 'parallel' or 'serial'"),
     (["env.num_envs=2"], "collector.frames_per_batch: 1 must be a multiple of env.num_envs (2)"),
+    (["optim.compile_mode=reduce-overhead"], "optim.compile_mode: reduce-overhead needs optim.compile=true"),
     (["env.num_envs=2", "collector.frames_per_batch=6"],
      "collector.frames_per_batch: 6 / env.num_envs 2 steps per env must divide the episode length (50 steps)"),
 ])
@@ -131,9 +133,12 @@ def test_dm_control_episode_ends_come_from_the_step_count_and_are_checked(tmp_pa
 
 
 @cuda
-def test_a_cuda_run_keeps_every_part_on_the_gpu(tmp_path):
+def test_a_cuda_run_finishes_and_resumes_on_the_cpu_and_on_the_gpu(tmp_path):
     summary = run(tiny_cfg(tmp_path, "device=cuda", "env.num_envs=2", "collector.frames_per_batch=2"))
     assert summary["step"] == 300 and summary["labels"] == 12
     resumed = tiny_cfg(tmp_path, "device=cpu", "resume=true", "collector.total_frames=400",
                        "env.num_envs=2", "collector.frames_per_batch=2")
     assert run(resumed)["step"] == 400  # a GPU run resumes on the CPU
+    again = tiny_cfg(tmp_path, "device=cuda", "resume=true", "collector.total_frames=500",
+                     "env.num_envs=2", "collector.frames_per_batch=2")
+    assert run(again)["step"] == 500  # and a CPU checkpoint on the GPU: the pool, the reward model, the agent

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
 import pytest
 
 from torchrl_annopref._utils import check_int, check_number
@@ -24,6 +25,10 @@ def test_check_int_refuses_by_name(value, low, message):
 
 def test_check_int_returns_what_it_accepts():
     assert check_int("n", 1) == 1 and check_int("n", 0, low=0) == 0 and check_int("n", 10**12) == 10**12
+    out = check_int("n", np.int64(3))  # numpy's integers are integers
+    assert out == 3 and type(out) is int
+    with pytest.raises(ValueError, match="n must be a positive int, got np.True_"):
+        check_int("n", np.bool_(True))  # numpy's bool is not an integer either
 
 
 @pytest.mark.parametrize("value, bounds, message", [
@@ -49,3 +54,6 @@ def test_check_number_keeps_both_ends_of_a_closed_interval_and_returns_a_float()
         out = check_number("x", value, 0, 1)
         assert out == value and type(out) is float
     assert check_number("x", -7) == -7.0  # no bounds: any finite number
+    assert check_number("x", np.float32(0.25), 0, 1) == 0.25 and check_number("x", np.int64(1), 0, 1) == 1.0
+    with pytest.raises(ValueError, match="x must be a finite number"):
+        check_number("x", np.float64("nan"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 
@@ -23,16 +24,17 @@ def make_generator(generator: torch.Generator | None = None, seed: int | None = 
 
 
 def check_int(name: str, value, low: int = 1) -> int:
-    """``value`` if it is an int >= ``low`` (a bool is not); else a ValueError naming the argument."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+    """``value`` as an int if it is an integer (Python's or numpy's; a bool is not) >= ``low``; else a
+    ValueError naming the argument."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
         wanted = "a positive int" if low == 1 else f"an int >= {low}"
         raise ValueError(f"{name} must be {wanted}, got {value!r}.")
-    return value
+    return int(value)
 
 
 def check_number(name: str, value, low: float | None = None, high: float | None = None, *,
                  low_open: bool = False, high_open: bool = False) -> float:
-    """``value`` as a float if it is a finite int or float (a bool is not) within the bounds given
+    """``value`` as a float if it is a finite real number (Python's or numpy's; a bool is not) within the bounds given
     (``low_open`` / ``high_open``: the bound itself excluded); else a ValueError naming the argument.
 
     Examples:
@@ -43,7 +45,7 @@ def check_number(name: str, value, low: float | None = None, high: float | None 
         ...
         ValueError: tau must be in (0, 1], got 0.
     """
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}.")
     below = low is not None and (value <= low if low_open else value < low)
     above = high is not None and (value >= high if high_open else value > high)

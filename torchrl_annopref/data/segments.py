@@ -212,6 +212,15 @@ class TrajectoryBuffer:
             out += [torch.cat(chunks) for chunks in self._ongoing if chunks]
         return out
 
+    def drop_running_episodes(self) -> None:
+        """Forgets the steps of the episodes still running, keeping the finished ones.
+
+        For envs reset while their episodes ran (a run resumed with every env started anew):
+        the next steps begin new episodes, which must not be joined to the old ones' steps.
+        """
+        if self._ongoing is not None:
+            self._ongoing = [[] for _ in self._ongoing]
+
     def __len__(self) -> int:
         """Number of stored episodes, running ones included."""
         running = sum(bool(chunks) for chunks in self._ongoing) if self._ongoing is not None else 0

@@ -104,7 +104,7 @@ def preference_accuracy(logits: torch.Tensor, preference: torch.Tensor) -> torch
     not differentiable.
 
     Args:
-        logits: z ``[E, N]``.
+        logits: z ``[*E, N]`` (members, or any leading dims).
         preference: y ``[N]``.
 
     Returns:
@@ -120,7 +120,7 @@ def preference_accuracy(logits: torch.Tensor, preference: torch.Tensor) -> torch
     decisive = preference != 0.5
     if not decisive.any():
         return torch.tensor(float("nan"), device=logits.device)
-    correct = (logits[:, decisive] > 0) == (preference[decisive] > 0.5)
+    correct = (logits[..., decisive] > 0) == (preference[decisive] > 0.5)
     return correct.float().mean()
 
 

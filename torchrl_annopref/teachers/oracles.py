@@ -25,6 +25,7 @@ from torch import nn
 
 from torchrl_annopref._utils import check_int, check_number, make_generator
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
+from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.teachers.attribution import integrated_gradients
 from torchrl_annopref.teachers.marks import MarkRestrictions, RandomMarks
 
@@ -221,16 +222,19 @@ class IntegratedGradientsOracle(ExplanationOracle):
     def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
         x = torch.stack([torch.cat([queries.get(k) for k in keys], -1) for keys in self.segment_input_keys])
         two, N, T, D = x.shape
+        # The expert runs where its weights are (a CPU checkpoint, or moved with .to); the scores go back to x's device.
+        device = module_device(self.model)
+        baseline = self.baseline if isinstance(self.baseline, str) else to_device(self.baseline, device)
         attributions = integrated_gradients(
             self.model,
-            x.reshape(two * N, T, D),
-            baseline=self.baseline,
+            to_device(x.reshape(two * N, T, D), device),
+            baseline=baseline,
             n_steps=self.n_steps,
             method=self.method,
             internal_batch_size=self.internal_batch_size,
             output_indices=self.output_indices,
         )
-        return attributions.abs().sum(dim=(-2, -1)).reshape(two, N, T)
+        return attributions.abs().sum(dim=(-2, -1)).reshape(two, N, T).to(x.device)
 
 
 def make_explanation_oracle(
