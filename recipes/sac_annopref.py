@@ -174,7 +174,8 @@ class EpisodeReturns:
         self.running = self.finished = None  # [2, num_envs] returns so far; [3] sums (true, learned, count)
 
     def add(self, batch) -> None:
-        """Adds a batch ``[T]`` (one env) or ``[num_envs, T]``; episodes may end anywhere in it."""
+        """Adds a batch ``[T]`` (one env) or ``[num_envs, T]`` with the reward key, ``("next", "reward")`` and
+        ``("next", "done")``, each ``[*batch, 1]``; episodes may end anywhere in it."""
         steps = torch.stack([batch[self.reward_key], batch["next", "reward"]]).reshape(2, -1, batch.shape[-1])
         done = batch["next", "done"].reshape(-1, batch.shape[-1])
         if self.running is None:
@@ -210,6 +211,8 @@ class EpisodeEnds:
         self.frames_per_episode = episode_steps * env_cfg.num_envs
 
     def __call__(self, batch, step: int) -> bool:
+        """Whether ``batch`` (``[T]`` or ``[num_envs, T]``, ``("next", "done")`` ``[*batch, 1]``), which brings
+        the run to ``step`` agent steps in all, ends an episode."""
         last = batch["next", "done"][..., -1, :]  # every env's flag at the batch's last step
         if not self.fixed_length:
             return bool(last.any())

@@ -47,7 +47,14 @@ def checked_device(device: DEVICE_TYPING | None, name: str = "device") -> torch.
 
 
 def module_device(module: nn.Module) -> torch.device:
-    """Where ``module`` computes: the device of its first parameter (else buffer); CPU if it has neither."""
+    """Where ``module`` computes: the device of its first parameter (else buffer); CPU if it has neither.
+
+    Examples:
+        >>> module_device(torch.nn.Linear(2, 1))
+        device(type='cpu')
+        >>> module_device(torch.nn.ReLU())  # no parameters or buffers
+        device(type='cpu')
+    """
     for tensor in module.parameters():
         return tensor.device
     for tensor in module.buffers():
@@ -59,6 +66,13 @@ def to_device(data: T, device: torch.device) -> T:
     """``data`` (a tensor or a TensorDict) on ``device``; ``data`` itself when it is there already.
 
     Leaves already on ``device`` are never copied.
+
+    Examples:
+        >>> x = torch.zeros(3)
+        >>> to_device(x, torch.device("cpu")) is x
+        True
+        >>> to_device(x, torch.device("meta")).device
+        device(type='meta')
     """
     if data.device == device:
         return data
