@@ -245,11 +245,11 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
         problems.append(f"collector.frames_per_batch: {collector.frames_per_batch}{per_env} must divide the episode "
                         f"length ({episode_steps} steps): rounds, evaluations and checkpoints happen at batch ends "
                         "that end an episode")
-    if cfg.device.startswith("cuda"):
-        index = int(cfg.device.partition(":")[2] or 0)
-        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
-            problems.append(f"device: {cfg.device!r} is not available here ({torch.cuda.device_count()} CUDA "
-                            "device(s)); device=auto takes CUDA where there is one, else the CPU")
+    try:
+        resolve_device(cfg.device)  # the library's device check: refuses what this machine lacks
+    except ValueError:
+        problems.append(f"device: {cfg.device!r} is not available here ({torch.cuda.device_count()} CUDA "
+                        "device(s)); device=auto takes CUDA where there is one, else the CPU")
     if cfg.optim.compile_mode != "default" and not (cfg.optim.compile and cfg.optim.fast_update):
         problems.append(f"optim.compile_mode: {cfg.optim.compile_mode} needs optim.compile=true and "
                         "optim.fast_update=true (it is a mode of the compiled update)")
