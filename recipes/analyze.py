@@ -349,6 +349,10 @@ def step_label(grid: Grid) -> str:
     return "env steps" if skips == {1} else f"agent steps (action repeat {', '.join(map(str, sorted(skips)))})"
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed" + "s" * (n != 1)
+
+
 def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
     """Tasks as rows, teachers as columns; per method the mean score and its band against ``x``."""
     nrows, ncols = len(grid.tasks), len(grid.teachers)
@@ -366,7 +370,7 @@ def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
                 if x == "labels":  # up to the first evaluation after the last label: the rest is one x
                     xs, end = c["labels"], int(np.argmax(c["labels"] >= c["labels"].max())) + 1
                 ax.plot(xs[:end], c["mean"][:end], **styles[method], lw=1.8, marker="o" if end <= 30 else None,
-                        ms=3.5, label=f"{method} ({int(c['n'].max())} seeds)")
+                        ms=3.5, label=f"{method} ({_seeds(int(c['n'].max()))})")
                 ax.fill_between(xs[:end], c["low"][:end], c["high"][:end], color=styles[method]["color"], alpha=0.2,
                                 lw=0)
             ax.set_title(f"{task} · {teacher}", fontsize=10)

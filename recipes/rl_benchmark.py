@@ -14,13 +14,15 @@ resume=auto``, in ``runs/rl_benchmark/T/C/seedS``; a run that was stopped contin
 checkpoint. As each run ends, one row is appended to ``--csv``
 (``docs/results/rl_benchmark.csv``): task, condition, labels, seed, ``final_score`` (the mean
 ``eval/score``, true return / 1000, of the last ``--last-k`` evaluations), ``auc`` (the mean
-over all evaluations), the steps, the run's wall minutes and its directory. Cells already in the
-CSV are not run again, so an unfinished grid continues where it stopped.
+over all evaluations), the steps, the run's wall minutes and its directory; its evaluations (step,
+labels given by then, score) go to ``rl_benchmark_evals.csv`` beside it, so the curves need no run
+directories. Cells already in the CSV are not run again, so an unfinished grid continues where it stopped.
 
 ``--report`` writes ``rl_benchmark.md`` beside the CSV: final score and AUC per condition and task
 with 95% bootstrap intervals over seeds (stratified by task when pooled), the differences paired by
-seed with their intervals, P(improvement), and label efficiency (contribution with 50 labels
-against PEBBLE with 100); with the run directories at hand, ``recipes/analyze.py``'s curves too.
+seed with their intervals, P(improvement), label efficiency (the smallest budget of the contribution
+loss whose paired interval against PEBBLE's 100 labels reaches 0), the grid's run time, and
+``rl_benchmark_curves.png`` (``recipes/analyze.py``'s curves of the evaluations CSV).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from analyze import AnalysisError, analyze, load_run
+from analyze import AnalysisError, Grid, Run, curve, load_run, plot_curves
 from torchrl_annopref.evaluation import bootstrap_ci, probability_of_improvement
 
 RECIPES = Path(__file__).resolve().parent
@@ -44,10 +46,15 @@ ROOT = RECIPES.parent
 SWEEP = RECIPES / "sweeps" / "rl_benchmark.yaml"
 CONDITIONS = sorted(p.stem for p in (RECIPES / "rl_condition").glob("*.yaml"))
 FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", "steps", "minutes", "run_dir"]
+EVAL_FIELDS = ["task", "condition", "seed", "step", "labels", "score"]
+FRAME_SKIP = 4  # the quick preset's action repeat: the curves' x axis is agent steps
+CURVES = "rl_benchmark_curves.png"
 #: (condition, baseline) pairs the report compares, paired by seed.
 COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random"),
                ("contribution_standardized", "contribution"),
                ("contribution_50labels", "pebble"), ("paper", "pebble")]
+#: Label efficiency: the contribution loss at each of its budgets against PEBBLE's 100 labels.
+EFFICIENCY_BASELINE, EFFICIENCY_CONDITIONS = "pebble", ("contribution_50labels", "contribution")
 
 
 def sweep_grid() -> tuple[list[str], list[int]]:
@@ -87,15 +94,56 @@ def read_rows(path: Path) -> list[dict]:
     return rows
 
 
-def append_row(path: Path, row: dict) -> None:
-    """One row, flushed: a grid stopped at any moment keeps every finished run's row."""
+def append_rows(path: Path, rows: list[dict], fields: list[str]) -> None:
+    """Rows, flushed: a grid stopped at any moment keeps every finished run's rows."""
     new = not path.exists()
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, FIELDS)
+        writer = csv.DictWriter(f, fields)
         if new:
             writer.writeheader()
-        writer.writerow(row)
+        writer.writerows(rows)
+
+
+def evals_path(results: Path) -> Path:
+    """The learning curves beside the results CSV: ``rl_benchmark.csv`` -> ``rl_benchmark_evals.csv``."""
+    return results.with_name(f"{results.stem}_evals.csv")
+
+
+def eval_rows(directory: Path, condition: str) -> list[dict]:
+    """A run's evaluations as rows of the curves CSV: step, labels given by then, true score."""
+    run = load_run(directory)
+    return [{"task": run.task, "condition": condition, "seed": run.seed, "step": int(step),
+             "labels": int(labels), "score": round(float(score), 6)}
+            for step, score, labels in zip(run.steps, run.scores, run.labels)]
+
+
+def record_run(results: Path, directory: Path, condition: str, last_k: int, minutes: float | None = None) -> dict:
+    """Appends a finished run's row to ``results`` and its evaluations to :func:`evals_path`; returns the row."""
+    row = row_of(directory, condition, last_k, minutes)
+    append_rows(evals_path(results), eval_rows(directory, condition), EVAL_FIELDS)
+    append_rows(results, [row], FIELDS)
+    return row
+
+
+def read_evals(results: Path) -> list[Run]:
+    """The curves CSV beside ``results`` as :class:`analyze.Run` objects, one per (task, condition, seed),
+    the condition as the method (``[]`` without the file)."""
+    path = evals_path(results)
+    if not path.exists():
+        return []
+    cells: dict[tuple, dict[int, tuple[float, int]]] = {}
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):  # a run recorded twice (killed between its two appends) counts once
+            key = (row["task"], row["condition"], int(row["seed"]))
+            cells.setdefault(key, {})[int(row["step"])] = float(row["score"]), int(row["labels"])
+    runs = []
+    for (task, condition, seed), evals in sorted(cells.items()):
+        steps = np.array(sorted(evals))
+        scores, labels = np.array([evals[s][0] for s in steps]), np.array([evals[s][1] for s in steps])
+        runs.append(Run(path, task, "oracle", condition, seed, int(steps[-1]), FRAME_SKIP, {}, int(steps[-1]),
+                        steps, scores, labels))
+    return runs
 
 
 def run_cell(runs: Path, task: str, condition: str, seed: int, extra: list[str]) -> tuple[int, float, Path]:
@@ -127,14 +175,15 @@ def run_grid(args) -> None:
             if code != 0:
                 print(f"{prefix}: failed (exit {code}), see {log}", flush=True)
                 continue
-            row = row_of(run_dir(args.runs, task, condition, seed), condition, args.last_k, minutes)
-            append_row(args.csv, row)
+            row = record_run(args.csv, run_dir(args.runs, task, condition, seed), condition, args.last_k, minutes)
             print(f"{prefix}: final score {row['final_score']:.3f}, AUC {row['auc']:.3f} ({minutes:.1f} min)", flush=True)
 
 
 def collect(args) -> None:
-    """Rows for the finished runs under ``args.collect`` (a sweep's ``runs/rl_benchmark``)."""
+    """Rows and curves for the finished runs under ``args.collect`` (a sweep's ``runs/rl_benchmark``) that
+    the CSVs lack; a run with a row but no curve (a grid from before the curves CSV) gets its curve."""
     done = {(r["task"], r["condition"], r["seed"]) for r in read_rows(args.csv)}
+    curves = {(r.task, r.method, r.seed) for r in read_evals(args.csv)}
     for config in sorted(Path(args.collect).glob("*/*/seed*/config.yaml")):
         directory = config.parent
         condition = directory.parent.name
@@ -143,9 +192,13 @@ def collect(args) -> None:
         except AnalysisError as err:
             print(f"skipped: {err}")
             continue
-        if (row["task"], condition, row["seed"]) not in done:
-            append_row(args.csv, row)
+        cell = (row["task"], condition, row["seed"])
+        if cell not in done:
+            record_run(args.csv, directory, condition, args.last_k)
             print(f"added {directory}")
+        elif cell not in curves:
+            append_rows(evals_path(args.csv), eval_rows(directory, condition), EVAL_FIELDS)
+            print(f"added the curve of {directory}")
 
 
 # -- report ---------------------------------------------------------------------------------
@@ -211,9 +264,76 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
             lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
                          + f" | {_fmt(pooled) if pooled else ''} | {'' if p is None else f'{p:.2f}'} |")
     lines.append("")
+    lines += label_efficiency(rows, tasks) + run_time(rows)
+    if evals_path(out).exists():
+        lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({CURVES})", "",
+                  f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
+                  "interval over seeds.", ""]
     text = "\n".join(lines)
     (out.parent / "rl_benchmark.md").write_text(text)
     return text
+
+
+def label_efficiency(rows: list[dict], tasks: list[str]) -> list[str]:
+    """The report's section: each contribution budget's final score paired with PEBBLE's at 100 labels, and
+    the smallest budget that *matches* it: the upper end of the paired 95% interval is at or above 0 (a
+    shortfall is not shown), judged from two seeds on."""
+    have = {r["condition"] for r in rows}
+    budgets = sorted({(r["labels"], r["condition"]) for r in rows if r["condition"] in EFFICIENCY_CONDITIONS})
+    if EFFICIENCY_BASELINE not in have or not budgets:
+        return []
+    lines = ["## Label efficiency", "",
+             f"Final score of the contribution loss at each budget minus {EFFICIENCY_BASELINE}'s at 100 labels, paired "
+             "by seed. A budget *matches* when the upper end of the 95% interval is at or above 0 (a shortfall is not "
+             "shown); with one seed it is not judged.", "",
+             "| labels | condition | " + " | ".join(tasks) + " | both tasks |", "|---|---|" + "---|" * (len(tasks) + 1)]
+    smallest: dict[str, int | None] = {t: None for t in [*tasks, "both tasks"]}
+    judged: set[str] = set()
+    for labels, condition in budgets:
+        diffs = paired(rows, "final_score", condition, EFFICIENCY_BASELINE, tasks)
+        cells = []
+        for name, columns in [*((t, [d]) for t, d in zip(tasks, diffs)), ("both tasks", diffs)]:
+            ci = _mean_ci(columns)
+            if ci is None:
+                cells.append("")
+                continue
+            if not np.isnan(ci[2]):
+                judged.add(name)
+            matches = not np.isnan(ci[2]) and ci[2] >= 0
+            if matches and smallest[name] is None:
+                smallest[name] = labels
+            cells.append(_fmt(ci) + (" matches" if matches else "" if np.isnan(ci[2]) else " below"))
+        lines.append(f"| {labels} | {condition} | " + " | ".join(cells) + " |")
+    tried = "/".join(str(b) for b, _ in budgets)
+    found = ", ".join(f"{name}: {n if n is not None else f'none of {tried}' if name in judged else 'not judged yet'}"
+                      for name, n in smallest.items())
+    return lines + ["", f"Smallest budget that matches {EFFICIENCY_BASELINE}'s 100 labels: {found}.", ""]
+
+
+def run_time(rows: list[dict]) -> list[str]:
+    """The report's line on how long the grid took: the runs' own wall minutes, as the grid logged them."""
+    minutes = [float(r["minutes"]) for r in rows if r.get("minutes") not in (None, "")]
+    if not minutes:
+        return []
+    return ["## Run time", "",
+            f"{len(minutes)} runs timed: {sum(minutes) / 60:.1f} h of run time in all, median {np.median(minutes):.1f} min "
+            f"a run ({min(minutes):.1f}-{max(minutes):.1f}); two at a time that is {sum(minutes) / 120:.1f} h of wall "
+            "time.", ""]
+
+
+def plot_benchmark_curves(results: Path, reps: int = 2000) -> Path | None:
+    """``rl_benchmark_curves.png`` beside ``results``: per task, each condition's mean eval score over seeds
+    against agent steps with its 95% bootstrap band (``recipes/analyze.py``'s figure), from the curves CSV;
+    ``None`` without one."""
+    runs = read_evals(results)
+    if not runs:
+        return None
+    grid = Grid(runs, last_k=None)
+    curves = {(t, "oracle", m): curve(cell, reps) for t in grid.tasks for m in grid.methods
+              if (cell := grid.cell(t, "oracle", m))}
+    path = results.with_name(CURVES)
+    plot_curves(grid, curves, path, x="step")
+    return path
 
 
 def main(argv=None) -> None:
@@ -233,9 +353,8 @@ def main(argv=None) -> None:
     if args.collect:
         collect(args)
     elif args.report:
+        plot_benchmark_curves(args.csv)
         print(write_report(read_rows(args.csv), args.csv, args.last_k))
-        if args.runs.is_dir():  # the curves need the runs' metrics, which only the machine that ran them has
-            analyze([args.runs], args.csv.parent / "rl_benchmark", last_k=args.last_k)
     else:
         run_grid(args)
 

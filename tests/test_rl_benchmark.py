@@ -122,6 +122,9 @@ def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run
     assert sorted((r["task"], r["seed"]) for r in rows) == [("cheetah-run", 0), ("cheetah-run", 1),
                                                             ("walker-walk", 0), ("walker-walk", 1)]
     assert {r["condition"] for r in rows} == {"pebble"} and all(r["final_score"] == pytest.approx(0.3) for r in rows)
+    curves = rlb.read_evals(results)  # each finished run's evaluations, beside its row
+    assert sorted((r.task, r.method, r.seed) for r in curves) == sorted((r["task"], "pebble", r["seed"]) for r in rows)
+    assert all(r.steps.tolist() == [100, 200] and r.scores.tolist() == [0.1, 0.3] for r in curves)
 
 
 def test_collect_adds_the_finished_runs_of_a_sweep_once(tmp_path):
@@ -136,6 +139,57 @@ def test_collect_adds_the_finished_runs_of_a_sweep_once(tmp_path):
     rows = rlb.read_rows(results)
     assert [(r["condition"], r["labels"], r["seed"], r["final_score"], r["auc"]) for r in rows] == [
         ("contribution_50labels", 50, 1, 0.3, 0.3), ("pebble", 100, 0, 0.4, pytest.approx(0.3))]
+    curves = {(r.method, r.seed): r for r in rlb.read_evals(results)}
+    assert sorted(curves) == [("contribution_50labels", 1), ("pebble", 0)]
+    assert curves[("pebble", 0)].scores.tolist() == [0.2, 0.4] and curves[("pebble", 0)].steps.tolist() == [100, 200]
+
+
+def test_collect_gives_a_run_with_a_row_but_no_curve_its_curve_and_a_run_recorded_twice_counts_once(tmp_path):
+    root, results = tmp_path / "runs", tmp_path / "rl.csv"
+    directory = write_run(root / "walker-walk" / "pebble" / "seed0", "walker-walk", {"method": "pebble"}, 0, [0.2, 0.4],
+                          total=200)
+    rlb.append_rows(results, [rlb.row_of(directory, "pebble", last_k=1)], rlb.FIELDS)  # a row from before the curves
+    rlb.main(["--csv", str(results), "--collect", str(root), "--last-k", "1"])
+    assert len(rlb.read_rows(results)) == 1
+    assert [(r.method, r.scores.tolist()) for r in rlb.read_evals(results)] == [("pebble", [0.2, 0.4])]
+    # killed between the curve and the row: the next grid records the run again, its curve is not doubled
+    rlb.record_run(results, directory, "pebble", last_k=1)
+    (curve,) = rlb.read_evals(results)
+    assert curve.steps.tolist() == [100, 200] and curve.scores.tolist() == [0.2, 0.4]
+
+
+def test_label_efficiency_finds_the_smallest_budget_whose_paired_interval_reaches_zero(tmp_path):
+    rows = []
+    for s in range(4):
+        rows.append({"task": "walker-walk", "condition": "pebble", "labels": 100, "seed": s, "final_score": 0.3, "auc": 0})
+        # 50 labels: 0.1 below PEBBLE on every seed (interval [-0.1, -0.1]); 100 labels: -0.05 .. +0.1
+        rows.append({"task": "walker-walk", "condition": "contribution_50labels", "labels": 50, "seed": s,
+                     "final_score": 0.2, "auc": 0})
+        rows.append({"task": "walker-walk", "condition": "contribution", "labels": 100, "seed": s,
+                     "final_score": 0.25 + 0.05 * s, "auc": 0})
+    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    assert "| 50 | contribution_50labels | -0.100 [-0.100, -0.100] below | -0.100 [-0.100, -0.100] below |" in text
+    line = next(x for x in text.splitlines() if x.startswith("| 100 | contribution |"))
+    assert line.count(" matches") == 2 and line.split("|")[3].strip().startswith("0.025 [")
+    assert "Smallest budget that matches pebble's 100 labels: walker-walk: 100, both tasks: 100." in text
+    rows = [r for r in rows if r["condition"] != "contribution"]
+    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    assert "walker-walk: none of 50, both tasks: none of 50." in text
+    one_seed = [r for r in rows if r["seed"] == 0]
+    assert "walker-walk: not judged yet" in rlb.write_report(one_seed, tmp_path / "rl.csv", last_k=5)
+
+
+def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time(tmp_path):
+    root, results = tmp_path / "runs", tmp_path / "rl.csv"
+    for condition, seed, minutes in (("pebble", 0, 10.0), ("pebble", 1, 14.0), ("contribution", 0, 12.0)):
+        directory = write_run(root / "walker-walk" / condition / f"seed{seed}", "walker-walk", {}, seed, [0.1, 0.2],
+                              total=200)
+        rlb.record_run(results, directory, condition, last_k=1, minutes=minutes)
+    assert rlb.main(["--csv", str(results), "--report"]) is None
+    assert (tmp_path / rlb.CURVES).stat().st_size > 0
+    text = (tmp_path / "rl_benchmark.md").read_text()
+    assert f"![mean eval score over seeds against agent steps]({rlb.CURVES})" in text
+    assert "3 runs timed: 0.6 h of run time in all, median 12.0 min a run (10.0-14.0); two at a time that is 0.3 h" in text
 
 
 def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(tmp_path):
