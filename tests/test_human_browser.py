@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from human_server import live_server
 
 CHROMIUM = os.environ.get("ANNOPREF_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
@@ -46,29 +47,6 @@ def stripes(render_info, segment):
         yield f
 
 
-def _serve(app):
-    """Serves ``app`` as the command line does (``server_config``) on a free port; returns (port, stop)."""
-    import uvicorn
-
-    from torchrl_annopref.human.app import server_config
-
-    config = server_config(app, port=0)
-    sock = config.bind_socket()
-    srv = uvicorn.Server(config)
-    th = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
-    th.start()
-    deadline = time.time() + 10
-    while not srv.started and time.time() < deadline:
-        time.sleep(0.02)
-    assert srv.started, "uvicorn did not start"
-
-    def stop():
-        srv.should_exit = True
-        th.join(5)
-
-    return sock.getsockname()[1], stop
-
-
 def _pending():
     from tests.test_human_api import make_pending
 
@@ -86,9 +64,8 @@ def server(tmp_path):
     queue = QueryQueue(tmp_path / "run", env_name="fake")
     pending = _pending()
     qids = queue.publish(pending)
-    port, stop = _serve(create_app(queue, renderer=stripes, token="tok123", prerender=2))
-    yield f"http://127.0.0.1:{port}/?token=tok123", queue, qids, pending
-    stop()
+    with live_server(create_app(queue, renderer=stripes, token="tok123", prerender=2)) as (port, _):
+        yield f"http://127.0.0.1:{port}/?token=tok123", queue, qids, pending
 
 
 @contextlib.contextmanager
@@ -224,9 +201,8 @@ def test_a_page_on_another_origin_cannot_label_or_undo_in_chromium(tmp_path):
     queue = QueryQueue(tmp_path / "run", env_name="fake")
     qids = queue.publish(_pending())
     queue.add_label(qids[0], "right", labeller="anonymous")  # what a forged undo would withdraw
-    port, stop = _serve(create_app(queue, renderer=stripes, prerender=0))
-    app_url = f"http://127.0.0.1:{port}"
-    try:
+    with live_server(create_app(queue, renderer=stripes, prerender=0)) as (port, _):
+        app_url = f"http://127.0.0.1:{port}"
         with _attack_site(ATTACK_PAGE.replace("APP", app_url).replace("QID", qids[1])) as evil, _chromium() as ctx:
             page = ctx.new_page()
             page.set_default_timeout(10_000)
@@ -239,8 +215,6 @@ def test_a_page_on_another_origin_cannot_label_or_undo_in_chromium(tmp_path):
             while len([a for a in answers if a[0] == "POST"]) < 3 and time.time() < deadline:
                 page.wait_for_timeout(100)
             title = page.title()
-    finally:
-        stop()
     posts = sorted((url[len(app_url):], status) for method, url, status in answers if method == "POST")
     assert posts == sorted([("/api/undo", 403), ("/api/undo", 403), (f"/api/queries/{qids[1]}/label", 403)]), answers
     assert title == "json blocked"

@@ -1,12 +1,10 @@
 """The labelling app against hostile clients: cross-site writes, security headers, idle and
 half-open connections against a real uvicorn server, log floods, and the command line's refusals."""
 
-import contextlib
 import http.client
 import json
 import logging
 import socket
-import threading
 import time
 
 import pytest
@@ -16,6 +14,7 @@ pytest.importorskip("httpx")
 pytest.importorskip("uvicorn")
 from fastapi.testclient import TestClient  # noqa: E402
 
+from human_server import live_server  # noqa: E402
 from tests.test_human_api import FakeRenderer, error_of, make_pending  # noqa: E402
 from torchrl_annopref.human import QueryQueue, create_app  # noqa: E402
 from torchrl_annopref.human.app import SECURITY_HEADERS, RateLimitFilter, server_config  # noqa: E402
@@ -130,26 +129,6 @@ def test_page_has_nothing_the_csp_would_block():
 
 
 # -- hostile connections against a real server -----------------------------------------------
-@contextlib.contextmanager
-def live_server(app, **config):
-    import uvicorn
-
-    cfg = server_config(app, port=0, **config)
-    sock = cfg.bind_socket()
-    server = uvicorn.Server(cfg)
-    th = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    th.start()
-    deadline = time.time() + 10
-    while not server.started and time.time() < deadline:
-        time.sleep(0.01)
-    assert server.started, "uvicorn did not start"
-    try:
-        yield sock.getsockname()[1], server
-    finally:
-        server.should_exit = True
-        th.join(10)
-
-
 def open_idle(port, n, send=b""):
     socks = []
     for _ in range(n):
