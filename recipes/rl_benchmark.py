@@ -264,7 +264,7 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
             lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
                          + f" | {_fmt(pooled) if pooled else ''} | {'' if p is None else f'{p:.2f}'} |")
     lines.append("")
-    lines += label_efficiency(rows, tasks) + run_time(rows)
+    lines += label_efficiency(rows, tasks) + noise(rows, read_evals(out), last_k) + run_time(rows)
     if evals_path(out).exists():
         lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({CURVES})", "",
                   f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
@@ -308,6 +308,24 @@ def label_efficiency(rows: list[dict], tasks: list[str]) -> list[str]:
     found = ", ".join(f"{name}: {n if n is not None else f'none of {tried}' if name in judged else 'not judged yet'}"
                       for name, n in smallest.items())
     return lines + ["", f"Smallest budget that matches {EFFICIENCY_BASELINE}'s 100 labels: {found}.", ""]
+
+
+def noise(rows: list[dict], curves: list[Run], last_k: int) -> list[str]:
+    """The report's section on where the spread comes from: a final score's evaluation noise (the std of a
+    run's last ``last_k`` evaluations over sqrt(last_k), the mean over runs) against the spread of final
+    scores between seeds (their std within each task and condition, the mean over cells of two seeds or more)."""
+    within = [r.scores[-last_k:].std(ddof=1) / np.sqrt(len(r.scores[-last_k:])) for r in curves
+              if len(r.scores[-last_k:]) > 1]
+    cells: dict[tuple, list[float]] = {}
+    for r in rows:
+        cells.setdefault((r["task"], r["condition"]), []).append(r["final_score"])
+    between = [np.std(v, ddof=1) for v in cells.values() if len(v) > 1]
+    if not within or not between:
+        return []
+    return ["## Noise", "",
+            f"Evaluation noise of a final score (std of a run's last {last_k} evaluations / sqrt(their number), mean over "
+            f"{len(within)} runs): {np.mean(within):.3f}. Spread between seeds (std of the final scores of one task and "
+            f"condition, mean over {len(between)} cells): {np.mean(between):.3f}.", ""]
 
 
 def run_time(rows: list[dict]) -> list[str]:

@@ -190,6 +190,10 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
     text = (tmp_path / "rl_benchmark.md").read_text()
     assert f"![mean eval score over seeds against agent steps]({rlb.CURVES})" in text
     assert "3 runs timed: 0.6 h of run time in all, median 12.0 min a run (10.0-14.0); two at a time that is 0.3 h" in text
+    # every run's evaluations are 0.1, 0.2 (both within the last 5); the two pebble seeds' final scores are equal
+    within, between = np.std([0.1, 0.2], ddof=1) / np.sqrt(2), 0.0
+    assert (f"(std of a run's last 5 evaluations / sqrt(their number), mean over 3 runs): {within:.3f}. Spread between seeds "
+            f"(std of the final scores of one task and condition, mean over 1 cells): {between:.3f}.") in text
 
 
 def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(tmp_path):
