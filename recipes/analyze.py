@@ -51,6 +51,8 @@ from torchrl_annopref.teachers import PRESETS  # noqa: E402
 TEACHERS = tuple(PRESETS)  # B-Pref's presets, in the paper's order
 AGGREGATE_LABELS = {"mean": "mean", "median": "median", "iqm": "IQM", "optimality_gap": "optimality gap"}
 # Config keys that differ between the runs of one grid by design; any other difference is reported.
+#: Columns kept at each evaluation besides the score: the learned reward's return and SAC's entropy weight.
+EVAL_EXTRAS = ("eval/learned_return", "alpha")
 PER_RUN_KEYS = {"run_dir", "expert_out", "seed", "env.seed", "env.eval_seed", "env.name", "feedback.teacher",
                 "method", "resume", "threads"}
 
@@ -75,6 +77,8 @@ class Run:
     steps: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
     labels: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: per evaluation, the :data:`EVAL_EXTRAS` columns the run logged (NaN where a row left one empty)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -139,7 +143,8 @@ def read_metrics(path: Path, run: Run) -> None:
         raise AnalysisError(f"{path}: not a metrics.csv of recipes/sac_annopref.py (no 'step' and 'eval/score' columns)")
     header = lines[0]
     col = {name: header.index(name) for name in ("step", "eval/score", "feedback/labels") if name in header}
-    rows: list[tuple[int, float, float]] = []
+    extras = [name for name in EVAL_EXTRAS if name in header]
+    rows: list[tuple[int, float, float, tuple[float, ...]]] = []
     for number, line in enumerate(lines[1:], start=2):
         try:
             if len(line) != len(header):
@@ -147,6 +152,7 @@ def read_metrics(path: Path, run: Run) -> None:
             step = int(float(line[col["step"]]))
             score = _number(line[col["eval/score"]])
             labels = _number(line[col["feedback/labels"]]) if "feedback/labels" in col else math.nan
+            extra = tuple(_number(line[header.index(name)]) for name in extras)
             if math.isinf(score):
                 raise ValueError(f"eval/score is {score}")
         except ValueError as err:
@@ -156,16 +162,17 @@ def read_metrics(path: Path, run: Run) -> None:
             raise AnalysisError(f"{path}, line {number}: cannot read the row ({err})") from err
         while rows and rows[-1][0] >= step:
             rows.pop()
-        rows.append((step, score, labels))
+        rows.append((step, score, labels, extra))
     labels_so_far, evals = 0.0, []
-    for step, score, labels in rows:
+    for step, score, labels, extra in rows:
         labels_so_far = labels if not math.isnan(labels) else labels_so_far
         if not math.isnan(score):
-            evals.append((step, score, labels_so_far))
+            evals.append((step, score, labels_so_far, extra))
     run.last_step = rows[-1][0] if rows else 0
     if evals:
-        steps, scores, labels = zip(*evals)
+        steps, scores, labels, extra = zip(*evals)
         run.steps, run.scores, run.labels = np.array(steps), np.array(scores), np.array(labels)
+        run.extras = {name: np.array([e[i] for e in extra]) for i, name in enumerate(extras)}
 
 
 def method_label(cfg: dict) -> str:

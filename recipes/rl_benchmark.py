@@ -46,7 +46,9 @@ ROOT = RECIPES.parent
 SWEEP = RECIPES / "sweeps" / "rl_benchmark.yaml"
 CONDITIONS = sorted(p.stem for p in (RECIPES / "rl_condition").glob("*.yaml"))
 FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", "steps", "minutes", "run_dir"]
-EVAL_FIELDS = ["task", "condition", "seed", "step", "labels", "score"]
+EVAL_FIELDS = ["task", "condition", "seed", "step", "labels", "score", "learned_return", "alpha"]
+#: The curves CSV's columns from ``analyze.EVAL_EXTRAS``: the learned reward's eval return and SAC's alpha.
+EXTRA_FIELDS = {"learned_return": "eval/learned_return", "alpha": "alpha"}
 FRAME_SKIP = 4  # the quick preset's action repeat: the curves' x axis is agent steps
 CURVES = "rl_benchmark_curves.png"
 #: (condition, baseline) pairs the report compares, paired by seed.
@@ -113,9 +115,10 @@ def evals_path(results: Path) -> Path:
 def eval_rows(directory: Path, condition: str) -> list[dict]:
     """A run's evaluations as rows of the curves CSV: step, labels given by then, true score."""
     run = load_run(directory)
-    return [{"task": run.task, "condition": condition, "seed": run.seed, "step": int(step),
-             "labels": int(labels), "score": round(float(score), 6)}
-            for step, score, labels in zip(run.steps, run.scores, run.labels)]
+    extras = {field: run.extras.get(column, np.full(len(run.steps), np.nan)) for field, column in EXTRA_FIELDS.items()}
+    return [{"task": run.task, "condition": condition, "seed": run.seed, "step": int(step), "labels": int(labels),
+             "score": round(float(score), 6), **{f: "" if np.isnan(v[i]) else round(float(v[i]), 6) for f, v in extras.items()}}
+            for i, (step, score, labels) in enumerate(zip(run.steps, run.scores, run.labels))]
 
 
 def record_run(results: Path, directory: Path, condition: str, last_k: int, minutes: float | None = None) -> dict:
@@ -132,17 +135,17 @@ def read_evals(results: Path) -> list[Run]:
     path = evals_path(results)
     if not path.exists():
         return []
-    cells: dict[tuple, dict[int, tuple[float, int]]] = {}
+    cells: dict[tuple, dict[int, dict]] = {}
     with path.open(newline="") as f:
         for row in csv.DictReader(f):  # a run recorded twice (killed between its two appends) counts once
-            key = (row["task"], row["condition"], int(row["seed"]))
-            cells.setdefault(key, {})[int(row["step"])] = float(row["score"]), int(row["labels"])
+            cells.setdefault((row["task"], row["condition"], int(row["seed"])), {})[int(row["step"])] = row
     runs = []
     for (task, condition, seed), evals in sorted(cells.items()):
         steps = np.array(sorted(evals))
-        scores, labels = np.array([evals[s][0] for s in steps]), np.array([evals[s][1] for s in steps])
+        column = lambda name, cast: np.array([cast(evals[s].get(name) or "nan") for s in steps])  # noqa: E731
         runs.append(Run(path, task, "oracle", condition, seed, int(steps[-1]), FRAME_SKIP, {}, int(steps[-1]),
-                        steps, scores, labels))
+                        steps, column("score", float), column("labels", int),
+                        {c: column(f, float) for f, c in EXTRA_FIELDS.items()}))
     return runs
 
 
@@ -264,7 +267,8 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
             lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
                          + f" | {_fmt(pooled) if pooled else ''} | {'' if p is None else f'{p:.2f}'} |")
     lines.append("")
-    lines += label_efficiency(rows, tasks) + noise(rows, read_evals(out), last_k) + run_time(rows)
+    curves = read_evals(out)
+    lines += label_efficiency(rows, tasks) + reward_seen(curves, last_k) + noise(rows, curves, last_k) + run_time(rows)
     if evals_path(out).exists():
         lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({CURVES})", "",
                   f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
@@ -308,6 +312,29 @@ def label_efficiency(rows: list[dict], tasks: list[str]) -> list[str]:
     found = ", ".join(f"{name}: {n if n is not None else f'none of {tried}' if name in judged else 'not judged yet'}"
                       for name, n in smallest.items())
     return lines + ["", f"Smallest budget that matches {EFFICIENCY_BASELINE}'s 100 labels: {found}.", ""]
+
+
+def reward_seen(curves: list[Run], last_k: int) -> list[str]:
+    """The report's section on the reward SAC saw: per task and condition, the means over seeds of the last
+    ``last_k`` evaluations' true return, learned return (the ensemble's mean reward summed over the episode,
+    before the standardisation of ``reward.standardize``) and SAC's entropy weight alpha."""
+    cells: dict[tuple, list[Run]] = {}
+    for r in curves:
+        cells.setdefault((r.task, r.method), []).append(r)
+    if not any(np.isfinite(r.extras.get("alpha", [np.nan])).any() for r in curves):
+        return []
+    lines = ["## The reward SAC saw", "",
+             f"Means over seeds of the last {last_k} evaluations: true return (1000 × score), the learned reward's "
+             "return over the same episodes (the ensemble's mean; `contribution_standardized`'s SAC saw it "
+             "standardised over the replay buffer) and SAC's entropy weight alpha (tuned to a target entropy, so "
+             "it follows the scale of the reward SAC sees).", "",
+             "| task | condition | seeds | true return | learned return | alpha |", "|---|---|---|---|---|---|"]
+    for (task, condition), runs in sorted(cells.items()):
+        mean = lambda values: float(np.nanmean([np.nanmean(v[-last_k:]) for v in values]))  # noqa: E731
+        lines.append(f"| {task} | {condition} | {len(runs)} | {1000 * mean([r.scores for r in runs]):.0f} | "
+                     f"{mean([r.extras['eval/learned_return'] for r in runs]):.1f} | "
+                     f"{mean([r.extras['alpha'] for r in runs]):.4f} |")
+    return lines + [""]
 
 
 def noise(rows: list[dict], curves: list[Run], last_k: int) -> list[str]:

@@ -183,6 +183,17 @@ def test_a_resumed_run_replaces_the_rows_after_its_checkpoint(tmp_path):
     assert run.finished
 
 
+def test_each_evaluation_keeps_the_learned_return_and_alpha_of_its_row(tmp_path):
+    rows = [{"step": 100, "eval/score": 0.1, "eval/learned_return": 5.0, "alpha": 0.2},
+            {"step": 200, "eval/score": 0.9, "eval/learned_return": 99.0, "alpha": 0.9},  # rewound by the resume
+            {"step": 200, "alpha": 0.15}, {"step": 300, "eval/score": 0.3, "alpha": 0.1}]  # no learned return
+    run = analyze.load_run(write_run(tmp_path, "walker-walk", "oracle", "annopref", 0, rows=rows))
+    np.testing.assert_array_equal(run.steps, [100, 300])
+    assert sorted(run.extras) == sorted(analyze.EVAL_EXTRAS)
+    np.testing.assert_allclose(run.extras["eval/learned_return"], [5.0, np.nan])
+    np.testing.assert_allclose(run.extras["alpha"], [0.2, 0.1])
+
+
 def test_cli_writes_everything_and_records_the_command(full_grid, tmp_path, capsys):
     out = tmp_path / "analysis"
     assert analyze.main([str(full_grid), "--out", str(out), "--last-k", "all", "--reps", "50"]) == 0

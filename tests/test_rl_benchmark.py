@@ -72,8 +72,9 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
             HydraConfig.instance().cfg = None
 
 
-def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores, *, total=500) -> Path:
-    """A finished run as the recipe leaves it: evaluations every 100 steps with ``scores``."""
+def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores, *, total=500, alpha=0.01) -> Path:
+    """A finished run as the recipe leaves it: evaluations every 100 steps with ``scores``, the learned
+    return 100 × score and SAC's ``alpha``."""
     directory.mkdir(parents=True)
     cfg = {"method": "annopref", "seed": seed, "env": {"name": task, "frame_skip": 4}, "collector": {"total_frames": total},
            "feedback": {"teacher": "oracle", "max": 100}, **condition_cfg}
@@ -81,7 +82,8 @@ def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores
     with (directory / "metrics.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, CSV_FIELDS)
         writer.writeheader()
-        writer.writerows({"step": 100 * (i + 1), "eval/score": s} for i, s in enumerate(scores))
+        writer.writerows({"step": 100 * (i + 1), "eval/score": s, "eval/learned_return": 100 * s, "alpha": alpha}
+                         for i, s in enumerate(scores))
     return directory
 
 
@@ -183,7 +185,7 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
     root, results = tmp_path / "runs", tmp_path / "rl.csv"
     for condition, seed, minutes in (("pebble", 0, 10.0), ("pebble", 1, 14.0), ("contribution", 0, 12.0)):
         directory = write_run(root / "walker-walk" / condition / f"seed{seed}", "walker-walk", {}, seed, [0.1, 0.2],
-                              total=200)
+                              total=200, alpha=0.01 * (seed + 1))
         rlb.record_run(results, directory, condition, last_k=1, minutes=minutes)
     assert rlb.main(["--csv", str(results), "--report"]) is None
     assert (tmp_path / rlb.CURVES).stat().st_size > 0
@@ -192,6 +194,9 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
     assert "3 runs timed: 0.6 h of run time in all, median 12.0 min a run (10.0-14.0); two at a time that is 0.3 h" in text
     # every run's evaluations are 0.1, 0.2 (both within the last 5); the two pebble seeds' final scores are equal
     within, between = np.std([0.1, 0.2], ddof=1) / np.sqrt(2), 0.0
+    # true return 1000 x mean score, learned return 100 x mean score, alpha: pebble seeds 0.01 and 0.02
+    assert "| walker-walk | pebble | 2 | 150 | 15.0 | 0.0150 |" in text
+    assert "| walker-walk | contribution | 1 | 150 | 15.0 | 0.0100 |" in text
     assert (f"(std of a run's last 5 evaluations / sqrt(their number), mean over 3 runs): {within:.3f}. Spread between seeds "
             f"(std of the final scores of one task and condition, mean over 1 cells): {between:.3f}.") in text
 
