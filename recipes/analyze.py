@@ -356,8 +356,9 @@ def step_label(grid: Grid) -> str:
     return "env steps" if skips == {1} else f"agent steps (action repeat {', '.join(map(str, sorted(skips)))})"
 
 
-def _seeds(n: int) -> str:
-    return f"{n} seed" + "s" * (n != 1)
+def counted(n: int, noun: str) -> str:
+    """``n`` and ``noun``, plural unless n is 1: ``counted(1, "seed")`` is ``"1 seed"``."""
+    return f"{n} {noun}" + "s" * (n != 1)
 
 
 def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
@@ -377,7 +378,7 @@ def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
                 if x == "labels":  # up to the first evaluation after the last label: the rest is one x
                     xs, end = c["labels"], int(np.argmax(c["labels"] >= c["labels"].max())) + 1
                 ax.plot(xs[:end], c["mean"][:end], **styles[method], lw=1.8, marker="o" if end <= 30 else None,
-                        ms=3.5, label=f"{method} ({_seeds(int(c['n'].max()))})")
+                        ms=3.5, label=f"{method} ({counted(int(c['n'].max()), 'seed')})")
                 ax.fill_between(xs[:end], c["low"][:end], c["high"][:end], color=styles[method]["color"], alpha=0.2,
                                 lw=0)
             ax.set_title(f"{task} · {teacher}", fontsize=10)

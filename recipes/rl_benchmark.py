@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from analyze import AnalysisError, Grid, Run, curve, load_run, plot_curves
+from analyze import AnalysisError, Grid, Run, counted, curve, load_run, plot_curves
+from torchrl_annopref._utils import check_int
 from torchrl_annopref.evaluation import bootstrap_ci, probability_of_improvement
 
 RECIPES = Path(__file__).resolve().parent
@@ -49,7 +50,7 @@ FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", "steps", 
 EVAL_FIELDS = ["task", "condition", "seed", "step", "labels", "score", "learned_return", "alpha"]
 #: The curves CSV's columns from ``analyze.EVAL_EXTRAS``: the learned reward's eval return and SAC's alpha.
 EXTRA_FIELDS = {"learned_return": "eval/learned_return", "alpha": "alpha"}
-FRAME_SKIP = 4  # the quick preset's action repeat: the curves' x axis is agent steps
+FRAME_SKIP = 4  # the sweep's preset (quick) action repeat: the curves' x axis is agent steps
 CURVES = "rl_benchmark_curves.png"
 #: (condition, baseline) pairs the report compares, paired by seed.
 COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random"),
@@ -57,6 +58,7 @@ COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random
                ("contribution_50labels", "pebble"), ("paper", "pebble")]
 #: Label efficiency: the contribution loss at each of its budgets against PEBBLE's 100 labels.
 EFFICIENCY_BASELINE, EFFICIENCY_CONDITIONS = "pebble", ("contribution_50labels", "contribution")
+JUDGED_FROM = 3  # seeds: fewer give a bootstrap interval that is only the differences themselves
 
 
 def sweep_grid() -> tuple[list[str], list[int]]:
@@ -86,19 +88,29 @@ def row_of(directory: Path, condition: str, last_k: int, minutes: float | None =
 
 
 def read_rows(path: Path) -> list[dict]:
+    """The results CSV, one row per (task, condition, seed): a cell recorded twice keeps its last row."""
     if not path.exists():
         return []
     with path.open(newline="") as f:
         rows = list(csv.DictReader(f))
+    cells = {}
     for row in rows:
         row["seed"], row["labels"] = int(row["seed"]), int(row["labels"])
         row["final_score"], row["auc"] = float(row["final_score"]), float(row["auc"])
-    return rows
+        cells[(row["task"], row["condition"], row["seed"])] = row
+    return list(cells.values())
 
 
 def append_rows(path: Path, rows: list[dict], fields: list[str]) -> None:
-    """Rows, flushed: a grid stopped at any moment keeps every finished run's rows."""
+    """Rows, flushed: a grid stopped at any moment keeps every finished run's rows. A file written with
+    other columns is refused, not appended to (its rows would be misread)."""
     new = not path.exists()
+    if not new:
+        with path.open(newline="") as f:
+            header = next(csv.reader(f), [])
+        if header != fields:
+            raise ValueError(f"{path}: its columns are {','.join(header)}, this version writes {','.join(fields)}; "
+                             "move it aside and run --collect on the run directories to rewrite it")
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fields)
@@ -141,11 +153,15 @@ def read_evals(results: Path) -> list[Run]:
             cells.setdefault((row["task"], row["condition"], int(row["seed"])), {})[int(row["step"])] = row
     runs = []
     for (task, condition, seed), evals in sorted(cells.items()):
-        steps = np.array(sorted(evals))
-        column = lambda name, cast: np.array([cast(evals[s].get(name) or "nan") for s in steps])  # noqa: E731
-        runs.append(Run(path, task, "oracle", condition, seed, int(steps[-1]), FRAME_SKIP, {}, int(steps[-1]),
-                        steps, column("score", float), column("labels", int),
-                        {c: column(f, float) for f, c in EXTRA_FIELDS.items()}))
+        steps = sorted(evals)
+
+        def column(name: str, cast=float) -> np.ndarray:
+            return np.array([cast(evals[s][name] or "nan") for s in steps])
+
+        runs.append(Run(path=path, task=task, teacher="oracle", method=condition, seed=seed, total_frames=steps[-1],
+                        frame_skip=FRAME_SKIP, config={}, last_step=steps[-1], steps=np.array(steps),
+                        scores=column("score"), labels=column("labels", int),
+                        extras={c: column(f) for f, c in EXTRA_FIELDS.items()}))
     return runs
 
 
@@ -232,7 +248,22 @@ def paired(rows, metric, condition, baseline, tasks) -> list[list[float]]:
     return [[a[t][s] - b[t][s] for s in sorted(set(a[t]) & set(b[t]))] for t in tasks]
 
 
+def rescored(rows: list[dict], curves: list[Run], last_k: int) -> list[dict]:
+    """``rows`` with final score and AUC computed from each run's curve with ``last_k`` (rows without a curve
+    keep theirs, and must have been recorded with the same ``last_k``: the default 5)."""
+    by_cell = {(r.task, r.method, r.seed): r for r in curves}
+    out = []
+    for row in rows:
+        run = by_cell.get((row["task"], row["condition"], row["seed"]))
+        out.append(row if run is None else {**row, "final_score": run.final_score(last_k), "auc": run.final_score(None)})
+    return out
+
+
 def write_report(rows: list[dict], out: Path, last_k: int) -> str:
+    """``rl_benchmark.md`` beside ``out`` (the results CSV) from its ``rows`` and curves; returns its text."""
+    check_int("last_k", last_k)
+    curves = read_evals(out)
+    rows = rescored(rows, curves, last_k)
     tasks = sorted({r["task"] for r in rows})
     conditions = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
     lines = ["# RL benchmark", "",
@@ -267,9 +298,8 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
             lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
                          + f" | {_fmt(pooled) if pooled else ''} | {'' if p is None else f'{p:.2f}'} |")
     lines.append("")
-    curves = read_evals(out)
-    lines += label_efficiency(rows, tasks) + reward_seen(curves, last_k) + noise(rows, curves, last_k) + run_time(rows)
-    if evals_path(out).exists():
+    lines += label_efficiency(rows, tasks) + reward_seen(curves, last_k) + spread(rows, curves, last_k) + run_time(rows)
+    if curves:
         lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({CURVES})", "",
                   f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
                   "interval over seeds.", ""]
@@ -281,7 +311,7 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
 def label_efficiency(rows: list[dict], tasks: list[str]) -> list[str]:
     """The report's section: each contribution budget's final score paired with PEBBLE's at 100 labels, and
     the smallest budget that *matches* it: the upper end of the paired 95% interval is at or above 0 (a
-    shortfall is not shown), judged from two seeds on."""
+    shortfall is not shown), judged from :data:`JUDGED_FROM` seeds on."""
     have = {r["condition"] for r in rows}
     budgets = sorted({(r["labels"], r["condition"]) for r in rows if r["condition"] in EFFICIENCY_CONDITIONS})
     if EFFICIENCY_BASELINE not in have or not budgets:
@@ -289,29 +319,34 @@ def label_efficiency(rows: list[dict], tasks: list[str]) -> list[str]:
     lines = ["## Label efficiency", "",
              f"Final score of the contribution loss at each budget minus {EFFICIENCY_BASELINE}'s at 100 labels, paired "
              "by seed. A budget *matches* when the upper end of the 95% interval is at or above 0 (a shortfall is not "
-             "shown); with one seed it is not judged.", "",
+             f"shown), and is *below* otherwise; it is judged from {JUDGED_FROM} seeds on (with two, the bootstrap "
+             "interval is just the two differences).", "",
              "| labels | condition | " + " | ".join(tasks) + " | both tasks |", "|---|---|" + "---|" * (len(tasks) + 1)]
-    smallest: dict[str, int | None] = {t: None for t in [*tasks, "both tasks"]}
-    judged: set[str] = set()
+    verdicts: dict[str, dict[int, str | None]] = {t: {} for t in [*tasks, "both tasks"]}
     for labels, condition in budgets:
         diffs = paired(rows, "final_score", condition, EFFICIENCY_BASELINE, tasks)
         cells = []
         for name, columns in [*((t, [d]) for t, d in zip(tasks, diffs)), ("both tasks", diffs)]:
             ci = _mean_ci(columns)
-            if ci is None:
-                cells.append("")
-                continue
-            if not np.isnan(ci[2]):
-                judged.add(name)
-            matches = not np.isnan(ci[2]) and ci[2] >= 0
-            if matches and smallest[name] is None:
-                smallest[name] = labels
-            cells.append(_fmt(ci) + (" matches" if matches else "" if np.isnan(ci[2]) else " below"))
+            judged = ci is not None and min(len(c) for c in columns) >= JUDGED_FROM
+            verdicts[name][labels] = ("matches" if ci[2] >= 0 else "below") if judged else None
+            cells.append("" if ci is None else _fmt(ci) + (f" {verdicts[name][labels]}" if judged else ""))
         lines.append(f"| {labels} | {condition} | " + " | ".join(cells) + " |")
-    tried = "/".join(str(b) for b, _ in budgets)
-    found = ", ".join(f"{name}: {n if n is not None else f'none of {tried}' if name in judged else 'not judged yet'}"
-                      for name, n in smallest.items())
+    found = ", ".join(f"{name}: {_smallest_match(v)}" for name, v in verdicts.items())
     return lines + ["", f"Smallest budget that matches {EFFICIENCY_BASELINE}'s 100 labels: {found}.", ""]
+
+
+def _smallest_match(verdicts: dict[int, str | None]) -> str:
+    """``{budget: "matches" | "below" | None (not judged)}`` in words: the smallest match, and the smaller
+    budgets not judged yet."""
+    matching = [b for b, v in sorted(verdicts.items()) if v == "matches"]
+    limit = matching[0] if matching else max(verdicts) + 1
+    open_ = [str(b) for b, v in sorted(verdicts.items()) if v is None and b < limit]
+    pending = f" ({'/'.join(open_)} not judged yet)" if open_ else ""
+    if matching:
+        return f"{matching[0]}{pending}"
+    below = [str(b) for b, v in sorted(verdicts.items()) if v == "below"]
+    return f"none of {'/'.join(below)}{pending}" if below else "not judged yet"
 
 
 def reward_seen(curves: list[Run], last_k: int) -> list[str]:
@@ -329,18 +364,22 @@ def reward_seen(curves: list[Run], last_k: int) -> list[str]:
              "standardised over the replay buffer) and SAC's entropy weight alpha (tuned to a target entropy, so "
              "it follows the scale of the reward SAC sees).", "",
              "| task | condition | seeds | true return | learned return | alpha |", "|---|---|---|---|---|---|"]
+    def mean(values: list[np.ndarray]) -> float:  # over seeds, of each run's last last_k evaluations
+        return float(np.nanmean([np.nanmean(v[-last_k:]) for v in values]))
+
     for (task, condition), runs in sorted(cells.items()):
-        mean = lambda values: float(np.nanmean([np.nanmean(v[-last_k:]) for v in values]))  # noqa: E731
         lines.append(f"| {task} | {condition} | {len(runs)} | {1000 * mean([r.scores for r in runs]):.0f} | "
                      f"{mean([r.extras['eval/learned_return'] for r in runs]):.1f} | "
                      f"{mean([r.extras['alpha'] for r in runs]):.4f} |")
     return lines + [""]
 
 
-def noise(rows: list[dict], curves: list[Run], last_k: int) -> list[str]:
-    """The report's section on where the spread comes from: a final score's evaluation noise (the std of a
-    run's last ``last_k`` evaluations over sqrt(last_k), the mean over runs) against the spread of final
-    scores between seeds (their std within each task and condition, the mean over cells of two seeds or more)."""
+def spread(rows: list[dict], curves: list[Run], last_k: int) -> list[str]:
+    """The report's section on where the spread comes from: how much a final score moves within a run (the
+    std of its last ``last_k`` evaluations over the square root of their number, the mean over runs; it
+    holds the evaluation noise and the policy's drift over those steps, so bounds the noise from above)
+    against the spread of final scores between seeds (their std per task and condition, the mean over
+    cells of two seeds or more)."""
     within = [r.scores[-last_k:].std(ddof=1) / np.sqrt(len(r.scores[-last_k:])) for r in curves
               if len(r.scores[-last_k:]) > 1]
     cells: dict[tuple, list[float]] = {}
@@ -349,21 +388,26 @@ def noise(rows: list[dict], curves: list[Run], last_k: int) -> list[str]:
     between = [np.std(v, ddof=1) for v in cells.values() if len(v) > 1]
     if not within or not between:
         return []
-    return ["## Noise", "",
-            f"Evaluation noise of a final score (std of a run's last {last_k} evaluations / sqrt(their number), mean over "
-            f"{len(within)} runs): {np.mean(within):.3f}. Spread between seeds (std of the final scores of one task and "
-            f"condition, mean over {len(between)} cells): {np.mean(between):.3f}.", ""]
+    return ["## Spread within a run and between seeds", "",
+            f"Within a run (std of its last {last_k} evaluations / sqrt(their number), evaluation noise and the "
+            f"policy's drift together; mean over {counted(len(within), 'run')}): {np.mean(within):.3f}. Between seeds "
+            f"(std of the final scores of one task and condition, mean over {counted(len(between), 'cell')}): "
+            f"{np.mean(between):.3f}.", ""]
 
 
 def run_time(rows: list[dict]) -> list[str]:
-    """The report's line on how long the grid took: the runs' own wall minutes, as the grid logged them."""
+    """The report's line on how long the grid takes: the runs' wall minutes as the grid logged them (a
+    resumed run logs its last process only), and the whole sweep's time at their median, two at a time."""
     minutes = [float(r["minutes"]) for r in rows if r.get("minutes") not in (None, "")]
     if not minutes:
         return []
+    tasks, seeds = sweep_grid()
+    cells = len(tasks) * len(CONDITIONS) * len(seeds)
     return ["## Run time", "",
-            f"{len(minutes)} runs timed: {sum(minutes) / 60:.1f} h of run time in all, median {np.median(minutes):.1f} min "
-            f"a run ({min(minutes):.1f}-{max(minutes):.1f}); two at a time that is {sum(minutes) / 120:.1f} h of wall "
-            "time.", ""]
+            f"{counted(len(minutes), 'run')} timed: {sum(minutes) / 60:.1f} h of run time in all, median "
+            f"{np.median(minutes):.1f} min a run ({min(minutes):.1f}-{max(minutes):.1f}; a resumed run counts its last "
+            f"process only). At that median the sweep's {cells} runs take {cells * np.median(minutes) / 120:.1f} h "
+            "two at a time (`--workers 2`).", ""]
 
 
 def plot_benchmark_curves(results: Path, reps: int = 2000) -> Path | None:

@@ -146,18 +146,62 @@ def test_collect_adds_the_finished_runs_of_a_sweep_once(tmp_path):
     assert curves[("pebble", 0)].scores.tolist() == [0.2, 0.4] and curves[("pebble", 0)].steps.tolist() == [100, 200]
 
 
-def test_collect_gives_a_run_with_a_row_but_no_curve_its_curve_and_a_run_recorded_twice_counts_once(tmp_path):
+def test_collect_gives_a_run_with_a_row_but_no_curve_its_curve(tmp_path):
     root, results = tmp_path / "runs", tmp_path / "rl.csv"
     directory = write_run(root / "walker-walk" / "pebble" / "seed0", "walker-walk", {"method": "pebble"}, 0, [0.2, 0.4],
                           total=200)
     rlb.append_rows(results, [rlb.row_of(directory, "pebble", last_k=1)], rlb.FIELDS)  # a row from before the curves
     rlb.main(["--csv", str(results), "--collect", str(root), "--last-k", "1"])
     assert len(rlb.read_rows(results)) == 1
-    assert [(r.method, r.scores.tolist()) for r in rlb.read_evals(results)] == [("pebble", [0.2, 0.4])]
-    # killed between the curve and the row: the next grid records the run again, its curve is not doubled
-    rlb.record_run(results, directory, "pebble", last_k=1)
+    ((method, scores, alpha),) = [(r.method, r.scores.tolist(), r.extras["alpha"].tolist()) for r in rlb.read_evals(results)]
+    assert (method, scores, alpha) == ("pebble", [0.2, 0.4], [0.01, 0.01])
+
+
+def test_a_run_killed_between_its_curve_and_its_row_is_recorded_once(tmp_path):
+    directory = write_run(tmp_path / "run", "walker-walk", {}, 0, [0.2, 0.4], total=200)
+    results = tmp_path / "rl.csv"
+    rlb.append_rows(rlb.evals_path(results), rlb.eval_rows(directory, "pebble"), rlb.EVAL_FIELDS)  # then killed
+    assert rlb.read_rows(results) == []
+    rlb.record_run(results, directory, "pebble", last_k=1)  # the next grid finds the cell missing and records it
+    rlb.record_run(results, directory, "pebble", last_k=1)  # and, were it recorded twice, still one row and curve
+    assert [(r["condition"], r["final_score"]) for r in rlb.read_rows(results)] == [("pebble", 0.4)]
     (curve,) = rlb.read_evals(results)
     assert curve.steps.tolist() == [100, 200] and curve.scores.tolist() == [0.2, 0.4]
+
+
+def test_a_csv_with_other_columns_is_refused_and_kept(tmp_path):
+    evals = tmp_path / "rl_evals.csv"
+    evals.write_text("task,condition,seed,step,labels,score\nwalker-walk,pebble,0,100,0,0.1\n")  # an older version's
+    directory = write_run(tmp_path / "run", "walker-walk", {}, 0, [0.2], total=100)
+    with pytest.raises(ValueError, match="rl_evals.csv: its columns are task,condition,seed,step,labels,score, this "
+                                         "version writes .*learned_return,alpha; move it aside"):
+        rlb.record_run(tmp_path / "rl.csv", directory, "pebble", last_k=1)
+    assert evals.read_text().endswith("0.1\n") and not (tmp_path / "rl.csv").exists()  # nothing written
+
+
+def test_a_curve_without_the_extra_columns_reads_as_nan(tmp_path):
+    directory = tmp_path / "run"
+    directory.mkdir()
+    OmegaConf.save(OmegaConf.create({"method": "pebble", "seed": 0, "env": {"name": "walker-walk"},
+                                     "collector": {"total_frames": 100}, "feedback": {"teacher": "oracle", "max": 100}}),
+                   directory / "config.yaml")
+    (directory / "metrics.csv").write_text("step,eval/score\n100,0.3\n")  # no learned return, no alpha logged
+    rlb.record_run(tmp_path / "rl.csv", directory, "pebble", last_k=1)
+    assert rlb.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,"
+    (curve,) = rlb.read_evals(tmp_path / "rl.csv")
+    assert np.isnan(curve.extras["alpha"]).all() and np.isnan(curve.extras["eval/learned_return"]).all()
+
+
+def test_the_report_scores_the_curves_with_its_own_last_k(tmp_path):
+    results = tmp_path / "rl.csv"
+    for condition in ("pebble", "contribution"):
+        directory = write_run(tmp_path / condition, "walker-walk", {}, 0, [0.1, 0.2, 0.6], total=300)
+        rlb.record_run(results, directory, condition, last_k=1)  # recorded with the last evaluation only
+    text = rlb.write_report(rlb.read_rows(results), results, last_k=2)
+    assert "| pebble | 100 | 0.400 (1 seed) | 0.400 (1 seed) |" in text  # (0.2 + 0.6) / 2, not the row's 0.6
+    assert "| pebble | 100 | 0.300 (1 seed) |" in text  # AUC over all three
+    with pytest.raises(ValueError, match="last_k must be a positive int, got 0"):
+        rlb.write_report(rlb.read_rows(results), results, last_k=0)
 
 
 def test_label_efficiency_finds_the_smallest_budget_whose_paired_interval_reaches_zero(tmp_path):
@@ -169,16 +213,22 @@ def test_label_efficiency_finds_the_smallest_budget_whose_paired_interval_reache
                      "final_score": 0.2, "auc": 0})
         rows.append({"task": "walker-walk", "condition": "contribution", "labels": 100, "seed": s,
                      "final_score": 0.25 + 0.05 * s, "auc": 0})
-    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+
+    def report(keep) -> str:
+        return rlb.write_report([r for r in rows if keep(r)], tmp_path / "rl.csv", last_k=5)
+
+    text = report(lambda r: True)
     assert "| 50 | contribution_50labels | -0.100 [-0.100, -0.100] below | -0.100 [-0.100, -0.100] below |" in text
     line = next(x for x in text.splitlines() if x.startswith("| 100 | contribution |"))
     assert line.count(" matches") == 2 and line.split("|")[3].strip().startswith("0.025 [")
     assert "Smallest budget that matches pebble's 100 labels: walker-walk: 100, both tasks: 100." in text
-    rows = [r for r in rows if r["condition"] != "contribution"]
-    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
-    assert "walker-walk: none of 50, both tasks: none of 50." in text
-    one_seed = [r for r in rows if r["seed"] == 0]
-    assert "walker-walk: not judged yet" in rlb.write_report(one_seed, tmp_path / "rl.csv", last_k=5)
+    assert "walker-walk: none of 50, both tasks: none of 50." in report(lambda r: r["condition"] != "contribution")
+    # contribution on two seeds: an interval of the two differences [-0.05, 0], which would "match"; not judged
+    two = report(lambda r: r["seed"] < (2 if r["condition"] == "contribution" else 3))
+    assert "| 100 | contribution | -0.025 [-0.050, 0.000] |" in two
+    assert "walker-walk: none of 50 (100 not judged yet)" in two
+    assert "walker-walk: not judged yet" in report(lambda r: r["seed"] == 0)
+    assert rlb._smallest_match({50: None, 100: "matches"}) == "100 (50 not judged yet)"
 
 
 def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time(tmp_path):
@@ -191,14 +241,15 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
     assert (tmp_path / rlb.CURVES).stat().st_size > 0
     text = (tmp_path / "rl_benchmark.md").read_text()
     assert f"![mean eval score over seeds against agent steps]({rlb.CURVES})" in text
-    assert "3 runs timed: 0.6 h of run time in all, median 12.0 min a run (10.0-14.0); two at a time that is 0.3 h" in text
+    assert ("3 runs timed: 0.6 h of run time in all, median 12.0 min a run (10.0-14.0; a resumed run counts its last "
+            "process only). At that median the sweep's 60 runs take 6.0 h two at a time") in text
     # every run's evaluations are 0.1, 0.2 (both within the last 5); the two pebble seeds' final scores are equal
     within, between = np.std([0.1, 0.2], ddof=1) / np.sqrt(2), 0.0
     # true return 1000 x mean score, learned return 100 x mean score, alpha: pebble seeds 0.01 and 0.02
     assert "| walker-walk | pebble | 2 | 150 | 15.0 | 0.0150 |" in text
     assert "| walker-walk | contribution | 1 | 150 | 15.0 | 0.0100 |" in text
-    assert (f"(std of a run's last 5 evaluations / sqrt(their number), mean over 3 runs): {within:.3f}. Spread between seeds "
-            f"(std of the final scores of one task and condition, mean over 1 cells): {between:.3f}.") in text
+    assert (f"policy's drift together; mean over 3 runs): {within:.3f}. Between seeds (std of the final scores of one "
+            f"task and condition, mean over 1 cell): {between:.3f}.") in text
 
 
 def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(tmp_path):
