@@ -352,7 +352,8 @@ def _smallest_match(verdicts: dict[int, str | None]) -> str:
 def reward_seen(curves: list[Run], last_k: int) -> list[str]:
     """The report's section on the reward SAC saw: per task and condition, the means over seeds of the last
     ``last_k`` evaluations' true return, learned return (the ensemble's mean reward summed over the episode,
-    before the standardisation of ``reward.standardize``) and SAC's entropy weight alpha."""
+    before the standardisation of ``reward.standardize``) and SAC's entropy weight alpha; and the first
+    evaluation by which every seed had all its labels (the reward model is not trained after its last round)."""
     cells: dict[tuple, list[Run]] = {}
     for r in curves:
         cells.setdefault((r.task, r.method), []).append(r)
@@ -362,15 +363,18 @@ def reward_seen(curves: list[Run], last_k: int) -> list[str]:
              f"Means over seeds of the last {last_k} evaluations: true return (1000 × score), the learned reward's "
              "return over the same episodes (the ensemble's mean; `contribution_standardized`'s SAC saw it "
              "standardised over the replay buffer) and SAC's entropy weight alpha (tuned to a target entropy, so "
-             "it follows the scale of the reward SAC sees).", "",
-             "| task | condition | seeds | true return | learned return | alpha |", "|---|---|---|---|---|---|"]
+             "it follows the scale of the reward SAC sees); *all labels by*: the first evaluation step by which every "
+             "seed had been given all its labels (the reward model is not trained after its last round).", "",
+             "| task | condition | seeds | true return | learned return | alpha | all labels by |",
+             "|---|---|---|---|---|---|---|"]
     def mean(values: list[np.ndarray]) -> float:  # over seeds, of each run's last last_k evaluations
         return float(np.nanmean([np.nanmean(v[-last_k:]) for v in values]))
 
     for (task, condition), runs in sorted(cells.items()):
         lines.append(f"| {task} | {condition} | {len(runs)} | {1000 * mean([r.scores for r in runs]):.0f} | "
                      f"{mean([r.extras['eval/learned_return'] for r in runs]):.1f} | "
-                     f"{mean([r.extras['alpha'] for r in runs]):.4f} |")
+                     f"{mean([r.extras['alpha'] for r in runs]):.4f} | "
+                     f"{max(int(r.steps[np.argmax(r.labels >= r.labels.max())]) for r in runs)} |")
     return lines + [""]
 
 

@@ -72,9 +72,10 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
             HydraConfig.instance().cfg = None
 
 
-def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores, *, total=500, alpha=0.01) -> Path:
+def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores, *, total=500, alpha=0.01,
+              labels=None) -> Path:
     """A finished run as the recipe leaves it: evaluations every 100 steps with ``scores``, the learned
-    return 100 × score and SAC's ``alpha``."""
+    return 100 × score, SAC's ``alpha`` and, if given, the ``labels`` logged so far."""
     directory.mkdir(parents=True)
     cfg = {"method": "annopref", "seed": seed, "env": {"name": task, "frame_skip": 4}, "collector": {"total_frames": total},
            "feedback": {"teacher": "oracle", "max": 100}, **condition_cfg}
@@ -82,8 +83,8 @@ def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores
     with (directory / "metrics.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, CSV_FIELDS)
         writer.writeheader()
-        writer.writerows({"step": 100 * (i + 1), "eval/score": s, "eval/learned_return": 100 * s, "alpha": alpha}
-                         for i, s in enumerate(scores))
+        writer.writerows({"step": 100 * (i + 1), "eval/score": s, "eval/learned_return": 100 * s, "alpha": alpha,
+                          **({"feedback/labels": labels[i]} if labels else {})} for i, s in enumerate(scores))
     return directory
 
 
@@ -233,9 +234,10 @@ def test_label_efficiency_finds_the_smallest_budget_whose_paired_interval_reache
 
 def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time(tmp_path):
     root, results = tmp_path / "runs", tmp_path / "rl.csv"
-    for condition, seed, minutes in (("pebble", 0, 10.0), ("pebble", 1, 14.0), ("contribution", 0, 12.0)):
+    for condition, seed, minutes, labels in (("pebble", 0, 10.0, [20, 40]), ("pebble", 1, 14.0, [40, 40]),
+                                             ("contribution", 0, 12.0, None)):
         directory = write_run(root / "walker-walk" / condition / f"seed{seed}", "walker-walk", {}, seed, [0.1, 0.2],
-                              total=200, alpha=0.01 * (seed + 1))
+                              total=200, alpha=0.01 * (seed + 1), labels=labels)
         rlb.record_run(results, directory, condition, last_k=1, minutes=minutes)
     assert rlb.main(["--csv", str(results), "--report"]) is None
     assert (tmp_path / rlb.CURVES).stat().st_size > 0
@@ -246,8 +248,9 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
     # every run's evaluations are 0.1, 0.2 (both within the last 5); the two pebble seeds' final scores are equal
     within, between = np.std([0.1, 0.2], ddof=1) / np.sqrt(2), 0.0
     # true return 1000 x mean score, learned return 100 x mean score, alpha: pebble seeds 0.01 and 0.02
-    assert "| walker-walk | pebble | 2 | 150 | 15.0 | 0.0150 |" in text
-    assert "| walker-walk | contribution | 1 | 150 | 15.0 | 0.0100 |" in text
+    # all labels by: seed 0 had its 40 at step 200, seed 1 at 100; with none logged, 0 labels from the first
+    assert "| walker-walk | pebble | 2 | 150 | 15.0 | 0.0150 | 200 |" in text
+    assert "| walker-walk | contribution | 1 | 150 | 15.0 | 0.0100 | 100 |" in text
     assert (f"policy's drift together; mean over 3 runs): {within:.3f}. Between seeds (std of the final scores of one "
             f"task and condition, mean over 1 cell): {between:.3f}.") in text
 
