@@ -231,6 +231,16 @@ def _fmt(ci) -> str:
     return f"{ci[0]:.3f} [{ci[1]:.3f}, {ci[2]:.3f}]"
 
 
+def _pooled(columns: list[list[float]]) -> str:
+    """The both-tasks cell: :func:`_mean_ci` over the seed count every task has, named when a task has more
+    (so the cell is not read as the per-task cells' mean)."""
+    ci = _mean_ci(columns)
+    if ci is None:
+        return ""
+    n = min(len(c) for c in columns)
+    return _fmt(ci) + (f" ({n} seeds per task)" if n > 1 and max(len(c) for c in columns) > n else "")
+
+
 def _mean_ci(columns: list[list[float]]) -> tuple[float, float, float] | None:
     """Mean and stratified-bootstrap 95% interval over ``[seeds, tasks]`` (the same seed count per task);
     with one seed the mean and no interval (NaN bounds), with none ``None``."""
@@ -277,9 +287,8 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
         for c in conditions:
             per_task = _scores(rows, metric, c, tasks)
             cells = [_fmt(ci) if (ci := _mean_ci([list(per_task[t].values())])) else "" for t in tasks]
-            pooled = _mean_ci([list(per_task[t].values()) for t in tasks])
             labels = sorted({r["labels"] for r in rows if r["condition"] == c})
-            lines.append(f"| {c} | {', '.join(map(str, labels))} | " + " | ".join(cells) + f" | {_fmt(pooled) if pooled else ''} |")
+            lines.append(f"| {c} | {', '.join(map(str, labels))} | " + " | ".join(cells) + f" | {_pooled([list(per_task[t].values()) for t in tasks])} |")
         lines.append("")
     lines += ["## Paired differences (by seed) and P(improvement)", "",
               "| comparison | metric | " + " | ".join(tasks) + " | both tasks | P(improvement) |",
@@ -290,13 +299,12 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
         for metric in ("final_score", "auc"):
             diffs = paired(rows, metric, condition, baseline, tasks)
             cells = [_fmt(ci) if (ci := _mean_ci([d])) else "" for d in diffs]
-            pooled = _mean_ci(diffs)
             a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
             n = min(min(len(a[t]), len(b[t])) for t in tasks)
             p = (probability_of_improvement(np.array([list(a[t].values())[:n] for t in tasks]).T,
                                             np.array([list(b[t].values())[:n] for t in tasks]).T) if n else None)
             lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
-                         + f" | {_fmt(pooled) if pooled else ''} | {'' if p is None else f'{p:.2f}'} |")
+                         + f" | {_pooled(diffs)} | {'' if p is None else f'{p:.2f}'} |")
     lines.append("")
     lines += label_efficiency(rows, tasks) + reward_seen(curves, last_k) + spread(rows, curves, last_k) + run_time(rows)
     if curves:

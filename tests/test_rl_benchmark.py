@@ -298,3 +298,15 @@ def test_analyze_names_a_methods_budgets_apart_when_they_differ(tmp_path):
                   {"reward": {"explanation": "contribution"}, "feedback": {"teacher": "oracle", "max": budget}}, 0, [0.2])
     runs, _ = analyze.find_runs([tmp_path])
     assert sorted(r.method for r in runs) == ["annopref-contribution (100 labels)", "annopref-contribution (50 labels)"]
+
+
+def test_a_pooled_cell_over_fewer_seeds_than_a_task_has_says_so(tmp_path):
+    rows = [{"task": t, "condition": "pebble", "labels": 100, "seed": s, "final_score": 0.1 * (s + 1), "auc": 0.1}
+            for t, seeds in (("walker-walk", 3), ("cheetah-run", 2)) for s in range(seeds)]
+    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    line = next(x for x in text.splitlines() if x.startswith("| pebble | 100 |"))
+    # both tasks: seeds 0 and 1 of each, mean 0.15, while walker-walk's own cell has its three seeds (0.2)
+    assert line.split("|")[4].strip().startswith("0.200 [") and line.split("|")[5].strip().startswith("0.150 [")
+    assert line.endswith("(2 seeds per task) |")
+    assert ("| pebble | 100 | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] (2 seeds per task) |"
+            in text)  # the AUC table: the same rule
