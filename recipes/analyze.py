@@ -144,6 +144,7 @@ def read_metrics(path: Path, run: Run) -> None:
     header = lines[0]
     col = {name: header.index(name) for name in ("step", "eval/score", "feedback/labels") if name in header}
     extras = [name for name in EVAL_EXTRAS if name in header]
+    extra_cols = [header.index(name) for name in extras]
     rows: list[tuple[int, float, float, tuple[float, ...]]] = []
     for number, line in enumerate(lines[1:], start=2):
         try:
@@ -152,7 +153,7 @@ def read_metrics(path: Path, run: Run) -> None:
             step = int(float(line[col["step"]]))
             score = _number(line[col["eval/score"]])
             labels = _number(line[col["feedback/labels"]]) if "feedback/labels" in col else math.nan
-            extra = tuple(_number(line[header.index(name)]) for name in extras)
+            extra = tuple(_number(line[i]) for i in extra_cols)
             if math.isinf(score):
                 raise ValueError(f"eval/score is {score}")
         except ValueError as err:

@@ -76,9 +76,9 @@ def run_dir(runs: Path, task: str, condition: str, seed: int) -> Path:
     return runs / task / condition / f"seed{seed}"
 
 
-def row_of(directory: Path, condition: str, last_k: int, minutes: float | None = None) -> dict:
-    """The CSV row of a finished run in ``directory``; raises :class:`AnalysisError` if it is not finished."""
-    run = load_run(directory)
+def row_of(run: Run, condition: str, last_k: int, minutes: float | None = None) -> dict:
+    """The CSV row of a finished run (:func:`analyze.load_run`); raises :class:`AnalysisError` if it is not finished."""
+    directory = run.path
     if not run.finished or len(run.scores) == 0:
         raise AnalysisError(f"{directory}: not finished (step {run.last_step} of {run.total_frames})")
     return {"task": run.task, "condition": condition, "labels": int(run.config["feedback.max"]) if run.method != "sac" else 0,
@@ -124,19 +124,18 @@ def evals_path(results: Path) -> Path:
     return results.with_name(f"{results.stem}_evals.csv")
 
 
-def eval_rows(directory: Path, condition: str) -> list[dict]:
-    """A run's evaluations as rows of the curves CSV: step, labels given by then, true score."""
-    run = load_run(directory)
+def eval_rows(run: Run, condition: str) -> list[dict]:
+    """A run's evaluations as rows of the curves CSV: step, labels given by then, true score, the extras."""
     extras = {field: run.extras.get(column, np.full(len(run.steps), np.nan)) for field, column in EXTRA_FIELDS.items()}
     return [{"task": run.task, "condition": condition, "seed": run.seed, "step": int(step), "labels": int(labels),
              "score": round(float(score), 6), **{f: "" if np.isnan(v[i]) else round(float(v[i]), 6) for f, v in extras.items()}}
             for i, (step, score, labels) in enumerate(zip(run.steps, run.scores, run.labels))]
 
 
-def record_run(results: Path, directory: Path, condition: str, last_k: int, minutes: float | None = None) -> dict:
+def record_run(results: Path, run: Run, condition: str, last_k: int, minutes: float | None = None) -> dict:
     """Appends a finished run's row to ``results`` and its evaluations to :func:`evals_path`; returns the row."""
-    row = row_of(directory, condition, last_k, minutes)
-    append_rows(evals_path(results), eval_rows(directory, condition), EVAL_FIELDS)
+    row = row_of(run, condition, last_k, minutes)
+    append_rows(evals_path(results), eval_rows(run, condition), EVAL_FIELDS)
     append_rows(results, [row], FIELDS)
     return row
 
@@ -194,7 +193,8 @@ def run_grid(args) -> None:
             if code != 0:
                 print(f"{prefix}: failed (exit {code}), see {log}", flush=True)
                 continue
-            row = record_run(args.csv, run_dir(args.runs, task, condition, seed), condition, args.last_k, minutes)
+            row = record_run(args.csv, load_run(run_dir(args.runs, task, condition, seed)), condition, args.last_k,
+                             minutes)
             print(f"{prefix}: final score {row['final_score']:.3f}, AUC {row['auc']:.3f} ({minutes:.1f} min)", flush=True)
 
 
@@ -207,16 +207,17 @@ def collect(args) -> None:
         directory = config.parent
         condition = directory.parent.name
         try:
-            row = row_of(directory, condition, args.last_k)
+            run = load_run(directory)
+            row = row_of(run, condition, args.last_k)
         except AnalysisError as err:
             print(f"skipped: {err}")
             continue
         cell = (row["task"], condition, row["seed"])
         if cell not in done:
-            record_run(args.csv, directory, condition, args.last_k)
+            record_run(args.csv, run, condition, args.last_k)
             print(f"added {directory}")
         elif cell not in curves:
-            append_rows(evals_path(args.csv), eval_rows(directory, condition), EVAL_FIELDS)
+            append_rows(evals_path(args.csv), eval_rows(run, condition), EVAL_FIELDS)
             print(f"added the curve of {directory}")
 
 
@@ -365,7 +366,7 @@ def reward_seen(curves: list[Run], last_k: int) -> list[str]:
     cells: dict[tuple, list[Run]] = {}
     for r in curves:
         cells.setdefault((r.task, r.method), []).append(r)
-    if not any(np.isfinite(r.extras.get("alpha", [np.nan])).any() for r in curves):
+    if not any(np.isfinite(r.extras["alpha"]).any() for r in curves):
         return []
     lines = ["## The reward SAC saw", "",
              f"Means over seeds of the last {last_k} evaluations: true return (1000 × score), the learned reward's "

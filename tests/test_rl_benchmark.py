@@ -91,13 +91,13 @@ def write_run(directory: Path, task: str, condition_cfg: dict, seed: int, scores
 def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
     directory = write_run(tmp_path / "walker-walk" / "contribution" / "seed2", "walker-walk", {}, 2,
                           [0.1, 0.2, 0.3, 0.4, 0.6])
-    row = rlb.row_of(directory, "contribution", last_k=2, minutes=3.25)
+    row = rlb.row_of(analyze.load_run(directory), "contribution", last_k=2, minutes=3.25)
     assert row == {"task": "walker-walk", "condition": "contribution", "labels": 100, "seed": 2,
                    "final_score": pytest.approx(0.5), "auc": pytest.approx(0.32), "steps": 500, "minutes": 3.2,
                    "run_dir": str(directory)}
     unfinished = write_run(tmp_path / "other", "walker-walk", {}, 0, [0.1], total=1000)
     with pytest.raises(analyze.AnalysisError, match="not finished \\(step 100 of 1000\\)"):
-        rlb.row_of(unfinished, "contribution", last_k=2)
+        rlb.row_of(analyze.load_run(unfinished), "contribution", last_k=2)
 
 
 def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run_ends(tmp_path, monkeypatch):
@@ -151,7 +151,7 @@ def test_collect_gives_a_run_with_a_row_but_no_curve_its_curve(tmp_path):
     root, results = tmp_path / "runs", tmp_path / "rl.csv"
     directory = write_run(root / "walker-walk" / "pebble" / "seed0", "walker-walk", {"method": "pebble"}, 0, [0.2, 0.4],
                           total=200)
-    rlb.append_rows(results, [rlb.row_of(directory, "pebble", last_k=1)], rlb.FIELDS)  # a row from before the curves
+    rlb.append_rows(results, [rlb.row_of(analyze.load_run(directory), "pebble", last_k=1)], rlb.FIELDS)  # a row from before the curves
     rlb.main(["--csv", str(results), "--collect", str(root), "--last-k", "1"])
     assert len(rlb.read_rows(results)) == 1
     ((method, scores, alpha),) = [(r.method, r.scores.tolist(), r.extras["alpha"].tolist()) for r in rlb.read_evals(results)]
@@ -161,10 +161,10 @@ def test_collect_gives_a_run_with_a_row_but_no_curve_its_curve(tmp_path):
 def test_a_run_killed_between_its_curve_and_its_row_is_recorded_once(tmp_path):
     directory = write_run(tmp_path / "run", "walker-walk", {}, 0, [0.2, 0.4], total=200)
     results = tmp_path / "rl.csv"
-    rlb.append_rows(rlb.evals_path(results), rlb.eval_rows(directory, "pebble"), rlb.EVAL_FIELDS)  # then killed
+    rlb.append_rows(rlb.evals_path(results), rlb.eval_rows(analyze.load_run(directory), "pebble"), rlb.EVAL_FIELDS)  # then killed
     assert rlb.read_rows(results) == []
-    rlb.record_run(results, directory, "pebble", last_k=1)  # the next grid finds the cell missing and records it
-    rlb.record_run(results, directory, "pebble", last_k=1)  # and, were it recorded twice, still one row and curve
+    rlb.record_run(results, analyze.load_run(directory), "pebble", last_k=1)  # the next grid finds the cell missing and records it
+    rlb.record_run(results, analyze.load_run(directory), "pebble", last_k=1)  # and, were it recorded twice, still one row and curve
     assert [(r["condition"], r["final_score"]) for r in rlb.read_rows(results)] == [("pebble", 0.4)]
     (curve,) = rlb.read_evals(results)
     assert curve.steps.tolist() == [100, 200] and curve.scores.tolist() == [0.2, 0.4]
@@ -176,7 +176,7 @@ def test_a_csv_with_other_columns_is_refused_and_kept(tmp_path):
     directory = write_run(tmp_path / "run", "walker-walk", {}, 0, [0.2], total=100)
     with pytest.raises(ValueError, match="rl_evals.csv: its columns are task,condition,seed,step,labels,score, this "
                                          "version writes .*learned_return,alpha; move it aside"):
-        rlb.record_run(tmp_path / "rl.csv", directory, "pebble", last_k=1)
+        rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
     assert evals.read_text().endswith("0.1\n") and not (tmp_path / "rl.csv").exists()  # nothing written
 
 
@@ -187,7 +187,7 @@ def test_a_curve_without_the_extra_columns_reads_as_nan(tmp_path):
                                      "collector": {"total_frames": 100}, "feedback": {"teacher": "oracle", "max": 100}}),
                    directory / "config.yaml")
     (directory / "metrics.csv").write_text("step,eval/score\n100,0.3\n")  # no learned return, no alpha logged
-    rlb.record_run(tmp_path / "rl.csv", directory, "pebble", last_k=1)
+    rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
     assert rlb.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,"
     (curve,) = rlb.read_evals(tmp_path / "rl.csv")
     assert np.isnan(curve.extras["alpha"]).all() and np.isnan(curve.extras["eval/learned_return"]).all()
@@ -197,7 +197,7 @@ def test_the_report_scores_the_curves_with_its_own_last_k(tmp_path):
     results = tmp_path / "rl.csv"
     for condition in ("pebble", "contribution"):
         directory = write_run(tmp_path / condition, "walker-walk", {}, 0, [0.1, 0.2, 0.6], total=300)
-        rlb.record_run(results, directory, condition, last_k=1)  # recorded with the last evaluation only
+        rlb.record_run(results, analyze.load_run(directory), condition, last_k=1)  # recorded with the last evaluation only
     text = rlb.write_report(rlb.read_rows(results), results, last_k=2)
     assert "| pebble | 100 | 0.400 (1 seed) | 0.400 (1 seed) |" in text  # (0.2 + 0.6) / 2, not the row's 0.6
     assert "| pebble | 100 | 0.300 (1 seed) |" in text  # AUC over all three
@@ -238,7 +238,7 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
                                              ("contribution", 0, 12.0, None)):
         directory = write_run(root / "walker-walk" / condition / f"seed{seed}", "walker-walk", {}, seed, [0.1, 0.2],
                               total=200, alpha=0.01 * (seed + 1), labels=labels)
-        rlb.record_run(results, directory, condition, last_k=1, minutes=minutes)
+        rlb.record_run(results, analyze.load_run(directory), condition, last_k=1, minutes=minutes)
     assert rlb.main(["--csv", str(results), "--report"]) is None
     assert (tmp_path / rlb.CURVES).stat().st_size > 0
     text = (tmp_path / "rl_benchmark.md").read_text()
