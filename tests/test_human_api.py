@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -332,8 +333,30 @@ def test_token_and_host_checks(published):
         assert c.post(f"/api/queries/{qids[0]}/label?token=s3cret", json={"preference": "left"}).status_code == 201
     local = create_app(queue, renderer=FakeRenderer(), prerender=0)
     with TestClient(local) as c:
-        assert c.get("/api/status", headers={"Host": "evil.example"}).status_code == 400
         assert c.get("/api/status", headers={"Host": "127.0.0.1:8765"}).status_code == 200
+
+
+def test_host_guard(published):
+    """Only the named hosts (a port is ignored; '*.domain' matches its subdomains) reach the app;
+    any other gets the app's JSON error naming the Host, before the token is even looked at."""
+    queue, _ = published
+    app = create_app(queue, renderer=FakeRenderer(), prerender=0, token="t0k",
+                     allowed_hosts=["localhost", "[::1]", "*.lab.example", "Labelling.Example"])
+    with TestClient(app) as c:
+        for host, status in [("localhost", 200), ("LOCALHOST:8765", 200), ("[::1]:8765", 200), ("[::1]", 200),
+                             ("a.lab.example", 200), ("b.a.lab.example:80", 200), ("labelling.example", 200),
+                             ("lab.example", 400), ("evil.example", 400), ("localhost.evil.example", 400),
+                             ("[::2]:8765", 400), ("[::1", 400), ("", 400), ("evil-lab.example", 400)]:
+            r = c.get("/api/status?token=t0k", headers={"Host": host})
+            assert r.status_code == status, host
+            if status == 400:
+                assert f"Host {host!r} is not served here" in error_of(r) and "--allowed-host" in error_of(r)
+        assert c.get("/api/status", headers={"Host": "evil.example"}).status_code == 400  # host before token
+    with TestClient(create_app(queue, renderer=FakeRenderer(), prerender=0, allowed_hosts=["*"])) as c:
+        assert c.get("/api/status", headers={"Host": "anything.example"}).status_code == 200
+    for bad in ["lab*.example", "*lab.example", "", "a.*"]:
+        with pytest.raises(ValueError, match=re.escape(f"allowed_hosts: {bad!r} is not a host name")):
+            create_app(queue, renderer=FakeRenderer(), prerender=0, allowed_hosts=[bad])
 
 
 def test_cli_refuses_public_bind_without_token(tmp_path):

@@ -313,6 +313,14 @@ def test_cli_allow_no_token_warns_and_keeps_the_host_guard(tmp_path, monkeypatch
             assert c.get("/api/status", headers={"Host": host}).status_code == status, host
 
 
+def test_cli_refuses_a_malformed_allowed_host(tmp_path, capsys):
+    from torchrl_annopref.human.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main([str(tmp_path), "--allowed-host", "lab*.example", "--renderer", "tests.test_human_api:FakeRenderer"])
+    assert "--allowed-host 'lab*.example' is not a host name, '*.domain' or '*'" in capsys.readouterr().err
+
+
 def test_cli_loopback_url_and_token(tmp_path, monkeypatch, capsys):
     err, app, port = run_cli(monkeypatch, capsys, str(tmp_path), "--token", "t0k")
     assert err.strip().endswith(f"at http://localhost:{port}/?token=t0k") and "WARNING" not in err

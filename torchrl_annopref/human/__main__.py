@@ -122,8 +122,11 @@ def main(argv=None) -> int:
     allowed = list(LOCAL_HOSTS)
     allowed += _machine_names() if wildcard else [_host_name(args.host)]
     allowed += args.allowed_host
-    app = create_app(args.run_dir, renderer=renderer, token=args.token, prerender=args.prerender,
-                     allowed_hosts=sorted(set(allowed)))
+    try:
+        app = create_app(args.run_dir, renderer=renderer, token=args.token, prerender=args.prerender,
+                         allowed_hosts=sorted(set(allowed)))
+    except ValueError as err:  # a malformed --allowed-host
+        p.error(str(err).replace("allowed_hosts:", "--allowed-host"))
     _raise_fd_limit()
     config = server_config(app, host=args.host, port=args.port, request_timeout=args.request_timeout,
                            max_connections=args.max_connections)

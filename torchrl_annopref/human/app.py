@@ -47,7 +47,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, StrictBool, StrictFloat, StrictStr, field_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from torchrl_annopref._utils import check_int, check_number
 from torchrl_annopref.human.queue import QUERY_ID_RE, QueryConflict, QueryQueue, parse_preference
@@ -99,12 +98,34 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": {"status": status, "message": message}}, status_code=status)
 
 
-class _Guard:
-    """ASGI middleware, before any route runs: security headers on every response, the access token,
-    same-origin JSON for state-changing requests, and the request body size."""
+def _host_of(header: str) -> str:
+    """The host name of a ``Host`` header, lower-case, without its port (IPv6 keeps its brackets)."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[:header.find("]") + 1] if "]" in header else ""
+    return header.split(":")[0]
 
-    def __init__(self, app, *, token: str | None, max_body: int):
-        self.app, self.token, self.max_body = app, token, max_body
+
+def _check_host_patterns(patterns: list[str]) -> list[str]:
+    """``patterns`` lower-cased, or ValueError naming the first that is not a name, ``*.domain`` or ``*``."""
+    for pattern in patterns:
+        if not isinstance(pattern, str) or not pattern or "*" in pattern[1:] or (
+                pattern.startswith("*") and pattern != "*" and not pattern.startswith("*.")):
+            raise ValueError(f"allowed_hosts: {pattern!r} is not a host name, '*.domain' or '*'.")
+    return [p.lower() for p in patterns]
+
+
+def _host_allowed(host: str, patterns: list[str]) -> bool:
+    return any(p == "*" or host == p or (p.startswith("*.") and host.endswith(p[1:])) for p in patterns)
+
+
+class _Guard:
+    """ASGI middleware, before any route runs: security headers on every response, the ``Host``
+    header (against DNS rebinding), the access token, same-origin JSON for state-changing
+    requests, and the request body size."""
+
+    def __init__(self, app, *, token: str | None, max_body: int, allowed_hosts: list[str]):
+        self.app, self.token, self.max_body, self.allowed_hosts = app, token, max_body, allowed_hosts
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -121,6 +142,11 @@ class _Guard:
 
     async def _guarded(self, scope, receive, send):
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        host = _host_of(headers.get("host", ""))
+        if not _host_allowed(host, self.allowed_hosts):
+            return await _error(400, f"Host {headers.get('host', '')!r} is not served here (accepted: "
+                                     f"{', '.join(self.allowed_hosts)}); start the app with --allowed-host "
+                                     f"NAME to accept another name.")(scope, receive, send)
         # The page shell and its script/style are the same for everyone and hold no data;
         # everything under /api/ (queries, frames, labels) needs the token.
         public = scope["path"] == "/" or scope["path"].startswith("/static/")
@@ -239,10 +265,8 @@ def create_app(
                   lifespan=lifespan)
     app.state.queue, app.state.frames = queue, frames
 
-    if allowed_hosts is None:
-        allowed_hosts = LOCAL_HOSTS
-    app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts)
-    app.add_middleware(_Guard, token=token, max_body=max_body)
+    allowed_hosts = _check_host_patterns(LOCAL_HOSTS if allowed_hosts is None else list(allowed_hosts))
+    app.add_middleware(_Guard, token=token, max_body=max_body, allowed_hosts=allowed_hosts)
 
     @app.exception_handler(ApiError)
     async def _api_error(request, err: ApiError):
