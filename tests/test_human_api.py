@@ -1,5 +1,6 @@
 """The labelling app without a browser: queue, storage, every endpoint and its bad inputs."""
 
+import itertools
 import json
 import os
 import re
@@ -186,6 +187,29 @@ def test_status_next_and_query(client, published):
     assert q["env_name"] == "walker-walk" and nxt["status"]["total"] == 3
     assert client.get(f"/api/next?after={qids[0]}").json()["query"]["id"] == qids[1]
     assert client.get(f"/api/queries/{qids[2]}").json()["index"] == 3
+
+
+def test_next_pending_passes_by_and_wraps_round(tmp_path):
+    """next_pending against the rule written out over the full pending list, for every label state
+    of six queries and every ``after``."""
+    queue = QueryQueue(tmp_path, env_name="walker-walk")
+    qids = queue.publish(make_pending(6))
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        for qid in [q for q in qids if queue.label(q) is None and rng.random() < 0.3]:
+            queue.add_label(qid, "left", labeller="a")
+        pending = [q for q in qids if queue.label(q) is None]
+        assert queue.pending_ids() == pending and queue.pending_ids(limit=2) == pending[:2]
+        for after in itertools.chain([None, "f" * 32], qids):
+            if after in pending:
+                i = pending.index(after)
+                expected = (pending[i + 1:] + pending[:i + 1])[0]
+            else:
+                expected = pending[0] if pending else None
+            assert queue.next_pending(after) == expected, (after, pending)
+        if not pending:
+            break
+    assert queue.next_pending() is None and queue.pending_ids() == []
 
 
 def test_frames_rendered_once_and_cached_on_disk(client, published, run_dir):

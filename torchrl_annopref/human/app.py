@@ -328,15 +328,11 @@ def create_app(
 
     @app.get("/api/next")
     def next_query(after: str | None = None):
-        pending = queue.pending_ids()
-        if after is not None and after in pending and len(pending) > 1:
-            # "after" lets a tab move past a query it is showing without answering it
-            i = pending.index(after)
-            pending = pending[i + 1:] + pending[:i]
+        qid = queue.next_pending(after)  # "after" lets a tab move past a query without answering it
         counts = queue.counts()
-        if not pending:
+        if qid is None:
             return {"query": None, "status": counts}
-        query = queue.get(pending[0])
+        query = queue.get(qid)
         frames.request(query["qid"])
         return {"query": _describe(query), "status": counts}
 

@@ -155,7 +155,7 @@ class QueryQueue:
             is, since the app, another process, reads them (docs/keys.md).
 
     Trainer side: :meth:`publish`, :meth:`consume`, :meth:`counts`.
-    App side: :meth:`pending_ids`, :meth:`get`, :meth:`add_label`, :meth:`undo_last`.
+    App side: :meth:`next_pending`, :meth:`pending_ids`, :meth:`get`, :meth:`add_label`, :meth:`undo_last`.
     """
 
     def __init__(
@@ -335,13 +335,29 @@ class QueryQueue:
         return out
 
     # -- app side --------------------------------------------------------------------
-    def pending_ids(self) -> list[str]:
-        """Unlabelled queries, oldest first."""
+    _PENDING = "FROM queries q LEFT JOIN labels l ON l.qid = q.qid WHERE l.qid IS NULL"  # unlabelled queries
+
+    def pending_ids(self, limit: int | None = None) -> list[str]:
+        """Unlabelled queries, oldest first (the ``limit`` oldest when given)."""
         with self._connect() as conn:
-            rows = conn.execute(
-                "SELECT q.qid FROM queries q LEFT JOIN labels l ON l.qid = q.qid WHERE l.qid IS NULL ORDER BY q.seq"
-            ).fetchall()
+            rows = conn.execute(f"SELECT q.qid {self._PENDING} ORDER BY q.seq LIMIT ?",
+                                (-1 if limit is None else limit,)).fetchall()  # LIMIT -1: no limit
         return [r[0] for r in rows]
+
+    def next_pending(self, after: str | None = None) -> str | None:
+        """The oldest unlabelled query, or None; with ``after`` (a pending query's id) the next
+        pending one published after it, wrapping round to the oldest: a labeller can pass a
+        query by without answering it. An ``after`` that is not pending is ignored."""
+        with self._connect() as conn:
+            seq = conn.execute(f"SELECT q.seq {self._PENDING} AND q.qid = ?", (after,)).fetchone() \
+                if after is not None else None
+            row = None
+            if seq is not None:
+                row = conn.execute(f"SELECT q.qid {self._PENDING} AND q.seq > ? ORDER BY q.seq LIMIT 1",
+                                   seq).fetchone()
+            if row is None:
+                row = conn.execute(f"SELECT q.qid {self._PENDING} ORDER BY q.seq LIMIT 1").fetchone()
+        return None if row is None else row[0]
 
     def get(self, qid: str) -> dict | None:
         """``{"qid", "index", "length", "render", "data", "label"}`` of one query, or None if unknown."""

@@ -229,7 +229,7 @@ class FrameCache:
                 if not self.is_done(qid) and qid not in self._errors:
                     return qid
         if self.prerender > 0:
-            for qid in self.queue.pending_ids()[: self.prerender]:
+            for qid in self.queue.pending_ids(limit=self.prerender):
                 if not self.is_done(qid) and qid not in self._errors:
                     return qid
         return None
