@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import shutil
 import uuid
@@ -30,12 +31,14 @@ def make_replay_buffer(cfg, device=None) -> ReplayBuffer:
 
 
 # A run's replay buffer is saved to a new folder under run_dir/replay_buffer each time, and the
-# checkpoint names the folder: replacing the checkpoint commits the pair, so a run killed while
-# saving resumes from the previous checkpoint and its intact buffer. Both are fsynced before the
-# checkpoint is replaced, so a power cut cannot leave a checkpoint naming bytes that never reached
-# the disk (tests/test_fault_injection.py kills the save at each of its file operations).
-def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> str:
-    """Writes ``replay_buffer`` to a new folder under ``run_dir/replay_buffer``; returns its name."""
+# checkpoint names the folder and the SHA-256 of each of its files: replacing the checkpoint commits
+# the pair, so a run killed while saving resumes from the previous checkpoint and its intact buffer,
+# and a file changed on disk afterwards is refused on resume instead of trained on. Both are fsynced
+# before the checkpoint is replaced, so a power cut cannot leave a checkpoint naming bytes that never
+# reached the disk (tests/test_fault_injection.py kills the save at each of its file operations).
+def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> tuple[str, dict[str, str]]:
+    """Writes ``replay_buffer`` to a new folder under ``run_dir/replay_buffer``; returns its name and
+    ``{file: sha256}`` of what it wrote (paths relative to the folder)."""
     root = Path(run_dir) / "replay_buffer"
     root.mkdir(parents=True, exist_ok=True)
     folder = root / f"save-{uuid.uuid4().hex[:12]}"
@@ -47,7 +50,15 @@ def save_replay_buffer(replay_buffer: ReplayBuffer, run_dir: Path) -> str:
         replay_buffer.dumps(folder)
     fsync_tree(folder)
     fsync_folder(root)
-    return folder.name
+    return folder.name, _digests(folder)
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    digests = {}
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        with open(path, "rb") as f:
+            digests[path.relative_to(folder).as_posix()] = hashlib.file_digest(f, "sha256").hexdigest()
+    return digests
 
 
 def remove_replay_buffers_except(run_dir: Path, keep: str) -> None:
@@ -63,13 +74,24 @@ def remove_replay_buffers_except(run_dir: Path, keep: str) -> None:
 
 def load_replay_buffer(cfg, run_dir: Path, checkpoint: dict, replay_buffer: ReplayBuffer | None = None) -> ReplayBuffer:
     """The replay buffer saved with ``checkpoint`` (a ``run_dir/checkpoint.pt`` of the recipe), loaded into
-    ``replay_buffer`` (default: a new one from ``cfg``)."""
-    folder = checkpoint.get("replay_buffer")
-    if folder is None:
+    ``replay_buffer`` (default: a new one from ``cfg``) after each of its files is checked against the
+    SHA-256 the checkpoint holds (a checkpoint written before it held them loads unchecked)."""
+    name = checkpoint.get("replay_buffer")
+    if name is None:
         raise ValueError(f"the checkpoint of {run_dir} names no replay buffer: it was written before checkpoints "
                          "named their replay folder, so the run can be neither resumed nor exported.")
+    folder = Path(run_dir) / "replay_buffer" / name
+    expected = checkpoint.get("replay_digests")
+    if expected is not None:
+        found = _digests(folder) if folder.is_dir() else {}
+        damaged = [f"{file} ({'missing' if file not in found else 'changed since it was written'})"
+                   for file, digest in expected.items() if found.get(file) != digest]
+        if damaged:
+            raise ValueError(f"the replay buffer {folder} does not match the SHA-256 its checkpoint holds: "
+                             f"{', '.join(damaged)}. Nothing was loaded or changed: restore the folder, or start "
+                             "the run again in a new run_dir.")
     replay_buffer = make_replay_buffer(cfg) if replay_buffer is None else replay_buffer
-    replay_buffer.loads(Path(run_dir) / "replay_buffer" / folder)
+    replay_buffer.loads(folder)
     return replay_buffer
 
 
@@ -95,6 +117,7 @@ class Checkpointer:
         self.run_dir = Path(run_dir)
         self.path = self.run_dir / "checkpoint.pt"
         self.saved_replay: str | None = None
+        self.saved_digests: dict[str, str] | None = None  # of the files of saved_replay
         self._saved_at = None  # (step, feedback rounds) of the replay folder last written
 
     def exists(self) -> bool:
@@ -103,10 +126,12 @@ class Checkpointer:
     def save(self, state: dict, agent, entropy_reward, feedback, replay_buffer: ReplayBuffer) -> None:
         saved_at = (state["step"], feedback.rounds if feedback is not None else 0)
         if saved_at != self._saved_at:
-            self.saved_replay, self._saved_at = save_replay_buffer(replay_buffer, self.run_dir), saved_at
+            self.saved_replay, self.saved_digests = save_replay_buffer(replay_buffer, self.run_dir)
+            self._saved_at = saved_at
         checkpoint = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
                       "feedback": None if feedback is None else feedback.state_dict(),
                       "torch_rng": torch.get_rng_state(), "replay_buffer": self.saved_replay,
+                      "replay_digests": self.saved_digests,
                       "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None}
         data = io.BytesIO()
         torch.save(checkpoint, data)
@@ -120,6 +145,7 @@ class Checkpointer:
         if "critic_reset" in checkpoint["state"]:  # a counter of the loop before PreferenceFeedback held them
             raise ValueError(f"{self.path} was written before the recipe ran on PreferenceFeedback: resume it with "
                              "that version, or start the run again in a new run_dir.")
+        load_replay_buffer(cfg, self.run_dir, checkpoint, replay_buffer)  # first: it checks the folder's files
         agent.load_state_dict(checkpoint["agent"])
         entropy_reward.load_state_dict(checkpoint["entropy_reward"])
         if feedback is not None:
@@ -127,7 +153,6 @@ class Checkpointer:
         torch.set_rng_state(checkpoint["torch_rng"])
         if checkpoint.get("cuda_rng") is not None and torch.cuda.device_count() == len(checkpoint["cuda_rng"]):
             torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
-        load_replay_buffer(cfg, self.run_dir, checkpoint, replay_buffer)
-        self.saved_replay, self._saved_at = checkpoint["replay_buffer"], (checkpoint["state"]["step"],
-                                                                          feedback.rounds if feedback else 0)
+        self.saved_replay, self.saved_digests = checkpoint["replay_buffer"], checkpoint.get("replay_digests")
+        self._saved_at = (checkpoint["state"]["step"], feedback.rounds if feedback else 0)
         return checkpoint["state"]

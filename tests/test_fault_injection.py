@@ -28,6 +28,7 @@ import io
 import itertools
 import multiprocessing
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -410,6 +411,34 @@ def test_a_checkpoint_killed_anywhere_resumes_from_the_previous_or_the_new_one(t
     outcomes = sweep(tmp_path, template, operation, check)
     assert outcomes[-1] == "new checkpoint" and "previous checkpoint" in outcomes
     report("Checkpointer.save", outcomes, lost=0, duplicated=0)
+
+
+def test_a_replay_buffer_changed_on_disk_is_refused_by_name_and_left_as_it_is(tmp_path):
+    """What a kill cannot do, a disk fault or a hand can: the checkpoint's SHA-256 of each replay file
+    catches a changed byte, a truncation and a missing file before anything is loaded."""
+    replay = make_replay_buffer(CFG)
+    replay.extend(transitions(40, 0))
+    Checkpointer(tmp_path / "run").save({"step": 40}, Part(1.0), Part(), None, replay)
+    folder = next((tmp_path / "run" / "replay_buffer").iterdir())
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    data_file = max(files, key=lambda p: p.stat().st_size)
+    damages = {"changed since it was written": lambda p: p.write_bytes(p.read_bytes()[:-1] + b"\x01"),
+               "truncated": lambda p: p.write_bytes(p.read_bytes()[:-8]), "missing": os.remove}
+    for damage, do in damages.items():
+        case = tmp_path / damage
+        shutil.copytree(tmp_path / "run", case)
+        damaged = case / "replay_buffer" / folder.name / data_file.relative_to(folder)
+        do(damaged)
+        before = {p: p.read_bytes() for p in case.rglob("*") if p.is_file()}
+        agent = Part()
+        message = ("missing" if damage == "missing" else "changed since it was written")
+        with pytest.raises(ValueError, match=re.escape(f"{data_file.relative_to(folder).as_posix()} ({message})")):
+            Checkpointer(case).load(CFG, agent, Part(), None, make_replay_buffer(CFG))
+        assert torch.all(agent.weight == 0.0)  # nothing loaded into the parts either
+        assert {p: p.read_bytes() for p in case.rglob("*") if p.is_file()} == before
+    replay = make_replay_buffer(CFG)
+    Checkpointer(tmp_path / "run").load(CFG, Part(), Part(), None, replay)  # the intact copy loads
+    assert torch.equal(replay[:]["observation"][:, 0], torch.arange(40).float())
 
 
 # -- a feedback round and its checkpoint, as the recipe runs them -----------------------------------

@@ -222,7 +222,7 @@ def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monk
         run(tiny_cfg(tmp_path))
     monkeypatch.undo()
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
-    assert checkpoint["replay_buffer"] == saves[0]
+    assert checkpoint["replay_buffer"] == saves[0][0] and checkpoint["replay_digests"] == saves[0][1]
     summary = run(tiny_cfg(tmp_path, "resume=true"))
     assert summary["start_step"] == checkpoint["state"]["step"] > 0
     assert summary["step"] == 300

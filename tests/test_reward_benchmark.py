@@ -173,7 +173,8 @@ def test_dataset_round_trip_and_refusals(tmp_path):
     replay = ReplayBuffer(storage=LazyTensorStorage(1000))
     replay.extend(transitions)
     run_dir.mkdir()
-    torch.save({"replay_buffer": save_replay_buffer(replay, run_dir)}, run_dir / "checkpoint.pt")
+    name, digests = save_replay_buffer(replay, run_dir)
+    torch.save({"replay_buffer": name, "replay_digests": digests}, run_dir / "checkpoint.pt")
     cfg = {"method": "sac", "seed": 0, "env": ENV, "replay_buffer": {"size": 1000}, "optim": {"batch_size": 4},
            "collector": {"total_frames": len(transitions)}}
     OmegaConf.save(cfg, run_dir / "config.yaml")
