@@ -60,7 +60,7 @@ reward:
   batch_size: 32
   max_epochs: 50          # per round, or until 97% train accuracy (B-Pref's rule)
   target_accuracy: 0.97
-  annotation_coef: 0.25   # alpha_1 (0 with the marks kept: the structural-only control)
+  annotation_coef: 0.25   # alpha_1 (0, with structural_scope=all and feedback.oracle=none: the structural-only control)
   structural_coef: 0.1    # alpha_2
   smoothgrad_samples: 16
   smoothgrad_noise: 0.01
