@@ -357,6 +357,7 @@ def test_token_and_host_checks(published):
         assert c.post(f"/api/queries/{qids[0]}/label?token=s3cret", json={"preference": "left"}).status_code == 201
     local = create_app(queue, renderer=FakeRenderer(), prerender=0)
     with TestClient(local) as c:
+        assert c.get("/api/status", headers={"Host": "evil.example"}).status_code == 400
         assert c.get("/api/status", headers={"Host": "127.0.0.1:8765"}).status_code == 200
 
 
