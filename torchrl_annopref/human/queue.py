@@ -347,7 +347,21 @@ class QueryQueue:
     def next_pending(self, after: str | None = None) -> str | None:
         """The oldest unlabelled query, or None; with ``after`` (a pending query's id) the next
         pending one published after it, wrapping round to the oldest: a labeller can pass a
-        query by without answering it. An ``after`` that is not pending is ignored."""
+        query by without answering it. An ``after`` that is not pending is ignored.
+
+        Examples:
+            >>> import tempfile, torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_annopref.human import QueryQueue
+            >>> seg = {"observation": torch.zeros(3, 5, 4), "action": torch.zeros(3, 5, 2)}  # [N, T, dim]
+            >>> queue = QueryQueue(tempfile.mkdtemp(), env_name="walker-walk")
+            >>> a, b, c = queue.publish(TensorDict({"segment_0": seg, "segment_1": seg}, batch_size=[3]))
+            >>> queue.next_pending() == a, queue.next_pending(after=a) == b, queue.next_pending(after=c) == a
+            (True, True, True)
+            >>> _ = queue.add_label(b, "left")
+            >>> queue.next_pending(after=a) == c, queue.pending_ids(limit=1) == [a]
+            (True, True)
+        """
         with self._connect() as conn:
             seq = conn.execute(f"SELECT q.seq {self._PENDING} AND q.qid = ?", (after,)).fetchone() \
                 if after is not None else None
