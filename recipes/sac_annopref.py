@@ -152,6 +152,8 @@ def run(cfg: DictConfig) -> dict:
 
     collector.shutdown(close_env=False)
     pbar.close()
+    if feedback is not None:  # people's answers since the last round are stored; the app asks no more
+        feedback.finish()
     save_checkpoint()
     env.close(raise_if_closed=False)  # a batched env's workers may be shut down with the collector
     eval_env.close()

@@ -88,7 +88,7 @@ def test_publish_label_consume_roundtrip_into_preference_buffer(run_dir):
     queue = QueryQueue(run_dir, env_name="walker-walk")
     pending = make_pending(4)
     qids = queue.publish(pending)
-    assert len(set(qids)) == 4 and queue.counts() == dict(total=4, pending=4, labelled=0, skipped=0, consumed=0)
+    assert len(set(qids)) == 4 and queue.counts() == dict(total=4, pending=4, labelled=0, skipped=0, consumed=0, withdrawn=0)
     queue.add_label(qids[0], "left", mask(1, 2), mask(), labeller="x")
     queue.add_label(qids[1], "right", labeller="x")
     queue.add_label(qids[2], 0.5, mask(), mask(), annotated=True, labeller="x")
@@ -111,7 +111,7 @@ def test_publish_label_consume_roundtrip_into_preference_buffer(run_dir):
     assert len(buf) == 3 and buf.num_annotated == 2
     # exactly once
     assert QueryQueue(run_dir).consume().batch_size == torch.Size([0])
-    assert queue.counts() == dict(total=4, pending=0, labelled=3, skipped=1, consumed=3)
+    assert queue.counts() == dict(total=4, pending=0, labelled=3, skipped=1, consumed=3, withdrawn=0)
     assert queue.status_of(qids + ["0" * 32]) == {
         qids[0]: "consumed", qids[1]: "consumed", qids[2]: "consumed", qids[3]: "skipped", "0" * 32: "unknown"}
 
@@ -180,7 +180,8 @@ def test_page_and_static_files(client):
 
 def test_status_next_and_query(client, published):
     _, qids = published
-    assert client.get("/api/status").json() == dict(total=3, pending=3, labelled=0, skipped=0, consumed=0)
+    assert client.get("/api/status").json() == dict(total=3, pending=3, labelled=0, skipped=0, consumed=0, withdrawn=0,
+                                                     finished=False)
     nxt = client.get("/api/next").json()
     q = nxt["query"]
     assert q["id"] == qids[0] and q["index"] == 1 and q["length"] == T and q["label"] is None

@@ -60,7 +60,12 @@ class PreferenceFeedback(TrainerHookBase):
     Labels stored by a run that died after step 3 and before its state was saved are
     used by the resumed run's next round instead of being asked again (a scripted
     teacher's round is drawn again and dropped, so every random stream goes on as in
-    an uninterrupted run). Callbacks
+    an uninterrupted run). A teacher that stores its labels itself (its ``buffer`` is
+    ``preference_buffer``) is asked in every round, with ``teacher.label_round(queries,
+    round_index)`` where it has one: the human teacher then takes up the queries of a
+    round that a dead run published, with their answers, instead of publishing more
+    (docs/human.md). When training ends, :meth:`finish` tells such a teacher the run
+    wants no more labels. Callbacks
     registered for ``"labelled"`` run after step 3, those for ``"round_end"`` after
     step 5; each is called as ``fn(feedback, metrics)`` (PEBBLE resets the critic at
     the end of the first round that trains the reward: ``feedback.reward_updates == 1``).
@@ -267,11 +272,15 @@ class PreferenceFeedback(TrainerHookBase):
             raise RuntimeError(f"the feedback budget is spent: {self.queries_asked} of {self.max_queries} queries asked.")
         asked = min(self.per_round, self.max_queries - self.queries_asked)
         stores_itself = getattr(self.teacher, "buffer", None) is self.preference_buffer
-        if len(self.preference_buffer) == self.labels_counted:
+        if stores_itself:
+            # Asked whatever the buffer holds: a teacher with label_round takes up the queries of a round a dead
+            # run published and stores each answer once; the labels that run stored are kept, not asked again.
+            self._label(asked)
+        elif len(self.preference_buffer) == self.labels_counted:
             labelled = self._label(asked)
-            if len(labelled) and not stores_itself:
+            if len(labelled):
                 self.preference_buffer.extend(labelled)
-        elif not stores_itself:
+        else:
             # A run stored this round's labels and died: they are used, not asked again, and the round's draws
             # are made again and dropped, so the streams go on as the dead run's did (else the next round repeats
             # this round's draws and asks some of its queries twice). Only a scripted teacher labels again.
@@ -305,8 +314,24 @@ class PreferenceFeedback(TrainerHookBase):
         queries = sample_queries(self.query_pool, self.reward_model, num_queries, method, large_batch=self.large_batch)
         if simulated_only and not isinstance(self.teacher, ScriptedTeacher):
             return None
-        labelled = self.teacher(queries)
+        if hasattr(self.teacher, "label_round"):  # a round is published once, whatever crashes and resumes
+            labelled = self.teacher.label_round(queries, self.rounds)
+        else:
+            labelled = self.teacher(queries)
         return labelled if self.oracle is None or not len(labelled) else self.oracle(labelled)
+
+    def finish(self) -> int:
+        """The run wants no more labels. A teacher with ``finish`` (the
+        :class:`~torchrl_annopref.human.HumanTeacher`) stores the answers that arrived since
+        the last round (kept as extra labels, not trained on) and withdraws the queries still
+        unanswered, so the labelling app offers them no more. Returns how many labels it stored.
+        A loop calls it once its training ends; calling it again is harmless.
+        """
+        before = len(self.preference_buffer)
+        if hasattr(self.teacher, "finish"):
+            self.teacher.finish()
+        self.labels_counted = len(self.preference_buffer)
+        return self.labels_counted - before
 
     def _run_callbacks(self, event: str, metrics: dict) -> None:
         for fn in self.callbacks[event]:

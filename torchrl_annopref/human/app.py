@@ -4,11 +4,13 @@ Endpoints (all JSON errors look like ``{"error": {"status": 404, "message": "...
 
 =======  ==========================================  =============================================
 GET      ``/``                                       the page (plain HTML/JS/CSS from ``static/``)
-GET      ``/api/status``                             counts: total, pending, labelled, skipped, consumed
+GET      ``/api/status``                             counts (total, pending, labelled, skipped, consumed,
+                                                     withdrawn) and ``finished``: the run wants no more
 GET      ``/api/next``                               the oldest pending query (``{"query": null}`` when none)
 GET      ``/api/queries/{id}``                       one query: length, fps, frames ready, label
 GET      ``/api/queries/{id}/frames/{seg}/{t}.jpg``  one JPEG frame (rendered on demand, cached on disk)
-POST     ``/api/queries/{id}/label``                 answer a query: 201, or 409 if already answered
+POST     ``/api/queries/{id}/label``                 answer a query: 201 (200: this answer was stored already),
+                                                     409 if answered otherwise, 410 if the run wants no more
 POST     ``/api/undo``                               withdraw this labeller's last answer (409 if consumed)
 =======  ==========================================  =============================================
 
@@ -49,7 +51,7 @@ from pydantic import BaseModel, ConfigDict, StrictBool, StrictFloat, StrictStr, 
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from torchrl_annopref._utils import check_int, check_number
-from torchrl_annopref.human.queue import QUERY_ID_RE, QueryConflict, QueryQueue, parse_preference
+from torchrl_annopref.human.queue import QUERY_ID_RE, QueryClosed, QueryConflict, QueryQueue, parse_preference
 from torchrl_annopref.human.render import FrameCache, Renderer
 
 __all__ = ["create_app", "LabelIn", "server_config", "run_server", "RateLimitFilter", "LOCAL_HOSTS"]
@@ -322,14 +324,17 @@ def create_app(
             raise ApiError(404, "no such file.")
         return HTMLResponse(_static_text(name), media_type=_STATIC[name], headers={"Cache-Control": "no-store"})
 
+    def _status() -> dict:
+        return {**queue.counts(), "finished": queue.run_state()["finished"]}
+
     @app.get("/api/status")
     def status():
-        return queue.counts()
+        return _status()
 
     @app.get("/api/next")
     def next_query(after: str | None = None):
         qid = queue.next_pending(after)  # "after" lets a tab move past a query without answering it
-        counts = queue.counts()
+        counts = _status()
         if qid is None:
             return {"query": None, "status": counts}
         query = queue.get(qid)
@@ -368,13 +373,17 @@ def create_app(
         try:
             stored = queue.add_label(qid, choice, body.explanation_0, body.explanation_1,
                                      annotated=body.annotated, labeller=labeller)
+        except QueryClosed as err:  # the run wants no more answers: refused before anything was stored
+            raise ApiError(410, str(err)) from None
         except QueryConflict as err:
             raise ApiError(409, str(err)) from None
         except KeyError:
             raise ApiError(404, f"unknown query id {qid}.") from None
         except ValueError as err:
             raise ApiError(422, str(err)) from None
-        return {"label": stored.as_json(), "status": queue.counts()}
+        body = {"label": stored.as_json(), "status": _status()}
+        # The same answer already stored (its first reply was lost): saved, not a conflict.
+        return JSONResponse(body, status_code=200) if stored.repeated else body
 
     @app.post("/api/undo")
     def undo(request: Request):
@@ -385,7 +394,7 @@ def create_app(
             raise ApiError(404, str(err)) from None
         except QueryConflict as err:
             raise ApiError(409, str(err)) from None
-        return {"undone": undone.as_json(), "status": queue.counts()}
+        return {"undone": undone.as_json(), "status": _status()}
 
     return app
 

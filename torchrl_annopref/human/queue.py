@@ -9,6 +9,7 @@ told it was saved, and it survives restarts of either side.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -23,9 +24,10 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_annopref._utils import check_int
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 
-__all__ = ["QueryQueue", "Label", "QueryConflict", "QUERY_ID_RE", "CHOICES", "parse_preference"]
+__all__ = ["QueryQueue", "Label", "QueryConflict", "QueryClosed", "QUERY_ID_RE", "CHOICES", "parse_preference"]
 
 _CANONICAL = PreferenceKeys()  # the names in the database, which the app reads
 SEGMENTS = _CANONICAL.segments
@@ -60,6 +62,10 @@ CREATE TABLE IF NOT EXISTS labels (
     created REAL NOT NULL,
     consumed REAL
 );
+CREATE TABLE IF NOT EXISTS run (
+    key TEXT PRIMARY KEY,
+    value REAL NOT NULL
+);
 CREATE TABLE IF NOT EXISTS undone (
     qid TEXT NOT NULL,
     choice TEXT NOT NULL,
@@ -72,8 +78,17 @@ CREATE TABLE IF NOT EXISTS undone (
 """
 
 
+# Columns added since the first schema, with their definitions: an older database gets them on open.
+_ADDED_COLUMNS = {"queries": {"round": "INTEGER", "withdrawn": "REAL"}}
+
+
 class QueryConflict(Exception):
     """A label refused because of the query's state (already labelled, already consumed)."""
+
+
+class QueryClosed(QueryConflict):
+    """A label refused before anything is stored because the run wants no more: the query was withdrawn
+    (the run finished) or the trainer's label store has no room for another label."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +102,7 @@ class Label:
     labeller: str
     created: float
     consumed: float | None
+    repeated: bool = False  # add_label: the same answer was already stored (a retried request)
 
     def as_json(self) -> dict:
         return {
@@ -176,6 +192,21 @@ class QueryQueue:
         with self._connect() as conn:
             conn.execute("PRAGMA journal_mode=WAL")
             conn.executescript(_SCHEMA)
+        self._migrate()
+
+    def _migrate(self) -> None:
+        """Adds the columns an older database lacks (NULL in its rows: no round, not withdrawn); nothing is lost."""
+        def missing(conn):
+            return [(table, name, kind) for table, columns in _ADDED_COLUMNS.items()
+                    for name, kind in columns.items()
+                    if name not in {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}]
+
+        with self._connect() as conn:
+            if not missing(conn):
+                return
+        with self._connect(write=True) as conn:  # looked at again: another process may have migrated meanwhile
+            for table, name, kind in missing(conn):
+                conn.execute(f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
 
     @contextmanager
     def _connect(self, *, write: bool = False):
@@ -198,7 +229,8 @@ class QueryQueue:
             conn.close()
 
     # -- trainer side ----------------------------------------------------------------
-    def publish(self, queries: TensorDictBase, *, env_name: str | None = None, fps: float | None = None) -> list[str]:
+    def publish(self, queries: TensorDictBase, *, env_name: str | None = None, fps: float | None = None,
+                round_index: int | None = None) -> list[str]:
         """Stores ``queries`` (batch ``[N]``, PreferenceBuffer layout without labels) as pending.
 
         Per segment ``i``: ``("segment_i","observation")`` ``[N,T,obs]`` and
@@ -207,6 +239,14 @@ class QueryQueue:
         ``("segment_i","physics")`` ``[N,T,P]`` (DMC: ``physics.get_state()`` per
         step) is what the renderer replays. ``preference``, ``annotated`` and
         ``explanation`` entries, if present, are dropped. Returns the query ids.
+
+        With ``round_index`` the publication is the trainer's round of that number, and
+        publishing a round is done once: when the queue already holds that round's queries
+        (a trainer killed after publishing them, resumed from a checkpoint taken before the
+        round), their ids are returned and nothing new is stored, so the people's answers
+        to them, given before or during the downtime, are the round's answers and no query
+        is asked twice. The round's size must then be the one published (else ValueError).
+        Publishing reopens a finished run (:meth:`finish`) to new answers.
         """
         if not isinstance(queries, TensorDictBase) or queries.batch_dims != 1 or queries.shape[0] == 0:
             raise ValueError("queries must be a non-empty TensorDict with batch [N].")
@@ -241,14 +281,64 @@ class QueryQueue:
             raise KeyError(f"unknown top-level entries {sorted(top_extra)}.")
         keep = queries.select(*[(s, k) for s in SEGMENTS for k in _SEGMENT_KEYS], strict=False)
         render = json.dumps({"env_name": env_name or self.env_name, "fps": float(fps or self.fps)})
+        if round_index is not None:
+            check_int("round_index", round_index, low=0)
         now = time.time()
         qids = [uuid.uuid4().hex for _ in range(n)]
+        blobs = [_to_blob(keep[i]) for i in range(n)]  # outside the transaction: it holds the write lock
         with self._connect(write=True) as conn:
+            if round_index is not None:
+                published = [r[0] for r in conn.execute("SELECT qid FROM queries WHERE round = ? ORDER BY seq",
+                                                        (round_index,))]
+                if published:
+                    if len(published) != n:
+                        raise ValueError(f"round {round_index} was published with {len(published)} queries, "
+                                         f"now with {n}: is this the run that published it?")
+                    return published
             conn.executemany(
-                "INSERT INTO queries (qid, created, length, render, data) VALUES (?, ?, ?, ?, ?)",
-                [(qid, now, T, render, _to_blob(keep[i])) for i, qid in enumerate(qids)],
+                "INSERT INTO queries (qid, created, length, render, data, round) VALUES (?, ?, ?, ?, ?, ?)",
+                [(qid, now, T, render, blob, round_index) for qid, blob in zip(qids, blobs)],
             )
+            conn.execute("DELETE FROM run WHERE key = 'finished'")
         return qids
+
+    def round_ids(self, round_index: int) -> list[str]:
+        """The ids of the queries published as round ``round_index`` (oldest first; empty if none)."""
+        with self._connect() as conn:
+            return [r[0] for r in conn.execute("SELECT qid FROM queries WHERE round = ? ORDER BY seq",
+                                               (round_index,))]
+
+    def set_room(self, room: int | None) -> None:
+        """How many more labels the trainer can store (``None``: no limit). The app refuses an answer
+        that would leave more unconsumed labels than that, before storing it (:meth:`add_label`)."""
+        with self._connect(write=True) as conn:
+            _write_room(conn, room)
+
+    def run_state(self) -> dict:
+        """``{"finished": bool, "room": int | None}``: whether the trainer wants no more answers
+        (:meth:`finish`) and how many more labels it can store."""
+        with self._connect() as conn:
+            state = dict(conn.execute("SELECT key, value FROM run").fetchall())
+        room = state.get("room")
+        return {"finished": "finished" in state, "room": None if room is None else int(room)}
+
+    def finish(self, *, buffer=None) -> TensorDict:
+        """The trainer wants no more answers: in one transaction, the labels not consumed yet are
+        consumed (into ``buffer`` when given, up to its room, as :meth:`consume`), every query
+        still unanswered is withdrawn (the app offers it no more, and refuses an answer to it
+        before storing anything: :class:`QueryClosed`), and the run is marked finished.
+
+        An answer is either committed before this transaction, and then consumed by it, or
+        refused after it: none is acknowledged to a person and then dropped. Returns the
+        labels consumed (``[n]``).
+        """
+        with self._connect(write=True) as conn:
+            out = self._consume_in(conn, None, buffer, None)
+            now = time.time()
+            conn.execute("UPDATE queries SET withdrawn = ? WHERE withdrawn IS NULL AND "
+                         "qid NOT IN (SELECT qid FROM labels)", (now,))
+            conn.execute("INSERT OR REPLACE INTO run (key, value) VALUES ('finished', ?)", (now,))
+        return out
 
     def consume(self, max_labels: int | None = None, *, buffer=None, query_ids=None) -> TensorDict:
         """Returns the labels not consumed yet, each exactly once, as a TensorDict ``[n]``.
@@ -264,30 +354,39 @@ class QueryQueue:
         each label is stored exactly once: if ``extend`` fails nothing is
         consumed, and labels the buffer already holds (a process killed after
         the buffer's save and before this commit) are marked consumed without
-        being stored or returned again.
+        being stored or returned again. At most the buffer's room (``capacity - len(buffer)``)
+        is taken; the rest stays unconsumed for a later call, and the room left is written for
+        the app (:meth:`set_room`).
         """
         with self._connect(write=True) as conn:
-            sql = (
-                "SELECT l.qid, l.preference, l.explanation_0, l.explanation_1, l.annotated, q.data "
-                "FROM labels l JOIN queries q ON q.qid = l.qid "
-                "WHERE l.consumed IS NULL AND l.choice != 'skip' ORDER BY q.seq"
-            )
-            rows = conn.execute(sql).fetchall()
-            held = []  # already in the buffer: stored by a consume whose commit never happened
-            if buffer is not None:
-                in_buffer = set(buffer.query_ids)
-                held = [r for r in rows if r[0] in in_buffer]
-                rows = [r for r in rows if r[0] not in in_buffer]
-            if query_ids is not None:
-                wanted = set(query_ids)
-                rows = [r for r in rows if r[0] in wanted]
-            if max_labels is not None:
-                rows = rows[:max_labels]
-            out = _CANONICAL.rename(self._labelled_td(rows), self.keys)
-            if buffer is not None and rows:
-                buffer.extend(out, query_ids=[r[0] for r in rows])  # durable before the commit below
-            now = time.time()
-            conn.executemany("UPDATE labels SET consumed = ? WHERE qid = ?", [(now, r[0]) for r in held + rows])
+            return self._consume_in(conn, max_labels, buffer, query_ids)
+
+    def _consume_in(self, conn, max_labels, buffer, query_ids) -> TensorDict:
+        sql = (
+            "SELECT l.qid, l.preference, l.explanation_0, l.explanation_1, l.annotated, q.data "
+            "FROM labels l JOIN queries q ON q.qid = l.qid "
+            "WHERE l.consumed IS NULL AND l.choice != 'skip' ORDER BY q.seq"
+        )
+        rows = conn.execute(sql).fetchall()
+        held = []  # already in the buffer: stored by a consume whose commit never happened
+        if buffer is not None:
+            in_buffer = set(buffer.query_ids)
+            held = [r for r in rows if r[0] in in_buffer]
+            rows = [r for r in rows if r[0] not in in_buffer]
+            room = buffer.capacity - len(buffer)  # what does not fit stays unconsumed, for a later call
+            max_labels = room if max_labels is None else min(max_labels, room)
+        if query_ids is not None:
+            wanted = set(query_ids)
+            rows = [r for r in rows if r[0] in wanted]
+        if max_labels is not None:
+            rows = rows[:max_labels]
+        out = _CANONICAL.rename(self._labelled_td(rows), self.keys)
+        if buffer is not None and rows:
+            buffer.extend(out, query_ids=[r[0] for r in rows])  # durable before the commit below
+        now = time.time()
+        conn.executemany("UPDATE labels SET consumed = ? WHERE qid = ?", [(now, r[0]) for r in held + rows])
+        if buffer is not None:
+            _write_room(conn, buffer.capacity - len(buffer))
         return out
 
     @staticmethod
@@ -307,38 +406,42 @@ class QueryQueue:
         return torch.stack(tds, 0).to_tensordict()
 
     def counts(self) -> dict:
-        """``{"total", "pending", "labelled", "skipped", "consumed"}`` over all published queries."""
+        """``{"total", "pending", "labelled", "skipped", "consumed", "withdrawn"}`` over all published
+        queries; ``withdrawn``: unanswered when the run finished (:meth:`finish`), not pending."""
         with self._connect() as conn:
             total = conn.execute("SELECT COUNT(*) FROM queries").fetchone()[0]
             rows = dict(conn.execute("SELECT choice = 'skip', COUNT(*) FROM labels GROUP BY choice = 'skip'").fetchall())
             consumed = conn.execute("SELECT COUNT(*) FROM labels WHERE consumed IS NOT NULL").fetchone()[0]
+            withdrawn = conn.execute(f"SELECT COUNT(*) {self._UNANSWERED} AND q.withdrawn IS NOT NULL").fetchone()[0]
         labelled, skipped = rows.get(0, 0), rows.get(1, 0)
         return {
             "total": total,
-            "pending": total - labelled - skipped,
+            "pending": total - labelled - skipped - withdrawn,
             "labelled": labelled,
             "skipped": skipped,
             "consumed": consumed,
+            "withdrawn": withdrawn,
         }
 
     def status_of(self, query_ids) -> dict[str, str]:
-        """``{qid: "pending" | "labelled" | "skipped" | "consumed" | "unknown"}``."""
+        """``{qid: "pending" | "labelled" | "skipped" | "consumed" | "withdrawn" | "unknown"}``."""
         query_ids = list(query_ids)
         out = dict.fromkeys(query_ids, "unknown")
         with self._connect() as conn:
-            for (qid,) in conn.execute("SELECT qid FROM queries"):
+            for qid, withdrawn in conn.execute("SELECT qid, withdrawn FROM queries"):
                 if qid in out:
-                    out[qid] = "pending"
+                    out[qid] = "pending" if withdrawn is None else "withdrawn"
             for qid, choice, consumed in conn.execute("SELECT qid, choice, consumed FROM labels"):
                 if qid in out:
                     out[qid] = "skipped" if choice == "skip" else ("consumed" if consumed else "labelled")
         return out
 
     # -- app side --------------------------------------------------------------------
-    _PENDING = "FROM queries q LEFT JOIN labels l ON l.qid = q.qid WHERE l.qid IS NULL"  # unlabelled queries
+    _UNANSWERED = "FROM queries q LEFT JOIN labels l ON l.qid = q.qid WHERE l.qid IS NULL"
+    _PENDING = _UNANSWERED + " AND q.withdrawn IS NULL"  # unanswered queries the run still wants
 
     def pending_ids(self, limit: int | None = None) -> list[str]:
-        """Unlabelled queries, oldest first (the ``limit`` oldest when given)."""
+        """Unanswered queries the run still wants, oldest first (the ``limit`` oldest when given)."""
         with self._connect() as conn:
             rows = conn.execute(f"SELECT q.qid {self._PENDING} ORDER BY q.seq LIMIT ?",
                                 (-1 if limit is None else limit,)).fetchall()  # LIMIT -1: no limit
@@ -393,11 +496,7 @@ class QueryQueue:
 
     def label(self, qid: str) -> Label | None:
         with self._connect() as conn:
-            row = conn.execute(
-                "SELECT qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created, consumed "
-                "FROM labels WHERE qid = ?",
-                (qid,),
-            ).fetchone()
+            row = conn.execute(f"SELECT {_LABEL_COLUMNS} FROM labels WHERE qid = ?", (qid,)).fetchone()
         return None if row is None else _label(row)
 
     def add_label(
@@ -418,13 +517,16 @@ class QueryQueue:
         or when the caller passes ``annotated=True`` ("I checked; no step
         stands out"); ``annotated=False`` with marks is refused. Raises
         ``KeyError`` (unknown query), ``ValueError`` (malformed answer),
-        :class:`QueryConflict` (the query already has a label).
+        :class:`QueryConflict` (the query already has another answer), :class:`QueryClosed` (the
+        run wants no more: the query was withdrawn, or the trainer's store has no room), each
+        before anything is stored. The very answer already stored (a retry whose first reply
+        was lost) is no conflict: the stored label is returned with ``repeated=True``.
         """
         choice = parse_preference(preference)
         if not isinstance(qid, str) or not QUERY_ID_RE.match(qid):
             raise KeyError(f"unknown query id {qid!r}.")
         with self._connect(write=True) as conn:
-            row = conn.execute("SELECT length FROM queries WHERE qid = ?", (qid,)).fetchone()
+            row = conn.execute("SELECT length, withdrawn FROM queries WHERE qid = ?", (qid,)).fetchone()
             if row is None:
                 raise KeyError(f"unknown query id {qid!r}.")
             T = row[0]
@@ -440,9 +542,23 @@ class QueryQueue:
             elif annotated is False and marked:
                 raise ValueError("annotated=False contradicts the marked steps; omit it or clear the marks.")
             is_annotated = bool(marked or annotated)
-            existing = conn.execute("SELECT choice FROM labels WHERE qid = ?", (qid,)).fetchone()
+            existing = conn.execute(f"SELECT {_LABEL_COLUMNS} FROM labels WHERE qid = ?", (qid,)).fetchone()
             if existing is not None:
-                raise QueryConflict(f"query {qid} is already answered ({existing[0]}); undo it first to change it.")
+                stored = _label(existing)
+                if (stored.choice, stored.explanation_0, stored.explanation_1, stored.annotated, stored.labeller) == (
+                        choice, masks[0], masks[1], is_annotated, labeller):
+                    # The same answer again: a retry of one committed before its reply was lost.
+                    return dataclasses.replace(stored, repeated=True)
+                raise QueryConflict(f"query {qid} is already answered ({existing[1]}); undo it first to change it.")
+            if row[1] is not None:
+                raise QueryClosed(f"query {qid} is withdrawn: the run needs no more labels for it; nothing was stored.")
+            if choice != "skip":
+                room = conn.execute("SELECT value FROM run WHERE key = 'room'").fetchone()
+                waiting = conn.execute("SELECT COUNT(*) FROM labels WHERE consumed IS NULL AND choice != 'skip'"
+                                       ).fetchone()[0]
+                if room is not None and waiting >= room[0]:
+                    raise QueryClosed(f"the run can store no more labels: {waiting} answers already wait for the "
+                                      f"trainer, as many as its store has room for; nothing was stored.")
             now = time.time()
             conn.execute(
                 "INSERT INTO labels (qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created)"
@@ -462,8 +578,7 @@ class QueryQueue:
         """
         with self._connect(write=True) as conn:
             row = conn.execute(
-                "SELECT qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created, consumed "
-                "FROM labels WHERE labeller = ? ORDER BY created DESC, rowid DESC LIMIT 1",
+                f"SELECT {_LABEL_COLUMNS} FROM labels WHERE labeller = ? ORDER BY created DESC, rowid DESC LIMIT 1",
                 (labeller,),
             ).fetchone()
             if row is None:
@@ -478,6 +593,16 @@ class QueryQueue:
             )
             conn.execute("DELETE FROM labels WHERE qid = ?", (label.qid,))
         return label
+
+
+_LABEL_COLUMNS = "qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created, consumed"
+
+
+def _write_room(conn, room: int | None) -> None:
+    if room is None:
+        conn.execute("DELETE FROM run WHERE key = 'room'")
+    else:
+        conn.execute("INSERT OR REPLACE INTO run (key, value) VALUES ('room', ?)", (int(room),))
 
 
 def _label(row) -> Label:

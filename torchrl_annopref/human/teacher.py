@@ -23,6 +23,14 @@ class HumanTeacher:
     ``n`` may be 0; skipped queries are never in it). Each label is returned
     exactly once, across calls and across restarts of the trainer.
 
+    :class:`~torchrl_annopref.PreferenceFeedback` calls :meth:`label_round` instead, with the
+    round's number: a round is published once, so a trainer killed while a round waits and
+    resumed from the checkpoint before it takes up the same queries and the answers given
+    to them, before or during the downtime, and never asks more queries than its budget.
+    With ``buffer``, each call takes at most what the buffer has room for (the rest stays
+    in the queue for a later call), and the app is told that room, so it refuses an answer
+    the trainer could not store before storing it; :meth:`finish` ends the run's asking.
+
     Args:
         run_dir: the run directory the app serves (``python -m torchrl_annopref.human RUN_DIR``).
 
@@ -66,16 +74,35 @@ class HumanTeacher:
     def keys(self) -> PreferenceKeys:
         return self.queue.keys
 
-    def publish(self, queries: TensorDictBase) -> list[str]:
-        self.last_query_ids = self.queue.publish(queries)
+    def publish(self, queries: TensorDictBase, round_index: int | None = None) -> list[str]:
+        """Publishes ``queries`` (``[N]``) to the app; with ``round_index``, once per round
+        (:meth:`QueryQueue.publish`). Returns their ids."""
+        if self.buffer is not None:  # before the queries are offered: the app knows what it may accept
+            self.queue.set_room(self.buffer.capacity - len(self.buffer))
+        self.last_query_ids = self.queue.publish(queries, round_index=round_index)
         return self.last_query_ids
 
     def collect(self) -> TensorDict:
-        """Every label not consumed yet (no waiting)."""
+        """Every label not consumed yet (no waiting), at most what ``buffer`` has room for."""
         return self.queue.consume(buffer=self.buffer)
 
     def __call__(self, queries: TensorDictBase | None = None) -> TensorDict:
-        qids = self.publish(queries) if queries is not None and queries.numel() else []
+        """Publishes ``queries``, waits as the options say, returns every label not consumed yet."""
+        return self._ask(queries, None)
+
+    def label_round(self, queries: TensorDictBase, round_index: int) -> TensorDict:
+        """:meth:`__call__` for the trainer's round ``round_index`` (from 0): the queries of a round
+        already published (by this run before a crash) are taken up instead of ``queries``."""
+        return self._ask(queries, round_index)
+
+    def finish(self) -> TensorDict:
+        """The run wants no more labels: stores the answers not consumed yet (into ``buffer``, up to
+        its room) and withdraws the queries still unanswered, in one transaction; the app then
+        offers them no more and says the run needs no more labels (:meth:`QueryQueue.finish`)."""
+        return self.queue.finish(buffer=self.buffer)
+
+    def _ask(self, queries: TensorDictBase | None, round_index: int | None) -> TensorDict:
+        qids = self.publish(queries, round_index) if queries is not None and queries.numel() else []
         if self.wait and qids:
             deadline = None if self.timeout is None else time.monotonic() + self.timeout
             while True:

@@ -183,12 +183,15 @@
     say("saving…");
     const r = await api("POST", `api/queries/${q.id}/label`, body);
     state.busy = false; setButtons(true);
-    if (r.status === 201) {
+    if (r.status === 201 || r.status === 200) {  // 200: this very answer was already stored (a retry)
       const n = r.data.label.explanation_0.filter(Boolean).length + r.data.label.explanation_1.filter(Boolean).length;
       say(`saved: ${choice}${choice === "skip" ? "" : `, ${n} step${n === 1 ? "" : "s"} marked`}`, "ok");
       await next(q.id);
     } else if (r.status === 409) {
       say("this query was already answered (another tab?); showing the next one", "error");
+      await next(q.id);
+    } else if (r.status === 410) {  // the run wants no more answers to it: nothing was stored
+      say(`not saved: ${r.data && r.data.error ? r.data.error.message : "the run needs no more labels"}`, "error");
       await next(q.id);
     } else {
       say(`not saved (${r.status}): ${r.data && r.data.error ? r.data.error.message : "error"}`, "error");
@@ -212,6 +215,8 @@
     if (!r.data.query) {
       stop(); state.q = null; clearTimeout(state.poll);
       $("pair").hidden = true; $("empty").hidden = false;
+      const finished = !!(r.data.status && r.data.status.finished);
+      $("empty-waiting").hidden = finished; $("empty-finished").hidden = !finished;
       showStatus(r.data.status);
       state.poll = setTimeout(() => { if (!state.q) next(); }, 3000);
       return;
