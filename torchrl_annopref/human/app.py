@@ -34,7 +34,9 @@ from __future__ import annotations
 import copy
 import gc
 import hmac
+import json
 import logging
+import math
 import random
 import re
 import resource
@@ -176,6 +178,9 @@ class _Guard:
             more = message.get("more_body", False)
             if len(body) > self.max_body:
                 return await _error(413, f"request body over {self.max_body} bytes.")(scope, receive, send)
+        refusal = _json_refusal(body)
+        if refusal is not None:
+            return await _error(422, f"invalid request: {refusal}")(scope, receive, send)
         replayed = False
 
         async def replay():
@@ -194,6 +199,40 @@ class _Guard:
             offered.append(auth[7:].strip())
         offered += parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token", [])
         return any(hmac.compare_digest(o.encode(), self.token.encode()) for o in offered)
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text} is out of range for a number")
+    return value
+
+
+def _no_duplicates(pairs: list) -> dict:
+    keys = [k for k, _ in pairs]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise ValueError(f"the key(s) {twice} appear more than once")
+    return dict(pairs)
+
+
+def _json_refusal(body: bytes) -> str | None:
+    """Why ``body`` is not strict JSON (UTF-8, no NaN or Infinity, no key twice), or None (an empty body is
+    the route's business). Python's parser, which the routes use, accepts all three."""
+    if not body:
+        return None
+    try:
+        json.loads(body.decode("utf-8-sig"), parse_constant=_refuse_constant, parse_float=_finite,
+                   object_pairs_hook=_no_duplicates)
+    except UnicodeDecodeError:
+        return "the body is not UTF-8 text."
+    except ValueError as err:  # json.JSONDecodeError is one
+        return f"the body is not valid JSON: {err}."
+    return None
 
 
 def _cross_site_refusal(headers: dict) -> tuple[int, str] | None:
@@ -314,11 +353,11 @@ def create_app(
             "label": None if label is None else label.as_json(),
         }
 
-    @app.get("/", response_class=HTMLResponse)
+    @app.api_route("/", methods=["GET", "HEAD"], response_class=HTMLResponse)
     def index():
         return HTMLResponse(_static_text("index.html"), headers={"Cache-Control": "no-store"})
 
-    @app.get("/static/{name}")
+    @app.api_route("/static/{name}", methods=["GET", "HEAD"])
     def static(name: str):
         if name not in _STATIC:  # a fixed allow-list: no user string reaches a path
             raise ApiError(404, "no such file.")
@@ -327,11 +366,11 @@ def create_app(
     def _status() -> dict:
         return {**queue.counts(), "finished": queue.run_state()["finished"]}
 
-    @app.get("/api/status")
+    @app.api_route("/api/status", methods=["GET", "HEAD"])
     def status():
         return _status()
 
-    @app.get("/api/next")
+    @app.api_route("/api/next", methods=["GET", "HEAD"])
     def next_query(after: str | None = None):
         qid = queue.next_pending(after)  # "after" lets a tab move past a query without answering it
         counts = _status()
@@ -341,11 +380,11 @@ def create_app(
         frames.request(query["qid"])
         return {"query": _describe(query), "status": counts}
 
-    @app.get("/api/queries/{qid}")
+    @app.api_route("/api/queries/{qid}", methods=["GET", "HEAD"])
     def get_query(qid: str):
         return _describe(_query(qid))
 
-    @app.get("/api/queries/{qid}/frames/{seg}/{t}.jpg")
+    @app.api_route("/api/queries/{qid}/frames/{seg}/{t}.jpg", methods=["GET", "HEAD"])
     def frame(qid: str, seg: int, t: int):
         query = _query(qid)
         if seg not in (0, 1):
@@ -467,8 +506,14 @@ class RateLimitFilter(logging.Filter):
 _log = logging.getLogger("uvicorn.error")
 
 
-def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
-    """uvicorn's h11 protocol, plus a deadline for each request and a cap on open connections.
+def _limited_h11_protocol(request_timeout: float, max_connections: int, max_header_bytes: int) -> type:
+    """uvicorn's h11 protocol, plus a deadline for each request, a cap on open connections and a
+    bound on the request head.
+
+    h11's ``max_incomplete_event_size`` bounds only a head still incomplete after a read: a
+    100 KB head that arrives in one read was served. So the head's bytes are counted here as
+    they arrive, and one over ``max_header_bytes`` gets the app's JSON 400 and the connection
+    is closed, however it was split into reads.
 
     uvicorn 0.57 bounds neither a connection that sends nothing nor one that sends a partial
     request: ``timeout_keep_alive`` starts only after a response, and ``limit_concurrency``
@@ -526,9 +571,27 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int) -> type:
             self._close()
 
         def data_received(self, data):
+            if self.conn.their_state is h11.IDLE and self._head_too_large(data):
+                _log.info("refused a request head over %d bytes", max_header_bytes)
+                message = f"request head over {max_header_bytes} bytes.".encode()
+                body = b'{"error": {"status": 400, "message": "' + message + b'"}}'
+                self.transport.write(b"HTTP/1.1 400 Bad Request\r\ncontent-type: application/json\r\n"
+                                     b"connection: close\r\ncontent-length: %d\r\n\r\n" % len(body) + body)
+                self._close()
+                return
             super().data_received(data)
             if self.conn.their_state is h11.DONE:  # the whole request is in: the app has it now
                 self._disarm()
+
+        def _head_too_large(self, data: bytes) -> bool:
+            """Counts the bytes of the head being received; True once they pass the bound."""
+            seen = getattr(self, "_head", b"") + data
+            end = seen.find(b"\r\n\r\n")
+            if end >= 0:
+                self._head = b""  # the head is complete; its body, and the next request, are not counted
+                return end + 4 > max_header_bytes
+            self._head = seen
+            return len(seen) > max_header_bytes
 
         def on_response_complete(self):
             super().on_response_complete()
@@ -571,7 +634,8 @@ def server_config(
         max_connections: open connections at most; beyond it the connection idle longest is closed.
             Default: 2048, or fewer when the file-descriptor soft limit is low: the limit less
             ``2 * backlog`` and 256 for the app's own files (SQLite, frames).
-        max_header_bytes: a request head larger than this gets 400 (h11's incomplete-event limit).
+        max_header_bytes: a request head larger than this gets 400 and the connection is closed,
+            however the head is split into reads.
         backlog: the listen queue, and how many connections asyncio accepts in one go before the
             cap sees them; the connections closed to make room for them free their descriptors one
             loop turn later, so at most ``max_connections + 2 * backlog`` descriptors are sockets.
@@ -601,7 +665,8 @@ def server_config(
     # asyncio reports accept() failures (out of file descriptors) once per try: thousands a second.
     log_config["loggers"]["asyncio"] = {"handlers": ["default"], "level": "WARNING", "propagate": False}
     return uvicorn.Config(
-        app, host=host, port=port, http=_limited_h11_protocol(request_timeout, max_connections), ws="none",
+        app, host=host, port=port, http=_limited_h11_protocol(request_timeout, max_connections, max_header_bytes),
+        ws="none",
         timeout_keep_alive=timeout_keep_alive, h11_max_incomplete_event_size=max_header_bytes, backlog=backlog,
         log_config=log_config, log_level=log_level,
     )

@@ -167,7 +167,12 @@ class FrameCache:
         if self.is_done(qid):
             return length
         with self._cv:
-            return self._progress.get(qid, 0) // 2
+            progress = self._progress.get(qid)
+        if progress is not None:
+            return progress // 2
+        # Not rendered by this process (yet): frames another run of the app wrote, in step order.
+        both = (t for t in range(length) if not (self._frame(qid, 0, t).exists() and self._frame(qid, 1, t).exists()))
+        return next(both, length)
 
     def error(self, qid: str) -> str | None:
         with self._cv:
