@@ -256,7 +256,8 @@ def sweep_file_operations(tmp_path, app_client, policy: str, stride: int = 1) ->
             break
         k += stride
         assert k < 600, "the run never completed"
-    report(f"trainer ({policy}) killed at each of {k - 1} file operations (stride {stride})", len(persons), persons)
+    report(f"trainer ({policy}) killed at file operations 1 to {k - stride} (every {stride}), then completed "
+           f"before operation {k}", len(persons), persons)
 
 
 def test_a_trainer_killed_at_every_fifth_file_operation_stores_every_acknowledged_label_once(tmp_path, app_client):
@@ -373,3 +374,51 @@ def test_answers_beyond_the_stores_room_are_refused_before_they_are_stored(tmp_p
         teacher.finish()
         assert client.get("/api/next").json() == {"query": None, "status": {**QueryQueue(run_dir).counts(),
                                                                              "finished": True}}
+
+
+# -- the recipe itself, killed as the issue's table did -------------------------------------------
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "sac_annopref.py"
+
+
+def _recipe(run_dir: Path, *overrides: str):
+    import subprocess
+    import sys
+
+    from test_recipe import TINY
+
+    args = [sys.executable, str(RECIPE), *TINY, f"run_dir={run_dir}", "feedback.teacher=human",
+            "feedback.human.poll_interval=0.02", *overrides]
+    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+@pytest.mark.slow  # each scenario runs the recipe two to five times in a subprocess: ~1 min each
+@pytest.mark.parametrize("kills", [(0,), (2,), (4,), (1, 3, 5, 7)],
+                         ids=["round waiting, 0 answered", "2 answered", "after round 1's last answer",
+                              "4 kills in one run"])
+def test_the_recipe_killed_while_a_human_round_waits_resumes_and_stores_every_answer_once(tmp_path, app_client,
+                                                                                           kills):
+    """``recipes/sac_annopref.py feedback.teacher=human`` (3 rounds of 4, ``feedback.max=12``) SIGKILLed after the
+    person's j-th acknowledged answer, two answers given while it is down, then ``resume=true`` until it ends."""
+    run_dir = tmp_path / "run"
+    with app_client(run_dir) as client:
+        person = Person(client)
+        for j in kills:
+            proc = _recipe(run_dir, *(["resume=true"] if person.acknowledged else []))
+            while proc.poll() is None and len(person.acknowledged) < j or (j == 0 and proc.poll() is None and
+                                                                             client.get("/api/next").json()["query"] is None):
+                if j and not person.answer_one():
+                    time.sleep(0.02)
+            proc.kill()
+            proc.wait()
+            person.answer_one()
+            person.answer_one()
+        proc = _recipe(run_dir, "resume=true")
+        while proc.poll() is None:
+            if not person.answer_one():
+                time.sleep(0.02)
+        assert proc.returncode == 0, proc.stderr.read().decode()[-3000:]
+        buffer = PreferenceBuffer(12, path=run_dir / "preferences")
+        labelled = {q for q, body in person.acknowledged.items() if body["preference"] != "skip"}
+        assert sorted(buffer.query_ids) == sorted(labelled), "an acknowledged label is not stored once"
+        counts = QueryQueue(run_dir).counts()
+        assert counts["total"] <= 12 and counts["pending"] == 0 and QueryQueue(run_dir).run_state()["finished"]
