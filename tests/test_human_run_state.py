@@ -122,10 +122,15 @@ def test_an_old_database_is_migrated_with_nothing_lost(tmp_path):
                                  undone REAL NOT NULL);""")
         dst.executemany("INSERT INTO queries VALUES (?, ?, ?, ?, ?, ?)",
                         src.execute("SELECT seq, qid, created, length, render, data FROM queries").fetchall())
-        dst.executemany("INSERT INTO labels VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", src.execute("SELECT * FROM labels"))
+        dst.executemany("INSERT INTO labels VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", src.execute(
+            "SELECT qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created, consumed "
+            "FROM labels"))
     migrated = QueryQueue(run_dir)
     with sqlite3.connect(migrated.path) as conn:
-        assert {"round", "withdrawn"} <= {row[1] for row in conn.execute("PRAGMA table_info(queries)")}
+        assert {"round", "withdrawn", "proposal_0"} <= {row[1] for row in conn.execute("PRAGMA table_info(queries)")}
+        assert {"shown", "toggles", "marks_added"} <= {row[1] for row in conn.execute("PRAGMA table_info(labels)")}
+    cost = migrated.label_costs()
+    assert len(cost) == 1 and cost[0]["marks"] == 1 and cost[0]["toggles"] is None and cost[0]["seconds"] is None
     assert migrated.counts() == dict(total=2, pending=1, labelled=1, skipped=0, consumed=0, withdrawn=0)
     assert migrated.label(qids[0]).explanation_0 == mask(2) and migrated.next_pending() == qids[1]
     consumed = migrated.consume()
@@ -219,3 +224,73 @@ def test_a_request_head_over_16_kib_gets_400_even_in_one_write(queue, size, refu
         assert body == {"error": {"status": 400, "message": "request head over 16384 bytes."}}
     else:
         assert status == 200
+
+
+# -- proposed marks and the cost of an answer ---------------------------------------------------------
+def with_proposals(n, steps_0, steps_1, seed=0):
+    queries = make_pending(n, seed=seed)
+    queries["segment_0", "proposal"] = torch.tensor([mask(*steps_0)] * n)
+    queries["segment_1", "proposal"] = torch.tensor([mask(*steps_1)] * n)
+    return queries
+
+
+def test_proposals_are_published_shown_and_kept_beside_the_final_marks(queue):
+    import time
+
+    qid = queue.publish(with_proposals(1, [1, 2], [4]))[0]
+    plain = queue.publish(make_pending(1, seed=1))[0]
+    with client_of(queue) as c:
+        before = time.time()
+        shown = c.get("/api/next").json()["query"]
+        assert shown["id"] == qid and shown["proposals"] == [mask(1, 2), mask(4)]
+        body = {"preference": "left", "explanation_0": mask(1, 3), "explanation_1": mask(4), "toggles": 2,
+                "proposals_shown": True}
+        assert c.post(f"/api/queries/{qid}/label", json=body).status_code == 201
+        assert c.get("/api/next").json()["query"]["proposals"] is None
+        assert c.post(f"/api/queries/{plain}/label", json={"preference": "right", "explanation_0": mask(0),
+                                                           "toggles": 1}).status_code == 201
+        after = time.time()
+    first, second = queue.label_costs()
+    assert (first["qid"], first["labeller"], first["choice"]) == (qid, "tab-a", "left")
+    assert before <= first["shown"] <= first["answered"] <= after
+    assert first["seconds"] == pytest.approx(first["answered"] - first["shown"])
+    # proposed {0:1, 0:2, 1:4}, final {0:1, 0:3, 1:4}: kept 2, removed 1 (step 2), added 1 (step 3)
+    assert {k: first[k] for k in ("marks", "toggles", "proposals_shown", "proposed", "proposals_kept",
+                                  "proposals_removed", "marks_added")} == dict(
+        marks=3, toggles=2, proposals_shown=True, proposed=3, proposals_kept=2, proposals_removed=1, marks_added=1)
+    assert {k: second[k] for k in ("marks", "toggles", "proposals_shown", "proposed", "proposals_kept",
+                                   "marks_added")} == dict(marks=1, toggles=1, proposals_shown=False, proposed=None,
+                                                           proposals_kept=0, marks_added=1)
+    consumed = queue.consume()
+    assert "proposal" not in consumed["segment_0"].keys()  # the label store gets the person's marks only
+    assert consumed["segment_0", "explanation"][0].tolist() == mask(1, 3)
+
+
+def test_proposals_hidden_by_the_page_count_every_mark_as_added(queue):
+    qid = queue.publish(with_proposals(1, [1], [2]))[0]
+    queue.add_label(qid, "right", mask(1), mask(), labeller="x", toggles=1, proposals_shown=False)
+    cost = queue.label_costs()[0]
+    assert (cost["proposals_shown"], cost["proposals_kept"], cost["marks_added"], cost["seconds"]) == (False, 0, 1, None)
+
+
+@pytest.mark.parametrize("body, field", [({"toggles": -1}, "toggles"), ({"toggles": "3"}, "toggles"),
+                                         ({"toggles": 1.5}, "toggles"), ({"proposals_shown": 1}, "proposals_shown")])
+def test_a_bad_cost_field_gets_422_and_nothing_is_stored(queue, body, field):
+    qid = queue.publish(make_pending(1))[0]
+    with client_of(queue) as c:
+        r = c.post(f"/api/queries/{qid}/label", json={"preference": "left", **body})
+    assert r.status_code == 422 and field in r.json()["error"]["message"] and queue.label(qid) is None
+
+
+def test_proposals_for_one_segment_or_of_the_wrong_shape_are_refused_by_name(queue):
+    one = make_pending(2)
+    one["segment_0", "proposal"] = torch.zeros(2, T, dtype=torch.bool)
+    with pytest.raises(KeyError, match="propose for both segments or neither"):
+        queue.publish(one)
+    bad = with_proposals(2, [1], [1])
+    bad["segment_1", "proposal"] = torch.zeros(2, T)
+    with pytest.raises(ValueError, match=r"\('segment_1', 'proposal'\) must be bool \[N, T\] = \[2, 6\]"):
+        queue.publish(bad)
+    with pytest.raises(ValueError, match="toggles must be an int >= 0"):
+        queue.add_label(queue.publish(make_pending(1))[0], "left", toggles=-2)
+    assert queue.counts()["total"] == 1

@@ -49,7 +49,7 @@ from urllib.parse import parse_qs, urlsplit
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
-from pydantic import BaseModel, ConfigDict, StrictBool, StrictFloat, StrictStr, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, field_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from torchrl_annopref._utils import check_int, check_number
@@ -83,6 +83,8 @@ class LabelIn(BaseModel):
     explanation_0: list[StrictBool] | None = None
     explanation_1: list[StrictBool] | None = None
     annotated: StrictBool | None = None
+    toggles: StrictInt | None = Field(default=None, ge=0, le=1_000_000)  # mark flips the page counted
+    proposals_shown: StrictBool | None = None  # the page showed the model's proposed marks
 
     @field_validator("preference", mode="before")
     @classmethod
@@ -350,6 +352,7 @@ def create_app(
             "env_name": query["render"].get("env_name"),
             "frames_ready": frames.ready(qid, T),
             "render_error": frames.error(qid),
+            "proposals": query["proposals"],
             "label": None if label is None else label.as_json(),
         }
 
@@ -371,11 +374,13 @@ def create_app(
         return _status()
 
     @app.api_route("/api/next", methods=["GET", "HEAD"])
-    def next_query(after: str | None = None):
+    def next_query(request: Request, after: str | None = None):
         qid = queue.next_pending(after)  # "after" lets a tab move past a query without answering it
         counts = _status()
         if qid is None:
             return {"query": None, "status": counts}
+        if request.method == "GET":  # the page shows what it gets: the answer's time starts here
+            queue.mark_shown(qid, _labeller(request))
         query = queue.get(qid)
         frames.request(query["qid"])
         return {"query": _describe(query), "status": counts}
@@ -411,7 +416,8 @@ def create_app(
         # add_label checks the id and the mask lengths itself: no need to load the query's tensors here
         try:
             stored = queue.add_label(qid, choice, body.explanation_0, body.explanation_1,
-                                     annotated=body.annotated, labeller=labeller)
+                                     annotated=body.annotated, labeller=labeller, toggles=body.toggles,
+                                     proposals_shown=body.proposals_shown)
         except QueryClosed as err:  # the run wants no more answers: refused before anything was stored
             raise ApiError(410, str(err)) from None
         except QueryConflict as err:

@@ -41,6 +41,7 @@ _PREF_TO_CHOICE = {0.0: "left", 1.0: "right", 0.5: "equal"}
 # Keys a published query may carry, per segment (anything else is refused).
 _SEGMENT_KEYS = {"observation", "action", "env_reward", "physics"}
 _DROPPED = {"preference", "annotated", "explanation"}
+PROPOSAL = "proposal"  # ("segment_i", "proposal") [N, T] bool: the steps the reward model proposes to mark
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS queries (
@@ -62,6 +63,12 @@ CREATE TABLE IF NOT EXISTS labels (
     created REAL NOT NULL,
     consumed REAL
 );
+CREATE TABLE IF NOT EXISTS shown (
+    qid TEXT NOT NULL,
+    labeller TEXT NOT NULL,
+    first REAL NOT NULL,
+    PRIMARY KEY (qid, labeller)
+);
 CREATE TABLE IF NOT EXISTS run (
     key TEXT PRIMARY KEY,
     value REAL NOT NULL
@@ -79,7 +86,12 @@ CREATE TABLE IF NOT EXISTS undone (
 
 
 # Columns added since the first schema, with their definitions: an older database gets them on open.
-_ADDED_COLUMNS = {"queries": {"round": "INTEGER", "withdrawn": "REAL"}}
+_ADDED_COLUMNS = {
+    "queries": {"round": "INTEGER", "withdrawn": "REAL", "proposal_0": "TEXT", "proposal_1": "TEXT"},
+    # The cost of an answer (label_costs); NULL in labels given before they were recorded.
+    "labels": {"shown": "REAL", "toggles": "INTEGER", "proposals_shown": "INTEGER", "proposals_kept": "INTEGER",
+               "proposals_removed": "INTEGER", "marks_added": "INTEGER"},
+}
 
 
 class QueryConflict(Exception):
@@ -237,7 +249,10 @@ class QueryQueue:
         ``("segment_i","action")`` ``[N,T,act]`` are required;
         ``("segment_i","env_reward")`` ``[N,T]`` is kept for analysis (never shown);
         ``("segment_i","physics")`` ``[N,T,P]`` (DMC: ``physics.get_state()`` per
-        step) is what the renderer replays. ``preference``, ``annotated`` and
+        step) is what the renderer replays. ``("segment_i","proposal")`` ``[N,T]`` bool, for
+        both segments or neither, are the steps the reward model proposes to mark
+        (:func:`~torchrl_annopref.propose_marks`): the page shows them pre-marked and the
+        queue keeps them beside the person's final marks. ``preference``, ``annotated`` and
         ``explanation`` entries, if present, are dropped. Returns the query ids.
 
         With ``round_index`` the publication is the trainer's round of that number, and
@@ -259,9 +274,10 @@ class QueryQueue:
         for seg in SEGMENTS:
             if seg not in queries.keys():
                 raise KeyError(f"queries lack {seg!r}.")
-            extra = set(queries[seg].keys()) - _SEGMENT_KEYS - _DROPPED
+            extra = set(queries[seg].keys()) - _SEGMENT_KEYS - _DROPPED - {PROPOSAL}
             if extra:
-                raise KeyError(f"unknown entries under {seg!r}: {sorted(extra)}; allowed: {sorted(_SEGMENT_KEYS)}.")
+                raise KeyError(f"unknown entries under {seg!r}: {sorted(extra)}; "
+                               f"allowed: {sorted(_SEGMENT_KEYS | {PROPOSAL})}.")
             for key in ("observation", "action"):
                 value = queries.get((seg, key), None)
                 if value is None:
@@ -276,6 +292,16 @@ class QueryQueue:
                 value = queries.get((seg, key), None)
                 if value is not None and (value.ndim != ndim or value.shape[1] != T):
                     raise ValueError(f"{(seg, key)} must have {ndim} dims with T={T} steps, got {tuple(value.shape)}.")
+        proposals = [queries.get((seg, PROPOSAL), None) for seg in SEGMENTS]
+        if (proposals[0] is None) != (proposals[1] is None):
+            raise KeyError(f"queries have {(SEGMENTS[proposals[0] is None], PROPOSAL)!r} but not "
+                           f"{(SEGMENTS[proposals[0] is not None], PROPOSAL)!r}: propose for both segments or neither.")
+        for seg, value in zip(SEGMENTS, proposals):
+            if value is not None and (value.dtype != torch.bool or tuple(value.shape) != (n, T)):
+                raise ValueError(f"{(seg, PROPOSAL)} must be bool [N, T] = [{n}, {T}], got {value.dtype} "
+                                 f"{tuple(value.shape)}.")
+        proposal_strs = [[None, None] if proposals[0] is None else [_mask_str(p[i]) for p in proposals]
+                         for i in range(n)]
         top_extra = set(queries.keys()) - set(SEGMENTS) - _DROPPED
         if top_extra:
             raise KeyError(f"unknown top-level entries {sorted(top_extra)}.")
@@ -296,8 +322,10 @@ class QueryQueue:
                                          f"now with {n}: is this the run that published it?")
                     return published
             conn.executemany(
-                "INSERT INTO queries (qid, created, length, render, data, round) VALUES (?, ?, ?, ?, ?, ?)",
-                [(qid, now, T, render, blob, round_index) for qid, blob in zip(qids, blobs)],
+                "INSERT INTO queries (qid, created, length, render, data, round, proposal_0, proposal_1)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                [(qid, now, T, render, blob, round_index, *props)
+                 for qid, blob, props in zip(qids, blobs, proposal_strs)],
             )
             conn.execute("DELETE FROM run WHERE key = 'finished'")
         return qids
@@ -481,7 +509,8 @@ class QueryQueue:
         if not isinstance(qid, str) or not QUERY_ID_RE.match(qid):
             return None
         with self._connect() as conn:
-            row = conn.execute("SELECT seq, length, render, data FROM queries WHERE qid = ?", (qid,)).fetchone()
+            row = conn.execute("SELECT seq, length, render, data, proposal_0, proposal_1 FROM queries WHERE qid = ?",
+                               (qid,)).fetchone()
             if row is None:
                 return None
             index = conn.execute("SELECT COUNT(*) FROM queries WHERE seq <= ?", (row[0],)).fetchone()[0]
@@ -491,8 +520,41 @@ class QueryQueue:
             "length": row[1],
             "render": json.loads(row[2]),
             "data": _from_blob(row[3]),
+            "proposals": None if row[4] is None else [_mask_list(row[4]), _mask_list(row[5])],
             "label": self.label(qid),
         }
+
+    def mark_shown(self, qid: str, labeller: str) -> None:
+        """Records when ``qid`` was first shown to ``labeller`` (later calls change nothing): the start
+        of the answer's time in :meth:`label_costs`."""
+        with self._connect(write=True) as conn:
+            conn.execute("INSERT OR IGNORE INTO shown (qid, labeller, first) VALUES (?, ?, ?)",
+                         (qid, labeller, time.time()))
+
+    def label_costs(self) -> list[dict]:
+        """What each answer cost its labeller, oldest answer first: one dict per stored answer with
+        ``qid, round, labeller, choice, shown, answered, seconds`` (from first shown to answered;
+        None if it was never recorded as shown), ``marks`` (steps marked in both segments),
+        ``toggles`` (mark flips the page counted), ``proposals_shown`` and, against the model's
+        proposals, ``proposed, proposals_kept, proposals_removed, marks_added`` (None for answers
+        recorded before costs were)."""
+        sql = ("SELECT l.qid, q.round, l.labeller, l.choice, l.shown, l.created, l.explanation_0, l.explanation_1, "
+               "l.toggles, l.proposals_shown, q.proposal_0, q.proposal_1, l.proposals_kept, l.proposals_removed, "
+               "l.marks_added FROM labels l JOIN queries q ON q.qid = l.qid ORDER BY l.created, l.rowid")
+        with self._connect() as conn:
+            rows = conn.execute(sql).fetchall()
+        out = []
+        for (qid, rnd, labeller, choice, shown, answered, e0, e1, toggles, p_shown, p0, p1,
+             kept, removed, added) in rows:
+            out.append({
+                "qid": qid, "round": rnd, "labeller": labeller, "choice": choice, "shown": shown,
+                "answered": answered, "seconds": None if shown is None else answered - shown,
+                "marks": (e0 + e1).count("1"), "toggles": toggles,
+                "proposals_shown": None if p_shown is None else bool(p_shown),
+                "proposed": None if p0 is None else (p0 + p1).count("1"),
+                "proposals_kept": kept, "proposals_removed": removed, "marks_added": added,
+            })
+        return out
 
     def label(self, qid: str) -> Label | None:
         with self._connect() as conn:
@@ -508,6 +570,8 @@ class QueryQueue:
         *,
         annotated: bool | None = None,
         labeller: str = "",
+        toggles: int | None = None,
+        proposals_shown: bool | None = None,
     ) -> Label:
         """Stores one answer durably (committed on return).
 
@@ -521,12 +585,21 @@ class QueryQueue:
         run wants no more: the query was withdrawn, or the trainer's store has no room), each
         before anything is stored. The very answer already stored (a retry whose first reply
         was lost) is no conflict: the stored label is returned with ``repeated=True``.
+
+        The answer's cost is stored beside it (:meth:`label_costs`): ``toggles``, the mark flips
+        the page counted (an int >= 0, or None), whether the model's proposals were shown
+        (``proposals_shown``; default: whether the query has proposals), when the query was first
+        shown to ``labeller`` (:meth:`mark_shown`), and, against the proposals shown, how many
+        were kept and removed and how many marks were added.
         """
+        if toggles is not None:
+            check_int("toggles", toggles, low=0)
         choice = parse_preference(preference)
         if not isinstance(qid, str) or not QUERY_ID_RE.match(qid):
             raise KeyError(f"unknown query id {qid!r}.")
         with self._connect(write=True) as conn:
-            row = conn.execute("SELECT length, withdrawn FROM queries WHERE qid = ?", (qid,)).fetchone()
+            row = conn.execute("SELECT length, withdrawn, proposal_0, proposal_1 FROM queries WHERE qid = ?",
+                               (qid,)).fetchone()
             if row is None:
                 raise KeyError(f"unknown query id {qid!r}.")
             T = row[0]
@@ -560,10 +633,17 @@ class QueryQueue:
                     raise QueryClosed(f"the run can store no more labels: {waiting} answers already wait for the "
                                       f"trainer, as many as its store has room for; nothing was stored.")
             now = time.time()
+            shown = conn.execute("SELECT first FROM shown WHERE qid = ? AND labeller = ?", (qid, labeller)).fetchone()
+            proposed = None if row[2] is None else _mask_list(row[2]) + _mask_list(row[3])
+            p_shown = proposed is not None and proposals_shown is not False  # none to show: none shown
+            final = masks[0] + masks[1]
+            kept, removed, added = _proposal_counts(proposed if p_shown else [False] * 2 * T, final)
             conn.execute(
-                "INSERT INTO labels (qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (qid, choice, CHOICES[choice], _mask_str(masks[0]), _mask_str(masks[1]), int(is_annotated), labeller, now),
+                "INSERT INTO labels (qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created,"
+                " shown, toggles, proposals_shown, proposals_kept, proposals_removed, marks_added)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (qid, choice, CHOICES[choice], _mask_str(masks[0]), _mask_str(masks[1]), int(is_annotated), labeller, now,
+                 None if shown is None else shown[0], toggles, int(p_shown), kept, removed, added),
             )
         return Label(qid, choice, CHOICES[choice], masks[0], masks[1], is_annotated, labeller, now, None)
 
@@ -596,6 +676,12 @@ class QueryQueue:
 
 
 _LABEL_COLUMNS = "qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created, consumed"
+
+
+def _proposal_counts(proposed: list[bool], final: list[bool]) -> tuple[int, int, int]:
+    """(proposed steps kept, proposed steps removed, steps marked that were not proposed)."""
+    kept = sum(p and f for p, f in zip(proposed, final))
+    return kept, sum(proposed) - kept, sum(final) - kept
 
 
 def _write_room(conn, room: int | None) -> None:

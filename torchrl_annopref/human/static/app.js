@@ -10,8 +10,8 @@
     sessionStorage.setItem("annopref-labeller", labeller);
   }
   const $ = (id) => document.getElementById(id);
-  const state = { q: null, t: 0, playing: false, marks: [[], []], frames: [[], []], busy: false,
-                  timer: null, poll: null, lastTick: 0 };
+  const state = { q: null, t: 0, playing: false, marks: [[], []], proposals: null, toggles: 0, frames: [[], []],
+                  busy: false, timer: null, poll: null, lastTick: 0 };
   window.annopref = state;  // for debugging and tests
 
   function withToken(url) {
@@ -42,7 +42,10 @@
     stop();
     state.q = q; state.t = 0;
     const T = q.length;
-    state.marks = [new Array(T).fill(false), new Array(T).fill(false)];
+    // The model's proposed marks start as marks; the person keeps, removes or adds (each flip is counted).
+    state.proposals = q.proposals || null; state.toggles = 0;
+    state.marks = state.proposals ? [state.proposals[0].slice(), state.proposals[1].slice()]
+                                  : [new Array(T).fill(false), new Array(T).fill(false)];
     if (restore) { state.marks = [restore.explanation_0.slice(), restore.explanation_1.slice()]; }
     $("checked-none").checked = !!(restore && restore.annotated && !restore.explanation_0.some(Boolean)
                                    && !restore.explanation_1.some(Boolean));
@@ -96,10 +99,13 @@
       const cells = $("timeline-" + seg).children;
       for (let i = 0; i < cells.length; i++) {
         cells[i].classList.toggle("marked", state.marks[seg][i]);
+        cells[i].classList.toggle("proposed", !!(state.proposals && state.proposals[seg][i]));
         cells[i].classList.toggle("now", i === t);
       }
       const marked = state.marks[seg].map((m, i) => (m ? i : -1)).filter((i) => i >= 0);
-      $("marks-" + seg).textContent = marked.length ? `marked: ${spans(marked)}` : "no step marked";
+      const proposed = state.proposals ? state.proposals[seg].filter(Boolean).length : 0;
+      $("marks-" + seg).textContent = (marked.length ? `marked: ${spans(marked)}` : "no step marked")
+        + (proposed ? ` · ${proposed} proposed by the model (dashed)` : "");
     }
     $("scrub").value = t;
     $("step").textContent = `step ${t + 1} / ${T}`;
@@ -137,6 +143,9 @@
 
   // ---- marking: click toggles, drag paints ----------------------------------------------
   let paint = null;  // {seg, value}
+  function setMark(seg, t, value) {  // every flip of a step is a toggle: the label's cost in clicks
+    if (state.marks[seg][t] !== value) { state.marks[seg][t] = value; state.toggles++; }
+  }
   function cellAt(seg, x, y) {
     const el = document.elementFromPoint(x, y);
     if (el && el.classList.contains("cell") && el.parentElement.dataset.seg === String(seg)) return +el.dataset.t;
@@ -155,14 +164,14 @@
       tl.setPointerCapture(ev.pointerId);
       stop();
       paint = { seg, value: !state.marks[seg][t], from: t };
-      state.marks[seg][t] = paint.value; seek(t);
+      setMark(seg, t, paint.value); seek(t);
     });
     tl.addEventListener("pointermove", (ev) => {
       if (!paint || paint.seg !== seg) return;
       const t = cellAt(seg, ev.clientX, ev.clientY);
       if (t === null) return;
       const [a, b] = t < paint.from ? [t, paint.from] : [paint.from, t];
-      for (let i = a; i <= b; i++) state.marks[seg][i] = paint.value;
+      for (let i = a; i <= b; i++) setMark(seg, i, paint.value);
       seek(t);
     });
     const end = () => { paint = null; };
@@ -175,7 +184,7 @@
     if (!state.q || state.busy) return;
     state.busy = true; setButtons(false);
     const q = state.q;
-    const body = { preference: choice };
+    const body = { preference: choice, toggles: state.toggles, proposals_shown: !!state.proposals };
     if (choice !== "skip") {
       body.explanation_0 = state.marks[0]; body.explanation_1 = state.marks[1];
       if ($("checked-none").checked) body.annotated = true;
@@ -229,7 +238,9 @@
   for (const b of document.querySelectorAll("button.choice")) b.addEventListener("click", () => answer(b.dataset.choice));
   $("play").addEventListener("click", () => (state.playing ? stop() : play()));
   $("scrub").addEventListener("input", (ev) => { stop(); seek(+ev.target.value); });
-  $("clear").addEventListener("click", () => { state.marks = state.marks.map((m) => m.map(() => false)); render(); });
+  $("clear").addEventListener("click", () => {
+    state.marks.forEach((m, seg) => m.forEach((_, t) => setMark(seg, t, false))); render();
+  });
   $("undo").addEventListener("click", undo);
   $("undo-empty").addEventListener("click", undo);
   document.addEventListener("keydown", (ev) => {
@@ -244,9 +255,9 @@
       s: () => answer("skip"), u: () => undo(),
       " ": () => (state.playing ? stop() : play()),
       ",": () => { stop(); seek(state.t - 1); }, ".": () => { stop(); seek(state.t + 1); },
-      "1": () => { if (state.q) { state.marks[0][state.t] = !state.marks[0][state.t]; render(); } },
-      "2": () => { if (state.q) { state.marks[1][state.t] = !state.marks[1][state.t]; render(); } },
-      c: () => { state.marks = state.marks.map((m) => m.map(() => false)); render(); },
+      "1": () => { if (state.q) { setMark(0, state.t, !state.marks[0][state.t]); render(); } },
+      "2": () => { if (state.q) { setMark(1, state.t, !state.marks[1][state.t]); render(); } },
+      c: () => $("clear").click(),
     }[k.length === 1 ? k.toLowerCase() : k];
     if (act) { ev.preventDefault(); act(); }
   });
