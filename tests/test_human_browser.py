@@ -219,3 +219,48 @@ def test_a_page_on_another_origin_cannot_label_or_undo_in_chromium(tmp_path):
     assert posts == sorted([("/api/undo", 403), ("/api/undo", 403), (f"/api/queries/{qids[1]}/label", 403)]), answers
     assert title == "json blocked"
     assert queue.label(qids[0]).choice == "right" and queue.label(qids[1]) is None
+
+
+def test_proposed_marks_are_shown_corrected_and_counted_in_chromium(tmp_path):
+    """The model proposes steps 3-4 (left) and 7 (right); the person removes 4, adds 9 on the right and answers:
+    the stored marks are the corrected ones, the queue keeps the proposals, and the answer's cost is 2 toggles,
+    2 kept, 1 removed, 1 added. Once the run finishes, the page says it needs no more labels."""
+    _need_browser()
+    from playwright.sync_api import expect
+
+    from torchrl_annopref.human import QueryQueue, create_app
+
+    queue = QueryQueue(tmp_path / "run", env_name="fake")
+    pending = _pending()[:1]
+    pending["segment_0", "proposal"] = torch.tensor([[t in (3, 4) for t in range(T)]])
+    pending["segment_1", "proposal"] = torch.tensor([[t == 7 for t in range(T)]])
+    qid = queue.publish(pending)[0]
+    with live_server(create_app(queue, renderer=stripes, prerender=1)) as (port, _), _chromium() as ctx:
+        page = ctx.new_page()
+        page.set_default_timeout(10_000)
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"http://127.0.0.1:{port}/")
+        expect(page.locator("#timeline-0 .cell.proposed")).to_have_count(2)
+        expect(page.locator("#timeline-0 .cell.marked")).to_have_count(2)  # proposals start as marks
+        expect(page.locator("#marks-1")).to_have_text("marked: 7 · 1 proposed by the model (dashed)")
+        page.click("#timeline-0 .cell[data-t='4']")  # removes a proposal: still framed, no longer marked
+        expect(page.locator("#timeline-0 .cell.proposed:not(.marked)")).to_have_count(1)
+        page.click("#timeline-1 .cell[data-t='9']")  # adds a mark of the person's own
+        expect(page.locator("#marks-1")).to_have_text("marked: 7, 9 · 1 proposed by the model (dashed)")
+        page.click("#btn-left")
+        expect(page.locator("#message")).to_contain_text("saved: left, 3 steps marked")
+        queue.finish()
+        page.reload()
+        expect(page.locator("#empty-finished")).to_be_visible()
+        expect(page.locator("#empty-waiting")).to_be_hidden()
+        assert not errors, errors
+    label = queue.label(qid)
+    assert label.explanation_0 == [t == 3 for t in range(T)]
+    assert label.explanation_1 == [t in (7, 9) for t in range(T)]
+    assert queue.get(qid)["proposals"] == [[t in (3, 4) for t in range(T)], [t == 7 for t in range(T)]]
+    cost = queue.label_costs()[0]
+    assert {k: cost[k] for k in ("toggles", "proposals_shown", "proposed", "proposals_kept", "proposals_removed",
+                                 "marks_added")} == dict(toggles=2, proposals_shown=True, proposed=3,
+                                                         proposals_kept=2, proposals_removed=1, marks_added=1)
+    assert cost["seconds"] is not None and cost["seconds"] >= 0
