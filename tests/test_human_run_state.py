@@ -294,3 +294,23 @@ def test_proposals_for_one_segment_or_of_the_wrong_shape_are_refused_by_name(que
     with pytest.raises(ValueError, match="toggles must be an int >= 0"):
         queue.add_label(queue.publish(make_pending(1))[0], "left", toggles=-2)
     assert queue.counts()["total"] == 1
+
+
+def test_the_teacher_publishes_proposals_from_round_1_on_and_not_again_for_a_taken_up_round(tmp_path):
+    calls = []
+
+    def proposer(queries):
+        calls.append(queries.shape[0])
+        queries["segment_0", "proposal"] = torch.ones(queries.shape[0], T, dtype=torch.bool)
+        queries["segment_1", "proposal"] = torch.zeros(queries.shape[0], T, dtype=torch.bool)
+        return queries
+
+    teacher = HumanTeacher(tmp_path / "run", wait=False, proposer=proposer)
+    first = teacher.label_round(make_pending(2, seed=0), 0)
+    assert len(first) == 0 and calls == []  # round 0: nothing to propose yet
+    assert all(teacher.queue.get(q)["proposals"] is None for q in teacher.queue.round_ids(0))
+    teacher.label_round(make_pending(3, seed=1), 1)
+    assert calls == [3]
+    assert all(teacher.queue.get(q)["proposals"] == [[True] * T, [False] * T] for q in teacher.queue.round_ids(1))
+    teacher.label_round(make_pending(3, seed=2), 1)  # round 1 taken up after a crash: not proposed again
+    assert calls == [3] and teacher.queue.counts()["total"] == 5

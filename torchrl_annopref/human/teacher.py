@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 
 from tensordict import TensorDict, TensorDictBase
 
@@ -49,6 +50,11 @@ class HumanTeacher:
             twice (:meth:`QueryQueue.consume`).
         fps: playback rate the page uses.
         keys: the names of the queries' entries, as :class:`QueryQueue`'s (default ``PreferenceKeys()``).
+        proposer: writes the steps the reward model proposes to mark into the queries
+            (``("segment_i","proposal")`` ``[N,T]`` bool: a :class:`~torchrl_annopref.teachers.MarkProposer`
+            over the ensemble being trained); the page shows them pre-marked, the person keeps, removes
+            or adds, and the queue keeps both (:meth:`QueryQueue.label_costs`). :meth:`label_round` uses
+            it from round 1 on: in round 0 the model has learned nothing to propose.
     """
 
     def __init__(
@@ -63,8 +69,10 @@ class HumanTeacher:
         buffer=None,
         fps: float = 20.0,
         keys: PreferenceKeys | None = None,
+        proposer: Callable[[TensorDictBase], TensorDictBase] | None = None,
     ):
         self.queue = QueryQueue(run_dir, env_name=env_name, fps=fps, keys=keys)
+        self.proposer = proposer
         self.wait, self.timeout, self.min_labels = wait, timeout, min_labels
         self.poll_interval = poll_interval
         self.buffer = buffer
@@ -92,7 +100,10 @@ class HumanTeacher:
 
     def label_round(self, queries: TensorDictBase, round_index: int) -> TensorDict:
         """:meth:`__call__` for the trainer's round ``round_index`` (from 0): the queries of a round
-        already published (by this run before a crash) are taken up instead of ``queries``."""
+        already published (by this run before a crash) are taken up instead of ``queries``; from
+        round 1 on, with a ``proposer``, they carry its proposed marks."""
+        if self.proposer is not None and round_index > 0 and queries.numel() and not self.queue.round_ids(round_index):
+            queries = self.proposer(queries)
         return self._ask(queries, round_index)
 
     def finish(self) -> TensorDict:
