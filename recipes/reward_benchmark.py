@@ -261,8 +261,13 @@ def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float,
     return float(accuracy), correlation, float(r.std())
 
 
-def run_job(job: Job, grid: Grid, task: TaskData) -> list[dict]:
-    """Trains one reward model through the job's budgets; one row of scores per budget."""
+def run_job(job: Job, grid: Grid, task: TaskData, labeller=None) -> list[dict]:
+    """Trains one reward model through the job's budgets; one row of scores per budget.
+
+    ``labeller(labelled, ensemble) -> labelled``, if given, stands for the person who gives the final
+    marks: it is called on every batch of marked labels, with the reward model as trained so far,
+    before they are stored (``benchmarks/bench_assisted_marking.py``). Without one nothing changes.
+    """
     condition = ALL_CONDITIONS[job.condition]
     obs_dim, act_dim = task.train["observation"].shape[-1], task.train["action"].shape[-1]
     queries = TrajectoryBuffer(1000, SEGMENT_LENGTH, seed=job.seed)
@@ -285,6 +290,8 @@ def run_job(job: Job, grid: Grid, task: TaskData) -> list[dict]:
             labelled = teacher(queries.sample(budget - len(buffer)))
             if oracle is not None and labelled.shape[0] > 0:
                 labelled = oracle(labelled)
+            if labeller is not None and labelled.shape[0] > 0:
+                labelled = labeller(labelled, ensemble)
             if labelled.shape[0] > 0:
                 buffer.extend(labelled)
         if grid.fixed_updates:

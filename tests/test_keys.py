@@ -77,7 +77,7 @@ def run_by_hand(keys: PreferenceKeys, path) -> tuple:
 def test_the_defaults_are_the_canonical_names_of_every_component():
     assert vars(DEFAULT) == {"segment_0": "segment_0", "segment_1": "segment_1", "observation": "observation",
                              "action": "action", "env_reward": "env_reward", "explanation": "explanation",
-                             "annotated": "annotated", "preference": "preference"}
+                             "annotated": "annotated", "preference": "preference", "proposal": "proposal"}
     accepted = AnnotatedPreferenceLoss._AcceptedKeys()
     assert {name: getattr(accepted, name) for name in accepted.__dataclass_fields__} == {
         name: getattr(DEFAULT, name) for name in accepted.__dataclass_fields__}

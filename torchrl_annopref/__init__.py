@@ -8,8 +8,10 @@ from torchrl_annopref.reward import RewardModelEnsemble, RewardModelTransform, S
 from torchrl_annopref.teachers import (
     GroundTruthOracle,
     IntegratedGradientsOracle,
+    MarkProposer,
     MarkRestrictions,
     ScriptedTeacher,
+    propose_marks,
 )
 from torchrl_annopref.training import make_reward_optimizer, train_reward_model
 
@@ -19,6 +21,7 @@ __all__ = [
     "AnnotatedPreferenceLoss",
     "GroundTruthOracle",
     "IntegratedGradientsOracle",
+    "MarkProposer",
     "MarkRestrictions",
     "PreferenceBuffer",
     "PreferenceFeedback",
@@ -30,6 +33,7 @@ __all__ = [
     "StateEntropyReward",
     "TrajectoryBuffer",
     "make_reward_optimizer",
+    "propose_marks",
     "sample_queries",
     "select_queries",
     "train_reward_model",

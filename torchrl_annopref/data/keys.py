@@ -10,7 +10,7 @@ from tensordict import NestedKey, TensorDictBase, unravel_key
 __all__ = ["PreferenceKeys", "resolve_keys"]
 
 _SEGMENT_FIELDS = ("segment_0", "segment_1")
-_STEP_FIELDS = ("observation", "action", "env_reward", "explanation")
+_STEP_FIELDS = ("observation", "action", "env_reward", "explanation", "proposal")
 _QUERY_FIELDS = ("annotated", "preference")
 
 
@@ -30,6 +30,7 @@ class PreferenceKeys:
     ``action``         ``(segment_i, "action")``                   ``[N, T, act]`` actions
     ``env_reward``     ``(segment_i, "env_reward")``               ``[N, T]`` true reward
     ``explanation``    ``(segment_i, "explanation")``              ``[N, T]`` bool, marked steps
+    ``proposal``       ``(segment_i, "proposal")``                 ``[N, T]`` bool, proposed marks
     ``annotated``      ``"annotated"``                             ``[N]`` bool, carries marks
     ``preference``     ``"preference"``                            ``[N]`` P(σ1 ≻ σ0)
     =================  ==========================================  =============================
@@ -69,6 +70,7 @@ class PreferenceKeys:
     explanation: NestedKey = "explanation"
     annotated: NestedKey = "annotated"
     preference: NestedKey = "preference"
+    proposal: NestedKey = "proposal"  # last: positional schemas of earlier versions keep their meaning
 
     def __post_init__(self):
         for field in dataclasses.fields(self):

@@ -1,7 +1,8 @@
 """Simulated trainers: B-Pref scripted teachers and step-level explanation oracles.
 
 One module per job: ``scripted`` (the teachers), ``oracles`` (the explainers and their factory),
-``marks`` (how scores become marks; the random-marks control), ``attribution`` (per-step
+``marks`` (how scores become marks; the random-marks control), ``proposals`` (the marks the reward
+model being trained proposes to a person), ``attribution`` (per-step
 Integrated Gradients) and ``expert`` (the checkpoint of the expert an IG oracle explains).
 """
 
@@ -22,6 +23,7 @@ from torchrl_annopref.teachers.oracles import (
     IntegratedGradientsOracle,
     make_explanation_oracle,
 )
+from torchrl_annopref.teachers.proposals import PROPOSAL_PREFERENCES, MarkProposer, propose_marks
 from torchrl_annopref.teachers.scripted import PRESETS, ScriptedTeacher, myopic_returns
 
 __all__ = [
@@ -35,6 +37,9 @@ __all__ = [
     "RandomMarks",
     "ORACLES",
     "make_explanation_oracle",
+    "MarkProposer",
+    "PROPOSAL_PREFERENCES",
+    "propose_marks",
     "integrated_gradients",
     "EXPERT_CHECKPOINT_KEYS",
     "build_expert_networks",
