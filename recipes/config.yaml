@@ -86,6 +86,7 @@ feedback:
     timeout: null         # seconds a round waits at most (null: no limit)
     min_labels: null      # a waiting round returns once this many new labels are in
     poll_interval: 1.0    # seconds between looks at the queue while waiting
+    propose_marks: false  # from round 2 on, the reward model proposes the marks the page shows pre-marked
   oracle: auto            # explanations: auto (ig with expert_path, else ground_truth) | ground_truth | ig | random | none
   expert_path: null       # expert checkpoint from recipes/train_expert.py
   marks:

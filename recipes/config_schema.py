@@ -120,6 +120,7 @@ class HumanConfig(_Section):
     timeout: PositiveFloat | None
     min_labels: PositiveInt | None
     poll_interval: PositiveFloat
+    propose_marks: bool
 
 
 class MarksConfig(_Section):

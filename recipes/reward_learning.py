@@ -20,7 +20,7 @@ from torchrl_annopref import (
 from torchrl_annopref.human import HumanTeacher
 from torchrl_annopref.seeding import spawn_seeds
 from torchrl_annopref.teachers import ORACLES as ORACLE_KINDS
-from torchrl_annopref.teachers import load_expert_critic, make_explanation_oracle
+from torchrl_annopref.teachers import MarkProposer, load_expert_critic, make_explanation_oracle
 
 #: ``method``: the recipe's methods, in the order results list them.
 METHODS = ("annopref", "pebble", "sac")
@@ -101,16 +101,24 @@ def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int, device=None):
                                    critic=critic)
 
 
-def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer, seed: int):
+def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer, seed: int, reward_model=None):
     """A B-Pref :class:`~torchrl_annopref.ScriptedTeacher` by preset name, or, for
     ``feedback.teacher=human``, a :class:`~torchrl_annopref.human.HumanTeacher` serving
     ``run_dir`` to ``python -m torchrl_annopref.human RUN_DIR``; its labels go into
-    ``preference_buffer`` in the same transaction that takes them off the queue."""
+    ``preference_buffer`` in the same transaction that takes them off the queue. With
+    ``feedback.human.propose_marks``, ``reward_model`` proposes each query's marks from round 1 on
+    (as many as ``feedback.marks`` give: fraction, ``max_marks``, ``num_spans``)."""
     fcfg = cfg.feedback
     if fcfg.teacher == "human":
+        proposer = None
+        if fcfg.human.propose_marks:
+            marks = fcfg.marks
+            proposer = MarkProposer(reward_model, MarkRestrictions(fraction=marks.fraction, max_marks=marks.max_marks,
+                                                                   num_spans=marks.num_spans))
         return HumanTeacher(
             run_dir, env_name=cfg.env.name, wait=fcfg.human.wait, timeout=fcfg.human.timeout,
             min_labels=fcfg.human.min_labels, poll_interval=fcfg.human.poll_interval, buffer=preference_buffer,
+            proposer=proposer,
         )
     return ScriptedTeacher.from_preset(fcfg.teacher, seed=seed)
 
@@ -133,7 +141,7 @@ def make_feedback(cfg, run_dir, loss: AnnotatedPreferenceLoss, optimizer, replay
     pool = TrajectoryBuffer(fcfg.max_episodes, fcfg.segment_length, reward_key=("next", "env_reward"),
                             seed=seeds["query_pool"], extra_keys=["physics"] if human else (), device=device)
     return PreferenceFeedback(
-        pool, loss, preferences, make_teacher(cfg, run_dir, preferences, seeds["teacher"]),
+        pool, loss, preferences, make_teacher(cfg, run_dir, preferences, seeds["teacher"], loss.reward_model),
         oracle=None if human else make_oracle(cfg, obs_dim, act_dim, seeds["explanations"], device),
         optimizer=optimizer, replay_buffer=replay_buffer, reward_transform=reward_transform,
         start_frames=cfg.collector.init_random_frames + cfg.collector.unsup_frames, every=fcfg.every,

@@ -422,3 +422,33 @@ def test_the_recipe_killed_while_a_human_round_waits_resumes_and_stores_every_an
         assert sorted(buffer.query_ids) == sorted(labelled), "an acknowledged label is not stored once"
         counts = QueryQueue(run_dir).counts()
         assert counts["total"] <= 12 and counts["pending"] == 0 and QueryQueue(run_dir).run_state()["finished"]
+
+
+def test_the_recipe_publishes_proposed_marks_from_its_second_round_and_records_each_answers_cost(tmp_path, app_client):
+    """``feedback.human.propose_marks=true``: round 1 has no proposals, rounds 2 and 3 one mark per segment (10 % of
+    10 steps); the person keeps what is proposed, and every stored answer has its cost."""
+    run_dir = tmp_path / "run"
+    with app_client(run_dir) as client:
+        proc = _recipe(run_dir, "feedback.human.propose_marks=true")
+        kept = 0
+        while proc.poll() is None:
+            query = client.get("/api/next").json()["query"]
+            if query is None:
+                time.sleep(0.02)
+                continue
+            marks = query["proposals"] or [[t == 0 for t in range(query["length"])]] * 2
+            kept += query["proposals"] is not None
+            client.post(f"/api/queries/{query['id']}/label", json={"preference": "left", "explanation_0": marks[0],
+                                                                  "explanation_1": marks[1], "toggles": 0})
+        assert proc.returncode == 0, proc.stderr.read().decode()[-3000:]
+    queue = QueryQueue(run_dir)
+    for r, proposed in ((0, False), (1, True), (2, True)):
+        for qid in queue.round_ids(r):
+            proposals = queue.get(qid)["proposals"]
+            assert (proposals is not None) == proposed
+            if proposed:
+                assert [sum(p) for p in proposals] == [1, 1]
+    costs = queue.label_costs()
+    assert len(costs) == 12 and kept == 8 and all(c["seconds"] is not None and c["seconds"] >= 0 for c in costs)
+    assisted = [c for c in costs if c["proposals_shown"]]
+    assert len(assisted) == 8 and all(c["proposals_kept"] == 2 and c["marks_added"] == 0 for c in assisted)
