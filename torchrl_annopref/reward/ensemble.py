@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import cloudpickle
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -27,33 +28,57 @@ from torchrl_annopref._utils import check_int
 # in one pass over memory and are themselves differentiable. For the piecewise-linear
 # activations act'' = 0, so z (or y) is detached: autograd then skips building
 # full-size zero gradients for it. ATen's silu_backward has no derivative itself,
-# so SiLU's is written out.
+# so SiLU's is written out. Every function is a module-level one, and the ensemble
+# holds only the activations' names: the ensemble pickles by reference to them
+# (with pickle, and with cloudpickle, which ParallelEnv uses to send envs to its workers).
 _LEAKY_SLOPE = 0.01
 
 
-def _silu_derivative(z: torch.Tensor) -> torch.Tensor:
+def _leaky_relu(z: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.leaky_relu(z, _LEAKY_SLOPE)
+
+
+def _leaky_relu_backward(g: torch.Tensor, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.leaky_relu_backward(g, z.detach(), _LEAKY_SLOPE, False)
+
+
+def _relu_backward(g: torch.Tensor, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.threshold_backward(g, y.detach(), 0)
+
+
+def _tanh_backward(g: torch.Tensor, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.tanh_backward(g, y)
+
+
+def _sigmoid_backward(g: torch.Tensor, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.sigmoid_backward(g, y)
+
+
+def _silu_backward(g: torch.Tensor, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     s = torch.sigmoid(z)
-    return s * (1 + z * (1 - s))
+    return g * (s * (1 + z * (1 - s)))
 
 
+def _identity(z: torch.Tensor) -> torch.Tensor:
+    return z
+
+
+def _identity_backward(g: torch.Tensor, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    return g
+
+
+def _leaky_relu_module() -> nn.Module:
+    return nn.LeakyReLU(_LEAKY_SLOPE)
+
+
+#: name -> (activation, its backward ``(g, z, y) -> g · act'(z)``, the :mod:`torch.nn` module class).
 ACTIVATIONS = {
-    "leaky_relu": (
-        lambda z: torch.nn.functional.leaky_relu(z, _LEAKY_SLOPE),
-        lambda g, z, y: torch.ops.aten.leaky_relu_backward(g, z.detach(), _LEAKY_SLOPE, False),
-    ),
-    "relu": (torch.relu, lambda g, z, y: torch.ops.aten.threshold_backward(g, y.detach(), 0)),
-    "tanh": (torch.tanh, lambda g, z, y: torch.ops.aten.tanh_backward(g, y)),
-    "sigmoid": (torch.sigmoid, lambda g, z, y: torch.ops.aten.sigmoid_backward(g, y)),
-    "silu": (torch.nn.functional.silu, lambda g, z, y: g * _silu_derivative(z)),
-    "identity": (lambda z: z, lambda g, z, y: g),
-}
-_TORCH_MODULES = {
-    "leaky_relu": lambda: nn.LeakyReLU(_LEAKY_SLOPE),
-    "relu": nn.ReLU,
-    "tanh": nn.Tanh,
-    "sigmoid": nn.Sigmoid,
-    "silu": nn.SiLU,
-    "identity": nn.Identity,
+    "leaky_relu": (_leaky_relu, _leaky_relu_backward, _leaky_relu_module),
+    "relu": (torch.relu, _relu_backward, nn.ReLU),
+    "tanh": (torch.tanh, _tanh_backward, nn.Tanh),
+    "sigmoid": (torch.sigmoid, _sigmoid_backward, nn.Sigmoid),
+    "silu": (torch.nn.functional.silu, _silu_backward, nn.SiLU),
+    "identity": (_identity, _identity_backward, nn.Identity),
 }
 # Matmuls whose output width is a multiple of the SIMD width run faster on CPU for
 # large row counts (300 -> 304, docs/benchmarks.md). Hidden layers are
@@ -64,12 +89,41 @@ _PAD_TO = 16
 _PAD_MIN_ROWS = 1024
 
 
-def _activation(name: str, what: str):
+def _check_activation(name: str, what: str) -> None:
     if name not in ACTIVATIONS:
         raise ValueError(
             f"{what}={name!r} is not supported; choose one of {sorted(ACTIVATIONS)}."
         )
-    return ACTIVATIONS[name]
+
+
+# What pickling a module's ``__dict__`` stores by other routes: its tensors and submodules (checked by
+# their own pickling), and the env a TorchRL transform sits in (the env's own pickling).
+_PICKLED_ELSEWHERE = frozenset({"_parameters", "_buffers", "_modules", "_container", "_parent"})
+
+
+def checked_pickle_state(owner: nn.Module, state: dict) -> dict:
+    """``state`` (``owner``'s ``__dict__`` being pickled), refused by name where an entry cannot be pickled.
+
+    Pickle's own error names the object that failed ("Can't pickle <function <lambda>...>", "cannot
+    pickle '_Ops' object") but not where it is held; this names the attribute and the fix. Each
+    entry other than tensors, modules and the env is tried with cloudpickle (what ParallelEnv sends
+    its workers' envs with; it stores what pickle stores and more), a small cost: they are names,
+    numbers and functions held by reference.
+    """
+    for name, value in state.items():
+        if name in _PICKLED_ELSEWHERE or isinstance(value, (torch.Tensor, nn.Module)):
+            continue
+        try:
+            cloudpickle.dumps(value)
+        except Exception as err:
+            raise TypeError(
+                f"{type(owner).__name__} cannot be pickled: its attribute {name!r} holds {value!r}, which "
+                f"cannot ({type(err).__name__}: {err}). A spawned ParallelEnv pickles its workers' envs, and "
+                "their transforms with them. Hold a module-level function or a plain object there rather "
+                "than a lambda, a local function or an object tied to this process, or delete the "
+                "attribute before pickling."
+            ) from err
+    return state
 
 
 class RewardModelEnsemble(TensorDictModuleBase):
@@ -139,8 +193,10 @@ class RewardModelEnsemble(TensorDictModuleBase):
         num_cells = list(num_cells)
         if any(not isinstance(c, int) or c < 1 for c in num_cells):
             raise ValueError(f"num_cells must be positive ints, got {num_cells!r}.")
-        self._act, self._act_backward = _activation(activation, "activation")
-        self._out, self._out_backward = _activation(output_activation, "output_activation")
+        _check_activation(activation, "activation")
+        _check_activation(output_activation, "output_activation")
+        self._act, self._act_backward, _ = ACTIVATIONS[activation]
+        self._out, self._out_backward, _ = ACTIVATIONS[output_activation]
         self.activation = activation
         self.output_activation = output_activation
         self.observation_dim = observation_dim
@@ -162,6 +218,9 @@ class RewardModelEnsemble(TensorDictModuleBase):
             b = torch.empty(num_members, fan_out).uniform_(-bound, bound, generator=generator)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
+
+    def __getstate__(self) -> dict:
+        return checked_pickle_state(self, super().__getstate__())
 
     @property
     def device(self) -> torch.device:
@@ -292,7 +351,7 @@ class RewardModelEnsemble(TensorDictModuleBase):
                 linear.bias.copy_(b[index])
             layers.append(linear)
             last = i == len(self.weights) - 1
-            layers.append(_TORCH_MODULES[self.output_activation if last else self.activation]())
+            layers.append(ACTIVATIONS[self.output_activation if last else self.activation][2]())
         return nn.Sequential(*layers)
 
     def extra_repr(self) -> str:

@@ -13,7 +13,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from torchrl_annopref.device import to_device
-from torchrl_annopref.reward.ensemble import RewardModelEnsemble
+from torchrl_annopref.reward.ensemble import RewardModelEnsemble, checked_pickle_state
 
 
 class RewardModelTransform(Transform):
@@ -150,6 +150,17 @@ class RewardModelTransform(Transform):
         base_env = self._base_env()
         clone._cloned_on = weakref.ref(base_env) if base_env is not None else None
         return clone
+
+    def __getstate__(self) -> dict:
+        # TorchRL's Transform pickles its container as a strong reference; the weak reference to
+        # the base env cloned from is resolved here. A clone on that very base env would pass its
+        # check: it is kept as checked. Any other clone stays one from another env, so an unpickled
+        # eval-env clone raises at its first step as the original would (the env is not pickled).
+        state = super().__getstate__()
+        if self._cloned_on is not None:
+            same_env = self._cloned_on() is not None and self._cloned_on() is self._base_env()
+            state["_cloned_on"] = None if same_env else _another_env
+        return checked_pickle_state(self, state)
 
     def _check_not_cloned_from_another_env(self) -> None:
         if self._cloned_on is None:
@@ -357,6 +368,11 @@ class RewardModelTransform(Transform):
             self._relabel(chunk, chunk.get("next"), keep_true_reward=False)
             storage.set(index, items, set_cursor=False)
         return count
+
+
+def _another_env() -> None:
+    """Stands for the (dead) weak reference of an unpickled clone from another env: never its base env."""
+    return None
 
 
 @contextlib.contextmanager
