@@ -10,7 +10,8 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, is_tensor_collection, lazy_stack
 from torchrl.data import Composite, ListStorage, ReplayBuffer, TensorStorage, Unbounded
 from torchrl.envs import EnvBase
-from torchrl.envs.transforms import Transform
+from torchrl.envs.batched_envs import BatchedEnvBase
+from torchrl.envs.transforms import Transform, TransformedEnv
 
 from torchrl_annopref.device import to_device
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble, checked_pickle_state
@@ -241,6 +242,70 @@ class RewardModelTransform(Transform):
         return reward_spec
 
     @torch.no_grad()
+    def sync_workers(self, env: EnvBase) -> int:
+        """Copies this transform's state into the RewardModelTransforms inside ``env``'s workers; returns how many.
+
+        For the layout where each worker of a batched env (:class:`~torchrl.envs.ParallelEnv`,
+        :class:`~torchrl.envs.SerialEnv`, or a :class:`~torchrl.envs.TransformedEnv` over one)
+        computes the learned reward itself, its env ending with a ``RewardModelTransform`` over
+        a copy of the ensemble: a worker process holds its own copy (pickled under spawn,
+        copied on write under fork), which a reward update in this process does not reach.
+        This transform's ``state_dict()`` (the ensemble's parameters and the standardisation
+        statistics) is written into every worker's copy through the batched env's
+        ``state_dict()`` / ``load_state_dict()`` (the workers' other state is written back as
+        read), so call it after every reward update and relabel (the recipe does so at the end
+        of each feedback round, and after loading a checkpoint). A copy is found by its entries:
+        a transform in a worker whose ``state_dict`` holds this one's keys, shapes and dtypes.
+
+        Raises:
+            TypeError: ``env`` is not a batched env.
+            ValueError: a worker holds no matching copy (name the fix: build each worker's
+                env with ``RewardModelTransform(ensemble)`` over an ensemble of this shape).
+
+        Examples:
+            >>> import functools
+            >>> from torchrl.envs import Compose, DoubleToFloat, GymEnv, SerialEnv, TransformedEnv
+            >>> from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
+            >>> def make_env(ensemble):
+            ...     return TransformedEnv(GymEnv("Pendulum-v1"), Compose(DoubleToFloat(), RewardModelTransform(ensemble)))
+            >>> ensemble = RewardModelEnsemble(3, 1, num_cells=8, seed=0)
+            >>> env = SerialEnv(2, functools.partial(make_env, ensemble))  # or ParallelEnv
+            >>> relabeller = RewardModelTransform(ensemble, standardize=True)
+            >>> _ = relabeller.reward_loc.fill_(0.5)  # as a relabel_replay_buffer refit would
+            >>> relabeller.sync_workers(env)
+            2
+            >>> [state["transforms.1.reward_loc"].item() for state in env.state_dict().values()]
+            [0.5, 0.5]
+            >>> env.close()
+        """
+        batched = env
+        while isinstance(batched, TransformedEnv):
+            batched = batched.base_env
+        if not isinstance(batched, BatchedEnvBase):
+            raise TypeError(
+                f"{type(self).__name__}.sync_workers takes a batched env (ParallelEnv, SerialEnv, or a "
+                f"TransformedEnv over one), got {type(env).__name__}; an env in this process shares the "
+                "ensemble already and needs no sync."
+            )
+        own = {key: value.detach().cpu() for key, value in self.state_dict().items()}
+        state = batched.state_dict()  # {"worker<i>": that worker's env state}
+        copies = 0
+        for worker, worker_state in state.items():
+            prefixes = _prefixes_holding(worker_state, own)
+            if not prefixes:
+                raise ValueError(
+                    f"{worker} of the {type(batched).__name__} holds no RewardModelTransform over an ensemble "
+                    f"like this one (entries {sorted(own)} of these shapes): build each worker's env with "
+                    "RewardModelTransform(ensemble) over an ensemble of the same architecture, or keep the "
+                    "transform outside the batched env (TransformedEnv(batched_env, transform))."
+                )
+            for prefix in prefixes:
+                worker_state.update({prefix + key: value for key, value in own.items()})
+            copies += len(prefixes)
+        batched.load_state_dict(state)
+        return copies
+
+    @torch.no_grad()
     def relabel_replay_buffer(self, replay_buffer: ReplayBuffer, batch_size: int = 65536) -> int:
         """Relabels every stored transition of ``replay_buffer`` in place; returns how many.
 
@@ -368,6 +433,17 @@ class RewardModelTransform(Transform):
             self._relabel(chunk, chunk.get("next"), keep_true_reward=False)
             storage.set(index, items, set_cursor=False)
         return count
+
+
+def _prefixes_holding(state: dict, own: dict) -> list[str]:
+    """The submodule paths p under which ``state`` holds every entry of ``own`` (``p + key``), alike in shape and dtype."""
+    first = next(iter(own))
+    prefixes = [key[: -len(first)] for key in state if key == first or key.endswith("." + first)]
+    return [
+        p for p in prefixes
+        if all(p + key in state and state[p + key].shape == value.shape and state[p + key].dtype == value.dtype
+               for key, value in own.items())
+    ]
 
 
 def _another_env() -> None:
