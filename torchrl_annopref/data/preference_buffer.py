@@ -246,6 +246,35 @@ class PreferenceBuffer:
         ids = self._checked_ids(query_ids, queries.shape[0])
         return self._append(queries, schema, ids)
 
+    def add(self, query: TensorDictBase, *, query_id: str | None = None) -> int:
+        """Validates and appends one ``query`` (batch ``[]``); returns its index.
+
+        :meth:`extend` of that one query (the same checks, refusals and, with ``path``, the
+        same durable write before returning), as TorchRL's buffers pair ``add`` with ``extend``.
+        ``query_id`` is its id (a non-empty string the buffer does not hold yet).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_annopref import PreferenceBuffer
+            >>> segment = {"observation": torch.randn(50, 3), "action": torch.randn(50, 1)}
+            >>> query = TensorDict({"segment_0": segment, "segment_1": segment, "preference": torch.tensor(1.0)}, [])
+            >>> buf = PreferenceBuffer(10)
+            >>> buf.add(query, query_id="q-a"), buf.add(query)
+            (0, 1)
+            >>> len(buf), buf.query_ids
+            (2, ['q-a', None])
+        """
+        if not isinstance(query, TensorDictBase):
+            raise TypeError(f"query must be a TensorDict, got {type(query).__name__}.")
+        if query.batch_dims != 0:
+            raise ValueError(
+                f"add takes one query, batch_size [], got batch_size {tuple(query.batch_size)}; "
+                "store a batch [N] of queries with extend."
+            )
+        query_ids = None if query_id is None else [query_id]
+        return int(self.extend(query.unsqueeze(0), query_ids=query_ids)[0])
+
     def _checked_ids(self, query_ids, n: int) -> list:
         if query_ids is None:
             return [None] * n

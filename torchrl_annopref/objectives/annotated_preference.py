@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
+from tensordict.nn import dispatch
 from torchrl.objectives import LossModule
 
 from torchrl_annopref._utils import check_number
@@ -129,6 +130,15 @@ class AnnotatedPreferenceLoss(LossModule):
          'saliency_mean', 'saliency_marked_share']
         >>> total = sum(value for key, value in out.items() if key.startswith("loss_"))
         >>> total.backward()
+
+        The same loss from tensors as keyword arguments, named after the flattened in-keys:
+
+        >>> flat = {"_".join(key) if isinstance(key, tuple) else key: queries.get(key) for key in loss.in_keys}
+        >>> sorted(flat)[:2]
+        ['annotated', 'preference']
+        >>> loss_preference, *_ = loss(**flat)
+        >>> torch.equal(loss_preference, out["loss_preference"])
+        True
         >>> loss.set_keys(preference="label")
         >>> loss.in_keys[-1]
         'label'
@@ -221,6 +231,11 @@ class AnnotatedPreferenceLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
+    def reset_parameters_recursive(self) -> None:
+        """Re-initialises every member of the ensemble, each independently (:meth:`RewardModelEnsemble.reset_parameters`)."""
+        # LossModule's version resets the networks it holds outside the submodules (functional losses).
+        self.reward_model.reset_parameters_recursive()
+
     @property
     def in_keys(self) -> list[NestedKey]:
         """The entries :meth:`forward` reads, derived from the tensor keys (see :meth:`set_keys`)."""
@@ -287,8 +302,15 @@ class AnnotatedPreferenceLoss(LossModule):
                 )
         return to_device(tensordict.select(*self.in_keys), module_device(self.reward_model)).reshape(-1)
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The loss terms of a batch ``[*B]`` of queries (see the class docstring)."""
+        """The loss terms of a batch ``[*B]`` of queries (see the class docstring).
+
+        Called with tensors as keyword arguments instead of a TensorDict (TorchRL's
+        convention, as ``SACLoss`` is), each named after an entry of :attr:`in_keys` with its
+        parts joined by ``"_"`` (``segment_0_observation``, ..., ``annotated``, ``preference``),
+        it returns the values of :attr:`out_keys` as a tuple, in that order.
+        """
         k = self.tensor_keys
         tensordict = self._queries(tensordict)
         observation = self._pair(tensordict, k.observation)  # [N, 2, T, obs]

@@ -157,7 +157,11 @@ class RewardModelEnsemble(TensorDictModuleBase):
         observation_key, action_key, out_key: tensordict keys.
 
     Each member is initialised independently with the default of
-    :class:`torch.nn.Linear` (uniform in ±1/sqrt(fan_in)).
+    :class:`torch.nn.Linear` (uniform in ±1/sqrt(fan_in)); :meth:`reset_parameters` draws
+    them anew (what ``loss.reset_parameters_recursive()`` calls).
+
+    The ensemble pickles (a spawned :class:`~torchrl.envs.ParallelEnv` pickles the envs'
+    transforms for its workers): it holds its activations' names and module-level functions.
 
     Examples:
         >>> ens = RewardModelEnsemble(4, 2, num_cells=16, seed=0)
@@ -206,18 +210,42 @@ class RewardModelEnsemble(TensorDictModuleBase):
         self.in_keys = [observation_key, action_key]
         self.out_keys = [out_key]
 
-        generator = None
-        if seed is not None:
-            generator = torch.Generator().manual_seed(seed)
+        # The seed's generator draws the initialisation and every reset_parameters() after it.
+        self._generator = None if seed is None else torch.Generator().manual_seed(seed)
         sizes = [observation_dim + action_dim, *num_cells, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            bound = 1.0 / math.sqrt(fan_in)
-            w = torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
-            b = torch.empty(num_members, fan_out).uniform_(-bound, bound, generator=generator)
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(b))
+        self.weights = nn.ParameterList(
+            [nn.Parameter(torch.empty(num_members, fan_in, fan_out)) for fan_in, fan_out in zip(sizes[:-1], sizes[1:])]
+        )
+        self.biases = nn.ParameterList([nn.Parameter(torch.empty(num_members, fan_out)) for fan_out in sizes[1:]])
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """Draws every member's weights and biases anew, each member independently.
+
+        Uniform in ±1/sqrt(fan_in) (the default of :class:`torch.nn.Linear`), drawn on the CPU
+        from the generator of ``seed`` (the global RNG without one) and copied into the
+        parameters in place, so an optimiser holding them keeps training them. With a seed the
+        draws are reproducible: the k-th reset of two ensembles built with one seed gives the
+        same weights.
+        """
+        for w, b in zip(self.weights, self.biases):
+            bound = 1.0 / math.sqrt(w.shape[1])
+            w.copy_(torch.empty(w.shape).uniform_(-bound, bound, generator=self._generator))
+            b.copy_(torch.empty(b.shape).uniform_(-bound, bound, generator=self._generator))
+
+    def reset_parameters_recursive(self, parameters: TensorDictBase | None = None) -> TensorDictBase | None:
+        """:meth:`reset_parameters`, as TorchRL losses call it (``loss.reset_parameters_recursive()``).
+
+        With ``parameters`` (a TensorDict of this module's parameters, as
+        ``TensorDict.from_module(ensemble)`` gives) those are drawn anew in place and returned.
+        """
+        if parameters is None:
+            self.reset_parameters()
+            return None
+        with parameters.to_module(self):
+            self.reset_parameters()
+        return parameters
 
     def __getstate__(self) -> dict:
         return checked_pickle_state(self, super().__getstate__())
