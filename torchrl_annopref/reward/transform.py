@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, is_tensor_collection, lazy_stack
 from torchrl.data import Composite, ListStorage, ReplayBuffer, TensorStorage, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, ParallelEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.transforms import Transform, TransformedEnv
 
@@ -251,9 +251,9 @@ class RewardModelTransform(Transform):
         a copy of the ensemble: a worker process holds its own copy (pickled under spawn,
         copied on write under fork), which a reward update in this process does not reach.
         This transform's ``state_dict()`` (the ensemble's parameters and the standardisation
-        statistics) is written into every worker's copy through the batched env's
-        ``state_dict()`` / ``load_state_dict()`` (the workers' other state is written back as
-        read), so call it after every reward update and relabel (the recipe does so at the end
+        statistics) is written into every worker's copy, found by the batched env's
+        ``state_dict()``; nothing else of the workers is written. Call it after every reward
+        update and relabel (the recipe does so at the end
         of each feedback round, and after loading a checkpoint). A copy is found by its entries:
         a transform in a worker whose ``state_dict`` holds this one's keys, shapes and dtypes.
 
@@ -288,22 +288,36 @@ class RewardModelTransform(Transform):
                 "ensemble already and needs no sync."
             )
         own = {key: value.detach().cpu() for key, value in self.state_dict().items()}
-        state = batched.state_dict()  # {"worker<i>": that worker's env state}
-        copies = 0
+        state = batched.state_dict()  # {"worker<i>": that worker's env state}, to find the copies
+        prefixes = {}
         for worker, worker_state in state.items():
-            prefixes = _prefixes_holding(worker_state, own)
-            if not prefixes:
+            prefixes[worker] = _prefixes_holding(worker_state, own)
+            if not prefixes[worker]:
                 raise ValueError(
                     f"{worker} of the {type(batched).__name__} holds no RewardModelTransform over an ensemble "
                     f"like this one (entries {sorted(own)} of these shapes): build each worker's env with "
                     "RewardModelTransform(ensemble) over an ensemble of the same architecture, or keep the "
                     "transform outside the batched env (TransformedEnv(batched_env, transform))."
                 )
-            for prefix in prefixes:
-                worker_state.update({prefix + key: value for key, value in own.items()})
-            copies += len(prefixes)
-        batched.load_state_dict(state)
-        return copies
+        if not isinstance(batched, ParallelEnv):  # SerialEnv: its envs are in this process
+            for worker, worker_state in state.items():
+                worker_state.update({p + key: value for p in prefixes[worker] for key, value in own.items()})
+            batched.load_state_dict(state)
+            return sum(map(len, prefixes.values()))
+        # ParallelEnv: a worker env's state_dict() is its transform's. Sent as a call of the workers'
+        # env.transform.load_state_dict (TorchRL's chained attribute dispatch), not through
+        # ParallelEnv.load_state_dict: in TorchRL 0.14 that one leaves the workers' done flags set, so
+        # the next reset or step returns before the workers have written their results.
+        if len({tuple(p) for p in prefixes.values()}) != 1:
+            raise ValueError(
+                f"the workers of this ParallelEnv hold their RewardModelTransforms at different places "
+                f"({prefixes}); sync_workers sends one state to all: build every worker's env alike."
+            )
+        entries = {p + key: value for p in prefixes["worker0"] for key, value in own.items()}
+        for worker, result in zip(state, batched.transform.load_state_dict(entries, strict=False)):
+            if result.unexpected_keys:
+                raise RuntimeError(f"{worker} did not take {result.unexpected_keys} from sync_workers.")
+        return len(entries) // len(own) * batched.num_workers
 
     @torch.no_grad()
     def relabel_replay_buffer(self, replay_buffer: ReplayBuffer, batch_size: int = 65536) -> int:
