@@ -198,3 +198,47 @@ def test_preference_accuracy_takes_any_leading_dims():
     assert preference_accuracy(logits, preference) == pytest.approx(5 / 6)
     assert preference_accuracy(logits[0], preference) == pytest.approx(2 / 3)
     assert preference_accuracy(logits.expand(2, 2, 4), preference) == pytest.approx(5 / 6)
+
+
+def _contribution_loss_by_torch_loops(rewards, marks, preference, eps):
+    """L_contribution with torch scalars, one member, pair, segment and step at a time: autograd through
+    it is an independent gradient (the pair's mean, the tie's |.|, the standardisation all differentiated)."""
+    total = rewards.new_zeros(())
+    for m in range(E):
+        for n in range(N):
+            steps = [rewards[m, n, i, t] for i in range(2) for t in range(T)]
+            mean = sum(steps) / (2 * T)
+            y = float(preference[n])
+            for i in range(2):
+                centred = [rewards[m, n, i, t] - mean for t in range(T)]
+                c = [c.abs() for c in centred] if y == 0.5 else [((2 * y - 1) if i == 1 else (1 - 2 * y)) * c for c in centred]
+                mu = sum(c) / T
+                sd = torch.sqrt(sum((v - mu) ** 2 for v in c) / T)
+                for t in range(T):
+                    z = (c[t] - mu) / (sd + 1e-6)
+                    q = float(marks[n, i, t]) * (1 - eps) + eps / 2
+                    total = total + (torch.nn.functional.softplus(-z) * q + torch.nn.functional.softplus(z) * (1 - q))
+    return total / (2 * N) / E
+
+
+@pytest.mark.parametrize("preference", [torch.full((N,), 0.5, dtype=torch.float64), PREFERENCE], ids=["all-ties", "mixed"])
+def test_contribution_annotation_loss_gradient_equals_autograd_of_its_equation(preference):
+    # A tie's contribution |r_t - r̄| depends on the pair's mean r̄ through every step of both segments:
+    # detaching r̄ (or the segment's mean and std in the standardisation) changes this gradient.
+    rewards = _randn(E, N, 2, T, seed=21).requires_grad_()
+    marks = _marks(22)
+    loss = contribution_annotation_loss(rewards, marks, preference, label_smoothing=0.1)
+    (grad,) = torch.autograd.grad(loss, rewards)
+    reference = rewards.detach().clone().requires_grad_()
+    expected_loss = _contribution_loss_by_torch_loops(reference, marks, preference, 0.1)
+    (expected,) = torch.autograd.grad(expected_loss, reference)
+    assert loss.item() == pytest.approx(expected_loss.item(), rel=1e-9)
+    torch.testing.assert_close(grad, expected, rtol=1e-7, atol=1e-10)
+    # the pair's mean carries gradient: every step of a tie pair moves with every other
+    detached = rewards.detach().clone().requires_grad_()
+    centred = detached - detached.mean((-2, -1), keepdim=True).detach()
+    c = torch.where((preference == 0.5)[..., None, None], centred.abs(),
+                    centred * torch.stack([1 - 2 * preference, 2 * preference - 1], -1)[..., None])
+    wrong = mark_cross_entropy(standardize_steps(c), marks, 0.1)
+    (wrong_grad,) = torch.autograd.grad(wrong, detached)
+    assert not torch.allclose(wrong_grad, grad, rtol=1e-3, atol=1e-6)
