@@ -72,6 +72,25 @@ def test_rounds_start_after_pretraining_come_every_and_stop_at_the_budget():
         feedback.run_round()
 
 
+@pytest.mark.parametrize("frames, expected", [
+    (25, [50, 100, 150]),  # a grid 40, 70, 100, 130 would run at 50, 75, 100
+    (7, [42, 77, 112]),    # a grid would run at 42, 70, 105
+    (30, [60, 90, 120]),   # a grid would run at 60, 90 (70 is passed at 90), 120 (100 at 120): the same
+])
+def test_the_next_round_is_every_frames_after_the_last_one_whatever_the_batch_size(frames, expected):
+    # Rounds are due `every` (30) frames after the frame count at which the last one ran, the first at
+    # start_frames (40); each runs at the end of the first batch that reaches its due frame. Batch sizes
+    # that do not divide `every` tell this schedule from a fixed grid start_frames + k * every.
+    feedback = make_feedback()
+    due = []
+    feedback.register_callback("round_end", lambda fb, metrics: due.append(fb.next_round))
+    rounds = feed(feedback, 200, frames=frames)
+    ran = [f for f, _ in rounds]
+    assert ran == expected
+    assert due == [f + 30 for f in expected]
+    assert [m["feedback/queries"] for _, m in rounds] == [10, 20, 25]
+
+
 def test_first_round_is_uniform_then_the_selection(monkeypatch):
     methods = []
     real = feedback_module.sample_queries
@@ -105,9 +124,12 @@ def test_a_round_stores_marked_labels_trains_the_reward_and_relabels_the_replay_
 
 def test_batched_envs_with_partial_resets():
     feedback = make_feedback(start_frames=120)
+    due = []
+    feedback.register_callback("round_end", lambda fb, metrics: due.append(fb.next_round))
     rounds = feed(feedback, 60, frames=15, num_envs=3)
     # 3 envs x 15 steps = 45 frames a batch: the first round is due at 120 (run at 135), the next at 165 (run at 180).
     assert [f for f, _ in rounds] == [135, 180]
+    assert due == [165, 210]  # `every` frames after the round that ran, not a grid 120, 150, 180
     assert feedback.frames == 180
     episodes = feedback.query_pool.episodes()
     lengths = sorted(len(ep) for ep in episodes)

@@ -183,3 +183,18 @@ def test_sample_queries_refuses_non_int_counts_by_name(candidates, ensemble, kwa
     kwargs = {"num_queries": 3, **kwargs}
     with pytest.raises(ValueError, match=re.escape(message)):
         sample_queries(RecordingBuffer(candidates), ensemble, method="entropy", **kwargs)
+
+
+def test_member_preference_logits_are_signed_towards_segment_1(candidates, ensemble):
+    # The scores are symmetric in the logit's sign (std, entropy of p and 1 - p), so the sign is checked here:
+    # z_m = R_m(σ1) − R_m(σ0), positive where member m prefers σ1.
+    logits = member_preference_logits(candidates, ensemble)
+    assert logits.shape == (ensemble.num_members, candidates.batch_size[0])
+    with torch.no_grad():
+        for m in range(ensemble.num_members):
+            net = ensemble.member_module(m)
+            returns = [net(torch.cat([candidates[s, "observation"], candidates[s, "action"]], -1)).squeeze(-1).sum(-1)
+                       for s in ("segment_0", "segment_1")]
+            torch.testing.assert_close(logits[m], returns[1] - returns[0], rtol=1e-5, atol=1e-5)
+    swapped = candidates.clone().rename_key_("segment_0", "tmp").rename_key_("segment_1", "segment_0").rename_key_("tmp", "segment_1")
+    torch.testing.assert_close(member_preference_logits(swapped, ensemble), -logits)

@@ -53,6 +53,33 @@ def test_stratified_bootstrap_equals_a_brute_force_loop():
     assert (low, high) == pytest.approx(tuple(np.quantile(values, [0.025, 0.975])))
 
 
+def test_two_methods_bootstrap_with_equal_run_counts_equals_a_brute_force_loop():
+    # Two methods with the same number of runs: each method's runs are resampled with its own draws
+    # (x's draws first, then y's, from one generator), not with shared (paired) indices, which equal
+    # run counts would allow silently.
+    rng = np.random.default_rng(4)
+    x, y = rng.uniform(size=(5, 3)), rng.uniform(size=(5, 3)) + 0.1
+    reps = 200
+
+    def difference(a, b):
+        return iqm(a) - iqm(b)
+
+    for statistic in (difference, probability_of_improvement):
+        estimate, low, high = bootstrap_ci(statistic, x, y, reps=reps, seed=11)
+        draw_rng = np.random.default_rng(11)
+        index_x = draw_rng.integers(0, 5, size=(reps, 5, 3))
+        index_y = draw_rng.integers(0, 5, size=(reps, 5, 3))
+        values, paired = [], []
+        for r in range(reps):
+            rx = np.stack([x[index_x[r, :, t], t] for t in range(3)], 1)
+            ry = np.stack([y[index_y[r, :, t], t] for t in range(3)], 1)
+            values.append(statistic(rx, ry))
+            paired.append(statistic(rx, np.stack([y[index_x[r, :, t], t] for t in range(3)], 1)))
+        assert estimate == pytest.approx(statistic(x, y))
+        assert (low, high) == pytest.approx(tuple(np.quantile(values, [0.025, 0.975])))
+        assert (low, high) != pytest.approx(tuple(np.quantile(paired, [0.025, 0.975])))
+
+
 def test_bootstrap_interval_of_the_mean_matches_the_normal_interval():
     scores = np.random.default_rng(3).normal(loc=0.5, scale=0.1, size=(400, 1))
     estimate, low, high = bootstrap_ci(mean, scores, reps=2000, seed=0)
