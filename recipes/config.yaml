@@ -19,6 +19,7 @@ env:
   frame_skip: 1
   num_envs: 1             # copies of the task stepped together; >1 needs collector.frames_per_batch a multiple of it
   batched: parallel       # num_envs > 1: parallel (TorchRL ParallelEnv, a process each) | serial (SerialEnv, one process)
+  reward_in_workers: false  # num_envs > 1: the learned reward computed in each copy's worker, not once outside the batched env
   seed: 1000              # training env seed, separate from the network seed (the paper)
   eval_seed: 2000         # the evaluation env is seeded separately
   score_max: 1000         # normalised score = return / score_max (DMC: 1000); null: none

@@ -56,6 +56,7 @@ class EnvConfig(_Section):
     frame_skip: PositiveInt
     num_envs: PositiveInt
     batched: Literal[tuple(BATCHED_ENVS)]
+    reward_in_workers: bool
     seed: NonNegativeInt
     eval_seed: NonNegativeInt
     score_max: PositiveFloat | None
@@ -237,6 +238,9 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
         domain, _, task = env.name.partition("-")
         if (domain, task) not in suite.ALL_TASKS:
             problems.append(f"env.name: {env.name!r} is not a dm_control suite task (domain-task, e.g. walker-walk)")
+    if env.reward_in_workers and env.num_envs == 1:
+        problems.append("env.reward_in_workers: true needs env.num_envs > 1 (a batched env's workers); "
+                        "with one env the learned reward is computed in this process anyway")
     if collector.frames_per_batch % env.num_envs:
         problems.append(f"collector.frames_per_batch: {collector.frames_per_batch} must be a multiple of env.num_envs "
                         f"({env.num_envs}): a batch holds the same number of steps of every env")

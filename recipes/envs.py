@@ -43,6 +43,7 @@ def make_base_env(env_cfg, device: torch.device | str = "cpu") -> TransformedEnv
 def make_env(
     env_cfg, seed: int, reward_model: RewardModelEnsemble | None = None, *, standardize_reward: bool = False,
     record_physics: bool = False, num_envs: int = 1, device: torch.device | str = "cpu",
+    reward_in_workers: bool = False,
 ) -> TransformedEnv:
     """A seeded env on ``device``; with ``reward_model`` its ``("next", "reward")`` is the learned one.
 
@@ -51,28 +52,40 @@ def make_env(
     seeded apart from ``seed``; its batch size is ``[num_envs]``. The
     :class:`~torchrl_annopref.RewardModelTransform` goes last (outermost, in this process,
     where the ensemble is trained), so the true reward is kept as ``("next", "env_reward")``;
-    ``standardize_reward`` is its ``standardize`` (the replay buffer's statistics).
+    ``standardize_reward`` is its ``standardize`` (the replay buffer's statistics). With
+    ``reward_in_workers`` (and ``num_envs > 1``) each copy ends with its own transform instead,
+    over the ensemble its worker received (pickled under spawn, copied under fork): the env
+    then holds no reward transform of this process, the training loop relabels through one of
+    its own and brings the workers' copies up to date with
+    :meth:`~torchrl_annopref.RewardModelTransform.sync_workers` after every reward update
+    (``sac_annopref.py``: at the end of each round and after loading a checkpoint).
     ``record_physics`` adds dm_control's physics state as ``"physics"`` at every step, which
     the labelling app renders clips from.
     """
     if record_physics and env_cfg.backend != "dm_control":
         raise ValueError("feedback.teacher=human renders clips from dm_control: env.backend must be dm_control.")
+    in_workers = reward_in_workers and num_envs > 1 and reward_model is not None
     if num_envs == 1:
         env = make_task_env(env_cfg, record_physics, device)
     else:  # the copies on the CPU, where their physics are; the batched env puts their tensors on device
-        make_copy = functools.partial(make_task_env, env_cfg, record_physics, "cpu")
+        worker_reward = (reward_model, standardize_reward) if in_workers else (None, False)
+        make_copy = functools.partial(make_task_env, env_cfg, record_physics, "cpu", *worker_reward)
         env = TransformedEnv(BATCHED_ENVS[env_cfg.batched](num_envs, make_copy, device=device))
-    if reward_model is not None:
+    if reward_model is not None and not in_workers:
         env.append_transform(RewardModelTransform(reward_model, standardize=standardize_reward))
     env.set_seed(seed)
     return env
 
 
-def make_task_env(env_cfg, record_physics: bool, device) -> TransformedEnv:
-    """One copy of the task (:func:`make_base_env`), with dm_control's physics state when ``record_physics``."""
+def make_task_env(env_cfg, record_physics: bool, device, reward_model: RewardModelEnsemble | None = None,
+                  standardize_reward: bool = False) -> TransformedEnv:
+    """One copy of the task (:func:`make_base_env`), with dm_control's physics state when ``record_physics``,
+    and the learned reward of ``reward_model`` last when given (the copy in a worker)."""
     env = make_base_env(env_cfg, device)
     if record_physics:
         env.append_transform(DMCPhysicsState())
+    if reward_model is not None:
+        env.append_transform(RewardModelTransform(reward_model, standardize=standardize_reward))
     return env
 
 

@@ -40,7 +40,7 @@ from envs import env_dims, evaluate, make_env, random_policy_return
 from metrics import MetricsLog
 from reward_learning import keep_freed_memory, make_feedback, make_reward_learning
 from sac_agent import SACAgent
-from torchrl_annopref import ResetCritic, StateEntropyReward
+from torchrl_annopref import ResetCritic, RewardModelTransform, StateEntropyReward
 from torchrl_annopref.seeding import spawn_seeds
 
 
@@ -68,7 +68,7 @@ def run(cfg: DictConfig) -> dict:
         ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed, device)
     env = make_env(cfg.env, cfg.env.seed, ensemble, standardize_reward=cfg.reward.standardize,
                    record_physics=learned and cfg.feedback.teacher == "human", num_envs=cfg.env.num_envs,
-                   device=device)
+                   device=device, reward_in_workers=cfg.env.reward_in_workers)
     eval_env = make_env(cfg.env, cfg.env.eval_seed, device=device)
     reward_key = ("next", "env_reward") if learned else ("next", "reward")
 
@@ -78,8 +78,14 @@ def run(cfg: DictConfig) -> dict:
     entropy_reward = StateEntropyReward(replay_buffer, k=cfg.pebble.knn_k).to(device)
     feedback = None
     if learned:
-        feedback = make_feedback(cfg, run_dir, loss_reward, optim_reward, replay_buffer, env.transform[-1],
+        # With the reward in the workers, this process relabels through a transform of its own, whose
+        # state reaches the workers' copies after every round (and after a checkpoint is loaded).
+        reward_transform = (RewardModelTransform(ensemble, standardize=cfg.reward.standardize)
+                            if cfg.env.reward_in_workers else env.transform[-1])
+        feedback = make_feedback(cfg, run_dir, loss_reward, optim_reward, replay_buffer, reward_transform,
                                  episode_steps, obs_dim, act_dim)
+        if cfg.env.reward_in_workers:
+            feedback.register_callback("round_end", lambda fb, metrics: reward_transform.sync_workers(env))
         feedback.register_callback("round_end", ResetCritic(agent.loss, agent.optimizer))  # PEBBLE, after round 1
         if cfg.stop_after.labels is not None:
             feedback.register_callback("labelled", stop_after_labels(cfg.stop_after.labels))
@@ -87,6 +93,8 @@ def run(cfg: DictConfig) -> dict:
     state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
     if resume:
         state = checkpointer.load(cfg, agent, entropy_reward, feedback, replay_buffer)
+        if learned and cfg.env.reward_in_workers:
+            reward_transform.sync_workers(env)
         if feedback is not None:  # every env starts anew: steps of episodes cut by the checkpoint end there
             feedback.query_pool.drop_running_episodes()
         torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
