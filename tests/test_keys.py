@@ -18,6 +18,7 @@ from torchrl_annopref import (
     sample_queries,
     train_reward_model,
 )
+from torchrl_annopref.data.keys import resolve_keys
 from torchrl_annopref.human import QueryQueue
 from torchrl_annopref.queries import select_indices
 from torchrl_annopref.teachers import RandomMarks
@@ -195,3 +196,10 @@ def test_the_queue_takes_and_returns_the_schema_and_stores_the_canonical_names(t
     buffer = PreferenceBuffer(5, keys=RENAMED)
     buffer.extend(labels)
     assert buffer.num_annotated == 1
+
+
+def test_bad_fields_and_schemas_are_refused_with_their_messages():
+    with pytest.raises(ValueError, match=r"^'preference' is not a per-step field of PreferenceKeys; choose one of "):
+        PreferenceKeys().segment_entries("preference")
+    with pytest.raises(TypeError, match=r"^keys must be a PreferenceKeys, got dict\.$"):
+        resolve_keys({"observation": "obs"})

@@ -242,3 +242,14 @@ def test_contribution_annotation_loss_gradient_equals_autograd_of_its_equation(p
     wrong = mark_cross_entropy(standardize_steps(c), marks, 0.1)
     (wrong_grad,) = torch.autograd.grad(wrong, detached)
     assert not torch.allclose(wrong_grad, grad, rtol=1e-3, atol=1e-6)
+
+
+def test_documented_defaults_are_beta_one_and_raw_saliency_logits():
+    r0, r1 = _randn(E, N, seed=30), _randn(E, N, seed=31)
+    torch.testing.assert_close(bradley_terry_probability(r0, r1), torch.sigmoid(r1 - r0), rtol=0, atol=0)
+    torch.testing.assert_close(bradley_terry_logits(r0, r1), r1 - r0, rtol=0, atol=0)
+    xi, marks = _randn(E, N, 2, T, seed=32), _marks(33)
+    torch.testing.assert_close(saliency_annotation_loss(xi, marks, label_smoothing=0.1),
+                               saliency_annotation_loss(xi, marks, label_smoothing=0.1, standardize=False), rtol=0, atol=0)
+    assert not torch.allclose(saliency_annotation_loss(xi, marks, label_smoothing=0.1),
+                              saliency_annotation_loss(xi, marks, label_smoothing=0.1, standardize=True))
