@@ -203,3 +203,14 @@ def test_bad_fields_and_schemas_are_refused_with_their_messages():
         PreferenceKeys().segment_entries("preference")
     with pytest.raises(TypeError, match=r"^keys must be a PreferenceKeys, got dict\.$"):
         resolve_keys({"observation": "obs"})
+
+
+def test_overlapping_names_are_refused_with_the_group_and_the_fix():
+    with pytest.raises(ValueError) as error:
+        PreferenceKeys(annotated="preference")
+    assert str(error.value) == ("PreferenceKeys: the roots and per-query entries annotated and preference are both "
+                                "'preference' (or one is inside the other); give them distinct names.")
+    with pytest.raises(ValueError) as error:
+        PreferenceKeys(action="observation")
+    assert str(error.value) == ("PreferenceKeys: the per-step entries observation and action are both "
+                                "'observation' (or one is inside the other); give them distinct names.")
