@@ -253,9 +253,9 @@ class RewardModelTransform(Transform):
         This transform's ``state_dict()`` (the ensemble's parameters and the standardisation
         statistics) is written into every worker's copy, found by the batched env's
         ``state_dict()``; nothing else of the workers is written. Call it after every reward
-        update and relabel (the recipe does so at the end
-        of each feedback round, and after loading a checkpoint). A copy is found by its entries:
-        a transform in a worker whose ``state_dict`` holds this one's keys, shapes and dtypes.
+        update and relabel (the recipe does so at the end of each feedback round, and after
+        loading a checkpoint). A copy is found by its entries: a transform in a worker whose
+        ``state_dict`` holds this one's keys, shapes and dtypes.
 
         Raises:
             TypeError: ``env`` is not a batched env.
