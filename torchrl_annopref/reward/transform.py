@@ -9,11 +9,12 @@ from collections.abc import Iterator
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, is_tensor_collection, lazy_stack
 from torchrl.data import Composite, ListStorage, ReplayBuffer, TensorStorage, Unbounded
-from torchrl.envs import EnvBase
-from torchrl.envs.transforms import Transform
+from torchrl.envs import EnvBase, ParallelEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
+from torchrl.envs.transforms import Transform, TransformedEnv
 
 from torchrl_annopref.device import to_device
-from torchrl_annopref.reward.ensemble import RewardModelEnsemble
+from torchrl_annopref.reward.ensemble import RewardModelEnsemble, checked_pickle_state
 
 
 class RewardModelTransform(Transform):
@@ -151,6 +152,17 @@ class RewardModelTransform(Transform):
         clone._cloned_on = weakref.ref(base_env) if base_env is not None else None
         return clone
 
+    def __getstate__(self) -> dict:
+        # TorchRL's Transform pickles its container as a strong reference; the weak reference to
+        # the base env cloned from is resolved here. A clone on that very base env would pass its
+        # check: it is kept as checked. Any other clone stays one from another env, so an unpickled
+        # eval-env clone raises at its first step as the original would (the env is not pickled).
+        state = super().__getstate__()
+        if self._cloned_on is not None:
+            same_env = self._cloned_on() is not None and self._cloned_on() is self._base_env()
+            state["_cloned_on"] = None if same_env else _another_env
+        return checked_pickle_state(self, state)
+
     def _check_not_cloned_from_another_env(self) -> None:
         if self._cloned_on is None:
             return
@@ -228,6 +240,84 @@ class RewardModelTransform(Transform):
         spec = reward_spec[self._reward_key]
         reward_spec[self._reward_key] = Unbounded(shape=spec.shape, dtype=spec.dtype, device=spec.device)
         return reward_spec
+
+    @torch.no_grad()
+    def sync_workers(self, env: EnvBase) -> int:
+        """Copies this transform's state into the RewardModelTransforms inside ``env``'s workers; returns how many.
+
+        For the layout where each worker of a batched env (:class:`~torchrl.envs.ParallelEnv`,
+        :class:`~torchrl.envs.SerialEnv`, or a :class:`~torchrl.envs.TransformedEnv` over one)
+        computes the learned reward itself, its env ending with a ``RewardModelTransform`` over
+        a copy of the ensemble: a worker process holds its own copy (pickled under spawn,
+        copied on write under fork), which a reward update in this process does not reach.
+        This transform's ``state_dict()`` (the ensemble's parameters and the standardisation
+        statistics) is written into every worker's copy, found by the batched env's
+        ``state_dict()``; nothing else of the workers is written. Call it after every reward
+        update and relabel (the recipe does so at the end of each feedback round, and after
+        loading a checkpoint). A copy is found by its entries: a transform in a worker whose
+        ``state_dict`` holds this one's keys, shapes and dtypes.
+
+        Raises:
+            TypeError: ``env`` is not a batched env.
+            ValueError: a worker holds no matching copy (name the fix: build each worker's
+                env with ``RewardModelTransform(ensemble)`` over an ensemble of this shape).
+
+        Examples:
+            >>> import functools
+            >>> from torchrl.envs import Compose, DoubleToFloat, GymEnv, SerialEnv, TransformedEnv
+            >>> from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
+            >>> def make_env(ensemble):
+            ...     return TransformedEnv(GymEnv("Pendulum-v1"), Compose(DoubleToFloat(), RewardModelTransform(ensemble)))
+            >>> ensemble = RewardModelEnsemble(3, 1, num_cells=8, seed=0)
+            >>> env = SerialEnv(2, functools.partial(make_env, ensemble))  # or ParallelEnv
+            >>> relabeller = RewardModelTransform(ensemble, standardize=True)
+            >>> _ = relabeller.reward_loc.fill_(0.5)  # as a relabel_replay_buffer refit would
+            >>> relabeller.sync_workers(env)
+            2
+            >>> [state["transforms.1.reward_loc"].item() for state in env.state_dict().values()]
+            [0.5, 0.5]
+            >>> env.close()
+        """
+        batched = env
+        while isinstance(batched, TransformedEnv):
+            batched = batched.base_env
+        if not isinstance(batched, BatchedEnvBase):
+            raise TypeError(
+                f"{type(self).__name__}.sync_workers takes a batched env (ParallelEnv, SerialEnv, or a "
+                f"TransformedEnv over one), got {type(env).__name__}; an env in this process shares the "
+                "ensemble already and needs no sync."
+            )
+        own = {key: value.detach().cpu() for key, value in self.state_dict().items()}
+        state = batched.state_dict()  # {"worker<i>": that worker's env state}, to find the copies
+        prefixes = {}
+        for worker, worker_state in state.items():
+            prefixes[worker] = _prefixes_holding(worker_state, own)
+            if not prefixes[worker]:
+                raise ValueError(
+                    f"{worker} of the {type(batched).__name__} holds no RewardModelTransform over an ensemble "
+                    f"like this one (entries {sorted(own)} of these shapes): build each worker's env with "
+                    "RewardModelTransform(ensemble) over an ensemble of the same architecture, or keep the "
+                    "transform outside the batched env (TransformedEnv(batched_env, transform))."
+                )
+        if not isinstance(batched, ParallelEnv):  # SerialEnv: its envs are in this process
+            for worker, worker_state in state.items():
+                worker_state.update({p + key: value for p in prefixes[worker] for key, value in own.items()})
+            batched.load_state_dict(state)
+            return sum(map(len, prefixes.values()))
+        # ParallelEnv: a worker env's state_dict() is its transform's. Sent as a call of the workers'
+        # env.transform.load_state_dict (TorchRL's chained attribute dispatch), not through
+        # ParallelEnv.load_state_dict: in TorchRL 0.14 that one leaves the workers' done flags set, so
+        # the next reset or step returns before the workers have written their results.
+        if len({tuple(p) for p in prefixes.values()}) != 1:
+            raise ValueError(
+                f"the workers of this ParallelEnv hold their RewardModelTransforms at different places "
+                f"({prefixes}); sync_workers sends one state to all: build every worker's env alike."
+            )
+        entries = {p + key: value for p in prefixes["worker0"] for key, value in own.items()}
+        for worker, result in zip(state, batched.transform.load_state_dict(entries, strict=False)):
+            if result.unexpected_keys:
+                raise RuntimeError(f"{worker} did not take {result.unexpected_keys} from sync_workers.")
+        return len(entries) // len(own) * batched.num_workers
 
     @torch.no_grad()
     def relabel_replay_buffer(self, replay_buffer: ReplayBuffer, batch_size: int = 65536) -> int:
@@ -357,6 +447,22 @@ class RewardModelTransform(Transform):
             self._relabel(chunk, chunk.get("next"), keep_true_reward=False)
             storage.set(index, items, set_cursor=False)
         return count
+
+
+def _prefixes_holding(state: dict, own: dict) -> list[str]:
+    """The submodule paths p under which ``state`` holds every entry of ``own`` (``p + key``), alike in shape and dtype."""
+    first = next(iter(own))
+    prefixes = [key[: -len(first)] for key in state if key == first or key.endswith("." + first)]
+    return [
+        p for p in prefixes
+        if all(p + key in state and state[p + key].shape == value.shape and state[p + key].dtype == value.dtype
+               for key, value in own.items())
+    ]
+
+
+def _another_env() -> None:
+    """Stands for the (dead) weak reference of an unpickled clone from another env: never its base env."""
+    return None
 
 
 @contextlib.contextmanager
