@@ -2,7 +2,7 @@
 """Marking at a person's pace, simulated: how many clicks the model's proposed marks save, and what
 accepting them unchecked does to the learned reward.
 
-    python benchmarks/bench_assisted_marking.py                    # 3 tasks x 5 seeds x 6 variants, minutes
+    python benchmarks/bench_assisted_marking.py                    # 3 tasks x 5 seeds x 6 variants: ~6 min, 2 shared cores
     python benchmarks/bench_assisted_marking.py --markdown assisted_marking.md
     python benchmarks/bench_assisted_marking.py --condition "contribution a1=1" --fixed-updates 300 --variants checked
 
