@@ -49,14 +49,14 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
-from _common import (  # noqa: E402  (the scripts' own folder is on sys.path)
+import torchrl_annopref.reward.ensemble as ensemble_module
+from _common import (
     interleaved,
     machine_line,
     max_relative_weight_grad_difference,
     paired_ratio,
     summary,
 )
-import torchrl_annopref.reward.ensemble as ensemble_module
 from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
 
 OBS_DIM, ACT_DIM, T = 24, 6, 50  # DMC walker-walk, the paper's segment length

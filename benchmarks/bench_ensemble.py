@@ -42,14 +42,14 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
-from _common import (  # noqa: E402  (the scripts' own folder is on sys.path)
+import torchrl_annopref.reward.ensemble as ensemble_module
+from _common import (
     interleaved,
     machine_line,
     max_relative_weight_grad_difference,
     ratio_line,
     summary,
 )
-import torchrl_annopref.reward.ensemble as ensemble_module
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     PreferenceBuffer,
@@ -239,29 +239,34 @@ def bench_small_batch(ens, members, rounds, generator):
     ratio_line(times, "ratio vectorised / loop (slowdown)", "vectorised", "loop")
 
 
+def _padding_calls(rows, g):
+    """The timed calls of bench_padding for N = rows, each closing over its own inputs."""
+    h = torch.randn(rows, 300, generator=g)
+    h304 = torch.randn(rows, 304, generator=g)
+    w300, w304 = torch.randn(300, 300, generator=g), torch.randn(300, 304, generator=g)
+    w304sq = torch.randn(304, 304, generator=g)
+    b300, b304 = torch.randn(300, generator=g), torch.randn(304, generator=g)
+    hb, wb300 = torch.randn(3, rows, 300, generator=g), torch.randn(3, 300, 300, generator=g)
+    hb304, wb304 = torch.randn(3, rows, 304, generator=g), torch.randn(3, 304, 304, generator=g)
+    gb300, gb304 = torch.randn(3, rows, 300, generator=g), torch.randn(3, rows, 304, generator=g)
+    return {
+        "addmm [N,300]x[300,300]": lambda: torch.addmm(b300, h, w300),
+        "addmm [N,300]x[300,304]": lambda: torch.addmm(b304, h, w304),
+        "addmm [N,304]x[304,304]": lambda: torch.addmm(b304, h304, w304sq),
+        "bmm [3,N,300]x[3,300,300]": lambda: torch.bmm(hb, wb300),
+        "bmm [3,N,304]x[3,304,304]": lambda: torch.bmm(hb304, wb304),
+        "3x mm [N,304]x[304,304]": lambda: [torch.mm(hb304[m], wb304[m]) for m in range(3)],
+        "wgrad bmm [3,300,N]x[3,N,300]": lambda: torch.bmm(hb.transpose(1, 2), gb300),
+        "wgrad bmm [3,304,N]x[3,N,304]": lambda: torch.bmm(hb304.transpose(1, 2), gb304),
+    }
+
+
 def bench_padding(rounds, rows_list, quick):
     print("\n[4] raw matmuls: output width 300 vs 304 (the ensemble pads hidden widths to a multiple of 16),")
     print("    and one bmm over the 3 members (what vmap runs) vs 3 separate mm (what the loop runs)")
     g = torch.Generator().manual_seed(0)
     for rows in rows_list:
-        h = torch.randn(rows, 300, generator=g)
-        h304 = torch.randn(rows, 304, generator=g)
-        w300, w304 = torch.randn(300, 300, generator=g), torch.randn(300, 304, generator=g)
-        w304sq = torch.randn(304, 304, generator=g)
-        b300, b304 = torch.randn(300, generator=g), torch.randn(304, generator=g)
-        hb, wb300 = torch.randn(3, rows, 300, generator=g), torch.randn(3, 300, 300, generator=g)
-        hb304, wb304 = torch.randn(3, rows, 304, generator=g), torch.randn(3, 304, 304, generator=g)
-        gb300, gb304 = torch.randn(3, rows, 300, generator=g), torch.randn(3, rows, 304, generator=g)
-        fns = {
-            "addmm [N,300]x[300,300]": lambda: torch.addmm(b300, h, w300),
-            "addmm [N,300]x[300,304]": lambda: torch.addmm(b304, h, w304),
-            "addmm [N,304]x[304,304]": lambda: torch.addmm(b304, h304, w304sq),
-            "bmm [3,N,300]x[3,300,300]": lambda: torch.bmm(hb, wb300),
-            "bmm [3,N,304]x[3,304,304]": lambda: torch.bmm(hb304, wb304),
-            "3x mm [N,304]x[304,304]": lambda: [torch.mm(hb304[m], wb304[m]) for m in range(3)],
-            "wgrad bmm [3,300,N]x[3,N,300]": lambda: torch.bmm(hb.transpose(1, 2), gb300),
-            "wgrad bmm [3,304,N]x[3,N,304]": lambda: torch.bmm(hb304.transpose(1, 2), gb304),
-        }
+        fns = _padding_calls(rows, g)
         print(f"  N = {rows}")
         times = interleaved(fns, rounds, target_s=0.05 if quick else 0.1)
         summary(times)

@@ -37,11 +37,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import machine_line, recipe_config  # noqa: E402
-from bench_reward_round import ACT, OBS, VARIANTS, labelled_queries  # noqa: E402
-from sac_annopref import run  # noqa: E402
-
-from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, train_reward_model  # noqa: E402
+from _common import machine_line, recipe_config
+from bench_reward_round import ACT, OBS, VARIANTS, labelled_queries
+from sac_annopref import run
+from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, train_reward_model
 
 #: ``--modes``: how the SAC update runs.
 MODES = {"eager": ["optim.compile=false"], "compiled": ["optim.compile=true"],

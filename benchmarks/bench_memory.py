@@ -126,9 +126,10 @@ def measure_episodes(n: int, steps: int = 1000) -> dict:
 
 def measure_baseline() -> dict:
     import torch
-    from sac_agent import SACAgent
+
     from envs import env_dims, make_env
     from reward_learning import make_reward_learning
+    from sac_agent import SACAgent
 
     cfg = config()  # the paper's config: 1024x2 SAC nets, the 3 x 300 x 3 ensemble
     obs_dim, act_dim = env_dims(cfg.env)
@@ -146,8 +147,8 @@ def measure_baseline() -> dict:
 def measure_reward_batch() -> dict:
     import torch
     from tensordict import TensorDict
-    from reward_learning import keep_freed_memory
 
+    from reward_learning import keep_freed_memory
     from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
 
     keep_freed_memory()

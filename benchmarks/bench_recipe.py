@@ -126,8 +126,18 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
     from torchrl._utils import compile_with_warmup
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-    from torchrl.envs import (CatTensors, Compose, DMControlEnv, DoubleToFloat, EnvCreator, InitTracker, ParallelEnv,
-                              RewardSum, StepCounter, TransformedEnv)
+    from torchrl.envs import (
+        CatTensors,
+        Compose,
+        DMControlEnv,
+        DoubleToFloat,
+        EnvCreator,
+        InitTracker,
+        ParallelEnv,
+        RewardSum,
+        StepCounter,
+        TransformedEnv,
+    )
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
     from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
@@ -239,8 +249,8 @@ def time_updates(rounds: int) -> None:
     sys.path.insert(0, str(RECIPES))
     sys.path.insert(0, str(HERE))
     from _common import machine_line
-    from sac_agent import SACAgent
     from envs import env_dims, make_env
+    from sac_agent import SACAgent
 
     torch.set_num_threads(1)
     print(machine_line(), time.strftime("%Y-%m-%d %H:%M"))

@@ -34,12 +34,17 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import interleaved, machine_line, paired_ratio, summary  # noqa: E402
-from reward_learning import keep_freed_memory  # noqa: E402
+from tensordict import TensorDict
 
-from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, train_reward_model  # noqa: E402
-from torchrl_annopref import PreferenceKeys  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
+from _common import interleaved, machine_line, paired_ratio, summary
+from reward_learning import keep_freed_memory
+from torchrl_annopref import (
+    AnnotatedPreferenceLoss,
+    PreferenceBuffer,
+    PreferenceKeys,
+    RewardModelEnsemble,
+    train_reward_model,
+)
 
 OBS, ACT, T = 24, 6, 50
 VARIANTS = {

@@ -40,13 +40,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from omegaconf import OmegaConf
 
-from reward_learning import METHODS  # noqa: E402
-from torchrl_annopref.evaluation import AGGREGATES, bootstrap_ci, mean, probability_of_improvement  # noqa: E402
-from torchrl_annopref.teachers import PRESETS  # noqa: E402
+from reward_learning import METHODS
+from torchrl_annopref.evaluation import AGGREGATES, bootstrap_ci, mean, probability_of_improvement
+from torchrl_annopref.teachers import PRESETS
 
 TEACHERS = tuple(PRESETS)  # B-Pref's presets, in the paper's order
 AGGREGATE_LABELS = {"mean": "mean", "median": "median", "iqm": "IQM", "optimality_gap": "optimality gap"}
@@ -113,7 +113,7 @@ def read_config(path: Path) -> dict:
     """The run's resolved ``config.yaml``, flattened to ``{"env.name": ..., ...}``."""
     try:
         cfg = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
-    except Exception as err:  # noqa: BLE001 - yaml and omegaconf raise many kinds
+    except Exception as err:  # yaml and omegaconf raise many kinds
         raise AnalysisError(f"{path}: cannot read the run's config ({err})") from err
     flat = _flatten(cfg) if isinstance(cfg, dict) else {}
     needed = ("env.name", "feedback.teacher", "method", "seed", "collector.total_frames")

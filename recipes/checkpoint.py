@@ -14,7 +14,6 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_annopref.data.durable import atomic_write, fsync_folder, fsync_tree
 
-
 # What the SAC update, PEBBLE's relabelling and its state-entropy reward read from a transition; the
 # rest the env writes (step counts, truncation, the flags at t) is not stored: less memory, less to copy.
 REPLAY_KEYS = (

@@ -206,7 +206,7 @@ def validate_config(cfg: DictConfig) -> int:
     raise_if_any(problems)
     try:
         episode_steps = max_episode_steps(cfg.env)
-    except Exception as error:  # an unknown gymnasium id, a spec without a time limit
+    except Exception as error:  # noqa: BLE001 - an unknown gymnasium id, a spec without a time limit
         problems = [f"env.name: {cfg.env.name!r} is not a {cfg.env.backend} task ({error})"]
     raise_if_any(problems)
     raise_if_any(_cross_checks(cfg, episode_steps))

@@ -8,13 +8,21 @@ import math
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import (
-    CatTensors, Compose, DMControlEnv, DoubleToFloat, EnvBase, GymEnv, ParallelEnv, SerialEnv, StepCounter, TransformedEnv,
+    CatTensors,
+    Compose,
+    DMControlEnv,
+    DoubleToFloat,
+    EnvBase,
+    GymEnv,
+    ParallelEnv,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
 )
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
 from torchrl_annopref.human import DMCPhysicsState
-
 
 #: ``env.batched``: the TorchRL batched env that runs ``env.num_envs`` copies of the task.
 BATCHED_ENVS = {"parallel": ParallelEnv, "serial": SerialEnv}

@@ -154,7 +154,7 @@ def read_evals(results: Path) -> list[Run]:
     for (task, condition, seed), evals in sorted(cells.items()):
         steps = sorted(evals)
 
-        def column(name: str, cast=float) -> np.ndarray:
+        def column(name: str, cast=float, evals=evals, steps=steps) -> np.ndarray:  # bound now, not at call
             return np.array([cast(evals[s][name] or "nan") for s in steps])
 
         runs.append(Run(path=path, task=task, teacher="oracle", method=condition, seed=seed, total_frames=steps[-1],

@@ -17,9 +17,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl._utils import logger as torchrl_logger
 
-from sac_annopref import run
-from sac_agent import SACAgent
 from envs import env_dims, make_env
+from sac_agent import SACAgent
+from sac_annopref import run
 from torchrl_annopref.teachers import save_expert_checkpoint
 
 

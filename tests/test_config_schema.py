@@ -14,10 +14,9 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 from config_schema import ConfigError, check_run_dir, validate_config  # noqa: E402
-from sac_annopref import run  # noqa: E402
 from conftest import make_queries  # noqa: E402
+from sac_annopref import run  # noqa: E402
 from test_recipe import tiny_cfg  # noqa: E402
-
 from torchrl_annopref.human import QueryQueue  # noqa: E402
 
 

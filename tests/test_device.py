@@ -13,10 +13,10 @@ from collections import Counter
 
 import pytest
 import torch
-from conftest import make_queries
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
+from conftest import make_queries
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     GroundTruthOracle,

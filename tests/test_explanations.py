@@ -17,12 +17,12 @@ from torchrl_annopref.teachers import (
     IntegratedGradientsOracle,
     MarkRestrictions,
     RandomMarks,
-    make_explanation_oracle,
     build_expert_networks,
     integrated_gradients,
     load_expert_actor,
     load_expert_checkpoint,
     load_expert_critic,
+    make_explanation_oracle,
     save_expert_checkpoint,
 )
 

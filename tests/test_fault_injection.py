@@ -44,12 +44,18 @@ from torch import nn
 
 from conftest import make_queries
 from test_preference_buffer import write_format_1
-from torchrl_annopref import (AnnotatedPreferenceLoss, PreferenceBuffer, PreferenceFeedback, RewardModelEnsemble,
-                              ScriptedTeacher, TrajectoryBuffer)
+from torchrl_annopref import (
+    AnnotatedPreferenceLoss,
+    PreferenceBuffer,
+    PreferenceFeedback,
+    RewardModelEnsemble,
+    ScriptedTeacher,
+    TrajectoryBuffer,
+)
 from torchrl_annopref.human.queue import QueryQueue
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from checkpoint import Checkpointer, make_replay_buffer  # noqa: E402
+from checkpoint import Checkpointer, make_replay_buffer
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="the kills run in forked children")
 
@@ -128,7 +134,7 @@ def _completes_before(k: int, operation) -> bool:
             _kill_at(k)
             operation()
             status = 0
-        except BaseException:
+        except BaseException:  # noqa: BLE001 - the forked child reports any failure, then exits
             traceback.print_exc()
         finally:
             os._exit(status)
@@ -147,7 +153,7 @@ def sweep(tmp_path: Path, template: Path, operation, check) -> list:
     for k in itertools.count(1):
         case = tmp_path / f"kill-{k}"
         shutil.copytree(template, case)
-        completed = _completes_before(k, lambda: operation(case))
+        completed = _completes_before(k, functools.partial(operation, case))
         outcomes.append(check(case, completed))
         if completed:
             return outcomes

@@ -202,8 +202,8 @@ def test_a_round_resumed_from_its_stored_labels_goes_on_as_the_uninterrupted_run
     resumed = make_feedback(tmp_path / "resumed", max_queries=40)
     resumed.load_state_dict(saved)
     resumed.run_round()  # round 2 from its stored labels
-    for start in range(start, 200, 10):
-        resumed(collector_batch(start, 10))
+    for t in range(start, 200, 10):
+        resumed(collector_batch(t, 10))
     assert resumed.queries_asked == whole.queries_asked == 40
     a, b = whole.preference_buffer[:], resumed.preference_buffer[:]
     assert (a == b).all()  # rounds 3 and 4 drew what the uninterrupted run drew, none of round 2's again

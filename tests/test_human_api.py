@@ -16,10 +16,10 @@ from tensordict import TensorDict
 
 pytest.importorskip("fastapi")
 pytest.importorskip("httpx")
-from fastapi.testclient import TestClient  # noqa: E402
+from fastapi.testclient import TestClient
 
-from torchrl_annopref import PreferenceBuffer  # noqa: E402
-from torchrl_annopref.human import FrameCache, HumanTeacher, QueryConflict, QueryQueue, create_app  # noqa: E402
+from torchrl_annopref import PreferenceBuffer
+from torchrl_annopref.human import FrameCache, HumanTeacher, QueryConflict, QueryQueue, create_app
 
 T, OBS, ACT = 6, 4, 2
 

@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 import torch
+
 from human_server import live_server
 
 CHROMIUM = os.environ.get("ANNOPREF_CHROMIUM", "/usr/bin/chromium")

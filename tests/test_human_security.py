@@ -12,12 +12,12 @@ import pytest
 pytest.importorskip("fastapi")
 pytest.importorskip("httpx")
 pytest.importorskip("uvicorn")
-from fastapi.testclient import TestClient  # noqa: E402
+from fastapi.testclient import TestClient
 
-from human_server import live_server  # noqa: E402
-from tests.test_human_api import FakeRenderer, error_of, make_pending  # noqa: E402
-from torchrl_annopref.human import QueryQueue, create_app  # noqa: E402
-from torchrl_annopref.human.app import SECURITY_HEADERS, RateLimitFilter, server_config  # noqa: E402
+from human_server import live_server
+from tests.test_human_api import FakeRenderer, error_of, make_pending
+from torchrl_annopref.human import QueryQueue, create_app
+from torchrl_annopref.human.app import SECURITY_HEADERS, RateLimitFilter, server_config
 
 
 @pytest.fixture

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
 from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -22,7 +22,6 @@ from envs import env_dims, make_env, max_episode_steps, random_policy_return  # 
 from reward_learning import make_reward_learning  # noqa: E402
 from sac_agent import SACAgent  # noqa: E402
 from sac_annopref import run  # noqa: E402
-
 from torchrl_annopref import PreferenceBuffer, ResetCritic, RewardModelTransform  # noqa: E402
 from torchrl_annopref.seeding import spawn_seeds  # noqa: E402
 

@@ -20,7 +20,6 @@ from envs import env_dims, make_env  # noqa: E402
 from reward_learning import make_reward_learning  # noqa: E402
 from sac_annopref import EpisodeEnds, EpisodeReturns, run  # noqa: E402
 from test_recipe import tiny_cfg  # noqa: E402
-
 from torchrl_annopref import PreferenceBuffer  # noqa: E402
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -108,7 +107,7 @@ def test_episode_returns_are_the_means_of_the_episodes_finished_since_the_last_r
                 (true[1, :5].sum(), learned[1, :5].sum())]
     out = episodes.read()
     assert out["train/return"] == pytest.approx(float(sum(t for t, _ in expected)) / 3, rel=1e-6)
-    assert out["train/learned_return"] == pytest.approx(float(sum(l for _, l in expected)) / 3, rel=1e-6)
+    assert out["train/learned_return"] == pytest.approx(float(sum(r for _, r in expected)) / 3, rel=1e-6)
     assert episodes.read() == {}  # nothing finished since
     one_env = TensorDict({"next": {"env_reward": true[1, 5:], "reward": learned[1, 5:],
                                    "done": torch.ones(2, 1, dtype=torch.bool)}}, [2])

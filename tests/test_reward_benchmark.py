@@ -16,9 +16,8 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 import reward_benchmark as rb  # noqa: E402
-from reward_dataset import load_trajectories, save_trajectories  # noqa: E402
 from checkpoint import save_replay_buffer  # noqa: E402
-
+from reward_dataset import load_trajectories, save_trajectories  # noqa: E402
 from torchrl_annopref import RewardModelEnsemble  # noqa: E402
 
 EPISODES, LENGTH, OBS, ACT = 8, 60, 3, 2

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_transform_traps import STORAGES, _learned, _pendulum, stored, transitions
-
-from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
 from torchrl.data import ReplayBuffer
+
+from test_transform_traps import STORAGES, _learned, _pendulum, stored, transitions
+from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
 
 
 def filled(storage: str, ens, start=0):

@@ -51,6 +51,7 @@ def test_each_condition_is_the_quick_preset_at_50k_steps_with_its_own_changes(co
 def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
     from hydra import compose, initialize_config_dir
     from hydra.core.hydra_config import HydraConfig
+
     from test_analyze import sweep_points
 
     jobs, _ = sweep_points("rl_benchmark")

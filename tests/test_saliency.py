@@ -24,6 +24,11 @@ def segments():
     return torch.randn(3, 2, T, OBS, generator=g), torch.randn(3, 2, T, ACT, generator=g)
 
 
+def _squeezed(member):
+    """captum's forward function for one member: ``[N, D] -> [N]``."""
+    return lambda inp: member(inp).squeeze(-1)
+
+
 def _member_grad(member, x, create_graph=False):
     x = x.detach().requires_grad_(True)
     (g,) = torch.autograd.grad(member(x).sum(), x, create_graph=create_graph)
@@ -65,7 +70,7 @@ def test_integrated_gradients_match_captum_and_completeness(ens, segments):
     x = torch.cat([obs, act], -1).reshape(-1, OBS + ACT)
     for m in range(3):
         member = ens.member_module(m)
-        ig = IntegratedGradients(lambda inp: member(inp).squeeze(-1))
+        ig = IntegratedGradients(_squeezed(member))
         attr = ig.attribute(x, baselines=torch.zeros_like(x), n_steps=steps, method="riemann_middle")
         torch.testing.assert_close(xi[m].reshape(-1), attr.abs().sum(-1), rtol=1e-4, atol=1e-5)
         # completeness: attributions sum to F(x) - F(0), up to the quadrature error
@@ -157,7 +162,7 @@ def test_integrated_gradients_from_a_baseline_match_captum(ens, segments, shape)
     flat, base = x.reshape(-1, OBS + ACT), baseline.expand_as(x).reshape(-1, OBS + ACT)
     for m in range(3):
         member = ens.member_module(m)
-        attr = IntegratedGradients(lambda inp: member(inp).squeeze(-1)).attribute(
+        attr = IntegratedGradients(_squeezed(member)).attribute(
             flat, baselines=base, n_steps=20, method="riemann_middle"
         )
         torch.testing.assert_close(xi[m].reshape(-1), attr.abs().sum(-1), rtol=1e-4, atol=1e-5)

@@ -16,11 +16,11 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-import uvicorn  # noqa: E402
-from playwright.sync_api import expect, sync_playwright  # noqa: E402
+import uvicorn
+from playwright.sync_api import expect, sync_playwright
 
-from torchrl_annopref.human import DMCRenderer, QueryQueue, create_app  # noqa: E402
-from torchrl_annopref.human.demo import publish_demo  # noqa: E402
+from torchrl_annopref.human import DMCRenderer, QueryQueue, create_app
+from torchrl_annopref.human.demo import publish_demo
 
 OUT = Path(__file__).resolve().parents[1] / "img" / "labelling_app.png"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -11,11 +11,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
+import matplotlib.pyplot as plt
+import torch
+from tensordict import TensorDict
 
-from torchrl_annopref.teachers import GroundTruthOracle, MarkRestrictions, ScriptedTeacher  # noqa: E402
+from torchrl_annopref.teachers import GroundTruthOracle, MarkRestrictions, ScriptedTeacher
 
 T = 50
 

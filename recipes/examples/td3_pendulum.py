@@ -19,8 +19,14 @@ from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperat
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from torchrl_annopref import (
-    AnnotatedPreferenceLoss, GroundTruthOracle, PreferenceBuffer, PreferenceFeedback, RewardModelEnsemble,
-    RewardModelTransform, ScriptedTeacher, TrajectoryBuffer,
+    AnnotatedPreferenceLoss,
+    GroundTruthOracle,
+    PreferenceBuffer,
+    PreferenceFeedback,
+    RewardModelEnsemble,
+    RewardModelTransform,
+    ScriptedTeacher,
+    TrajectoryBuffer,
 )
 
 torch.manual_seed(0)

@@ -293,7 +293,7 @@ class QueryQueue:
     @staticmethod
     def _labelled_td(rows) -> TensorDict:
         tds = []
-        for qid, pref, e0, e1, annotated, blob in rows:
+        for _qid, pref, e0, e1, annotated, blob in rows:
             td = _from_blob(blob)
             for seg, mask in zip(SEGMENTS, (e0, e1)):
                 td[seg, "explanation"] = torch.tensor(_mask_list(mask), dtype=torch.bool)

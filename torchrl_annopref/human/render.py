@@ -241,7 +241,7 @@ class FrameCache:
                     return
             try:
                 qid = self._next()
-            except Exception:  # noqa: BLE001 - e.g. the database briefly locked
+            except Exception:  # e.g. the database briefly locked
                 log.exception("frame cache: could not list pending queries")
                 qid = None
             if qid is None:
@@ -251,7 +251,7 @@ class FrameCache:
                 continue
             try:
                 self._render(qid)
-            except Exception as err:  # noqa: BLE001 - reported to the page, the thread goes on
+            except Exception as err:  # reported to the page, the thread goes on
                 log.exception("rendering query %s failed", qid)
                 with self._cv:
                     self._errors[qid] = f"rendering failed: {type(err).__name__}: {err}"
