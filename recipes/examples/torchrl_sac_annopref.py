@@ -32,18 +32,8 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 
-from torchrl_annopref import (  # annopref
-    AnnotatedPreferenceLoss,
-    GroundTruthOracle,
-    PreferenceBuffer,
-    PreferenceFeedback,
-    ResetCritic,  # annopref
-    RewardModelEnsemble,
-    RewardModelTransform,
-    ScriptedTeacher,
-    StateEntropyReward,
-    TrajectoryBuffer,
-)
+from torchrl_annopref import (AnnotatedPreferenceLoss, GroundTruthOracle, PreferenceBuffer, PreferenceFeedback,  # annopref
+                              ResetCritic, RewardModelEnsemble, RewardModelTransform, ScriptedTeacher, StateEntropyReward, TrajectoryBuffer)  # annopref
 
 
 # -- builders, as in TorchRL's example -------------------------------------------------
