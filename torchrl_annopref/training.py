@@ -9,6 +9,8 @@ from torchrl_annopref.data.preference_buffer import PreferenceBuffer
 from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.annotated_preference import AnnotatedPreferenceLoss
 
+__all__ = ["make_reward_optimizer", "train_reward_model"]
+
 
 def make_reward_optimizer(
     loss_module: AnnotatedPreferenceLoss,

@@ -56,6 +56,7 @@ def optimality_gap(scores, gamma: float = 1.0) -> float:
     return float(np.maximum(gamma - _as_scores(scores), 0).mean())
 
 
+#: The aggregates by name (what ``aggregate_with_ci``'s ``aggregates`` take).
 AGGREGATES: dict[str, Callable[[np.ndarray], float]] = {
     "mean": mean,
     "median": median,

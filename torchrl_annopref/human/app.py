@@ -56,7 +56,7 @@ __all__ = ["create_app", "LabelIn", "server_config", "run_server", "RateLimitFil
 
 _LABELLER_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STATIC = {"app.js": "text/javascript", "app.css": "text/css"}
-LOCAL_HOSTS = ["127.0.0.1", "localhost", "[::1]", "testserver"]  # Host names accepted by default
+LOCAL_HOSTS = ["127.0.0.1", "localhost", "[::1]", "testserver"]  #: Host names accepted by default
 _SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 # On every response. The page is plain files from static/ (no inline script or style), its
 # frames and API calls are same-origin: nothing else may load, frame it or read its frames.

@@ -23,8 +23,11 @@ from torchrl_annopref.objectives.functional import (
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 from torchrl_annopref.saliency import SALIENCY_METHODS, segment_saliency
 
+#: ``AnnotatedPreferenceLoss(logits=...)``: the Bradley-Terry logits of raw or standardized step rewards.
 LOGIT_MODES = ("raw", "standardized")
+#: ``AnnotatedPreferenceLoss(structural_scope=...)``: which pairs the structural loss covers.
 STRUCTURAL_SCOPES = ("annotated", "all")
+#: ``AnnotatedPreferenceLoss(explanation=...)``: what the marks are read against.
 EXPLANATION_MODES = ("saliency", "contribution")
 _DEFAULT_KEYS = PreferenceKeys()
 

@@ -214,7 +214,7 @@ def step_contributions(rewards: torch.Tensor, preference: torch.Tensor) -> torch
 
     c_t = s_i (r_t − r̄) for step t of σi, r̄ the mean reward over the pair's 2T
     steps and s_0 = 1 − 2y, s_1 = 2y − 1 (positive on the preferred segment,
-    scaled by how decisive y is); c_t = |r_t − r̄| for a tie (y = 0.5), where
+    scaled by how decisive y is); ``c_t = |r_t − r̄|`` for a tie (y = 0.5), where
     either segment's extremes may be what the teacher compared.
 
     Args:

@@ -38,6 +38,7 @@ __all__ = [
     "sample_queries",
 ]
 
+#: The query selection methods of :func:`select_queries` and :func:`sample_queries`.
 SELECTION_METHODS = ("uniform", "disagreement", "entropy", "predictive_entropy")
 
 

@@ -36,6 +36,7 @@ def _silu_derivative(z: torch.Tensor) -> torch.Tensor:
     return s * (1 + z * (1 - s))
 
 
+#: The hidden activations of :class:`RewardModelEnsemble` by name: ``(forward, backward)`` pairs.
 ACTIVATIONS = {
     "leaky_relu": (
         lambda z: torch.nn.functional.leaky_relu(z, _LEAKY_SLOPE),
@@ -165,7 +166,7 @@ class RewardModelEnsemble(TensorDictModuleBase):
 
     @property
     def device(self) -> torch.device:
-        """Where the members compute: the device of their parameters."""
+        """The device the members compute on (that of their parameters)."""
         return self.weights[0].device
 
     @property

@@ -20,6 +20,7 @@ import torch
 from torchrl_annopref._utils import check_int, check_number
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 
+#: The names :func:`segment_saliency` dispatches on.
 SALIENCY_METHODS = ("smoothgrad", "gradient", "integrated_gradients")
 
 
@@ -30,7 +31,7 @@ def _step_magnitude(grad: torch.Tensor) -> torch.Tensor:
 def gradient_saliency(
     model: RewardModelEnsemble, observation: torch.Tensor, action: torch.Tensor
 ) -> torch.Tensor:
-    """Plain input-gradient saliency ξ_t = Σ_f |∂r/∂x_{t,f}|, ``[E, *B, T]``."""
+    """Plain input-gradient saliency ``ξ_t = Σ_f |∂r/∂x_{t,f}|``, ``[E, *B, T]``."""
     x = model.concat_inputs(observation, action)
     _, grad = model.reward_and_input_gradient(x)
     return _step_magnitude(grad)
@@ -45,7 +46,7 @@ def smoothgrad_saliency(
     noise: float = 0.01,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """SmoothGrad saliency ξ_t = Σ_f |(1/K) Σ_k ∂r/∂x_{t,f}(x + ε_k)|, ``[E, *B, T]``.
+    """SmoothGrad saliency ``ξ_t = Σ_f |(1/K) Σ_k ∂r/∂x_{t,f}(x + ε_k)|``, ``[E, *B, T]``.
 
     ε_k ~ N(0, (noise · std(x))²) with the std taken per feature over the
     segment's T steps (the paper: noise "derived from the input trajectory").
@@ -87,7 +88,7 @@ def integrated_gradients_saliency(
     steps: int = 32,
     baseline: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Integrated-Gradients saliency ξ_t = Σ_f |IG_{t,f}|, ``[E, *B, T]``.
+    """Integrated-Gradients saliency ``ξ_t = Σ_f |IG_{t,f}|``, ``[E, *B, T]``.
 
     IG_{t,f} = (x − x0)_{t,f} · (1/S) Σ_{s} ∂r/∂x_{t,f}(x0 + α_s (x − x0)),
     with the midpoint rule α_s = (s + 1/2)/S (captum's ``riemann_middle``).
