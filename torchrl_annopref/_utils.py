@@ -47,8 +47,9 @@ def check_number(name: str, value, low: float | None = None, high: float | None 
     """
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}.")
-    below = low is not None and (value <= low if low_open else value < low)
-    above = high is not None and (value >= high if high_open else value > high)
+    x = float(value)
+    below = low is not None and (x <= low if low_open else x < low)
+    above = high is not None and (x >= high if high_open else x > high)
     if below or above:
         if low is not None and high is not None:
             wanted = f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
@@ -57,4 +58,4 @@ def check_number(name: str, value, low: float | None = None, high: float | None 
         else:
             wanted = f"{'<' if high_open else '<='} {high}"
         raise ValueError(f"{name} must be {wanted}, got {value!r}.")
-    return float(value)
+    return x

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 
 from torchrl_annopref._utils import check_int, check_number
@@ -107,7 +109,7 @@ def train_reward_model(
             updates += 1
             batch = to_device(batch, device)
             losses = forward(batch)
-            total = sum(value for key, value in losses.items() if key.startswith("loss_"))
+            total = cast(torch.Tensor, sum(value for key, value in losses.items() if key.startswith("loss_")))
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             optimizer.step()

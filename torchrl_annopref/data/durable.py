@@ -53,7 +53,7 @@ def fsync_folder(path: str | os.PathLike) -> None:
 
 def fsync_tree(path: str | os.PathLike) -> None:
     """fsyncs every file and folder under ``path`` (and ``path``): for a folder another library wrote."""
-    for folder, _, files in os.walk(path, topdown=False):
+    for folder, _, files in os.walk(os.fspath(path), topdown=False):
         for name in files:
             _fsync(os.path.join(folder, name))
         fsync_folder(folder)

@@ -185,7 +185,8 @@ class PreferenceBuffer:
         self.path = None if path is None else Path(path)
         self._rb = ReplayBuffer(storage=_checked_storage(capacity, storage, self.path))
         self._capacity = self._rb.storage.max_size
-        self._schema, self._query_ids = None, []
+        self._schema: dict | None = None
+        self._query_ids: list = []
         if self.path is not None:
             stored = _read_store(self.path)
             if stored is not None:
@@ -264,7 +265,7 @@ class PreferenceBuffer:
             raise ValueError(f"queries {sorted(stored)[:3]} are already stored: a label is stored once.")
         return ids
 
-    def _append(self, rows: TensorDictBase, schema: dict, ids: list) -> torch.Tensor:
+    def _append(self, rows: TensorDictBase, schema: dict | None, ids: list) -> torch.Tensor:
         """Stores validated ``rows`` and their ``ids``: on disk first (with ``path``), then in memory."""
         n = rows.shape[0]
         if len(self) + n > self._capacity:

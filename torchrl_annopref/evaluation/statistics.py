@@ -87,7 +87,7 @@ def bootstrap_ci(
     arrays = [_as_scores(a) for a in score_arrays]
     rng = np.random.default_rng(seed)
     task_index = [np.arange(a.shape[1])[None, :] for a in arrays]
-    draws = [stratified_bootstrap_indices(*a.shape, reps, rng) for a in arrays]
+    draws = [stratified_bootstrap_indices(a.shape[0], a.shape[1], reps, rng) for a in arrays]
     values = np.array(
         [statistic(*(a[d[r], t] for a, d, t in zip(arrays, draws, task_index))) for r in range(reps)]
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase, unravel_key
@@ -14,7 +15,7 @@ from torchrl_annopref._utils import check_int, check_number, make_generator
 from torchrl_annopref.data import PreferenceBuffer, PreferenceKeys, TrajectoryBuffer
 from torchrl_annopref.objectives import AnnotatedPreferenceLoss
 from torchrl_annopref.queries import SELECTION_METHODS, sample_queries
-from torchrl_annopref.reward import RewardModelTransform
+from torchrl_annopref.reward import RewardModelEnsemble, RewardModelTransform
 from torchrl_annopref.teachers import ScriptedTeacher
 from torchrl_annopref.training import make_reward_optimizer, train_reward_model
 
@@ -164,14 +165,16 @@ class PreferenceFeedback(TrainerHookBase):
         check_int("start_frames", start_frames, low=0)
         if max_episode_steps is not None:
             check_int("max_episode_steps", max_episode_steps)
-        for name, value in (("selection", selection), ("first_selection", first_selection)):
-            if value not in SELECTION_METHODS:
-                raise ValueError(f"{name} must be one of {SELECTION_METHODS}, got {value!r}.")
+        for name, method in (("selection", selection), ("first_selection", first_selection)):
+            if method not in SELECTION_METHODS:
+                raise ValueError(f"{name} must be one of {SELECTION_METHODS}, got {method!r}.")
         check_number("target_accuracy", target_accuracy, 0, 1, low_open=True)
         _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle)
-        self._query_pool, self._pending = query_pool, []  # batches not moved into the pool yet
+        self._query_pool = query_pool
+        self._pending: list[TensorDictBase] = []  # batches not moved into the pool yet
         self.loss, self.preference_buffer = loss, preference_buffer
-        self.teacher, self.oracle = teacher, oracle
+        self.teacher: Any = teacher  # any callable; its state is saved where it has one
+        self.oracle: Any = oracle
         self.optimizer = make_reward_optimizer(loss) if optimizer is None else optimizer
         self.replay_buffer = replay_buffer
         if reward_transform is None:
@@ -181,7 +184,7 @@ class PreferenceFeedback(TrainerHookBase):
         self.every, self.max_queries, self.per_round = every, max_queries, per_round
         self.selection, self.first_selection, self.large_batch = selection, first_selection, large_batch
         self.max_episode_steps = max_episode_steps
-        self.train_options = {"batch_size": batch_size, "max_epochs": max_epochs, "target_accuracy": target_accuracy}
+        self.train_options: dict[str, Any] = {"batch_size": batch_size, "max_epochs": max_epochs, "target_accuracy": target_accuracy}
         self.generator = make_generator(generator, seed)
         self.callbacks: dict[str, list[Callable]] = {event: [] for event in EVENTS}
         # Counters, all in state_dict.
@@ -196,7 +199,7 @@ class PreferenceFeedback(TrainerHookBase):
 
     # -- what a loop calls ---------------------------------------------------------
     @property
-    def reward_model(self) -> nn.Module:
+    def reward_model(self) -> RewardModelEnsemble:
         return self.loss.reward_model
 
     @property
@@ -269,6 +272,7 @@ class PreferenceFeedback(TrainerHookBase):
         stores_itself = getattr(self.teacher, "buffer", None) is self.preference_buffer
         if len(self.preference_buffer) == self.labels_counted:
             labelled = self._label(asked)
+            assert labelled is not None  # None only with simulated_only
             if len(labelled) and not stores_itself:
                 self.preference_buffer.extend(labelled)
         elif not stores_itself:
@@ -280,7 +284,7 @@ class PreferenceFeedback(TrainerHookBase):
         self.labels_counted = len(self.preference_buffer)
         self.rounds += 1
         self.next_round = self.frames + self.every
-        metrics = {"feedback/labels": self.labels_counted, "feedback/queries": self.queries_asked,
+        metrics: dict[str, float] = {"feedback/labels": self.labels_counted, "feedback/queries": self.queries_asked,
                    "feedback/annotated": self.preference_buffer.num_annotated, "feedback/rounds": self.rounds}
         self._run_callbacks("labelled", metrics)
         if len(self.preference_buffer):  # a human teacher may not have answered yet

@@ -42,7 +42,7 @@ def _machine_names() -> list[str]:
     names = {socket.gethostname(), socket.getfqdn()}
     for name in list(names):
         try:
-            names.update(info[4][0] for info in socket.getaddrinfo(name, None, type=socket.SOCK_STREAM))
+            names.update(str(info[4][0]) for info in socket.getaddrinfo(name, None, type=socket.SOCK_STREAM))
         except OSError:
             pass
     return sorted(_host_name(n) for n in names if n)

@@ -191,7 +191,8 @@ class _Guard:
         if auth.lower().startswith("bearer "):
             offered.append(auth[7:].strip())
         offered += parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token", [])
-        return any(hmac.compare_digest(o.encode(), self.token.encode()) for o in offered)
+        token = self.token or ""  # only called with a token set
+        return any(hmac.compare_digest(o.encode(), token.encode()) for o in offered)
 
 
 def _cross_site_refusal(headers: dict) -> tuple[int, str] | None:
@@ -330,9 +331,9 @@ def create_app(
     def next_query(after: str | None = None):
         qid = queue.next_pending(after)  # "after" lets a tab move past a query without answering it
         counts = queue.counts()
-        if qid is None:
+        query = None if qid is None else queue.get(qid)
+        if query is None:  # none pending (or it was removed since)
             return {"query": None, "status": counts}
-        query = queue.get(qid)
         frames.request(query["qid"])
         return {"query": _describe(query), "status": counts}
 

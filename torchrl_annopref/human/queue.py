@@ -304,7 +304,7 @@ class QueryQueue:
             tds.append(td)
         if not tds:
             return TensorDict({}, batch_size=[0])
-        return torch.stack(tds, 0).to_tensordict()
+        return torch.stack(tds, 0).to_tensordict()  # type: ignore[attr-defined]  # a stack of TensorDicts
 
     def counts(self) -> dict:
         """``{"total", "pending", "labelled", "skipped", "consumed"}`` over all published queries."""

@@ -24,6 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -66,8 +67,8 @@ class DMCRenderer:
 
     def __init__(self, width: int = 240, height: int = 240, camera_id: int | str = 0, *, fast: bool = True):
         self.width, self.height, self.camera_id, self.fast = int(width), int(height), camera_id, bool(fast)
-        self._envs: dict[str, object] = {}
-        self._cameras: dict[str, object] = {}
+        self._envs: dict[str, Any] = {}  # dm_control environments and cameras (untyped)
+        self._cameras: dict[str, Any] = {}
 
     def _physics(self, env_name: str):
         if env_name not in self._envs:
@@ -283,6 +284,7 @@ class FrameCache:
                     self._cv.notify_all()
                 if self._stop:
                     return
+        assert size is not None, "a query has at least one step"
         meta = {"length": T, "height": int(size[0]), "width": int(size[1]), "seconds": time.monotonic() - t0}
         (folder / "done.json").write_text(json.dumps(meta))
         with self._cv:

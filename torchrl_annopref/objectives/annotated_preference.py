@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
@@ -208,7 +209,7 @@ class AnnotatedPreferenceLoss(LossModule):
         self.structural_scope = structural_scope
         self.explanation = explanation
         self.generator = generator
-        saliency_options = {
+        saliency_options: dict[str, dict[str, Any]] = {
             "smoothgrad": {"samples": smoothgrad_samples, "noise": smoothgrad_noise},
             "gradient": {},
             "integrated_gradients": {"steps": ig_steps},

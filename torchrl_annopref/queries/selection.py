@@ -25,7 +25,9 @@ from tensordict import TensorDictBase
 
 from torchrl_annopref._utils import check_int
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
+from torchrl_annopref.data.segments import TrajectoryBuffer
 from torchrl_annopref.objectives.functional import bradley_terry_logits
+from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 
 __all__ = [
     "SELECTION_METHODS",
@@ -43,7 +45,7 @@ SELECTION_METHODS = ("uniform", "disagreement", "entropy", "predictive_entropy")
 
 
 def member_preference_logits(
-    candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None
+    candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None
 ) -> torch.Tensor:
     """R_m(σ1) − R_m(σ0) for every member and pair, ``[E, N]``.
 
@@ -75,17 +77,17 @@ def _bernoulli_entropy(logit: torch.Tensor) -> torch.Tensor:
     return -(p * torch.nn.functional.logsigmoid(logit) + (1 - p) * torch.nn.functional.logsigmoid(-logit))
 
 
-def disagreement_scores(candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
+def disagreement_scores(candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
     """Std across members of P_m(σ1 ≻ σ0), ``[N]``."""
     return torch.sigmoid(member_preference_logits(candidates, ensemble, keys=keys)).std(0, correction=0)
 
 
-def entropy_scores(candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
+def entropy_scores(candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
     """B-Pref's entropy: mean over members of H(P_m(σ1 ≻ σ0)), ``[N]``."""
     return _bernoulli_entropy(member_preference_logits(candidates, ensemble, keys=keys)).mean(0)
 
 
-def predictive_entropy_scores(candidates: TensorDictBase, ensemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
+def predictive_entropy_scores(candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
     """Entropy of the ensemble's mean prediction, H(mean_m P_m), ``[N]``."""
     p = torch.sigmoid(member_preference_logits(candidates, ensemble, keys=keys)).mean(0)
     # p is an average of sigmoids, so it is never exactly 0 or 1 unless it saturates.
@@ -108,7 +110,7 @@ def _check(method: str, num_queries: int) -> None:
 
 def select_indices(
     candidates: TensorDictBase,
-    ensemble,
+    ensemble: RewardModelEnsemble,
     num_queries: int,
     method: str = "disagreement",
     *,
@@ -132,7 +134,7 @@ def select_indices(
 
 def select_queries(
     candidates: TensorDictBase,
-    ensemble,
+    ensemble: RewardModelEnsemble,
     num_queries: int,
     method: str = "disagreement",
     *,
@@ -155,8 +157,8 @@ def select_queries(
 
 
 def sample_queries(
-    buffer,
-    ensemble,
+    buffer: TrajectoryBuffer,
+    ensemble: RewardModelEnsemble,
     num_queries: int,
     method: str = "disagreement",
     *,

@@ -13,7 +13,7 @@ through it with ordinary first-order backward passes instead of
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -48,7 +48,7 @@ ACTIVATIONS = {
     "silu": (torch.nn.functional.silu, lambda g, z, y: g * _silu_derivative(z)),
     "identity": (lambda z: z, lambda g, z, y: g),
 }
-_TORCH_MODULES = {
+_TORCH_MODULES: dict[str, Callable[[], nn.Module]] = {
     "leaky_relu": lambda: nn.LeakyReLU(_LEAKY_SLOPE),
     "relu": nn.ReLU,
     "tanh": nn.Tanh,
@@ -285,7 +285,7 @@ class RewardModelEnsemble(TensorDictModuleBase):
 
     def member_module(self, index: int) -> nn.Sequential:
         """Member ``index`` as an independent :class:`torch.nn.Sequential` (a copy)."""
-        layers = []
+        layers: list[nn.Module] = []
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             linear = nn.Linear(w.shape[1], w.shape[2])
             with torch.no_grad():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import weakref
 from collections.abc import Iterator
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, is_tensor_collection, lazy_stack
@@ -280,7 +281,8 @@ class RewardModelTransform(Transform):
         """``reward_loc`` / ``reward_scale``: mean and std of the learned reward over ``storage``."""
         tensor_storage = isinstance(storage, TensorStorage)
         rows = storage.shape[0] if tensor_storage else len(storage)  # a [rows, num_envs] storage: by rows
-        total = total_sq = 0.0  # tensors on the storage's device from the first chunk on
+        total: Any = 0.0  # tensors on the storage's device from the first chunk on
+        total_sq: Any = 0.0
         count = 0
         for start in range(0, rows, batch_size):
             index = slice(start, min(start + batch_size, rows))

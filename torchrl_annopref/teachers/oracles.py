@@ -16,7 +16,7 @@ The expert is stored in the checkpoint format of
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -77,7 +77,7 @@ class ExplanationOracle(TensorDictModuleBase):
         self.keys = resolve_keys(keys, explanation=explanation_key, annotated=annotated_key)
         self.explanation_keys = self.keys.segment_entries("explanation")
         self.annotated_key = self.keys.annotated
-        self.in_keys = []  # set by subclasses
+        self.in_keys: list = []  # set by subclasses
         self.out_keys = [*self.explanation_keys, self.annotated_key]
 
     def step_scores(self, queries: TensorDictBase) -> torch.Tensor:
@@ -187,7 +187,7 @@ class IntegratedGradientsOracle(ExplanationOracle):
 
     def __init__(
         self,
-        model: Callable[[torch.Tensor], torch.Tensor],
+        model: nn.Module,
         restrictions: MarkRestrictions | None = None,
         *,
         inputs: str = "observation_action",
@@ -243,7 +243,7 @@ def make_explanation_oracle(
     *,
     seed: int | None = None,
     random_marks_seed: int | None = None,
-    critic: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    critic: nn.Module | None = None,
     keys: PreferenceKeys | None = None,
 ) -> nn.Module | None:
     """The simulated explainer of one of :data:`ORACLES`, called on labelled queries ``[N]``.
