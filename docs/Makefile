@@ -5,6 +5,7 @@ SPHINXOPTS ?= -W --keep-going
 
 .PHONY: html clean
 html:
+	rm -rf api/generated  # autosummary remakes it; a page of a removed name would be left over
 	$(SPHINXBUILD) $(SPHINXOPTS) -b html . _build/html
 
 clean:

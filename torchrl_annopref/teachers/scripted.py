@@ -277,4 +277,3 @@ class ScriptedTeacher(TensorDictModuleBase):
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v}" for k, v in self.config.items())
-
