@@ -156,8 +156,10 @@ def measure_reward_batch() -> dict:
     pairs, T = 32, 50
     ensemble = RewardModelEnsemble(24, 6, seed=0)  # the paper's 3 members x 3 x 300
     loss = AnnotatedPreferenceLoss(ensemble, smoothgrad_samples=16, generator=torch.Generator().manual_seed(1))
-    seg = lambda: {"observation": torch.randn(pairs, T, 24), "action": torch.rand(pairs, T, 6) * 2 - 1,  # noqa: E731
-                   "explanation": torch.rand(pairs, T) < 0.1}
+    def seg():
+        return {"observation": torch.randn(pairs, T, 24), "action": torch.rand(pairs, T, 6) * 2 - 1,
+                "explanation": torch.rand(pairs, T) < 0.1}
+
     batch = TensorDict({"segment_0": seg(), "segment_1": seg(), "preference": torch.randint(0, 2, (pairs,)).float(),
                         "annotated": torch.ones(pairs, dtype=torch.bool)}, batch_size=[pairs])
     before, start = rss(), time.perf_counter()
