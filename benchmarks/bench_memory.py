@@ -126,9 +126,10 @@ def measure_episodes(n: int, steps: int = 1000) -> dict:
 
 def measure_baseline() -> dict:
     import torch
-    from sac_agent import SACAgent
+
     from envs import env_dims, make_env
     from reward_learning import make_reward_learning
+    from sac_agent import SACAgent
 
     cfg = config()  # the paper's config: 1024x2 SAC nets, the 3 x 300 x 3 ensemble
     obs_dim, act_dim = env_dims(cfg.env)
@@ -146,8 +147,8 @@ def measure_baseline() -> dict:
 def measure_reward_batch() -> dict:
     import torch
     from tensordict import TensorDict
-    from reward_learning import keep_freed_memory
 
+    from reward_learning import keep_freed_memory
     from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
 
     keep_freed_memory()
@@ -155,8 +156,10 @@ def measure_reward_batch() -> dict:
     pairs, T = 32, 50
     ensemble = RewardModelEnsemble(24, 6, seed=0)  # the paper's 3 members x 3 x 300
     loss = AnnotatedPreferenceLoss(ensemble, smoothgrad_samples=16, generator=torch.Generator().manual_seed(1))
-    seg = lambda: {"observation": torch.randn(pairs, T, 24), "action": torch.rand(pairs, T, 6) * 2 - 1,  # noqa: E731
-                   "explanation": torch.rand(pairs, T) < 0.1}
+    def seg():
+        return {"observation": torch.randn(pairs, T, 24), "action": torch.rand(pairs, T, 6) * 2 - 1,
+                "explanation": torch.rand(pairs, T) < 0.1}
+
     batch = TensorDict({"segment_0": seg(), "segment_1": seg(), "preference": torch.randint(0, 2, (pairs,)).float(),
                         "annotated": torch.ones(pairs, dtype=torch.bool)}, batch_size=[pairs])
     before, start = rss(), time.perf_counter()

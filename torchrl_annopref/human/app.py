@@ -60,7 +60,7 @@ __all__ = ["create_app", "LabelIn", "server_config", "run_server", "RateLimitFil
 
 _LABELLER_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STATIC = {"app.js": "text/javascript", "app.css": "text/css"}
-LOCAL_HOSTS = ["127.0.0.1", "localhost", "[::1]", "testserver"]  # Host names accepted by default
+LOCAL_HOSTS = ["127.0.0.1", "localhost", "[::1]", "testserver"]  #: Host names accepted by default
 _SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 # On every response. The page is plain files from static/ (no inline script or style), its
 # frames and API calls are same-origin: nothing else may load, frame it or read its frames.
@@ -200,7 +200,8 @@ class _Guard:
         if auth.lower().startswith("bearer "):
             offered.append(auth[7:].strip())
         offered += parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token", [])
-        return any(hmac.compare_digest(o.encode(), self.token.encode()) for o in offered)
+        token = self.token or ""  # only called with a token set
+        return any(hmac.compare_digest(o.encode(), token.encode()) for o in offered)
 
 
 def _refuse_constant(name: str):
@@ -377,11 +378,11 @@ def create_app(
     def next_query(request: Request, after: str | None = None):
         qid = queue.next_pending(after)  # "after" lets a tab move past a query without answering it
         counts = _status()
-        if qid is None:
+        query = None if qid is None else queue.get(qid)
+        if query is None:  # none pending (or it was removed since)
             return {"query": None, "status": counts}
         if request.method == "GET":  # the page shows what it gets: the answer's time starts here
-            queue.mark_shown(qid, _labeller(request))
-        query = queue.get(qid)
+            queue.mark_shown(query["qid"], _labeller(request))
         frames.request(query["qid"])
         return {"query": _describe(query), "status": counts}
 

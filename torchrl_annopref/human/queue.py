@@ -420,7 +420,7 @@ class QueryQueue:
     @staticmethod
     def _labelled_td(rows) -> TensorDict:
         tds = []
-        for qid, pref, e0, e1, annotated, blob in rows:
+        for _qid, pref, e0, e1, annotated, blob in rows:
             td = _from_blob(blob)
             for seg, mask in zip(SEGMENTS, (e0, e1)):
                 td[seg, "explanation"] = torch.tensor(_mask_list(mask), dtype=torch.bool)
@@ -431,7 +431,7 @@ class QueryQueue:
             tds.append(td)
         if not tds:
             return TensorDict({}, batch_size=[0])
-        return torch.stack(tds, 0).to_tensordict()
+        return torch.stack(tds, 0).to_tensordict()  # type: ignore[attr-defined]  # a stack of TensorDicts
 
     def counts(self) -> dict:
         """``{"total", "pending", "labelled", "skipped", "consumed", "withdrawn"}`` over all published

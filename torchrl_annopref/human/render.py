@@ -24,6 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -66,8 +67,8 @@ class DMCRenderer:
 
     def __init__(self, width: int = 240, height: int = 240, camera_id: int | str = 0, *, fast: bool = True):
         self.width, self.height, self.camera_id, self.fast = int(width), int(height), camera_id, bool(fast)
-        self._envs: dict[str, object] = {}
-        self._cameras: dict[str, object] = {}
+        self._envs: dict[str, Any] = {}  # dm_control environments and cameras (untyped)
+        self._cameras: dict[str, Any] = {}
 
     def _physics(self, env_name: str):
         if env_name not in self._envs:
@@ -246,7 +247,7 @@ class FrameCache:
                     return
             try:
                 qid = self._next()
-            except Exception:  # noqa: BLE001 - e.g. the database briefly locked
+            except Exception:  # e.g. the database briefly locked
                 log.exception("frame cache: could not list pending queries")
                 qid = None
             if qid is None:
@@ -256,7 +257,7 @@ class FrameCache:
                 continue
             try:
                 self._render(qid)
-            except Exception as err:  # noqa: BLE001 - reported to the page, the thread goes on
+            except Exception as err:  # reported to the page, the thread goes on
                 log.exception("rendering query %s failed", qid)
                 with self._cv:
                     self._errors[qid] = f"rendering failed: {type(err).__name__}: {err}"
@@ -288,6 +289,7 @@ class FrameCache:
                     self._cv.notify_all()
                 if self._stop:
                     return
+        assert size is not None, "a query has at least one step"
         meta = {"length": T, "height": int(size[0]), "width": int(size[1]), "seconds": time.monotonic() - t0}
         (folder / "done.json").write_text(json.dumps(meta))
         with self._cv:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unravel_key_list
@@ -24,8 +25,11 @@ from torchrl_annopref.objectives.functional import (
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
 from torchrl_annopref.saliency import SALIENCY_METHODS, segment_saliency
 
+#: ``AnnotatedPreferenceLoss(logits=...)``: the Bradley-Terry logits of raw or standardized step rewards.
 LOGIT_MODES = ("raw", "standardized")
+#: ``AnnotatedPreferenceLoss(structural_scope=...)``: which pairs the structural loss covers.
 STRUCTURAL_SCOPES = ("annotated", "all")
+#: ``AnnotatedPreferenceLoss(explanation=...)``: what the marks are read against.
 EXPLANATION_MODES = ("saliency", "contribution")
 _DEFAULT_KEYS = PreferenceKeys()
 
@@ -215,7 +219,7 @@ class AnnotatedPreferenceLoss(LossModule):
         self.structural_scope = structural_scope
         self.explanation = explanation
         self.generator = generator
-        saliency_options = {
+        saliency_options: dict[str, dict[str, Any]] = {
             "smoothgrad": {"samples": smoothgrad_samples, "noise": smoothgrad_noise},
             "gradient": {},
             "integrated_gradients": {"steps": ig_steps},

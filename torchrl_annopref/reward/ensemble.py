@@ -13,7 +13,7 @@ through it with ordinary first-order backward passes instead of
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import cloudpickle
 import torch
@@ -252,7 +252,7 @@ class RewardModelEnsemble(TensorDictModuleBase):
 
     @property
     def device(self) -> torch.device:
-        """Where the members compute: the device of their parameters."""
+        """The device the members compute on (that of their parameters)."""
         return self.weights[0].device
 
     @property
@@ -371,7 +371,7 @@ class RewardModelEnsemble(TensorDictModuleBase):
 
     def member_module(self, index: int) -> nn.Sequential:
         """Member ``index`` as an independent :class:`torch.nn.Sequential` (a copy)."""
-        layers = []
+        layers: list[nn.Module] = []
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             linear = nn.Linear(w.shape[1], w.shape[2])
             with torch.no_grad():
