@@ -49,12 +49,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import reward_benchmark as rb  # noqa: E402
-from _common import machine_line  # noqa: E402
-
-from torchrl_annopref import PreferenceKeys  # noqa: E402
-from torchrl_annopref.evaluation import bootstrap_ci  # noqa: E402
-from torchrl_annopref.teachers import PROPOSAL_PREFERENCES, MarkRestrictions, propose_marks  # noqa: E402
+import reward_benchmark as rb
+from _common import machine_line
+from torchrl_annopref import PreferenceKeys
+from torchrl_annopref.evaluation import bootstrap_ci
+from torchrl_annopref.teachers import PROPOSAL_PREFERENCES, MarkRestrictions, propose_marks
 
 BUDGETS = (25, 50, 100, 300)
 CONDITION = "contribution"

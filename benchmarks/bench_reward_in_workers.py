@@ -29,9 +29,9 @@ import statistics
 import time
 
 import torch
-from _common import interleaved, machine_line, paired_ratio
 from torchrl.envs import Compose, DoubleToFloat, GymEnv, ParallelEnv, TransformedEnv
 
+from _common import interleaved, machine_line, paired_ratio
 from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
 
 

@@ -16,7 +16,6 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import bench_assisted_marking as bench  # noqa: E402
 import reward_benchmark as rb  # noqa: E402
-
 from torchrl_annopref import GroundTruthOracle, MarkRestrictions, propose_marks  # noqa: E402
 
 T = 10

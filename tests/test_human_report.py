@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from test_human_api import T, make_pending, mask
+from test_human_api import make_pending, mask
 from torchrl_annopref.human import QueryQueue
 from torchrl_annopref.human.report import summarize_label_costs, write_label_cost_report
 

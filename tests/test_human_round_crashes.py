@@ -37,13 +37,18 @@ from tensordict import TensorDict
 
 pytest.importorskip("fastapi")
 pytest.importorskip("httpx")
-from fastapi.testclient import TestClient  # noqa: E402
+from fastapi.testclient import TestClient
 
-from test_fault_injection import _kill_at  # noqa: E402
-from test_human_api import FakeRenderer  # noqa: E402
-from torchrl_annopref import (AnnotatedPreferenceLoss, PreferenceBuffer, PreferenceFeedback,  # noqa: E402
-                              RewardModelEnsemble, TrajectoryBuffer)
-from torchrl_annopref.human import HumanTeacher, QueryQueue, create_app  # noqa: E402
+from test_fault_injection import _kill_at
+from test_human_api import FakeRenderer
+from torchrl_annopref import (
+    AnnotatedPreferenceLoss,
+    PreferenceBuffer,
+    PreferenceFeedback,
+    RewardModelEnsemble,
+    TrajectoryBuffer,
+)
+from torchrl_annopref.human import HumanTeacher, QueryQueue, create_app
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="the trainer runs in forked children")
 
@@ -112,7 +117,7 @@ def start_trainer(run_dir: Path, policy: str, kill_at: int | None = None) -> int
                 _kill_at(kill_at)
             trainer(run_dir, policy)
             status = 0
-        except BaseException:
+        except BaseException:  # noqa: BLE001 - the forked trainer reports any failure, then exits
             traceback.print_exc()
         finally:
             os._exit(status)

@@ -12,13 +12,13 @@ import torch
 
 pytest.importorskip("fastapi")
 pytest.importorskip("httpx")
-from fastapi.testclient import TestClient  # noqa: E402
+from fastapi.testclient import TestClient
 
-from human_server import live_server  # noqa: E402
-from test_human_api import T, FakeRenderer, make_pending, mask  # noqa: E402
-from torchrl_annopref import PreferenceBuffer  # noqa: E402
-from torchrl_annopref.human import FrameCache, HumanTeacher, QueryQueue, create_app  # noqa: E402
-from torchrl_annopref.human.queue import QueryClosed, QueryConflict  # noqa: E402
+from human_server import live_server
+from test_human_api import FakeRenderer, T, make_pending, mask
+from torchrl_annopref import PreferenceBuffer
+from torchrl_annopref.human import FrameCache, HumanTeacher, QueryQueue, create_app
+from torchrl_annopref.human.queue import QueryClosed, QueryConflict
 
 
 @pytest.fixture

@@ -18,7 +18,6 @@ from envs import env_dims, make_env  # noqa: E402
 from reward_learning import make_reward_learning  # noqa: E402
 from sac_annopref import run  # noqa: E402
 from test_recipe import tiny_cfg  # noqa: E402
-
 from torchrl_annopref import RewardModelTransform  # noqa: E402
 
 WORKERS = ["env.num_envs=2", "collector.frames_per_batch=2", "env.reward_in_workers=true"]

@@ -7,9 +7,9 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
-from test_preference_buffer import BAD_INPUTS, _bad, _equal
 
 from conftest import make_queries
+from test_preference_buffer import BAD_INPUTS, _bad, _equal
 from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, make_reward_optimizer
 
 OBS, ACT = 4, 2

@@ -17,14 +17,14 @@ import pickle
 import cloudpickle
 import pytest
 import torch
-from contract_envs import ACT_DIM, OBS_DIM, expected_rewards, make_base_env, make_ensemble, make_env
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
-from torchrl.envs import Compose, DoubleToFloat, GymEnv, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import Compose, GymEnv, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from contract_envs import ACT_DIM, OBS_DIM, expected_rewards, make_base_env, make_ensemble, make_env
 from torchrl_annopref import RewardModelTransform
 from torchrl_annopref.reward.ensemble import ACTIVATIONS
 

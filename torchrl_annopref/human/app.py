@@ -427,9 +427,9 @@ def create_app(
             raise ApiError(404, f"unknown query id {qid}.") from None
         except ValueError as err:
             raise ApiError(422, str(err)) from None
-        body = {"label": stored.as_json(), "status": _status()}
+        answer = {"label": stored.as_json(), "status": _status()}
         # The same answer already stored (its first reply was lost): saved, not a conflict.
-        return JSONResponse(body, status_code=200) if stored.repeated else body
+        return JSONResponse(answer, status_code=200) if stored.repeated else answer
 
     @app.post("/api/undo")
     def undo(request: Request):

@@ -637,7 +637,8 @@ class QueryQueue:
             proposed = None if row[2] is None else _mask_list(row[2]) + _mask_list(row[3])
             p_shown = proposed is not None and proposals_shown is not False  # none to show: none shown
             final = masks[0] + masks[1]
-            kept, removed, added = _proposal_counts(proposed if p_shown else [False] * 2 * T, final)
+            kept, removed, added = _proposal_counts(proposed if proposed is not None and p_shown else [False] * 2 * T,
+                                                    final)
             conn.execute(
                 "INSERT INTO labels (qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created,"
                 " shown, toggles, proposals_shown, proposals_kept, proposals_removed, marks_added)"

@@ -99,7 +99,7 @@ class HumanTeacher:
         return self._ask(queries, None)
 
     def label_round(self, queries: TensorDictBase, round_index: int) -> TensorDict:
-        """:meth:`__call__` for the trainer's round ``round_index`` (from 0): the queries of a round
+        """A call of the teacher for the trainer's round ``round_index`` (from 0): the queries of a round
         already published (by this run before a crash) are taken up instead of ``queries``; from
         round 1 on, with a ``proposer``, they carry its proposed marks."""
         if self.proposer is not None and round_index > 0 and queries.numel() and not self.queue.round_ids(round_index):

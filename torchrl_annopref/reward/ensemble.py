@@ -13,7 +13,7 @@ through it with ordinary first-order backward passes instead of
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import cloudpickle
 import torch

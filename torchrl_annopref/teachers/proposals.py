@@ -28,11 +28,11 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torch import nn
 
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import module_device, to_device
 from torchrl_annopref.objectives.functional import step_contributions
+from torchrl_annopref.reward import RewardModelEnsemble
 from torchrl_annopref.teachers.marks import MarkRestrictions
 
 __all__ = ["PROPOSAL_PREFERENCES", "MarkProposer", "propose_marks"]
@@ -42,7 +42,7 @@ PROPOSAL_PREFERENCES = ("predicted", "given")
 
 
 def propose_marks(
-    reward_model: nn.Module,
+    reward_model: RewardModelEnsemble,
     queries: TensorDictBase,
     restrictions: MarkRestrictions | None = None,
     *,
@@ -53,7 +53,7 @@ def propose_marks(
 
     With r_t the ensemble-mean learned reward, r̄ its mean over the pair's 2T steps and ŷ the
     preference explained, step t of segment σi scores c_t = s_i (r_t − r̄), s_0 = 1 − 2ŷ,
-    s_1 = 2ŷ − 1 (|r_t − r̄| for ŷ = 0.5), and each segment's k = ``restrictions.num_marks(T)``
+    s_1 = 2ŷ − 1 (``|r_t − r̄|`` for ŷ = 0.5), and each segment's k = ``restrictions.num_marks(T)``
     highest-scoring steps are proposed, ties to the lower index (the module docstring gives the
     whole rule).
 
@@ -118,7 +118,7 @@ def propose_marks(
     observations = [queries.get(key) for key in keys.segment_entries("observation")]
     actions = [queries.get(key) for key in keys.segment_entries("action")]
     n = queries.batch_size[0]
-    steps = observations[0].shape[1] if observations[0].ndim == 3 else None
+    steps = observations[0].shape[1] if observations[0].ndim == 3 else -1  # -1: refused just below
     for key, x in zip(needed[:4], observations + actions):
         if x.ndim != 3 or x.shape[:2] != (n, steps):
             raise ValueError(f"{key!r} must have shape [N={n}, T, features] with the T of "
@@ -184,7 +184,7 @@ class MarkProposer(TensorDictModuleBase):
 
     def __init__(
         self,
-        reward_model: nn.Module,
+        reward_model: RewardModelEnsemble,
         restrictions: MarkRestrictions | None = None,
         *,
         preference: str = "predicted",
