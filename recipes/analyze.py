@@ -51,8 +51,10 @@ from torchrl_annopref.teachers import PRESETS  # noqa: E402
 TEACHERS = tuple(PRESETS)  # B-Pref's presets, in the paper's order
 AGGREGATE_LABELS = {"mean": "mean", "median": "median", "iqm": "IQM", "optimality_gap": "optimality gap"}
 # Config keys that differ between the runs of one grid by design; any other difference is reported.
-#: Columns kept at each evaluation besides the score: the learned reward's return and SAC's entropy weight.
-EVAL_EXTRAS = ("eval/learned_return", "alpha")
+#: Columns kept at each evaluation besides the score: the learned reward's return, SAC's entropy weight and
+#: the learned reward's quality on the agent's recent data (``reward_quality/*``, sac_annopref.py).
+EVAL_EXTRAS = ("eval/learned_return", "alpha", "reward_quality/pearson", "reward_quality/spearman",
+               "reward_quality/accuracy")
 PER_RUN_KEYS = {"run_dir", "expert_out", "seed", "env.seed", "env.eval_seed", "env.name", "feedback.teacher",
                 "method", "resume", "threads"}
 

@@ -98,6 +98,12 @@ feedback:
 eval:
   every: 10000
   episodes: 5
+  # The learned reward against the true one, at every feedback round and evaluation (learned methods):
+  # per-step Pearson / Spearman over the replay buffer's last `transitions` transitions, and preference
+  # accuracy on `pairs` segment pairs of the query pool that share no step with a labelled query.
+  reward_quality:
+    transitions: 10000
+    pairs: 500
 
 checkpoint:
   every: 10000            # at the first episode end after every this many steps

@@ -34,6 +34,10 @@ PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
 Probability = Annotated[float, Field(ge=0, le=1)]
 
+# ``${ceil_div:a,b}``: a / b rounded up, for a sweep that derives one key from another
+# (sweeps/rl_benchmark_spread.yaml: the round size from the label budget, so every budget has the same rounds).
+OmegaConf.register_new_resolver("ceil_div", lambda a, b: -(-int(a) // int(b)), replace=True)
+
 #: Keys a resumed run may change; any other difference from the stored config is refused.
 RESUMABLE_KEYS = ("resume", "threads", "device", "keep_freed_memory", "logger", "stop_after", "collector.total_frames",
                   "run_dir", "expert_out", "hydra")
@@ -146,9 +150,15 @@ class FeedbackConfig(_Section):
     marks: MarksConfig
 
 
+class RewardQualityConfig(_Section):
+    transitions: Annotated[int, Field(ge=2)]
+    pairs: PositiveInt
+
+
 class EvalConfig(_Section):
     every: PositiveInt
     episodes: PositiveInt
+    reward_quality: RewardQualityConfig
 
 
 class CheckpointConfig(_Section):

@@ -12,6 +12,7 @@ CSV_FIELDS = [
     "eval/learned_return", "loss/actor", "loss/qvalue", "loss/alpha", "alpha", "reward/loss_preference",
     "reward/loss_annotation", "reward/loss_structural", "reward/preference_accuracy", "reward/epoch",
     "feedback/labels", "feedback/queries", "feedback/annotated", "feedback/rounds",
+    "reward_quality/pearson", "reward_quality/spearman", "reward_quality/accuracy", "reward_quality/pairs",
 ]
 
 

@@ -29,10 +29,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -44,14 +45,22 @@ from torchrl_annopref.evaluation import bootstrap_ci, probability_of_improvement
 
 RECIPES = Path(__file__).resolve().parent
 ROOT = RECIPES.parent
-SWEEP = RECIPES / "sweeps" / "rl_benchmark.yaml"
+#: The protocols, each a sweep of ``sweeps/`` with its own CSVs (``docs/results/<protocol>.csv``) and run
+#: directories: ``rl_benchmark``, all labels by step 8000 (the first grid), and ``rl_benchmark_spread``, the
+#: labels in 10 rounds spread over the run, with the reward's quality logged and true-reward SAC as a ceiling.
+PROTOCOLS = ("rl_benchmark", "rl_benchmark_spread")
 CONDITIONS = sorted(p.stem for p in (RECIPES / "rl_condition").glob("*.yaml"))
-FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", "steps", "minutes", "run_dir"]
-EVAL_FIELDS = ["task", "condition", "seed", "step", "labels", "score", "learned_return", "alpha"]
-#: The curves CSV's columns from ``analyze.EVAL_EXTRAS``: the learned reward's eval return and SAC's alpha.
-EXTRA_FIELDS = {"learned_return": "eval/learned_return", "alpha": "alpha"}
+#: The reward-quality measures (``reward_quality/*`` of sac_annopref.py), each in a row as its ``_final`` (mean of
+#: the last ``last_k`` evaluations, as ``final_score``) and its ``_mean`` (over all evaluations, as ``auc``).
+QUALITY = ("pearson", "spearman", "accuracy")
+QUALITY_FIELDS = [f"{q}_{kind}" for q in QUALITY for kind in ("final", "mean")]
+FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", *QUALITY_FIELDS, "steps", "minutes", "run_dir"]
+#: The curves CSV's columns from ``analyze.EVAL_EXTRAS``: the learned reward's eval return, SAC's alpha and the
+#: reward's quality.
+EXTRA_FIELDS = {"learned_return": "eval/learned_return", "alpha": "alpha",
+                **{q: f"reward_quality/{q}" for q in QUALITY}}
+EVAL_FIELDS = ["task", "condition", "seed", "step", "labels", "score", *EXTRA_FIELDS]
 FRAME_SKIP = 4  # the sweep's preset (quick) action repeat: the curves' x axis is agent steps
-CURVES = "rl_benchmark_curves.png"
 #: (condition, baseline) pairs the report compares, paired by seed.
 COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random"),
                ("contribution_standardized", "contribution"),
@@ -61,14 +70,19 @@ EFFICIENCY_BASELINE, EFFICIENCY_CONDITIONS = "pebble", ("contribution_50labels",
 JUDGED_FROM = 3  # seeds: fewer give a bootstrap interval that is only the differences themselves
 
 
-def sweep_grid() -> tuple[list[str], list[int]]:
-    """The tasks and seeds of ``sweeps/rl_benchmark.yaml``."""
-    params = OmegaConf.load(SWEEP).hydra.sweeper.params
-    tasks = str(params["env.name"]).split(",")
+def sweep_grid(protocol: str = "rl_benchmark") -> tuple[list[str], list[str], list[int]]:
+    """The tasks, conditions and seeds of ``sweeps/<protocol>.yaml`` (a sweep's own or those of the sweep it
+    builds on, its first default)."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    sweep = OmegaConf.load(RECIPES / "sweeps" / f"{protocol}.yaml")
+    base = [d for d in sweep.get("defaults", []) if isinstance(d, str) and d in PROTOCOLS]
+    params = OmegaConf.merge(*(OmegaConf.load(RECIPES / "sweeps" / f"{b}.yaml") for b in base), sweep).hydra.sweeper.params
+    tasks, conditions = str(params["env.name"]).split(","), str(params["+rl_condition"]).split(",")
     seeds = str(params["seed"])
     if not (seeds.startswith("range(") and seeds.endswith(")")):
-        raise ValueError(f"{SWEEP}: seed must be range(N), got {seeds!r}")
-    return tasks, list(range(int(seeds[len("range("):-1])))
+        raise ValueError(f"sweeps/{protocol}.yaml: seed must be range(N), got {seeds!r}")
+    return tasks, conditions, list(range(int(seeds[len("range("):-1])))
 
 
 def run_dir(runs: Path, task: str, condition: str, seed: int) -> Path:
@@ -81,14 +95,20 @@ def row_of(run: Run, condition: str, last_k: int, minutes: float | None = None) 
     directory = run.path
     if not run.finished or len(run.scores) == 0:
         raise AnalysisError(f"{directory}: not finished (step {run.last_step} of {run.total_frames})")
+    quality = {}
+    for q in QUALITY:
+        values = run.extras.get(f"reward_quality/{q}", np.full(len(run.scores), np.nan))
+        for kind, v in (("final", values[-last_k:]), ("mean", values)):
+            quality[f"{q}_{kind}"] = round(float(np.nanmean(v)), 6) if np.isfinite(v).any() else ""
     return {"task": run.task, "condition": condition, "labels": int(run.config["feedback.max"]) if run.method != "sac" else 0,
             "seed": run.seed, "final_score": round(run.final_score(last_k), 6), "auc": round(run.final_score(None), 6),
-            "steps": run.last_step, "minutes": "" if minutes is None else round(minutes, 1),
+            **quality, "steps": run.last_step, "minutes": "" if minutes is None else round(minutes, 1),
             "run_dir": str(directory.relative_to(ROOT) if directory.is_relative_to(ROOT) else directory)}
 
 
 def read_rows(path: Path) -> list[dict]:
-    """The results CSV, one row per (task, condition, seed): a cell recorded twice keeps its last row."""
+    """The results CSV, one row per (task, condition, seed): a cell recorded twice keeps its last row. The
+    reward-quality columns are NaN where a row has none (a ``sac`` run, or a CSV from before them)."""
     if not path.exists():
         return []
     with path.open(newline="") as f:
@@ -97,6 +117,8 @@ def read_rows(path: Path) -> list[dict]:
     for row in rows:
         row["seed"], row["labels"] = int(row["seed"]), int(row["labels"])
         row["final_score"], row["auc"] = float(row["final_score"]), float(row["auc"])
+        for field in QUALITY_FIELDS:
+            row[field] = float(row.get(field) or "nan")
         cells[(row["task"], row["condition"], row["seed"])] = row
     return list(cells.values())
 
@@ -117,6 +139,11 @@ def append_rows(path: Path, rows: list[dict], fields: list[str]) -> None:
         if new:
             writer.writeheader()
         writer.writerows(rows)
+
+
+def curves_path(results: Path) -> Path:
+    """The report's figure beside the results CSV: ``rl_benchmark.csv`` -> ``rl_benchmark_curves.png``."""
+    return results.with_name(f"{results.stem}_curves.png")
 
 
 def evals_path(results: Path) -> Path:
@@ -154,8 +181,8 @@ def read_evals(results: Path) -> list[Run]:
     for (task, condition, seed), evals in sorted(cells.items()):
         steps = sorted(evals)
 
-        def column(name: str, cast=float) -> np.ndarray:
-            return np.array([cast(evals[s][name] or "nan") for s in steps])
+        def column(name: str, cast=float) -> np.ndarray:  # NaN where a CSV from before a column lacks it
+            return np.array([cast(evals[s].get(name) or "nan") for s in steps])
 
         runs.append(Run(path=path, task=task, teacher="oracle", method=condition, seed=seed, total_frames=steps[-1],
                         frame_skip=FRAME_SKIP, config={}, last_step=steps[-1], steps=np.array(steps),
@@ -164,29 +191,34 @@ def read_evals(results: Path) -> list[Run]:
     return runs
 
 
-def run_cell(runs: Path, task: str, condition: str, seed: int, extra: list[str]) -> tuple[int, float, Path]:
-    """Runs (or continues) one cell as its own process; returns (exit code, minutes, log file)."""
+def run_cell(runs: Path, protocol: str, task: str, condition: str, seed: int, extra: list[str]) -> tuple[int, float, Path]:
+    """Runs (or continues) one cell of ``protocol`` as its own process; returns (exit code, minutes, log file)."""
     log = runs / "logs" / f"{task}_{condition}_seed{seed}.log"
-    command = [sys.executable, str(RECIPES / "sac_annopref.py"), "+sweeps=rl_benchmark", f"+rl_condition={condition}",
+    command = [sys.executable, str(RECIPES / "sac_annopref.py"), f"+sweeps={protocol}", f"+rl_condition={condition}",
                f"env.name={task}", f"seed={seed}", "resume=auto", f"run_dir={run_dir(runs, task, condition, seed)}",
                *extra]
+    # The library of this checkout, not whichever one the interpreter has installed (a grid run from a fixed clone).
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     start = time.time()
     with log.open("w") as f:
-        code = subprocess.run(command, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT).returncode
+        code = subprocess.run(command, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
     return code, (time.time() - start) / 60, log
 
 
 def run_grid(args) -> None:
-    tasks, seeds = sweep_grid()
+    """Runs the cells missing from ``args.csv``, seed-major (every condition and task of seed 0, then seed 1, ...),
+    so a grid stopped part-way has the same seeds in every cell; each run's rows are appended as it ends."""
+    tasks, conditions, seeds = sweep_grid(args.protocol)
     tasks, seeds = args.tasks or tasks, list(range(args.seeds)) if args.seeds else seeds
+    conditions = args.conditions or conditions
     done = {(r["task"], r["condition"], r["seed"]) for r in read_rows(args.csv)}
-    todo = [(t, c, s) for s in seeds for t in tasks for c in args.conditions if (t, c, s) not in done]
+    todo = [(t, c, s) for s in seeds for t in tasks for c in conditions if (t, c, s) not in done]
     print(f"{len(todo)} runs to go ({len(done)} in {args.csv})", flush=True)
     (args.runs / "logs").mkdir(parents=True, exist_ok=True)
     start = time.time()
     with ThreadPoolExecutor(args.workers) as pool:  # each run is its own process, one torch thread
-        futures = {pool.submit(run_cell, args.runs, *cell, args.overrides): cell for cell in todo}
-        for i, future in enumerate(futures, 1):
+        futures = {pool.submit(run_cell, args.runs, args.protocol, *cell, args.overrides): cell for cell in todo}
+        for i, future in enumerate(as_completed(futures), 1):
             task, condition, seed = futures[future]
             code, minutes, log = future.result()
             prefix = f"[{i}/{len(todo)} {(time.time() - start) / 60:5.1f} min] {task} {condition} seed {seed}"
@@ -270,8 +302,9 @@ def rescored(rows: list[dict], curves: list[Run], last_k: int) -> list[dict]:
     return out
 
 
-def write_report(rows: list[dict], out: Path, last_k: int) -> str:
-    """``rl_benchmark.md`` beside ``out`` (the results CSV) from its ``rows`` and curves; returns its text."""
+def write_report(rows: list[dict], out: Path, last_k: int, protocol: str = "rl_benchmark") -> str:
+    """``<out's stem>.md`` beside ``out`` (the results CSV of ``protocol``) from its ``rows`` and curves; returns
+    its text."""
     check_int("last_k", last_k)
     curves = read_evals(out)
     rows = rescored(rows, curves, last_k)
@@ -307,13 +340,13 @@ def write_report(rows: list[dict], out: Path, last_k: int) -> str:
             lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
                          + f" | {_pooled(diffs)} | {'' if p is None else f'{p:.2f}'} |")
     lines.append("")
-    lines += label_efficiency(rows, tasks) + reward_seen(curves, last_k) + spread(rows, curves, last_k) + run_time(rows)
+    lines += label_efficiency(rows, tasks) + reward_seen(curves, last_k) + spread(rows, curves, last_k) + run_time(rows, protocol)
     if curves:
-        lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({CURVES})", "",
+        lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({curves_path(out).name})", "",
                   f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
                   "interval over seeds.", ""]
     text = "\n".join(lines)
-    (out.parent / "rl_benchmark.md").write_text(text)
+    out.with_suffix(".md").write_text(text)
     return text
 
 
@@ -408,14 +441,14 @@ def spread(rows: list[dict], curves: list[Run], last_k: int) -> list[str]:
             f"{np.mean(between):.3f}.", ""]
 
 
-def run_time(rows: list[dict]) -> list[str]:
+def run_time(rows: list[dict], protocol: str = "rl_benchmark") -> list[str]:
     """The report's line on how long the grid takes: the runs' wall minutes as the grid logged them (a
     resumed run logs its last process only), and the whole sweep's time at their median, two at a time."""
     minutes = [float(r["minutes"]) for r in rows if r.get("minutes") not in (None, "")]
     if not minutes:
         return []
-    tasks, seeds = sweep_grid()
-    cells = len(tasks) * len(CONDITIONS) * len(seeds)
+    tasks, conditions, seeds = sweep_grid(protocol)
+    cells = len(tasks) * len(conditions) * len(seeds)
     return ["## Run time", "",
             f"{counted(len(minutes), 'run')} timed: {sum(minutes) / 60:.1f} h of run time in all, median "
             f"{np.median(minutes):.1f} min a run ({min(minutes):.1f}-{max(minutes):.1f}; a resumed run counts its last "
@@ -433,7 +466,7 @@ def plot_benchmark_curves(results: Path, reps: int = 2000) -> Path | None:
     grid = Grid(runs, last_k=None)
     curves = {(t, "oracle", m): curve(cell, reps) for t in grid.tasks for m in grid.methods
               if (cell := grid.cell(t, "oracle", m))}
-    path = results.with_name(CURVES)
+    path = curves_path(results)
     plot_curves(grid, curves, path, x="step")
     return path
 
@@ -443,20 +476,24 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=2, help="runs at a time (one torch thread each). Default 2")
     parser.add_argument("--tasks", nargs="+", help="override the sweep's tasks")
     parser.add_argument("--seeds", type=int, help="override the sweep's seed count")
-    parser.add_argument("--conditions", nargs="+", choices=CONDITIONS, default=CONDITIONS)
-    parser.add_argument("--csv", type=Path, default=ROOT / "docs" / "results" / "rl_benchmark.csv")
-    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "rl_benchmark", help="where the runs are made")
+    parser.add_argument("--protocol", choices=PROTOCOLS, default="rl_benchmark",
+                        help="the sweep (sweeps/<protocol>.yaml), and the default --csv and --runs. Default rl_benchmark")
+    parser.add_argument("--conditions", nargs="+", choices=CONDITIONS, help="override the sweep's conditions")
+    parser.add_argument("--csv", type=Path, help="the results CSV. Default docs/results/<protocol>.csv")
+    parser.add_argument("--runs", type=Path, help="where the runs are made. Default runs/<protocol>")
     parser.add_argument("--last-k", type=int, default=5, help="evaluations in the final score. Default 5 (the last 10k steps)")
     parser.add_argument("--collect", type=Path, help="add the finished runs under this directory to the CSV")
     parser.add_argument("--report", action="store_true", help="write rl_benchmark.md beside the CSV")
     parser.add_argument("overrides", nargs="*",
                         help="config overrides for every run, after `--` (e.g. -- collector.total_frames=2000)")
     args = parser.parse_args(argv)
+    args.csv = args.csv or ROOT / "docs" / "results" / f"{args.protocol}.csv"
+    args.runs = args.runs or ROOT / "runs" / args.protocol
     if args.collect:
         collect(args)
     elif args.report:
         plot_benchmark_curves(args.csv)
-        print(write_report(read_rows(args.csv), args.csv, args.last_k))
+        print(write_report(read_rows(args.csv), args.csv, args.last_k, args.protocol))
     else:
         run_grid(args)
 

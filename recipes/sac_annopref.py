@@ -41,6 +41,7 @@ from metrics import MetricsLog
 from reward_learning import keep_freed_memory, make_feedback, make_reward_learning
 from sac_agent import SACAgent
 from torchrl_annopref import ResetCritic, StateEntropyReward
+from torchrl_annopref.evaluation import held_out_pairs, recent_transitions, reward_quality
 from torchrl_annopref.seeding import spawn_seeds
 
 
@@ -81,9 +82,15 @@ def run(cfg: DictConfig) -> dict:
         feedback = make_feedback(cfg, run_dir, loss_reward, optim_reward, replay_buffer, env.transform[-1],
                                  episode_steps, obs_dim, act_dim)
         feedback.register_callback("round_end", ResetCritic(agent.loss, agent.optimizer))  # PEBBLE, after round 1
+        feedback.register_callback("round_end", lambda fb, metrics: metrics.update(measure_reward()))
         if cfg.stop_after.labels is not None:
             feedback.register_callback("labelled", stop_after_labels(cfg.stop_after.labels))
 
+    def measure_reward() -> dict:
+        """``reward_quality/*``: the learned reward against the true one on the agent's recent data (one host read)."""
+        return measure_reward_quality(cfg.eval.reward_quality, ensemble, replay_buffer, feedback, quality_seed)
+
+    quality_seed = spawn_seeds(cfg.seed, "reward_quality")["reward_quality"]
     state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
     if resume:
         state = checkpointer.load(cfg, agent, entropy_reward, feedback, replay_buffer)
@@ -113,6 +120,8 @@ def run(cfg: DictConfig) -> dict:
         if step >= state["next_eval"] or step >= total_frames:
             last_eval = evaluate(eval_env, agent.actor, cfg.eval.episodes, episode_steps, ensemble, cfg.env.score_max)
             metrics.update(last_eval)
+            if learned:
+                metrics.update(measure_reward())
             state["next_eval"] = step + cfg.eval.every
         if step >= state["next_checkpoint"]:
             state["next_checkpoint"] = step + cfg.checkpoint.every
@@ -222,6 +231,16 @@ class EpisodeEnds:
             raise RuntimeError(f"an episode did not end at step {step}, where dm_control's time limit ends it: the "
                                "env ended one early (a physics error?) and its episodes are off the step count")
         return True
+
+
+def measure_reward_quality(qcfg, ensemble, replay_buffer, feedback, seed: int) -> dict:
+    """:func:`~torchrl_annopref.evaluation.reward_quality` of ``ensemble`` on the replay buffer's last
+    ``qcfg.transitions`` transitions and ``qcfg.pairs`` held-out pairs of the query pool (no step of a labelled
+    query; drawn anew with ``seed`` at each call, docs/decisions.md), as ``reward_quality/*`` metrics."""
+    labelled = feedback.preference_buffer
+    queries = held_out_pairs(feedback.query_pool, qcfg.pairs, labelled=labelled[:] if len(labelled) else None, seed=seed)
+    quality = reward_quality(ensemble, recent_transitions(replay_buffer, qcfg.transitions), queries)
+    return {f"reward_quality/{name}": value for name, value in quality.items()}
 
 
 def loss_metrics(out) -> dict:

@@ -21,10 +21,41 @@ from test_config_schema import compose_recipe  # noqa: E402
 
 
 def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
-    tasks, seeds = rlb.sweep_grid()
+    tasks, conditions, seeds = rlb.sweep_grid()
     assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
+    assert conditions == ["pebble", "contribution", "contribution_50labels", "contribution_random",
+                          "contribution_standardized", "paper"]
     assert rlb.CONDITIONS == ["contribution", "contribution_50labels", "contribution_random", "contribution_standardized",
-                              "paper", "pebble"]
+                              "paper", "pebble", "pebble_200labels", "sac"]
+    tasks, conditions, seeds = rlb.sweep_grid("rl_benchmark_spread")  # the same tasks and seeds, its own conditions
+    assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
+    assert conditions == ["pebble", "contribution", "contribution_random", "contribution_50labels", "pebble_200labels",
+                          "sac"]
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        rlb.sweep_grid("rl_benchmark_other")
+
+
+@pytest.mark.parametrize("condition, method, labels, per_round", [
+    ("pebble", "pebble", 100, 10), ("contribution", "annopref", 100, 10), ("contribution_random", "annopref", 100, 10),
+    ("contribution_50labels", "annopref", 50, 5), ("pebble_200labels", "pebble", 200, 20), ("sac", "sac", 100, 10),
+])
+def test_the_spread_protocol_gives_every_budget_ten_rounds_5000_steps_apart(condition, method, labels, per_round, tmp_path):
+    cfg = compose_recipe("+sweeps=rl_benchmark_spread", f"+rl_condition={condition}", "seed=3", "env.name=cheetah-run")
+    assert OmegaConf.to_container(cfg)["run_dir"].startswith("runs/${sweep_name}/")
+    cfg.run_dir = str(tmp_path)
+    validate_config(cfg)
+    for key, value in {"method": method, "feedback.max": labels, "feedback.per_round": per_round, "feedback.every": 5000,
+                       "collector.total_frames": 50000, "env.frame_skip": 4, "env.seed": 1003, "env.eval_seed": 2003,
+                       "sweep_name": "rl_benchmark_spread", "eval.every": 2000, "eval.reward_quality.transitions": 10000,
+                       "network.num_cells": [256, 256], "reward.explanation": "contribution"}.items():
+        assert OmegaConf.select(cfg, key) == value, key
+    start = cfg.collector.init_random_frames + cfg.collector.unsup_frames
+    rounds = [start + i * cfg.feedback.every for i in range(-(-labels // per_round))]
+    assert len(rounds) == 10 and rounds[-1] == 47000 < cfg.collector.total_frames  # every label asked before the end
+    assert all(r % 250 == 0 for r in rounds)  # at episode ends (250 agent steps), so no round waits
+    # the old protocol keeps its schedule
+    old = compose_recipe("+sweeps=rl_benchmark", "+rl_condition=contribution_50labels")
+    assert (old.feedback.every, old.feedback.per_round, old.feedback.max) == (1500, 20, 50)
 
 
 @pytest.mark.parametrize("condition, expected", [
@@ -54,10 +85,14 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
     from test_analyze import sweep_points
 
     jobs, _ = sweep_points("rl_benchmark")
-    tasks, seeds = rlb.sweep_grid()
+    tasks, conditions, seeds = rlb.sweep_grid()
     cells = {tuple(sorted(job)) for job in jobs}
     assert cells == {tuple(sorted([f"env.name={t}", f"+rl_condition={c}", f"seed={s}"]))
-                     for t in tasks for c in rlb.CONDITIONS for s in seeds}
+                     for t in tasks for c in conditions for s in seeds}
+    spread_jobs, _ = sweep_points("rl_benchmark_spread")
+    tasks, conditions, seeds = rlb.sweep_grid("rl_benchmark_spread")
+    assert {tuple(sorted(job)) for job in spread_jobs} == {
+        tuple(sorted([f"env.name={t}", f"+rl_condition={c}", f"seed={s}"])) for t in tasks for c in conditions for s in seeds}
     with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
         try:
             for job in (jobs[0], jobs[-1]):
@@ -94,7 +129,7 @@ def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
     row = rlb.row_of(analyze.load_run(directory), "contribution", last_k=2, minutes=3.25)
     assert row == {"task": "walker-walk", "condition": "contribution", "labels": 100, "seed": 2,
                    "final_score": pytest.approx(0.5), "auc": pytest.approx(0.32), "steps": 500, "minutes": 3.2,
-                   "run_dir": str(directory)}
+                   "run_dir": str(directory), **{field: "" for field in rlb.QUALITY_FIELDS}}  # none logged
     unfinished = write_run(tmp_path / "other", "walker-walk", {}, 0, [0.1], total=1000)
     with pytest.raises(analyze.AnalysisError, match="not finished \\(step 100 of 1000\\)"):
         rlb.row_of(analyze.load_run(unfinished), "contribution", last_k=2)
@@ -103,7 +138,8 @@ def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
 def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run_ends(tmp_path, monkeypatch):
     made = []
 
-    def fake_run_cell(runs, task, condition, seed, extra):
+    def fake_run_cell(runs, protocol, task, condition, seed, extra):
+        assert protocol == "rl_benchmark"
         made.append((task, condition, seed))
         if condition == "paper":
             return 1, 0.5, runs / "logs" / "x.log"  # a failed run: no row
@@ -111,7 +147,7 @@ def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run
         return 0, 1.0, runs / "logs" / "x.log"
 
     monkeypatch.setattr(rlb, "run_cell", fake_run_cell)
-    monkeypatch.setattr(rlb, "sweep_grid", lambda: (["walker-walk", "cheetah-run"], [0, 1]))
+    monkeypatch.setattr(rlb, "sweep_grid", lambda protocol: (["walker-walk", "cheetah-run"], ["pebble"], [0, 1]))
     results = tmp_path / "rl.csv"
     args = ["--csv", str(results), "--runs", str(tmp_path / "runs"), "--workers", "1", "--last-k", "1"]
     rlb.main([*args, "--conditions", "pebble", "paper", "--seeds", "1"])
@@ -175,7 +211,7 @@ def test_a_csv_with_other_columns_is_refused_and_kept(tmp_path):
     evals.write_text("task,condition,seed,step,labels,score\nwalker-walk,pebble,0,100,0,0.1\n")  # an older version's
     directory = write_run(tmp_path / "run", "walker-walk", {}, 0, [0.2], total=100)
     with pytest.raises(ValueError, match="rl_evals.csv: its columns are task,condition,seed,step,labels,score, this "
-                                         "version writes .*learned_return,alpha; move it aside"):
+                                         "version writes .*learned_return,alpha,pearson,spearman,accuracy; move it aside"):
         rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
     assert evals.read_text().endswith("0.1\n") and not (tmp_path / "rl.csv").exists()  # nothing written
 
@@ -188,9 +224,15 @@ def test_a_curve_without_the_extra_columns_reads_as_nan(tmp_path):
                    directory / "config.yaml")
     (directory / "metrics.csv").write_text("step,eval/score\n100,0.3\n")  # no learned return, no alpha logged
     rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
-    assert rlb.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,"
+    assert rlb.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,,,,"
     (curve,) = rlb.read_evals(tmp_path / "rl.csv")
-    assert np.isnan(curve.extras["alpha"]).all() and np.isnan(curve.extras["eval/learned_return"]).all()
+    assert all(np.isnan(values).all() for values in curve.extras.values()) and len(curve.extras) == 5
+    # an evals CSV from before the reward-quality columns (the first protocol's) reads them as NaN
+    old = tmp_path / "old.csv"
+    rlb.evals_path(old).write_text("task,condition,seed,step,labels,score,learned_return,alpha\n"
+                                   "walker-walk,pebble,0,100,0,0.3,30.0,0.01\n")
+    (curve,) = rlb.read_evals(old)
+    assert curve.extras["alpha"].tolist() == [0.01] and np.isnan(curve.extras["reward_quality/pearson"]).all()
 
 
 def test_the_report_scores_the_curves_with_its_own_last_k(tmp_path):
@@ -240,9 +282,9 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
                               total=200, alpha=0.01 * (seed + 1), labels=labels)
         rlb.record_run(results, analyze.load_run(directory), condition, last_k=1, minutes=minutes)
     assert rlb.main(["--csv", str(results), "--report"]) is None
-    assert (tmp_path / rlb.CURVES).stat().st_size > 0
-    text = (tmp_path / "rl_benchmark.md").read_text()
-    assert f"![mean eval score over seeds against agent steps]({rlb.CURVES})" in text
+    assert (tmp_path / "rl_curves.png").stat().st_size > 0
+    text = (tmp_path / "rl.md").read_text()
+    assert "![mean eval score over seeds against agent steps](rl_curves.png)" in text
     assert ("3 runs timed: 0.6 h of run time in all, median 12.0 min a run (10.0-14.0; a resumed run counts its last "
             "process only). At that median the sweep's 60 runs take 6.0 h two at a time") in text
     # every run's evaluations are 0.1, 0.2 (both within the last 5); the two pebble seeds' final scores are equal
@@ -266,7 +308,7 @@ def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(
             rows.append({"task": t, "condition": "contribution", "labels": 100, "seed": s,
                          "final_score": base[t][s] + gain[t] + 0.01 * s, "auc": 0.2})
     text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
-    assert (tmp_path / "rl_benchmark.md").read_text() == text
+    assert (tmp_path / "rl.md").read_text() == text
     line = next(x for x in text.splitlines() if x.startswith("| contribution − pebble | final_score |"))
     cells = [c.strip() for c in line.split("|")[1:-1]]
     # cheetah-run: differences 0.1 + 0.01 s, s = 0..5, mean 0.125; walker-walk: -0.02 + 0.01 s, mean 0.005
