@@ -41,7 +41,16 @@ from omegaconf import OmegaConf
 
 from analyze import AnalysisError, Grid, Run, counted, curve, load_run, plot_curves
 from torchrl_annopref._utils import check_int
-from torchrl_annopref.evaluation import bootstrap_ci, probability_of_improvement
+from torchrl_annopref.evaluation import (
+    bootstrap_ci,
+    exchange_rate,
+    minimal_detectable_difference,
+    paired_t_interval,
+    paired_win_rate,
+    pooled_sd,
+    probability_of_improvement,
+    stratified_bootstrap_indices,
+)
 
 RECIPES = Path(__file__).resolve().parent
 ROOT = RECIPES.parent
@@ -64,7 +73,8 @@ FRAME_SKIP = 4  # the sweep's preset (quick) action repeat: the curves' x axis i
 #: (condition, baseline) pairs the report compares, paired by seed.
 COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random"),
                ("contribution_standardized", "contribution"),
-               ("contribution_50labels", "pebble"), ("paper", "pebble")]
+               ("contribution_50labels", "pebble"), ("paper", "pebble"),
+               ("pebble_200labels", "pebble"), ("contribution", "pebble_200labels")]
 #: Label efficiency: the contribution loss at each of its budgets against PEBBLE's 100 labels.
 EFFICIENCY_BASELINE, EFFICIENCY_CONDITIONS = "pebble", ("contribution_50labels", "contribution")
 JUDGED_FROM = 3  # seeds: fewer give a bootstrap interval that is only the differences themselves
@@ -255,7 +265,9 @@ def collect(args) -> None:
 
 # -- report ---------------------------------------------------------------------------------
 def _scores(rows, metric, condition, tasks) -> dict[str, dict[int, float]]:
-    return {t: {r["seed"]: r[metric] for r in rows if r["task"] == t and r["condition"] == condition} for t in tasks}
+    """Per task, ``{seed: value}`` of the runs of ``condition`` that have the measure (not NaN)."""
+    return {t: {r["seed"]: r[metric] for r in rows if r["task"] == t and r["condition"] == condition
+                and np.isfinite(r.get(metric, np.nan))} for t in tasks}
 
 
 def _fmt(ci) -> str:
@@ -292,14 +304,46 @@ def paired(rows, metric, condition, baseline, tasks) -> list[list[float]]:
 
 
 def rescored(rows: list[dict], curves: list[Run], last_k: int) -> list[dict]:
-    """``rows`` with final score and AUC computed from each run's curve with ``last_k`` (rows without a curve
-    keep theirs, and must have been recorded with the same ``last_k``: the default 5)."""
+    """``rows`` with final score, AUC and the reward-quality columns computed from each run's curve with
+    ``last_k`` (rows without a curve keep theirs, and must have been recorded with the same ``last_k``: the
+    default 5)."""
     by_cell = {(r.task, r.method, r.seed): r for r in curves}
     out = []
     for row in rows:
         run = by_cell.get((row["task"], row["condition"], row["seed"]))
-        out.append(row if run is None else {**row, "final_score": run.final_score(last_k), "auc": run.final_score(None)})
+        if run is None:
+            out.append(row)
+            continue
+        quality = {}
+        for q in QUALITY:
+            values = run.extras[f"reward_quality/{q}"]
+            for kind, v in (("final", values[-last_k:]), ("mean", values)):
+                quality[f"{q}_{kind}"] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+        out.append({**row, "final_score": run.final_score(last_k), "auc": run.final_score(None), **quality})
     return out
+
+
+#: The rulers of the paired comparisons: the return's two and the reward-quality measures' final values.
+RULERS = {"final_score": "final score", "auc": "AUC", "pearson_final": "Pearson (final)",
+          "spearman_final": "Spearman (final)", "accuracy_final": "held-out accuracy (final)"}
+CEILING = "sac"
+
+
+def _has(rows: list[dict], metric: str, condition: str) -> bool:
+    return any(r["condition"] == condition and np.isfinite(r.get(metric, np.nan)) for r in rows)
+
+
+def _condition_table(rows, metric: str, conditions: list[str], tasks: list[str]) -> list[str]:
+    lines = ["| condition | labels | " + " | ".join(tasks) + " | both tasks |", "|---|---|" + "---|" * (len(tasks) + 1)]
+    for c in conditions:
+        if not _has(rows, metric, c):
+            continue
+        per_task = _scores(rows, metric, c, tasks)
+        cells = [_fmt(ci) if (ci := _mean_ci([list(per_task[t].values())])) else "" for t in tasks]
+        labels = sorted({r["labels"] for r in rows if r["condition"] == c})
+        lines.append(f"| {c} | {', '.join(map(str, labels))} | " + " | ".join(cells)
+                     + f" | {_pooled([list(per_task[t].values()) for t in tasks])} |")
+    return lines + [""]
 
 
 def write_report(rows: list[dict], out: Path, last_k: int, protocol: str = "rl_benchmark") -> str:
@@ -310,37 +354,27 @@ def write_report(rows: list[dict], out: Path, last_k: int, protocol: str = "rl_b
     rows = rescored(rows, curves, last_k)
     tasks = sorted({r["task"] for r in rows})
     conditions = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
-    lines = ["# RL benchmark", "",
-             f"Made by `python recipes/rl_benchmark.py` (rows: `{out.name}`), reported by "
-             f"`python recipes/rl_benchmark.py --report`; {len(rows)} finished runs. final score: mean true "
-             f"`eval/score` of the last {last_k} evaluations; AUC: mean over all evaluations. Intervals: 95% "
-             "percentile bootstrap over seeds, stratified by task where tasks are pooled.", ""]
+    quality = any(_has(rows, f"{q}_final", c) for q in QUALITY for c in conditions)
+    lines = [f"# RL benchmark ({protocol})", "",
+             f"Made by `python recipes/rl_benchmark.py --protocol {protocol}` (rows: `{out.name}`), reported by "
+             f"`python recipes/rl_benchmark.py --protocol {protocol} --report`; {len(rows)} finished runs. final "
+             f"score: mean true `eval/score` of the last {last_k} evaluations; AUC: mean over all evaluations. "
+             "Intervals: 95% percentile bootstrap over seeds, stratified by task where tasks are pooled.", ""]
     for metric, title in (("final_score", "Final score"), ("auc", "AUC")):
-        lines += [f"## {title}", "", "| condition | labels | " + " | ".join(tasks) + " | both tasks |",
-                  "|---|---|" + "---|" * (len(tasks) + 1)]
-        for c in conditions:
-            per_task = _scores(rows, metric, c, tasks)
-            cells = [_fmt(ci) if (ci := _mean_ci([list(per_task[t].values())])) else "" for t in tasks]
-            labels = sorted({r["labels"] for r in rows if r["condition"] == c})
-            lines.append(f"| {c} | {', '.join(map(str, labels))} | " + " | ".join(cells) + f" | {_pooled([list(per_task[t].values()) for t in tasks])} |")
-        lines.append("")
-    lines += ["## Paired differences (by seed) and P(improvement)", "",
-              "| comparison | metric | " + " | ".join(tasks) + " | both tasks | P(improvement) |",
-              "|---|---|" + "---|" * (len(tasks) + 2)]
-    for condition, baseline in COMPARISONS:
-        if condition not in conditions or baseline not in conditions:
-            continue
-        for metric in ("final_score", "auc"):
-            diffs = paired(rows, metric, condition, baseline, tasks)
-            cells = [_fmt(ci) if (ci := _mean_ci([d])) else "" for d in diffs]
-            a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
-            n = min(min(len(a[t]), len(b[t])) for t in tasks)
-            p = (probability_of_improvement(np.array([list(a[t].values())[:n] for t in tasks]).T,
-                                            np.array([list(b[t].values())[:n] for t in tasks]).T) if n else None)
-            lines.append(f"| {condition} − {baseline} | {metric} | " + " | ".join(cells)
-                         + f" | {_pooled(diffs)} | {'' if p is None else f'{p:.2f}'} |")
-    lines.append("")
-    lines += label_efficiency(rows, tasks) + reward_seen(curves, last_k) + spread(rows, curves, last_k) + run_time(rows, protocol)
+        lines += [f"## {title}", ""] + _condition_table(rows, metric, conditions, tasks)
+    lines += ceiling_share(rows, conditions, tasks)
+    if quality:
+        lines += ["## The learned reward's quality on the agent's own data", "",
+                  f"Means over the last {last_k} evaluations (`_final` in the CSV; `_mean`, over all of them, is beside "
+                  "it): per-step Pearson and Spearman correlation of the learned reward with the true one over the "
+                  "replay buffer's last `eval.reward_quality.transitions` transitions, and preference accuracy on "
+                  "`eval.reward_quality.pairs` segment pairs of the query pool that share no step with a labelled "
+                  "query.", ""]
+        for q in QUALITY:
+            lines += [f"### {RULERS[f'{q}_final']}", ""] + _condition_table(rows, f"{q}_final", conditions, tasks)
+    lines += paired_comparisons(rows, conditions, tasks) + improvement_probabilities(rows, conditions, tasks)
+    lines += label_efficiency(rows, tasks) + exchange_rates(rows, conditions, tasks) + seed_spread(rows, conditions, tasks)
+    lines += reward_seen(curves, last_k) + spread(rows, curves, last_k) + run_time(rows, protocol)
     if curves:
         lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({curves_path(out).name})", "",
                   f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
@@ -348,6 +382,216 @@ def write_report(rows: list[dict], out: Path, last_k: int, protocol: str = "rl_b
     text = "\n".join(lines)
     out.with_suffix(".md").write_text(text)
     return text
+
+
+def paired_comparisons(rows, conditions, tasks) -> list[str]:
+    """The report's table of seed-paired differences: per comparison, ruler and task (and both tasks), the
+    mean difference with its percentile-bootstrap and its t interval, the paired SD, the smallest true
+    difference the seeds detect with 80% power at that SD (a two-sided paired t-test at 5%,
+    :func:`~torchrl_annopref.evaluation.minimal_detectable_difference`) and the paired win rate."""
+    lines = ["## Paired differences (by seed)", "",
+             "condition − baseline, paired by seed (the same env seeds). *bootstrap*: 95% percentile bootstrap of the "
+             "mean difference over seeds (stratified by task for both tasks); *t*: the paired t-interval (both tasks: "
+             "tasks as strata, the within-task SD pooled); *SD*: the SD of the paired differences (pooled within "
+             "tasks); *detectable*: the smallest true difference a two-sided paired t-test at 5% detects with 80% "
+             "power at that SD and seed count; *wins*: the share of seeds where the condition is ahead of its own "
+             "pair (ties half), the paired counterpart of P(improvement).", "",
+             "| comparison | ruler | tasks | seeds | mean | bootstrap | t | SD | detectable | wins |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for condition, baseline in COMPARISONS:
+        if condition not in conditions or baseline not in conditions:
+            continue
+        for metric, name in RULERS.items():
+            if not (_has(rows, metric, condition) and _has(rows, metric, baseline)):
+                continue
+            columns = paired(rows, metric, condition, baseline, tasks)
+            for scope, cols in [*((t, [c]) for t, c in zip(tasks, columns)), ("both", columns)]:
+                n = min(len(c) for c in cols)
+                if n == 0 or (scope == "both" and len(tasks) < 2):
+                    continue
+                d = np.array([c[:n] for c in cols]).T  # [seeds, tasks]
+                if n == 1:  # a value, nothing to resolve it with
+                    lines.append(f"| {condition} − {baseline} | {name} | {scope} | 1 | {d.mean():+.3f} | | | | | "
+                                 f"{paired_win_rate(d):.2f} |")
+                    continue
+                _, blow, bhigh = bootstrap_ci(lambda x: float(x.mean()), d)
+                est, tlow, thigh = paired_t_interval(d)
+                sd = pooled_sd(d)
+                mdd = minimal_detectable_difference(sd, n, d.shape[1]) if sd > 0 else 0.0
+                bold = "**" if blow > 0 or bhigh < 0 else ""
+                lines.append(f"| {condition} − {baseline} | {name} | {scope} | {n} | {bold}{est:+.3f}{bold} | "
+                             f"[{blow:+.3f}, {bhigh:+.3f}] | [{tlow:+.3f}, {thigh:+.3f}] | {sd:.3f} | {mdd:.3f} | "
+                             f"{paired_win_rate(d):.2f} |")
+    return lines + ["", "Bold: the bootstrap interval excludes 0.", ""]
+
+
+def improvement_probabilities(rows, conditions, tasks) -> list[str]:
+    """The report's table of the unpaired probability of improvement (rliable's): P(a run of the condition
+    scores above a run of the baseline), every run against every run, per task and averaged over tasks."""
+    lines = ["## P(improvement), unpaired", "",
+             "P(X > Y) for X a run of the condition and Y one of the baseline, every run against every run of the same "
+             "task (ties half; rliable's probability of improvement, the Mann-Whitney U / (n m)); both tasks: the mean "
+             "over tasks. It does not use the pairing by seed (the paired table's *wins* does).", "",
+             "| comparison | ruler | " + " | ".join(tasks) + " | both tasks |", "|---|---|" + "---|" * (len(tasks) + 1)]
+    for condition, baseline in COMPARISONS:
+        if condition not in conditions or baseline not in conditions:
+            continue
+        for metric, name in RULERS.items():
+            if not (_has(rows, metric, condition) and _has(rows, metric, baseline)):
+                continue
+            a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
+            cells = [probability_of_improvement(list(a[t].values()), list(b[t].values())) if a[t] and b[t] else None
+                     for t in tasks]
+            both = "" if None in cells else f"{np.mean(cells):.2f}"
+            lines.append(f"| {condition} − {baseline} | {name} | "
+                         + " | ".join("" if c is None else f"{c:.2f}" for c in cells) + f" | {both} |")
+    return lines + [""]
+
+
+def ceiling_share(rows, conditions, tasks) -> list[str]:
+    """The report's table of each condition's final score as a share of true-reward SAC's (:data:`CEILING`):
+    the ratio of the means over seeds, with a 95% bootstrap interval resampling seeds jointly (paired: the
+    runs of one seed share their env seeds); both tasks: the mean of the per-task shares."""
+    if CEILING not in conditions:
+        return []
+    lines = [f"## Share of true-reward SAC (`{CEILING}`)", "",
+             f"Final score over `{CEILING}`'s at the same budget, sizes and seeds: the ratio of the means over the "
+             "seeds both have, 95% paired bootstrap interval; both tasks: the mean of the two tasks' shares.", "",
+             "| condition | " + " | ".join(tasks) + " | both tasks |", "|---|" + "---|" * (len(tasks) + 1)]
+    ceiling = _scores(rows, "final_score", CEILING, tasks)
+    for c in conditions:
+        if c == CEILING:
+            continue
+        score = _scores(rows, "final_score", c, tasks)
+        seeds = [sorted(set(score[t]) & set(ceiling[t])) for t in tasks]
+        columns = [(np.array([score[t][s] for s in ss]), np.array([ceiling[t][s] for s in ss])) for t, ss in zip(tasks, seeds)]
+        cells = [_ratio_ci([col]) for col in columns]
+        n = min(len(ss) for ss in seeds)
+        both = _ratio_ci([(x[:n], y[:n]) for x, y in columns]) if n and len(tasks) > 1 else ""
+        lines.append(f"| {c} | " + " | ".join(cells) + f" | {both} |")
+    return lines + [""]
+
+
+def _ratio_ci(columns: list[tuple[np.ndarray, np.ndarray]]) -> str:
+    """The mean over tasks of mean(x) / mean(y), with a paired stratified bootstrap interval over seeds."""
+    n = min(len(x) for x, _ in columns)
+    if n == 0:
+        return ""
+    x, y = np.array([c[0][:n] for c in columns]).T, np.array([c[1][:n] for c in columns]).T
+
+    def share(a, b):
+        return float((a.mean(0) / b.mean(0)).mean())
+
+    if n == 1:
+        return _fmt((share(x, y), float("nan"), float("nan")))
+    return _fmt(bootstrap_ci(share, x, y, paired=True))
+
+
+#: The label exchange rate's conditions: the marked budgets and the plain ones they are read against.
+EXCHANGE_MARKED = {"contribution_50labels": 50, "contribution": 100}
+EXCHANGE_PLAIN = {"pebble": 100, "pebble_200labels": 200}
+
+
+def exchange_rates(rows, conditions, tasks) -> list[str]:
+    """The report's label exchange rate on each reward-quality ruler: how many PEBBLE labels one marked label
+    is worth (:func:`~torchrl_annopref.evaluation.exchange_rate`, PEBBLE's quality interpolated in log2(labels)
+    between its 100 and 200 labels), with a 95% paired bootstrap interval over seeds (every condition of a seed
+    drawn together)."""
+    if not all(c in conditions for c in [*EXCHANGE_MARKED, *EXCHANGE_PLAIN]):
+        return []
+    (low_c, low_n), (high_c, high_n) = sorted(EXCHANGE_PLAIN.items(), key=lambda kv: kv[1])
+    lines = ["## Label exchange rate on the reward's quality", "",
+             f"How many PEBBLE labels one marked label is worth: the number of PEBBLE labels whose quality (interpolated "
+             f"linearly in log2(labels) between `{low_c}`'s {low_n} and `{high_c}`'s {high_n}, extrapolated beyond them) "
+             "equals the marked condition's mean, over its labels. 2 means a marked label does the work of two plain "
+             "ones. 95% paired bootstrap interval over seeds (stratified by task for both tasks); *n/a*: PEBBLE's "
+             f"quality does not rise from {low_n} to {high_n} labels, so no rate can be read (the interval's share of "
+             "such replicates is named).", "",
+             "| ruler | condition | labels | " + " | ".join(tasks) + " | both tasks |", "|---|---|---|" + "---|" * (len(tasks) + 1)]
+    for q in QUALITY:
+        metric = f"{q}_final"
+        if not all(_has(rows, metric, c) for c in [*EXCHANGE_MARKED, *EXCHANGE_PLAIN]):
+            continue
+        for marked, labels in EXCHANGE_MARKED.items():
+            cells = []
+            for scope in [*([t] for t in tasks), tasks if len(tasks) > 1 else None]:
+                if scope is None:
+                    continue
+                arrays = _seed_matched(rows, metric, [marked, low_c, high_c], scope)
+                cells.append(_rate_cell(arrays, labels, low_n, high_n))
+            lines.append(f"| {RULERS[metric]} | {marked} | {labels} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _seed_matched(rows, metric, conditions, tasks) -> list[np.ndarray] | None:
+    """Per condition, the measure ``[seeds, tasks]`` over the seeds every condition has on every task (the
+    same count per task); ``None`` with none."""
+    per = [_scores(rows, metric, c, tasks) for c in conditions]
+    seeds = [sorted(set.intersection(*(set(p[t]) for p in per))) for t in tasks]
+    n = min(len(s) for s in seeds)
+    if n == 0:
+        return None
+    return [np.array([[p[t][ss[i]] for t, ss in zip(tasks, seeds)] for i in range(n)]) for p in per]
+
+
+def _rate_cell(arrays, labels: int, low_n: int, high_n: int) -> str:
+    if arrays is None:
+        return ""
+    kw = {"marked_labels": labels, "low_labels": low_n, "high_labels": high_n}
+    estimate = exchange_rate(*arrays, **kw)
+    text = "n/a" if np.isnan(estimate) else f"{estimate:.2f}"
+    if len(arrays[0]) < 2:
+        return f"{text} (1 seed)"
+    rng = np.random.default_rng(0)
+    draws = stratified_bootstrap_indices(*arrays[0].shape, 2000, rng)
+    t = np.arange(arrays[0].shape[1])[None, :]
+    values = np.array([exchange_rate(*(a[d, t] for a in arrays), **kw) for d in draws])
+    undefined = np.isnan(values).mean()
+    if undefined > 0.025:  # the interval would include replicates with no rate
+        return f"{text} [interval undefined: no rise in {100 * undefined:.0f}% of replicates]"
+    low, high = np.nanquantile(values, [0.025, 0.975])
+    return f"{text} [{low:.2f}, {high:.2f}]"
+
+
+def seed_spread(rows, conditions, tasks) -> list[str]:
+    """The report's table of the spread between seeds on each ruler: per task and condition, the SD over seeds
+    of the final score and of each reward-quality measure, and each SD over the spread of that ruler's
+    condition means (their max − min over the conditions of the task): how much one seed moves against the
+    differences the rulers are asked to resolve."""
+    metrics = ["final_score", *(f"{q}_final" for q in QUALITY)]
+    if not any(_has(rows, f"{q}_final", c) for q in QUALITY for c in conditions):
+        return []
+    lines = ["## Spread between seeds: the return and the reward's quality", "",
+             "Per task and condition, the SD over seeds of each ruler; *range*: per task, the max − min of the "
+             "conditions' means on that ruler (`sac` left out), the differences the ruler has to tell apart; "
+             "*SD / range*: the mean SD over the range (smaller: a ruler that resolves more with the same seeds).", "",
+             "| task | condition | seeds | " + " | ".join(RULERS[m] for m in metrics) + " |",
+             "|---|---|---|" + "---|" * len(metrics)]
+    summary = []
+    for t in tasks:
+        sds = {m: [] for m in metrics}
+        means = {m: [] for m in metrics}
+        for c in conditions:
+            values = {m: [v for v in _scores(rows, m, c, [t])[t].values() if np.isfinite(v)] for m in metrics}
+            if len(values["final_score"]) < 2:
+                continue
+            cells = []
+            for m in metrics:
+                if len(values[m]) >= 2:
+                    sd = float(np.std(values[m], ddof=1))
+                    if c != CEILING:
+                        sds[m].append(sd)
+                        means[m].append(float(np.mean(values[m])))
+                    cells.append(f"{sd:.3f}")
+                else:
+                    cells.append("")
+            lines.append(f"| {t} | {c} | {len(values['final_score'])} | " + " | ".join(cells) + " |")
+        ratios = []
+        for m in metrics:
+            spread_ = max(means[m]) - min(means[m]) if len(means[m]) > 1 else 0.0
+            ratios.append(f"{np.mean(sds[m]) / spread_:.2f} (range {spread_:.3f})" if spread_ > 0 else "")
+        summary.append(f"| {t} | SD / range | | " + " | ".join(ratios) + " |")
+    return lines + summary + [""]
 
 
 def label_efficiency(rows: list[dict], tasks: list[str]) -> list[str]:

@@ -17,7 +17,10 @@ import analyze  # noqa: E402
 import rl_benchmark as rlb  # noqa: E402
 from config_schema import validate_config  # noqa: E402
 from metrics import CSV_FIELDS  # noqa: E402
+from scipy import stats  # noqa: E402
 from test_config_schema import compose_recipe  # noqa: E402
+
+from torchrl_annopref.evaluation import exchange_rate, minimal_detectable_difference  # noqa: E402
 
 
 def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
@@ -309,19 +312,35 @@ def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(
                          "final_score": base[t][s] + gain[t] + 0.01 * s, "auc": 0.2})
     text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
     assert (tmp_path / "rl.md").read_text() == text
-    line = next(x for x in text.splitlines() if x.startswith("| contribution − pebble | final_score |"))
-    cells = [c.strip() for c in line.split("|")[1:-1]]
-    # cheetah-run: differences 0.1 + 0.01 s, s = 0..5, mean 0.125; walker-walk: -0.02 + 0.01 s, mean 0.005
-    assert cells[2].startswith("0.125 [") and cells[3].startswith("0.005 [")
-    low, high = (float(x) for x in cells[2].split("[")[1].rstrip("]").split(","))
-    assert 0.1 <= low < 0.125 < high <= 0.15  # within the range of the six differences
-    assert cells[4].startswith("0.065 [")
+
+    def paired_row(ruler: str, scope: str) -> list[str]:
+        line = next(x for x in text.splitlines() if x.startswith(f"| contribution − pebble | {ruler} | {scope} |"))
+        return [c.strip().strip("*") for c in line.split("|")[1:-1]]
+
     a = np.array([[r["final_score"] for r in rows if r["task"] == t and r["condition"] == "contribution"] for t in base]).T
     b = np.array([[r["final_score"] for r in rows if r["task"] == t and r["condition"] == "pebble"] for t in base]).T
-    # walker-walk, seed 2: a difference of exactly 0, a tie, which counts half
-    expected = np.mean([np.mean([[(x > y) + 0.5 * (x == y) for y in b[:, j]] for x in a[:, j]]) for j in range(2)])
-    assert cells[5] == f"{expected:.2f}"
-    assert "| contribution − pebble | auc | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] |" in text
+    # cheetah-run: differences 0.1 + 0.01 s, s = 0..5, mean 0.125; walker-walk: -0.02 + 0.01 s, mean 0.005
+    cells = paired_row("final score", "cheetah-run")
+    assert cells[3:5] == ["6", "+0.125"]
+    low, high = (float(x) for x in cells[5].strip("[]").split(","))
+    assert 0.1 <= low < 0.125 < high <= 0.15  # the bootstrap: within the range of the six differences
+    d = a[:, 0] - b[:, 0]
+    t = stats.ttest_1samp(d, 0).confidence_interval(0.95)
+    assert cells[6] == f"[{t.low:+.3f}, {t.high:+.3f}]" and cells[7] == f"{d.std(ddof=1):.3f}"
+    assert cells[8] == f"{minimal_detectable_difference(d.std(ddof=1), 6):.3f}"
+    assert cells[9] == "1.00"  # every seed ahead of its pair
+    both = paired_row("final score", "both")
+    assert both[4] == "+0.065" and both[7] == f"{np.sqrt(((a - b).var(0, ddof=1)).mean()):.3f}"
+    assert paired_row("final score", "walker-walk")[9] == f"{(3 + 0.5) / 6:.2f}"  # seeds 3-5 ahead, seed 2 ties: one half
+    # the unpaired probability of improvement, in its own table
+    line = next(x for x in text.split("## P(improvement), unpaired")[1].splitlines()
+                if x.startswith("| contribution − pebble | final score |"))
+    per_task = [np.mean([[(x > y) + 0.5 * (x == y) for y in b[:, j]] for x in a[:, j]]) for j in range(2)]
+    assert line == (f"| contribution − pebble | final score | {per_task[0]:.2f} | {per_task[1]:.2f} | "
+                    f"{np.mean(per_task):.2f} |")
+    assert "P(improvement)" not in text.split("## Paired differences (by seed)")[1].split("## P(improvement)")[0].split(
+        "the paired counterpart of P(improvement)")[1]  # the paired table has no unpaired column
+    assert paired_row("AUC", "cheetah-run")[4:8] == ["+0.100", "[+0.100, +0.100]", "[+0.100, +0.100]", "0.000"]
 
 
 def test_with_one_seed_the_report_gives_the_values_and_no_interval(tmp_path):
@@ -331,7 +350,7 @@ def test_with_one_seed_the_report_gives_the_values_and_no_interval(tmp_path):
     text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
     assert "| contribution | 100 | 0.285 (1 seed) | 0.285 (1 seed) |" in text
     assert "| pebble | 100 | 0.179 [0.179, 0.179] |" in text  # two seeds, both 0.179: an interval
-    assert "| contribution − pebble | final_score | 0.106 (1 seed) | 0.106 (1 seed) | 1.00 |" in text
+    assert "| contribution − pebble | final score | walker-walk | 1 | +0.106 | | | | | 1.00 |" in text
 
 
 def test_analyze_names_a_methods_budgets_apart_when_they_differ(tmp_path):
@@ -352,3 +371,74 @@ def test_a_pooled_cell_over_fewer_seeds_than_a_task_has_says_so(tmp_path):
     assert line.endswith("(2 seeds per task) |")
     assert ("| pebble | 100 | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] (2 seeds per task) |"
             in text)  # the AUC table: the same rule
+
+
+def spread_rows(seeds=4) -> list[dict]:
+    """The spread protocol's six conditions on two tasks: final scores and reward-quality measures with a per-seed
+    wobble, and true-reward SAC without a learned reward (NaN quality)."""
+    level = {"pebble": (0.2, 0.5), "pebble_200labels": (0.25, 0.6), "contribution": (0.3, 0.7),
+             "contribution_50labels": (0.22, 0.55), "contribution_random": (0.24, 0.5), "sac": (0.5, np.nan)}
+    labels = {"pebble": 100, "pebble_200labels": 200, "contribution": 100, "contribution_50labels": 50,
+              "contribution_random": 100, "sac": 0}
+    rows = []
+    for t, shift in (("walker-walk", 0.0), ("cheetah-run", 0.1)):
+        for c, (score, quality) in level.items():
+            for s in range(seeds):
+                wobble = 0.01 * ((s * 7 + len(c)) % 5 - 2)
+                q = {f"{m}_{k}": quality + wobble + shift for m in rlb.QUALITY for k in ("final", "mean")}
+                rows.append({"task": t, "condition": c, "labels": labels[c], "seed": s, "final_score": score + shift + wobble,
+                             "auc": score, **q})
+    return rows
+
+
+def test_the_spread_report_gives_the_ceiling_share_the_reward_quality_and_the_exchange_rate(tmp_path):
+    rows = spread_rows()
+    text = rlb.write_report(rows, tmp_path / "rl_benchmark_spread.csv", last_k=5, protocol="rl_benchmark_spread")
+    assert text.startswith("# RL benchmark (rl_benchmark_spread)")
+
+    def values(condition, task, metric="final_score"):
+        return np.array([r[metric] for r in rows if r["condition"] == condition and r["task"] == task])
+
+    # the share of SAC: the ratio of the means, both tasks the mean of the two shares
+    share = {t: values("contribution", t).mean() / values("sac", t).mean() for t in ("cheetah-run", "walker-walk")}
+    line = next(x for x in text.split("## Share of true-reward SAC")[1].splitlines() if x.startswith("| contribution |"))
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    assert [c.split(" ")[0] for c in cells[1:]] == [f"{share['cheetah-run']:.3f}", f"{share['walker-walk']:.3f}",
+                                                     f"{np.mean(list(share.values())):.3f}"]
+    assert "| sac |" not in text.split("## Share of true-reward SAC")[1].split("##")[0]
+    # the reward's quality per condition; sac has none
+    quality = text.split("### Pearson (final)")[1].split("###")[0]
+    assert f"| contribution | 100 | {values('contribution', 'cheetah-run', 'pearson_final').mean():.3f} [" in quality
+    assert "| sac |" not in quality
+    # paired comparisons on the quality rulers too, never on sac's missing one
+    gap = np.mean([values("contribution", t, "pearson_final") - values("contribution_random", t, "pearson_final")
+                   for t in ("cheetah-run", "walker-walk")])
+    assert f"| contribution − contribution_random | Pearson (final) | both | 4 | **{gap:+.3f}** |" in text
+    # the exchange rate: PEBBLE's quality at 100 and 200 labels, interpolated in log2(labels)
+    rates = text.split("## Label exchange rate on the reward's quality")[1].split("##")[0]
+    for condition, labels in (("contribution", 100), ("contribution_50labels", 50)):
+        line = next(x for x in rates.splitlines() if x.startswith(f"| Pearson (final) | {condition} | {labels} |"))
+        cell = line.split("|")[4].strip()  # cheetah-run
+        expected = exchange_rate(values(condition, "cheetah-run", "pearson_final")[:, None],
+                                 values("pebble", "cheetah-run", "pearson_final")[:, None],
+                                 values("pebble_200labels", "cheetah-run", "pearson_final")[:, None],
+                                 marked_labels=labels, low_labels=100, high_labels=200)
+        assert cell.startswith(f"{expected:.2f} [")
+    # the spread between seeds on each ruler, beside the return's
+    spread = text.split("## Spread between seeds: the return and the reward's quality")[1].split("\n## ")[0]
+    line = next(x for x in spread.splitlines() if x.startswith("| walker-walk | contribution | 4 |"))
+    sd = f"{values('contribution', 'walker-walk').std(ddof=1):.3f}"
+    assert line.split("|")[4].strip() == sd and line.split("|")[5].strip() == sd  # the same wobble on both rulers
+    assert "| walker-walk | sac | 4 |" in spread  # its return's spread, no quality
+    # the old protocol's report of the same rows has no exchange rate without pebble_200labels
+    old = rlb.write_report([r for r in rows if r["condition"] != "pebble_200labels"], tmp_path / "rl.csv", last_k=5)
+    assert "## Label exchange rate" not in old and "## Share of true-reward SAC" in old
+
+
+def test_the_exchange_rate_is_not_read_where_pebbles_quality_does_not_rise(tmp_path):
+    rows = [r if r["condition"] != "pebble_200labels" else {**r, **{f: r[f] - 0.2 for f in rlb.QUALITY_FIELDS}}
+            for r in spread_rows()]
+    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    rates = text.split("## Label exchange rate on the reward's quality")[1].split("##")[0]
+    line = next(x for x in rates.splitlines() if x.startswith("| Pearson (final) | contribution | 100 |"))
+    assert line.split("|")[4].strip().startswith("n/a [interval undefined: no rise in 100% of replicates]")

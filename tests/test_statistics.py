@@ -141,3 +141,89 @@ def test_bootstrap_defaults_and_arguments_reach_every_aggregate():
 def test_bootstrap_refuses_bad_settings_by_name(kwargs, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         bootstrap_ci(mean, np.zeros((3, 2)), **kwargs)
+
+
+# -- paired comparisons ------------------------------------------------------------------------
+from torchrl_annopref.evaluation import (  # noqa: E402
+    exchange_rate,
+    minimal_detectable_difference,
+    paired_t_interval,
+    paired_win_rate,
+    pooled_sd,
+)
+
+
+def test_paired_t_interval_is_scipys_for_one_task_and_the_stratified_regression_for_several():
+    d = np.random.default_rng(6).normal(0.05, 0.1, size=7)
+    estimate, low, high = paired_t_interval(d)
+    ci = stats.ttest_1samp(d, 0).confidence_interval(0.95)
+    assert (estimate, low, high) == pytest.approx((d.mean(), ci.low, ci.high), abs=1e-12)
+    assert paired_t_interval(d, confidence=0.9)[2] < high
+    # two tasks as strata: a least-squares fit with one mean per task, the estimate the mean of the task means
+    d2 = np.random.default_rng(7).normal([0.0, 0.3], [0.05, 0.2], size=(6, 2))
+    X = np.kron(np.ones((6, 1)), np.eye(2))  # rows (seed, task) in d2.ravel() order
+    beta, rss, *_ = np.linalg.lstsq(X, d2.ravel(), rcond=None)
+    sigma2 = rss[0] / (12 - 2)
+    se = np.sqrt(sigma2 * (np.ones(2) / 2) @ np.linalg.inv(X.T @ X) @ (np.ones(2) / 2))
+    half = stats.t.ppf(0.975, 10) * se
+    assert paired_t_interval(d2) == pytest.approx((beta.mean(), beta.mean() - half, beta.mean() + half), abs=1e-12)
+    assert pooled_sd(d2) == pytest.approx(np.sqrt(sigma2))
+    with pytest.raises(ValueError, match="at least 2 runs per task, got 1"):
+        paired_t_interval([[0.1, 0.2]])
+
+
+def test_paired_t_interval_covers_the_truth_at_the_stated_rate_with_five_seeds():
+    rng = np.random.default_rng(8)
+    covered = sum(low <= 0.2 <= high for low, high in
+                  (paired_t_interval(rng.normal(0.2, 0.1, 5))[1:] for _ in range(2000)))
+    assert 0.935 <= covered / 2000 <= 0.965  # 95 %: the t-interval is exact for normal differences
+
+
+def test_the_minimal_detectable_difference_is_detected_at_the_stated_power():
+    sd, n = 0.1, 5
+    delta = minimal_detectable_difference(sd, n)
+    rng = np.random.default_rng(9)
+    rejected = np.mean([stats.ttest_1samp(rng.normal(delta, sd, n), 0).pvalue < 0.05 for _ in range(4000)])
+    assert rejected == pytest.approx(0.8, abs=0.02)  # simulated power of the two-sided paired t-test
+    normal = (stats.norm.ppf(0.975) + stats.norm.ppf(0.8)) * sd / np.sqrt(2000)
+    assert minimal_detectable_difference(sd, 1000, 2) == pytest.approx(normal, rel=0.002)  # many runs: the normal form
+    assert minimal_detectable_difference(sd, 5, 2) < delta < minimal_detectable_difference(sd, 3)
+    assert minimal_detectable_difference(2 * sd, n) == pytest.approx(2 * delta)  # in units of the SD
+    assert minimal_detectable_difference(sd, n, power=0.9) > delta
+    with pytest.raises(ValueError, match="runs must be an int >= 2"):
+        minimal_detectable_difference(sd, 1)
+
+
+def test_paired_win_rate_counts_each_seed_against_its_own_pair():
+    d = np.array([[0.1, -0.2], [0.0, 0.3], [-0.1, 0.4]])
+    brute = np.mean([np.mean([(x > 0) + 0.5 * (x == 0) for x in d[:, t]]) for t in range(2)])
+    assert paired_win_rate(d) == pytest.approx(brute) == pytest.approx((1.5 / 3 + 2 / 3) / 2)
+    # a shift every seed shares: each seed wins against its pair, yet unpaired P(X > Y) stays far from 1
+    y = np.array([0.1, 0.5, 0.9, 0.3, 0.7])
+    assert paired_win_rate(y + 0.05 - y) == 1.0 and probability_of_improvement(y + 0.05, y) < 0.65
+
+
+def test_exchange_rate_interpolates_in_log_labels_and_is_nan_without_a_rise():
+    kw = {"marked_labels": 50, "low_labels": 100, "high_labels": 200}
+    assert exchange_rate([[0.55]], [[0.5]], [[0.6]], **kw) == pytest.approx(100 * 2 ** 0.5 / 50)
+    assert exchange_rate([[0.5]], [[0.5]], [[0.6]], **kw) == pytest.approx(2.0)  # as good as 100 plain labels
+    assert exchange_rate([[0.4]], [[0.5]], [[0.6]], **kw) == pytest.approx(1.0)  # extrapolated below: 50 plain labels
+    marked = np.array([[0.5, 0.7], [0.6, 0.8]])  # [runs, tasks]: the means over everything are read
+    assert exchange_rate(marked, [[0.5]], [[0.7]], **kw) == pytest.approx(100 * 2 ** 0.75 / 50)
+    assert np.isnan(exchange_rate([[0.5]], [[0.6]], [[0.6]], **kw))
+    with pytest.raises(ValueError, match="high_labels must exceed low_labels"):
+        exchange_rate([[0.5]], [[0.6]], [[0.6]], marked_labels=50, low_labels=100, high_labels=100)
+
+
+def test_a_paired_bootstrap_draws_the_same_runs_of_every_array():
+    rng = np.random.default_rng(10)
+    a, b = rng.uniform(size=(5, 2)), rng.uniform(size=(5, 2))
+    estimate, low, high = bootstrap_ci(lambda x, y: float((x - y).mean()), a, b, reps=300, seed=3, paired=True)
+    index = np.random.default_rng(3).integers(0, 5, size=(300, 5, 2))
+    values = [np.mean([a[index[r, :, t], t] - b[index[r, :, t], t] for t in range(2)]) for r in range(300)]
+    assert estimate == pytest.approx((a - b).mean())
+    assert (low, high) == pytest.approx(tuple(np.quantile(values, [0.025, 0.975])))
+    # the same as the bootstrap of the differences themselves
+    assert bootstrap_ci(lambda d: float(d.mean()), a - b, reps=300, seed=3) == pytest.approx((estimate, low, high))
+    with pytest.raises(ValueError, match="paired arrays must have one shape"):
+        bootstrap_ci(lambda x, y: 0.0, a, b[:4], paired=True)

@@ -75,18 +75,26 @@ def bootstrap_ci(
     reps: int = 2000,
     confidence: float = 0.95,
     seed: int | None = 0,
+    paired: bool = False,
 ) -> tuple[float, float, float]:
     """Point estimate and percentile stratified-bootstrap interval of ``statistic(*score_arrays)``.
 
     Each array is ``[runs, tasks]`` and resampled independently (two methods' runs are not
-    paired). Returns ``(estimate, low, high)``.
+    paired); ``paired=True``: the arrays share their runs (row ``i`` of every array is seed ``i``),
+    have one shape, and each replicate draws the same rows of all of them. Returns
+    ``(estimate, low, high)``.
     """
     check_number("confidence", confidence, 0, 1, low_open=True, high_open=True)
     check_int("reps", reps)
     arrays = [_as_scores(a) for a in score_arrays]
+    if paired and len({a.shape for a in arrays}) > 1:
+        raise ValueError(f"paired arrays must have one shape [runs, tasks], got {[a.shape for a in arrays]}.")
     rng = np.random.default_rng(seed)
     task_index = [np.arange(a.shape[1])[None, :] for a in arrays]
-    draws = [stratified_bootstrap_indices(*a.shape, reps, rng) for a in arrays]
+    if paired:
+        draws = [stratified_bootstrap_indices(*arrays[0].shape, reps, rng)] * len(arrays)
+    else:
+        draws = [stratified_bootstrap_indices(*a.shape, reps, rng) for a in arrays]
     values = np.array(
         [statistic(*(a[d[r], t] for a, d, t in zip(arrays, draws, task_index))) for r in range(reps)]
     )
@@ -121,3 +129,122 @@ def performance_profile(scores, thresholds) -> np.ndarray:
     scores = _as_scores(scores)
     thresholds = np.asarray(thresholds, dtype=float)
     return (scores[None, :, :] > thresholds[:, None, None]).mean((1, 2))
+
+
+# -- paired comparisons: what a handful of seeds can resolve --------------------------------------
+def _t_quantile(q: float, df: float) -> float:
+    try:
+        from scipy import stats
+    except ImportError as err:  # scipy is in the recipes and dev extras
+        raise ImportError("the t-interval and the detectable difference need scipy: pip install scipy") from err
+    return float(stats.t.ppf(q, df))
+
+
+def paired_t_interval(differences, confidence: float = 0.95) -> tuple[float, float, float]:
+    """Mean of paired differences ``[runs, tasks]`` (or ``[runs]``) and its Student-t interval.
+
+    With one task, the classic paired t-interval: mean ± t_{n-1} · sd / sqrt(n). With several, tasks
+    are strata with the same number of runs: the estimate is the mean over all differences, its
+    standard error ``s_p / sqrt(runs · tasks)`` with ``s_p`` the within-task standard deviation pooled
+    over tasks, and ``tasks · (runs − 1)`` degrees of freedom. Returns ``(estimate, low, high)``;
+    needs at least two runs.
+
+    Examples:
+        >>> est, low, high = paired_t_interval([0.1, 0.3, 0.2, 0.4])
+        >>> round(est, 3), round(low, 3), round(high, 3)
+        (0.25, 0.045, 0.455)
+    """
+    check_number("confidence", confidence, 0, 1, low_open=True, high_open=True)
+    d = _as_scores(differences)
+    runs, tasks = d.shape
+    if runs < 2:
+        raise ValueError(f"a t-interval needs at least 2 runs per task, got {runs}.")
+    sd = pooled_sd(d)
+    half = _t_quantile(0.5 + confidence / 2, tasks * (runs - 1)) * sd / np.sqrt(runs * tasks)
+    estimate = float(d.mean())
+    return estimate, float(estimate - half), float(estimate + half)
+
+
+def pooled_sd(differences) -> float:
+    """The within-task standard deviation of ``differences`` ``[runs, tasks]`` pooled over tasks
+    (``sqrt`` of the mean of the per-task variances, ``ddof=1``); with one task, the sample SD."""
+    d = _as_scores(differences)
+    if d.shape[0] < 2:
+        raise ValueError(f"a standard deviation needs at least 2 runs per task, got {d.shape[0]}.")
+    return float(np.sqrt(d.var(0, ddof=1).mean()))
+
+
+def minimal_detectable_difference(sd: float, runs: int, tasks: int = 1, *, power: float = 0.8,
+                                  alpha: float = 0.05) -> float:
+    """The smallest true mean difference a two-sided paired t-test of level ``alpha`` detects with
+    probability ``power``, given paired differences of standard deviation ``sd``, ``runs`` seeds per task
+    and ``tasks`` tasks (:func:`paired_t_interval`'s test: ``tasks · (runs − 1)`` degrees of freedom).
+
+    Solved exactly on the noncentral t distribution: the power at a true difference δ is
+    P(|T| > t_{1−α/2}) for T noncentral t with noncentrality δ · sqrt(runs · tasks) / sd. For many runs
+    it tends to the normal approximation (z_{1−α/2} + z_{power}) · sd / sqrt(runs · tasks), 2.80 · sd / sqrt(n)
+    at the defaults; with few it is larger (the t-quantile and the estimated SD).
+
+    Examples:
+        >>> round(minimal_detectable_difference(0.1, 5), 3)
+        0.168
+        >>> round(minimal_detectable_difference(0.1, 500), 4)  # near 2.80 * 0.1 / sqrt(500) = 0.0125
+        0.0126
+    """
+    check_number("sd", sd, 0, low_open=True)
+    check_int("runs", runs, low=2)
+    check_int("tasks", tasks)
+    check_number("power", power, 0, 1, low_open=True, high_open=True)
+    check_number("alpha", alpha, 0, 1, low_open=True, high_open=True)
+    from scipy import optimize, stats  # _t_quantile names the missing package
+
+    df, n = tasks * (runs - 1), runs * tasks
+    critical = _t_quantile(1 - alpha / 2, df)
+
+    def shortfall(delta: float) -> float:
+        nc = delta * np.sqrt(n) / sd
+        # the far tail's probability, NaN in scipy once it underflows, is then 0
+        return stats.nct.sf(critical, df, nc) + np.nan_to_num(stats.nct.cdf(-critical, df, nc)) - power
+
+    high = 3 * sd / np.sqrt(n)  # above the normal approximation's 2.8 sd / sqrt(n)
+    while shortfall(high) < 0:
+        high *= 2
+    return float(optimize.brentq(shortfall, 0.0, high, xtol=1e-12 * sd))
+
+
+def paired_win_rate(differences) -> float:
+    """The paired probability of improvement: the share of paired runs whose difference is above 0
+    (ties counting one half), averaged over tasks. ``differences`` ``[runs, tasks]``.
+
+    Unlike :func:`probability_of_improvement` (every run of one method against every run of the
+    other, unpaired), it compares each seed with its own pair.
+
+    Examples:
+        >>> paired_win_rate([0.2, -0.1, 0.0, 0.3])
+        0.625
+    """
+    d = _as_scores(differences)
+    return float(((d > 0) + 0.5 * (d == 0)).mean(0).mean())
+
+
+def exchange_rate(marked, plain_low, plain_high, *, marked_labels: int, low_labels: int, high_labels: int) -> float:
+    """How many plain labels one marked label is worth, read from a quality measure.
+
+    ``marked``, ``plain_low`` and ``plain_high`` are the measure's values ``[runs, tasks]`` with
+    ``marked_labels`` marked labels and ``low_labels`` / ``high_labels`` plain ones. The plain quality
+    is interpolated linearly in log2(labels) between its two budgets (extrapolated beyond them) to
+    the number of plain labels n that reach the marked mean; returns ``n / marked_labels`` (NaN when
+    the plain quality does not rise from ``low_labels`` to ``high_labels``: no rate can be read).
+
+    Examples:
+        >>> exchange_rate([[0.7]], [[0.5]], [[0.6]], marked_labels=50, low_labels=100, high_labels=200)
+        8.0
+    """
+    for name, value in (("marked_labels", marked_labels), ("low_labels", low_labels), ("high_labels", high_labels)):
+        check_int(name, value)
+    if high_labels <= low_labels:
+        raise ValueError(f"high_labels must exceed low_labels, got {high_labels} and {low_labels}.")
+    q, low, high = (float(_as_scores(a).mean()) for a in (marked, plain_low, plain_high))
+    if high <= low:
+        return float("nan")
+    return float(low_labels * (high_labels / low_labels) ** ((q - low) / (high - low)) / marked_labels)
