@@ -1,28 +1,34 @@
 """The RL benchmark: does a marked label save labels in RL?
 
-    python recipes/rl_benchmark.py                       # the grid on this machine, two runs at a time
+    python recipes/rl_benchmark.py --protocol rl_benchmark_spread   # the grid on this machine, two runs at a time
     python recipes/rl_benchmark.py --seeds 1 --tasks walker-walk --conditions pebble contribution -- eval.every=1000
-    python recipes/rl_benchmark.py --collect runs/rl_benchmark   # rows from a sweep's run directories
-    python recipes/rl_benchmark.py --report              # tables and figures from the results CSV
+    python recipes/rl_benchmark.py --protocol rl_benchmark_spread --collect runs/rl_benchmark_spread  # rows from runs
+    python recipes/rl_benchmark.py --protocol rl_benchmark_spread --report   # tables and figures from the CSVs
 
-The grid is ``recipes/sweeps/rl_benchmark.yaml`` (tasks, seeds, the 50k-step quick-preset run)
-and its conditions are ``recipes/rl_condition/*.yaml``: PEBBLE, the ``contribution`` loss with 100
-and with 50 labels, its random-marks control, the same loss with the reward SAC sees standardised,
-and the paper's loss. Each run is
-``python recipes/sac_annopref.py +sweeps=rl_benchmark +rl_condition=C env.name=T seed=S
-resume=auto``, in ``runs/rl_benchmark/T/C/seedS``; a run that was stopped continues from its
-checkpoint. As each run ends, one row is appended to ``--csv``
-(``docs/results/rl_benchmark.csv``): task, condition, labels, seed, ``final_score`` (the mean
-``eval/score``, true return / 1000, of the last ``--last-k`` evaluations), ``auc`` (the mean
-over all evaluations), the steps, the run's wall minutes and its directory; its evaluations (step,
-labels given by then, score) go to ``rl_benchmark_evals.csv`` beside it, so the curves need no run
+Two protocols, each a sweep of ``recipes/sweeps/`` with its own CSVs, so their rows never mix:
+``rl_benchmark`` (the first grid: all 100 labels in rounds of 20 by step 8000; PEBBLE, the ``contribution``
+loss with 100 and 50 labels, its random-marks control, the same loss with the reward SAC sees standardised,
+the paper's loss) and ``rl_benchmark_spread`` (every budget in 10 rounds 5000 steps apart, from step 2000 to
+47000; PEBBLE at 100 and 200 labels, ``contribution`` at 100 and 50, its random-marks control, and true-reward
+SAC as the ceiling). The tasks, seeds and conditions are the sweep's; the conditions are
+``recipes/rl_condition/*.yaml``. Each run is ``python recipes/sac_annopref.py +sweeps=P +rl_condition=C
+env.name=T seed=S resume=auto``, in ``runs/P/T/C/seedS``, with this checkout's library; a run that was stopped
+continues from its checkpoint. The cells go seed-major (every task and condition of seed 0, then seed 1, ...),
+so a grid stopped part-way is balanced. As each run ends, one row is appended to ``--csv``
+(``docs/results/P.csv``): task, condition, labels, seed, ``final_score`` (the mean ``eval/score``, true return /
+1000, of the last ``--last-k`` evaluations), ``auc`` (the mean over all evaluations), the learned reward's
+quality on the agent's own data at the evaluations (``pearson``, ``spearman``, ``accuracy``, each as
+``_final``, the mean of the last ``--last-k``, and ``_mean``, over all; empty for ``sac``), the steps, the run's
+wall minutes and its directory; its evaluations go to ``P_evals.csv`` beside it, so the curves need no run
 directories. Cells already in the CSV are not run again, so an unfinished grid continues where it stopped.
 
-``--report`` writes ``rl_benchmark.md`` beside the CSV: final score and AUC per condition and task
-with 95% bootstrap intervals over seeds (stratified by task when pooled), the differences paired by
-seed with their intervals, P(improvement), label efficiency (the smallest budget of the contribution
-loss whose paired interval against PEBBLE's 100 labels reaches 0), the grid's run time, and
-``rl_benchmark_curves.png`` (``recipes/analyze.py``'s curves of the evaluations CSV).
+``--report`` writes ``P.md`` beside the CSV: final score and AUC per condition and task with 95% bootstrap
+intervals over seeds (stratified by task when pooled), each condition as a share of true-reward SAC, the
+reward-quality measures, every comparison paired by seed with its bootstrap and t intervals, the paired SD,
+the smallest difference the seeds detect with 80% power and the paired win rate, the unpaired P(improvement)
+in its own table, label efficiency (final score) and the label exchange rate (reward quality), the spread
+between seeds on each ruler, the grid's run time, and ``P_curves.png`` (``recipes/analyze.py``'s curves of the
+evaluations CSV).
 """
 
 from __future__ import annotations

@@ -9,6 +9,11 @@ the interval is the percentile interval of the bootstrap distribution.
 rliable 1.2.0 does not work under numpy 2 (its arch dependency fails to import or rejects its
 random_state argument), so this is a small numpy implementation
 of the same estimators, tested against closed forms and a brute-force bootstrap.
+
+For comparisons paired by seed (two methods run on the same seeds), :func:`paired_t_interval`,
+:func:`minimal_detectable_difference` and :func:`paired_win_rate` say what a handful of seeds can
+resolve, and :func:`exchange_rate` reads how many plain labels a marked one is worth; the t-based
+ones use scipy's t and noncentral t distributions.
 """
 
 from __future__ import annotations
