@@ -46,10 +46,9 @@ def recent_transitions(replay_buffer: ReplayBuffer, num: int) -> TensorDictBase:
     if size == 0:
         raise ValueError("the replay buffer is empty: collect transitions before measuring the reward on them.")
     num = min(num, size)
-    capacity = replay_buffer._storage.max_size
+    capacity = replay_buffer.storage.max_size
     end = replay_buffer.write_count % capacity if size == capacity else size
-    index = (torch.arange(end - num, end) % capacity).tolist()
-    return replay_buffer._storage[index]
+    return replay_buffer[torch.arange(end - num, end) % capacity]
 
 
 def _ranks(x: torch.Tensor) -> torch.Tensor:
