@@ -13,18 +13,52 @@ from omegaconf import OmegaConf
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
+from scipy import stats  # noqa: E402
+
 import analyze  # noqa: E402
 import rl_benchmark as rlb  # noqa: E402
 from config_schema import validate_config  # noqa: E402
 from metrics import CSV_FIELDS  # noqa: E402
 from test_config_schema import compose_recipe  # noqa: E402
+from torchrl_annopref.evaluation import exchange_rate, minimal_detectable_difference  # noqa: E402
 
 
 def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
-    tasks, seeds = rlb.sweep_grid()
+    tasks, conditions, seeds = rlb.sweep_grid()
     assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
+    assert conditions == ["pebble", "contribution", "contribution_50labels", "contribution_random",
+                          "contribution_standardized", "paper"]
     assert rlb.CONDITIONS == ["contribution", "contribution_50labels", "contribution_random", "contribution_standardized",
-                              "paper", "pebble"]
+                              "paper", "pebble", "pebble_200labels", "sac"]
+    tasks, conditions, seeds = rlb.sweep_grid("rl_benchmark_spread")  # the same tasks and seeds, its own conditions
+    assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
+    assert conditions == ["pebble", "contribution", "contribution_random", "contribution_50labels", "pebble_200labels",
+                          "sac"]
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        rlb.sweep_grid("rl_benchmark_other")
+
+
+@pytest.mark.parametrize("condition, method, labels, per_round", [
+    ("pebble", "pebble", 100, 10), ("contribution", "annopref", 100, 10), ("contribution_random", "annopref", 100, 10),
+    ("contribution_50labels", "annopref", 50, 5), ("pebble_200labels", "pebble", 200, 20), ("sac", "sac", 100, 10),
+])
+def test_the_spread_protocol_gives_every_budget_ten_rounds_5000_steps_apart(condition, method, labels, per_round, tmp_path):
+    cfg = compose_recipe("+sweeps=rl_benchmark_spread", f"+rl_condition={condition}", "seed=3", "env.name=cheetah-run")
+    assert OmegaConf.to_container(cfg)["run_dir"].startswith("runs/${sweep_name}/")
+    cfg.run_dir = str(tmp_path)
+    validate_config(cfg)
+    for key, value in {"method": method, "feedback.max": labels, "feedback.per_round": per_round, "feedback.every": 5000,
+                       "collector.total_frames": 50000, "env.frame_skip": 4, "env.seed": 1003, "env.eval_seed": 2003,
+                       "sweep_name": "rl_benchmark_spread", "eval.every": 2000, "eval.reward_quality.transitions": 10000,
+                       "network.num_cells": [256, 256], "reward.explanation": "contribution"}.items():
+        assert OmegaConf.select(cfg, key) == value, key
+    start = cfg.collector.init_random_frames + cfg.collector.unsup_frames
+    rounds = [start + i * cfg.feedback.every for i in range(-(-labels // per_round))]
+    assert len(rounds) == 10 and rounds[-1] == 47000 < cfg.collector.total_frames  # every label asked before the end
+    assert all(r % 250 == 0 for r in rounds)  # at episode ends (250 agent steps), so no round waits
+    # the old protocol keeps its schedule
+    old = compose_recipe("+sweeps=rl_benchmark", "+rl_condition=contribution_50labels")
+    assert (old.feedback.every, old.feedback.per_round, old.feedback.max) == (1500, 20, 50)
 
 
 @pytest.mark.parametrize("condition, expected", [
@@ -55,10 +89,14 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
     from test_analyze import sweep_points
 
     jobs, _ = sweep_points("rl_benchmark")
-    tasks, seeds = rlb.sweep_grid()
+    tasks, conditions, seeds = rlb.sweep_grid()
     cells = {tuple(sorted(job)) for job in jobs}
     assert cells == {tuple(sorted([f"env.name={t}", f"+rl_condition={c}", f"seed={s}"]))
-                     for t in tasks for c in rlb.CONDITIONS for s in seeds}
+                     for t in tasks for c in conditions for s in seeds}
+    spread_jobs, _ = sweep_points("rl_benchmark_spread")
+    tasks, conditions, seeds = rlb.sweep_grid("rl_benchmark_spread")
+    assert {tuple(sorted(job)) for job in spread_jobs} == {
+        tuple(sorted([f"env.name={t}", f"+rl_condition={c}", f"seed={s}"])) for t in tasks for c in conditions for s in seeds}
     with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
         try:
             for job in (jobs[0], jobs[-1]):
@@ -95,7 +133,7 @@ def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
     row = rlb.row_of(analyze.load_run(directory), "contribution", last_k=2, minutes=3.25)
     assert row == {"task": "walker-walk", "condition": "contribution", "labels": 100, "seed": 2,
                    "final_score": pytest.approx(0.5), "auc": pytest.approx(0.32), "steps": 500, "minutes": 3.2,
-                   "run_dir": str(directory)}
+                   "run_dir": str(directory), **{field: "" for field in rlb.QUALITY_FIELDS}}  # none logged
     unfinished = write_run(tmp_path / "other", "walker-walk", {}, 0, [0.1], total=1000)
     with pytest.raises(analyze.AnalysisError, match="not finished \\(step 100 of 1000\\)"):
         rlb.row_of(analyze.load_run(unfinished), "contribution", last_k=2)
@@ -104,7 +142,8 @@ def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
 def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run_ends(tmp_path, monkeypatch):
     made = []
 
-    def fake_run_cell(runs, task, condition, seed, extra):
+    def fake_run_cell(runs, protocol, task, condition, seed, extra):
+        assert protocol == "rl_benchmark"
         made.append((task, condition, seed))
         if condition == "paper":
             return 1, 0.5, runs / "logs" / "x.log"  # a failed run: no row
@@ -112,7 +151,7 @@ def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run
         return 0, 1.0, runs / "logs" / "x.log"
 
     monkeypatch.setattr(rlb, "run_cell", fake_run_cell)
-    monkeypatch.setattr(rlb, "sweep_grid", lambda: (["walker-walk", "cheetah-run"], [0, 1]))
+    monkeypatch.setattr(rlb, "sweep_grid", lambda protocol: (["walker-walk", "cheetah-run"], ["pebble"], [0, 1]))
     results = tmp_path / "rl.csv"
     args = ["--csv", str(results), "--runs", str(tmp_path / "runs"), "--workers", "1", "--last-k", "1"]
     rlb.main([*args, "--conditions", "pebble", "paper", "--seeds", "1"])
@@ -176,7 +215,7 @@ def test_a_csv_with_other_columns_is_refused_and_kept(tmp_path):
     evals.write_text("task,condition,seed,step,labels,score\nwalker-walk,pebble,0,100,0,0.1\n")  # an older version's
     directory = write_run(tmp_path / "run", "walker-walk", {}, 0, [0.2], total=100)
     with pytest.raises(ValueError, match="rl_evals.csv: its columns are task,condition,seed,step,labels,score, this "
-                                         "version writes .*learned_return,alpha; move it aside"):
+                                         "version writes .*learned_return,alpha,pearson,spearman,accuracy; move it aside"):
         rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
     assert evals.read_text().endswith("0.1\n") and not (tmp_path / "rl.csv").exists()  # nothing written
 
@@ -189,9 +228,15 @@ def test_a_curve_without_the_extra_columns_reads_as_nan(tmp_path):
                    directory / "config.yaml")
     (directory / "metrics.csv").write_text("step,eval/score\n100,0.3\n")  # no learned return, no alpha logged
     rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
-    assert rlb.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,"
+    assert rlb.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,,,,"
     (curve,) = rlb.read_evals(tmp_path / "rl.csv")
-    assert np.isnan(curve.extras["alpha"]).all() and np.isnan(curve.extras["eval/learned_return"]).all()
+    assert all(np.isnan(values).all() for values in curve.extras.values()) and len(curve.extras) == 5
+    # an evals CSV from before the reward-quality columns (the first protocol's) reads them as NaN
+    old = tmp_path / "old.csv"
+    rlb.evals_path(old).write_text("task,condition,seed,step,labels,score,learned_return,alpha\n"
+                                   "walker-walk,pebble,0,100,0,0.3,30.0,0.01\n")
+    (curve,) = rlb.read_evals(old)
+    assert curve.extras["alpha"].tolist() == [0.01] and np.isnan(curve.extras["reward_quality/pearson"]).all()
 
 
 def test_the_report_scores_the_curves_with_its_own_last_k(tmp_path):
@@ -241,9 +286,9 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
                               total=200, alpha=0.01 * (seed + 1), labels=labels)
         rlb.record_run(results, analyze.load_run(directory), condition, last_k=1, minutes=minutes)
     assert rlb.main(["--csv", str(results), "--report"]) is None
-    assert (tmp_path / rlb.CURVES).stat().st_size > 0
-    text = (tmp_path / "rl_benchmark.md").read_text()
-    assert f"![mean eval score over seeds against agent steps]({rlb.CURVES})" in text
+    assert (tmp_path / "rl_curves.png").stat().st_size > 0
+    text = (tmp_path / "rl.md").read_text()
+    assert "![mean eval score over seeds against agent steps](rl_curves.png)" in text
     assert ("3 runs timed: 0.6 h of run time in all, median 12.0 min a run (10.0-14.0; a resumed run counts its last "
             "process only). At that median the sweep's 60 runs take 6.0 h two at a time") in text
     # every run's evaluations are 0.1, 0.2 (both within the last 5); the two pebble seeds' final scores are equal
@@ -267,20 +312,36 @@ def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(
             rows.append({"task": t, "condition": "contribution", "labels": 100, "seed": s,
                          "final_score": base[t][s] + gain[t] + 0.01 * s, "auc": 0.2})
     text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
-    assert (tmp_path / "rl_benchmark.md").read_text() == text
-    line = next(x for x in text.splitlines() if x.startswith("| contribution − pebble | final_score |"))
-    cells = [c.strip() for c in line.split("|")[1:-1]]
-    # cheetah-run: differences 0.1 + 0.01 s, s = 0..5, mean 0.125; walker-walk: -0.02 + 0.01 s, mean 0.005
-    assert cells[2].startswith("0.125 [") and cells[3].startswith("0.005 [")
-    low, high = (float(x) for x in cells[2].split("[")[1].rstrip("]").split(","))
-    assert 0.1 <= low < 0.125 < high <= 0.15  # within the range of the six differences
-    assert cells[4].startswith("0.065 [")
+    assert (tmp_path / "rl.md").read_text() == text
+
+    def paired_row(ruler: str, scope: str) -> list[str]:
+        line = next(x for x in text.splitlines() if x.startswith(f"| contribution − pebble | {ruler} | {scope} |"))
+        return [c.strip().strip("*") for c in line.split("|")[1:-1]]
+
     a = np.array([[r["final_score"] for r in rows if r["task"] == t and r["condition"] == "contribution"] for t in base]).T
     b = np.array([[r["final_score"] for r in rows if r["task"] == t and r["condition"] == "pebble"] for t in base]).T
-    # walker-walk, seed 2: a difference of exactly 0, a tie, which counts half
-    expected = np.mean([np.mean([[(x > y) + 0.5 * (x == y) for y in b[:, j]] for x in a[:, j]]) for j in range(2)])
-    assert cells[5] == f"{expected:.2f}"
-    assert "| contribution − pebble | auc | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] |" in text
+    # cheetah-run: differences 0.1 + 0.01 s, s = 0..5, mean 0.125; walker-walk: -0.02 + 0.01 s, mean 0.005
+    cells = paired_row("final score", "cheetah-run")
+    assert cells[3:5] == ["6", "+0.125"]
+    low, high = (float(x) for x in cells[5].strip("[]").split(","))
+    assert 0.1 <= low < 0.125 < high <= 0.15  # the bootstrap: within the range of the six differences
+    d = a[:, 0] - b[:, 0]
+    t = stats.ttest_1samp(d, 0).confidence_interval(0.95)
+    assert cells[6] == f"[{t.low:+.3f}, {t.high:+.3f}]" and cells[7] == f"{d.std(ddof=1):.3f}"
+    assert cells[8] == f"{minimal_detectable_difference(d.std(ddof=1), 6):.3f}"
+    assert cells[9] == "1.00"  # every seed ahead of its pair
+    both = paired_row("final score", "both")
+    assert both[4] == "+0.065" and both[7] == f"{np.sqrt(((a - b).var(0, ddof=1)).mean()):.3f}"
+    assert paired_row("final score", "walker-walk")[9] == f"{(3 + 0.5) / 6:.2f}"  # seeds 3-5 ahead, seed 2 ties: one half
+    # the unpaired probability of improvement, in its own table
+    line = next(x for x in text.split("## P(improvement), unpaired")[1].splitlines()
+                if x.startswith("| contribution − pebble | final score |"))
+    per_task = [np.mean([[(x > y) + 0.5 * (x == y) for y in b[:, j]] for x in a[:, j]]) for j in range(2)]
+    assert line == (f"| contribution − pebble | final score | {per_task[0]:.2f} | {per_task[1]:.2f} | "
+                    f"{np.mean(per_task):.2f} |")
+    assert "P(improvement)" not in text.split("## Paired differences (by seed)")[1].split("## P(improvement)")[0].split(
+        "the paired counterpart of P(improvement)")[1]  # the paired table has no unpaired column
+    assert paired_row("AUC", "cheetah-run")[4:8] == ["+0.100", "[+0.100, +0.100]", "[+0.100, +0.100]", "0.000"]
 
 
 def test_with_one_seed_the_report_gives_the_values_and_no_interval(tmp_path):
@@ -290,7 +351,7 @@ def test_with_one_seed_the_report_gives_the_values_and_no_interval(tmp_path):
     text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
     assert "| contribution | 100 | 0.285 (1 seed) | 0.285 (1 seed) |" in text
     assert "| pebble | 100 | 0.179 [0.179, 0.179] |" in text  # two seeds, both 0.179: an interval
-    assert "| contribution − pebble | final_score | 0.106 (1 seed) | 0.106 (1 seed) | 1.00 |" in text
+    assert "| contribution − pebble | final score | walker-walk | 1 | +0.106 | | | | | 1.00 |" in text
 
 
 def test_analyze_names_a_methods_budgets_apart_when_they_differ(tmp_path):
@@ -311,3 +372,74 @@ def test_a_pooled_cell_over_fewer_seeds_than_a_task_has_says_so(tmp_path):
     assert line.endswith("(2 seeds per task) |")
     assert ("| pebble | 100 | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] | 0.100 [0.100, 0.100] (2 seeds per task) |"
             in text)  # the AUC table: the same rule
+
+
+def spread_rows(seeds=4) -> list[dict]:
+    """The spread protocol's six conditions on two tasks: final scores and reward-quality measures with a per-seed
+    wobble, and true-reward SAC without a learned reward (NaN quality)."""
+    level = {"pebble": (0.2, 0.5), "pebble_200labels": (0.25, 0.6), "contribution": (0.3, 0.7),
+             "contribution_50labels": (0.22, 0.55), "contribution_random": (0.24, 0.5), "sac": (0.5, np.nan)}
+    labels = {"pebble": 100, "pebble_200labels": 200, "contribution": 100, "contribution_50labels": 50,
+              "contribution_random": 100, "sac": 0}
+    rows = []
+    for t, shift in (("walker-walk", 0.0), ("cheetah-run", 0.1)):
+        for c, (score, quality) in level.items():
+            for s in range(seeds):
+                wobble = 0.01 * ((s * 7 + len(c)) % 5 - 2)
+                q = {f"{m}_{k}": quality + wobble + shift for m in rlb.QUALITY for k in ("final", "mean")}
+                rows.append({"task": t, "condition": c, "labels": labels[c], "seed": s, "final_score": score + shift + wobble,
+                             "auc": score, **q})
+    return rows
+
+
+def test_the_spread_report_gives_the_ceiling_share_the_reward_quality_and_the_exchange_rate(tmp_path):
+    rows = spread_rows()
+    text = rlb.write_report(rows, tmp_path / "rl_benchmark_spread.csv", last_k=5, protocol="rl_benchmark_spread")
+    assert text.startswith("# RL benchmark (rl_benchmark_spread)")
+
+    def values(condition, task, metric="final_score"):
+        return np.array([r[metric] for r in rows if r["condition"] == condition and r["task"] == task])
+
+    # the share of SAC: the ratio of the means, both tasks the mean of the two shares
+    share = {t: values("contribution", t).mean() / values("sac", t).mean() for t in ("cheetah-run", "walker-walk")}
+    line = next(x for x in text.split("## Share of true-reward SAC")[1].splitlines() if x.startswith("| contribution |"))
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    assert [c.split(" ")[0] for c in cells[1:]] == [f"{share['cheetah-run']:.3f}", f"{share['walker-walk']:.3f}",
+                                                     f"{np.mean(list(share.values())):.3f}"]
+    assert "| sac |" not in text.split("## Share of true-reward SAC")[1].split("##")[0]
+    # the reward's quality per condition; sac has none
+    quality = text.split("### Pearson (final)")[1].split("###")[0]
+    assert f"| contribution | 100 | {values('contribution', 'cheetah-run', 'pearson_final').mean():.3f} [" in quality
+    assert "| sac |" not in quality
+    # paired comparisons on the quality rulers too, never on sac's missing one
+    gap = np.mean([values("contribution", t, "pearson_final") - values("contribution_random", t, "pearson_final")
+                   for t in ("cheetah-run", "walker-walk")])
+    assert f"| contribution − contribution_random | Pearson (final) | both | 4 | **{gap:+.3f}** |" in text
+    # the exchange rate: PEBBLE's quality at 100 and 200 labels, interpolated in log2(labels)
+    rates = text.split("## Label exchange rate on the reward's quality")[1].split("##")[0]
+    for condition, labels in (("contribution", 100), ("contribution_50labels", 50)):
+        line = next(x for x in rates.splitlines() if x.startswith(f"| Pearson (final) | {condition} | {labels} |"))
+        cell = line.split("|")[4].strip()  # cheetah-run
+        expected = exchange_rate(values(condition, "cheetah-run", "pearson_final")[:, None],
+                                 values("pebble", "cheetah-run", "pearson_final")[:, None],
+                                 values("pebble_200labels", "cheetah-run", "pearson_final")[:, None],
+                                 marked_labels=labels, low_labels=100, high_labels=200)
+        assert cell.startswith(f"{expected:.2f} [")
+    # the spread between seeds on each ruler, beside the return's
+    spread = text.split("## Spread between seeds: the return and the reward's quality")[1].split("\n## ")[0]
+    line = next(x for x in spread.splitlines() if x.startswith("| walker-walk | contribution | 4 |"))
+    sd = f"{values('contribution', 'walker-walk').std(ddof=1):.3f}"
+    assert line.split("|")[4].strip() == sd and line.split("|")[5].strip() == sd  # the same wobble on both rulers
+    assert "| walker-walk | sac | 4 |" in spread  # its return's spread, no quality
+    # the old protocol's report of the same rows has no exchange rate without pebble_200labels
+    old = rlb.write_report([r for r in rows if r["condition"] != "pebble_200labels"], tmp_path / "rl.csv", last_k=5)
+    assert "## Label exchange rate" not in old and "## Share of true-reward SAC" in old
+
+
+def test_the_exchange_rate_is_not_read_where_pebbles_quality_does_not_rise(tmp_path):
+    rows = [r if r["condition"] != "pebble_200labels" else {**r, **{f: r[f] - 0.2 for f in rlb.QUALITY_FIELDS}}
+            for r in spread_rows()]
+    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    rates = text.split("## Label exchange rate on the reward's quality")[1].split("##")[0]
+    line = next(x for x in rates.splitlines() if x.startswith("| Pearson (final) | contribution | 100 |"))
+    assert line.split("|")[4].strip().startswith("n/a [interval undefined: no rise in 100% of replicates]")
