@@ -188,7 +188,8 @@ def _loss_label(cfg: dict) -> str:
     method = str(cfg["method"])
     if method != "annopref":
         return method
-    if float(cfg.get("reward.annotation_coef", 0.25)) == 0:
+    coef = cfg.get("reward.annotation_coef")  # the stored config is what ran (recipes/method/*.yaml)
+    if coef is not None and float(coef) == 0:
         return "structural-only" if cfg.get("reward.structural_scope") == "all" else "annopref (a1=0)"
     name = "annopref-contribution" if cfg.get("reward.explanation") == "contribution" else "annopref"
     return name + ("+random-marks" if cfg.get("feedback.oracle") == "random" else "")

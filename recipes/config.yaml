@@ -3,8 +3,9 @@
 defaults:
   - _self_
   - preset: null
+  - method: annopref      # annopref | pebble | sac (sac: the true reward, an upper reference); recipes/method/*.yaml
+                          # sets `method` and what it implies (pebble: no marks, no annotation or structural term)
 
-method: annopref          # annopref | pebble | sac (sac: the true reward, an upper reference)
 seed: 0                   # network, replay and label seed
 threads: null             # torch CPU threads; null: torch's default (1 helps on a shared 2-core CPU)
 device: auto              # auto (CUDA where present, else CPU) | cpu | cuda | cuda:N: networks, replay storage, reward model, env tensors

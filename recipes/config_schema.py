@@ -270,7 +270,12 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
             problems.append(f"collector.total_frames: {collector.total_frames} ends before the first feedback round "
                             f"(init_random_frames + unsup_frames = {first_round}): method={cfg.method} would learn "
                             "no reward")
-    if cfg.method == "annopref" and feedback.teacher != "human" and feedback.oracle == "ig" and not feedback.expert_path:
+    if cfg.method == "pebble" and (cfg.reward.annotation_coef or cfg.reward.structural_coef):
+        problems.append(f"reward.annotation_coef: method=pebble learns from the preferences alone, but "
+                        f"reward.annotation_coef={cfg.reward.annotation_coef} and "
+                        f"reward.structural_coef={cfg.reward.structural_coef}; set both to 0, or use "
+                        "method=annopref for an annotated loss at these coefficients")
+    if feedback.teacher != "human" and feedback.oracle == "ig" and not feedback.expert_path:
         problems.append("feedback.expert_path: feedback.oracle=ig needs an expert checkpoint "
                         "(train one with recipes/train_expert.py)")
     if feedback.expert_path and feedback.oracle in ("auto", "ig") and not os.path.isfile(feedback.expert_path):

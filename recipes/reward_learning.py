@@ -45,20 +45,20 @@ def keep_freed_memory() -> bool:
 
 
 def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int, device=None):
-    """The ensemble (on ``device``, default the CPU), its loss (the PEBBLE loss for ``method=pebble``)
-    and its optimiser; their random streams are children of ``seed``, drawn on the CPU (the same
-    initial ensemble and SmoothGrad noise on every device)."""
+    """The ensemble (on ``device``, default the CPU), its loss (at ``cfg.reward``'s coefficients:
+    ``method=pebble``'s config group sets them to 0, the PEBBLE loss) and its optimiser; their random
+    streams are children of ``seed``, drawn on the CPU (the same initial ensemble and SmoothGrad noise
+    on every device)."""
     rcfg = cfg.reward
     seeds = spawn_seeds(seed, "reward_model", "reward_loss")
     ensemble = RewardModelEnsemble(
         obs_dim, act_dim, num_members=rcfg.num_members, num_cells=rcfg.num_cells, depth=rcfg.depth,
         seed=seeds["reward_model"],
     ).to(device)
-    annotated = cfg.method == "annopref"
     loss = AnnotatedPreferenceLoss(
         ensemble,
-        annotation_coef=rcfg.annotation_coef if annotated else 0.0,
-        structural_coef=rcfg.structural_coef if annotated else 0.0,
+        annotation_coef=rcfg.annotation_coef,
+        structural_coef=rcfg.structural_coef,
         smoothgrad_samples=rcfg.smoothgrad_samples,
         smoothgrad_noise=rcfg.smoothgrad_noise,
         label_smoothing=rcfg.label_smoothing,
@@ -73,7 +73,8 @@ def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int, device=None
 
 
 def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int, device=None):
-    """The simulated explainer of ``method=annopref``: a callable on labelled queries, or None.
+    """The simulated explainer: a callable on labelled queries, or None for ``feedback.oracle=none``
+    (what ``method=pebble``'s config group sets).
 
     ``feedback.oracle``: ``auto`` (``ig`` when ``feedback.expert_path`` is set, else
     ``ground_truth``), or one of :func:`~torchrl_annopref.teachers.make_explanation_oracle`'s
@@ -82,7 +83,7 @@ def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int, device=None):
     """
     fcfg = cfg.feedback
     kind = fcfg.oracle
-    if cfg.method != "annopref" or kind == "none":
+    if kind == "none":
         return None
     if kind == "auto":
         kind = "ig" if fcfg.expert_path else "ground_truth"

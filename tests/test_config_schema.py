@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
+from hydra.errors import MissingConfigException
 from omegaconf import OmegaConf
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -15,6 +16,7 @@ sys.path.insert(0, str(RECIPES))
 
 from config_schema import ConfigError, check_run_dir, validate_config  # noqa: E402
 from conftest import make_queries  # noqa: E402
+from reward_learning import METHODS  # noqa: E402
 from sac_annopref import run  # noqa: E402
 from test_recipe import tiny_cfg  # noqa: E402
 from torchrl_annopref.human import QueryQueue  # noqa: E402
@@ -47,7 +49,6 @@ def test_every_shipped_config_passes_and_gives_the_episode_length(overrides, epi
     ("feedback.teacher=oracel", "feedback.teacher: Input should be 'oracle', 'noisy', 'mistake', 'skip', 'equal', 'myopic' or 'human'"),
     ("feedback.oracle=integrated", "feedback.oracle: Input should be 'auto', 'ground_truth', 'ig', 'random' or 'none'"),
     ("reward.saliency=smoothgard", "reward.saliency: Input should be 'smoothgrad', 'gradient' or 'integrated_gradients'"),
-    ("method=ppo", "method: Input should be 'annopref', 'pebble' or 'sac' (got 'ppo')"),
     ("optim.lr=fast", "optim.lr: Input should be a valid number (got 'fast')"),
     ("optim.batch_size=true", "optim.batch_size: Input should be a valid integer (got True)"),
     ("optim.gamma=1.5", "optim.gamma: Input should be less than or equal to 1 (got 1.5)"),
@@ -85,6 +86,40 @@ def test_every_problem_is_listed_at_once(tmp_path):
     lines = str(error.value).splitlines()
     assert lines[0] == "invalid config (3 problems):"
     assert sorted(line.split(":")[0].strip() for line in lines[1:]) == ["env.frame_skip", "logger.backend", "optim.lr"]
+
+
+def test_the_method_groups_are_the_methods_and_an_unknown_one_is_refused_with_the_choices(tmp_path):
+    assert {p.stem for p in (RECIPES / "method").glob("*.yaml")} == set(METHODS)
+    with pytest.raises(MissingConfigException, match="Could not find 'method/ppo'") as error:
+        tiny_cfg(tmp_path, "method=ppo")
+    assert all(method in str(error.value) for method in METHODS)  # hydra lists the group's options
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    # (method, reward.annotation_coef, reward.structural_coef, reward.explanation, feedback.oracle)
+    ((), ("annopref", 0.25, 0.1, "saliency", "auto")),
+    (("method=pebble",), ("pebble", 0.0, 0.0, "saliency", "none")),
+    (("method=sac",), ("sac", 0.0, 0.0, "saliency", "none")),
+    (("method=annopref", "reward.annotation_coef=0.5"), ("annopref", 0.5, 0.1, "saliency", "auto")),  # the user wins
+    (("reward.structural_coef=0.3", "method=pebble", "feedback.oracle=random"), ("pebble", 0.0, 0.3, "saliency", "random")),
+    (("preset=quick",), ("annopref", 0.25, 0.0, "contribution", "auto")),
+    (("preset=quick", "method=pebble"), ("pebble", 0.0, 0.0, "contribution", "none")),
+    (("+sweeps=smoke", "method=annopref"), ("annopref", 0.25, 0.1, "saliency", "auto")),
+    (("+sweeps=smoke", "method=pebble"), ("pebble", 0.0, 0.0, "saliency", "none")),
+    (("+sweeps=paper_grid", "method=pebble"), ("pebble", 0.0, 0.0, "saliency", "none")),
+    (("+sweeps=rl_benchmark", "+rl_condition=pebble"), ("pebble", 0.0, 0.0, "contribution", "none")),
+    (("+sweeps=rl_benchmark", "+rl_condition=paper"), ("annopref", 0.25, 0.1, "saliency", "auto")),
+    (("+sweeps=rl_benchmark", "+rl_condition=contribution_random"), ("annopref", 0.25, 0.0, "contribution", "random")),
+])
+def test_the_method_group_sets_what_the_method_implies_in_the_config(overrides, expected):
+    cfg = compose_recipe(*overrides)
+    r = cfg.reward
+    assert (cfg.method, r.annotation_coef, r.structural_coef, r.explanation, cfg.feedback.oracle) == expected
+
+
+def test_a_pebble_run_with_an_annotated_coefficient_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="reward.annotation_coef: method=pebble learns from the preferences alone"):
+        validate_config(tiny_cfg(tmp_path, "method=pebble", "reward.annotation_coef=0.25"))
 
 
 def test_the_choices_a_method_does_not_use_are_not_checked_against_it(tmp_path):

@@ -17,6 +17,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
+import analyze  # noqa: E402
 from checkpoint import StopRun, load_replay_buffer, make_replay_buffer  # noqa: E402
 from envs import env_dims, make_env, max_episode_steps, random_policy_return  # noqa: E402
 from reward_learning import make_reward_learning  # noqa: E402
@@ -116,6 +117,11 @@ def test_tiny_run(tmp_path, method):
                                                             seed=spawn_seeds(cfg.seed, "random_policy")["random_policy"])
     header, *rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert "eval/return" in header and len(rows) >= 3
+    # The stored config is what ran: method=pebble's group zeroed the coefficients and the oracle.
+    stored = analyze.read_config(tmp_path / "config.yaml")
+    ran = (stored["method"], stored["reward.annotation_coef"], stored["reward.structural_coef"], stored["feedback.oracle"])
+    assert ran == ((method, 0.25, 0.1, "auto") if method == "annopref" else (method, 0.0, 0.0, "none"))
+    assert analyze.method_label(stored) == method
     if method == "sac":
         assert "labels" not in summary
         return

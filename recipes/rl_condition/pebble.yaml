@@ -1,3 +1,4 @@
 # @package _global_
 # The RL benchmark's baseline: PEBBLE, preferences only.
-method: pebble
+defaults:
+  - override /method: pebble

@@ -6,15 +6,11 @@
 # Far too short to say anything about the methods: it exercises the sweep and recipes/analyze.py.
 defaults:
   - paper_grid              # the run_dir layout and the per-seed env seeds
-  - override /preset: quick
+  - override /preset: quick_saliency  # the quick preset with the paper grid's saliency loss
   - _self_
 
 sweep_name: smoke
 
-reward:                    # the saliency loss of the paper grid (at the quick preset's standardised logits
-                           # and K = 4), not the preset's contribution variant
-  explanation: saliency
-  structural_coef: 0.1
 collector:
   total_frames: 1500
   init_random_frames: 250
