@@ -150,7 +150,7 @@ def evaluate(env: EnvBase, actor, num_episodes: int, max_steps: int, ensemble=No
             rollout = env.rollout(max_steps, actor, break_when_any_done=True)
             returns.append(rollout["next", "reward"].sum().item())
             if ensemble is not None:
-                learned.append(ensemble.member_rewards(rollout["observation"], rollout["action"]).mean(0).sum().item())
+                learned.append(ensemble.mean_reward(rollout["observation"], rollout["action"]).sum().item())
     out = {"eval/return": sum(returns) / len(returns)}
     if learned:
         out["eval/learned_return"] = sum(learned) / len(learned)

@@ -249,7 +249,7 @@ def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float,
     the learned reward's scale: its standard deviation over the held-out steps)."""
     pairs, steps = task.test_pairs, task.test_steps
     with torch.no_grad():
-        r = ensemble.member_rewards(steps["observation"], steps["action"]).mean(0)  # [S]
+        r = ensemble.mean_reward(steps["observation"], steps["action"])  # [S]
     true_steps = steps["next", "reward"].reshape(-1)
     index = torch.stack([pairs["segment_0", "step_index"], pairs["segment_1", "step_index"]], 1)  # [P, 2, T]
     learned, true = r[index].sum(-1), true_steps[index].sum(-1)  # [P, 2]

@@ -52,6 +52,23 @@ def test_analytic_input_gradient_equals_autograd(activation, output_activation, 
         torch.testing.assert_close(reward[m], member(x).squeeze(-1))
 
 
+@pytest.mark.parametrize("rows", [5, 1200])  # the stacked small-batch path and the vmap path
+def test_mean_reward_is_the_members_mean_with_their_population_std_and_gradients(rows):
+    ens = RewardModelEnsemble(4, 2, num_members=4, num_cells=8, seed=1)
+    obs, act = torch.randn(rows, 4), torch.randn(rows, 2)
+    members = torch.stack([ens.member_module(i)(torch.cat([obs, act], -1)).squeeze(-1) for i in range(4)])  # [E, N]
+    mean, std = ens.mean_reward(obs, act, with_std=True)
+    assert mean.shape == std.shape == (rows,)
+    torch.testing.assert_close(mean, members.sum(0) / 4)
+    torch.testing.assert_close(std, ((members - members.sum(0) / 4) ** 2).sum(0).div(4).sqrt())
+    assert torch.equal(ens.mean_reward(obs, act), mean)
+    # Gradients flow: each member's parameters get 1/E of that member's own gradient.
+    (g_mean,) = torch.autograd.grad(ens.mean_reward(obs, act).sum(), ens.weights[0])
+    (g_members,) = torch.autograd.grad(ens.member_rewards(obs, act).sum(), ens.weights[0])
+    assert g_mean.abs().sum() > 0
+    torch.testing.assert_close(g_mean, g_members / 4)
+
+
 def test_seeded_construction_is_reproducible_and_members_differ():
     a, b, c = RewardModelEnsemble(3, 1, seed=7), RewardModelEnsemble(3, 1, seed=7), RewardModelEnsemble(3, 1, seed=8)
     for wa, wb, wc in zip(a.weights, b.weights, c.weights):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Literal, overload
 
 import cloudpickle
 import torch
@@ -348,6 +349,37 @@ class RewardModelEnsemble(TensorDictModuleBase):
     def member_rewards(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Member rewards r_m(s, a) ``[E, *B]`` (no trailing singleton)."""
         return self.rewards_from_input(self.concat_inputs(observation, action))
+
+    @overload
+    def mean_reward(self, observation: torch.Tensor, action: torch.Tensor, *,
+                    with_std: Literal[False] = False) -> torch.Tensor: ...
+
+    @overload
+    def mean_reward(self, observation: torch.Tensor, action: torch.Tensor, *,
+                    with_std: Literal[True]) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+    def mean_reward(self, observation: torch.Tensor, action: torch.Tensor, *,
+                    with_std: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """The learned reward r̂(s, a) = (1/E) Σ_m r_m(s, a), ``[*B]``, on the ensemble's device.
+
+        What SAC sees (:class:`~torchrl_annopref.RewardModelTransform`) and what a learned
+        return sums. With ``with_std``, also the members' spread, their population standard
+        deviation ``[*B]`` (``correction=0``). Gradients flow; wrap in ``torch.no_grad()`` to
+        read it only.
+
+        Examples:
+            >>> ens = RewardModelEnsemble(4, 2, num_cells=16, seed=0)
+            >>> obs, act = torch.randn(5, 4), torch.randn(5, 2)
+            >>> mean, std = ens.mean_reward(obs, act, with_std=True)
+            >>> mean.shape, std.shape
+            (torch.Size([5]), torch.Size([5]))
+            >>> torch.equal(ens.mean_reward(obs, act), ens.member_rewards(obs, act).mean(0))
+            True
+        """
+        rewards = self.member_rewards(observation, action)  # [E, *B]
+        if with_std:
+            return rewards.mean(0), rewards.std(0, correction=0)
+        return rewards.mean(0)
 
     def reward_and_input_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rewards ``[E, *B]`` and their input gradients ∇_x r_m(x) ``[E, *B, D]``.

@@ -99,7 +99,7 @@ class RewardModelTransform(Transform):
         ['done', 'env_reward', 'observation', 'reward', 'reward_std', 'terminated', 'truncated']
         >>> rollout["next", "reward"].shape, rollout["next", "env_reward"].shape
         (torch.Size([5, 1]), torch.Size([5, 1]))
-        >>> learned = ensemble.member_rewards(rollout["observation"], rollout["action"]).mean(0)
+        >>> learned = ensemble.mean_reward(rollout["observation"], rollout["action"])
         >>> torch.allclose(rollout["next", "reward"], learned.unsqueeze(-1))
         True
     """
@@ -182,9 +182,8 @@ class RewardModelTransform(Transform):
     def learned_reward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Ensemble mean and std of the reward, each ``[*B, 1]``, on ``observation``'s device
         (computed on the ensemble's), not standardised."""
-        rewards = self.reward_model.member_rewards(observation, action)  # [E, *B], on the ensemble's device
-        mean, std = rewards.mean(0).unsqueeze(-1), rewards.std(0, correction=0).unsqueeze(-1)
-        return to_device(mean, observation.device), to_device(std, observation.device)
+        mean, std = self.reward_model.mean_reward(observation, action, with_std=True)  # [*B], on the ensemble's device
+        return to_device(mean.unsqueeze(-1), observation.device), to_device(std.unsqueeze(-1), observation.device)
 
     def _move_true_reward(self, next_step: TensorDictBase) -> None:
         true_reward = next_step.get(self._reward_key, None)
