@@ -23,7 +23,12 @@ from envs import BATCHED_ENVS, max_episode_steps
 from reward_learning import METHODS, ORACLES
 from torchrl_annopref.device import checked_device
 from torchrl_annopref.human.queue import DB_FILE, HUMAN_DIR, QueryQueue
-from torchrl_annopref.objectives.annotated_preference import EXPLANATION_MODES, LOGIT_MODES, STRUCTURAL_SCOPES
+from torchrl_annopref.objectives.annotated_preference import (
+    EXPLANATION_MODES,
+    LABEL_SMOOTHING_RANGE,
+    LOGIT_MODES,
+    STRUCTURAL_SCOPES,
+)
 from torchrl_annopref.queries.selection import SELECTION_METHODS
 from torchrl_annopref.saliency import SALIENCY_METHODS
 from torchrl_annopref.teachers import PRESETS
@@ -108,7 +113,7 @@ class RewardConfig(_Section):
     structural_coef: NonNegativeFloat
     smoothgrad_samples: PositiveInt
     smoothgrad_noise: NonNegativeFloat
-    label_smoothing: Annotated[float, Field(ge=0, lt=0.5)]
+    label_smoothing: Annotated[float, Field(ge=LABEL_SMOOTHING_RANGE[0], le=LABEL_SMOOTHING_RANGE[1])]
     saliency: Literal[SALIENCY_METHODS]
     logits: Literal[LOGIT_MODES]
     explanation: Literal[EXPLANATION_MODES]

@@ -38,9 +38,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from envs import max_episode_steps
 from reward_dataset import load_trajectories
+from reward_learning import build_oracle
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     PreferenceBuffer,
@@ -51,7 +54,7 @@ from torchrl_annopref import (
     train_reward_model,
 )
 from torchrl_annopref.evaluation import bootstrap_ci
-from torchrl_annopref.teachers import PRESETS, MarkRestrictions, load_expert_critic, make_explanation_oracle
+from torchrl_annopref.teachers import PRESETS, MarkRestrictions
 
 DATA = Path(__file__).resolve().parent / "data" / "reward_benchmark"
 SEGMENT_LENGTH = 50
@@ -234,16 +237,6 @@ MARKS = {
 }
 
 
-def make_oracle(marks: str, task: TaskData, seed: int, obs_dim: int, act_dim: int):
-    """The explainer that writes the marks of a condition, or None for ``marks="none"``."""
-    kind, restrictions = MARKS[marks]
-    critic = None
-    if kind == "ig":
-        critic = load_expert_critic(DATA / f"{task.env['name']}_expert.pt", observation_dim=obs_dim,
-                                    action_dim=act_dim, env_name=task.env["name"])
-    return make_explanation_oracle(kind, restrictions, seed=seed, random_marks_seed=seed + 1, critic=critic)
-
-
 def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float, float]:
     """(held-out preference accuracy, per-step Pearson correlation of learned and true reward,
     the learned reward's scale: its standard deviation over the held-out steps)."""
@@ -273,9 +266,12 @@ def run_job(job: Job, grid: Grid, task: TaskData, labeller=None) -> list[dict]:
     queries = TrajectoryBuffer(1000, SEGMENT_LENGTH, seed=job.seed)
     queries.extend(task.train)
     teacher = ScriptedTeacher.from_preset(job.teacher, seed=job.seed)
-    episode_steps = math.ceil(1000 / task.env["frame_skip"])
-    teacher.update_thresholds(task.mean_episode_return, SEGMENT_LENGTH, episode_steps)
-    oracle = make_oracle(condition.marks, task, job.seed, obs_dim, act_dim)
+    env_cfg = OmegaConf.create({"backend": "dm_control", **task.env})  # the benchmark's tasks are DMC's
+    teacher.update_thresholds(task.mean_episode_return, SEGMENT_LENGTH, max_episode_steps(env_cfg))
+    kind, restrictions = MARKS[condition.marks]
+    oracle = build_oracle(kind, restrictions, seed=job.seed, random_marks_seed=job.seed + 1,
+                          expert_path=DATA / f"{task.env['name']}_expert.pt", obs_dim=obs_dim, act_dim=act_dim,
+                          env_name=task.env["name"])
     buffer = PreferenceBuffer(max(job.budgets))
     ensemble = RewardModelEnsemble(obs_dim, act_dim, num_members=grid.members, num_cells=grid.hidden,
                                    depth=grid.depth, seed=job.seed)

@@ -83,8 +83,6 @@ def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int, device=None):
     """
     fcfg = cfg.feedback
     kind = fcfg.oracle
-    if kind == "none":
-        return None
     if kind == "auto":
         kind = "ig" if fcfg.expert_path else "ground_truth"
     restrictions = MarkRestrictions(
@@ -92,14 +90,24 @@ def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int, device=None):
         miss_prob=fcfg.marks.miss_prob, stray_prob=fcfg.marks.stray_prob,
     )
     seeds = spawn_seeds(seed, "oracle", "random_marks")
+    return build_oracle(kind, restrictions, seed=seeds["oracle"], random_marks_seed=seeds["random_marks"],
+                        expert_path=fcfg.expert_path, obs_dim=obs_dim, act_dim=act_dim, env_name=cfg.env.name,
+                        device=device)
+
+
+def build_oracle(kind: str, restrictions: MarkRestrictions, *, seed: int, random_marks_seed: int, expert_path,
+                 obs_dim: int, act_dim: int, env_name: str, device=None):
+    """The explainer of ``kind`` (one of :data:`~torchrl_annopref.teachers.ORACLES`), or None for ``"none"``:
+    :func:`~torchrl_annopref.teachers.make_explanation_oracle` with, for ``"ig"``, the expert critic
+    loaded from ``expert_path`` (checked against the dims and ``env_name``) onto ``device``. The one
+    oracle factory of the recipe (:func:`make_oracle`) and the reward benchmark."""
     critic = None
     if kind == "ig":
-        if not fcfg.expert_path:
+        if not expert_path:
             raise ValueError("feedback.oracle=ig needs feedback.expert_path (train one with recipes/train_expert.py).")
-        critic = load_expert_critic(fcfg.expert_path, observation_dim=obs_dim, action_dim=act_dim,
-                                    env_name=cfg.env.name).to(device)
-    return make_explanation_oracle(kind, restrictions, seed=seeds["oracle"], random_marks_seed=seeds["random_marks"],
-                                   critic=critic)
+        critic = load_expert_critic(expert_path, observation_dim=obs_dim, action_dim=act_dim,
+                                    env_name=env_name).to(device)
+    return make_explanation_oracle(kind, restrictions, seed=seed, random_marks_seed=random_marks_seed, critic=critic)
 
 
 def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer, seed: int, reward_model=None):

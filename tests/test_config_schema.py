@@ -19,6 +19,7 @@ from conftest import make_queries  # noqa: E402
 from reward_learning import METHODS  # noqa: E402
 from sac_annopref import run  # noqa: E402
 from test_recipe import tiny_cfg  # noqa: E402
+from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble  # noqa: E402
 from torchrl_annopref.human import QueryQueue  # noqa: E402
 
 
@@ -53,7 +54,7 @@ def test_every_shipped_config_passes_and_gives_the_episode_length(overrides, epi
     ("optim.batch_size=true", "optim.batch_size: Input should be a valid integer (got True)"),
     ("optim.gamma=1.5", "optim.gamma: Input should be less than or equal to 1 (got 1.5)"),
     ("reward.betas=[0.9]", "reward.betas: List should have at least 2 items"),
-    ("reward.label_smoothing=0.5", "reward.label_smoothing: Input should be less than 0.5 (got 0.5)"),
+    ("reward.label_smoothing=1.5", "reward.label_smoothing: Input should be less than or equal to 1 (got 1.5)"),
     ("feedback.marks.miss_prob=-0.1", "feedback.marks.miss_prob: Input should be greater than or equal to 0 (got -0.1)"),
     ("feedback.human.timeout=0", "feedback.human.timeout: Input should be greater than 0 (got 0)"),
     ("resume=yes", "resume: Input should be False, True or 'auto' (got 'yes')"),
@@ -115,6 +116,13 @@ def test_the_method_group_sets_what_the_method_implies_in_the_config(overrides, 
     cfg = compose_recipe(*overrides)
     r = cfg.reward
     assert (cfg.method, r.annotation_coef, r.structural_coef, r.explanation, cfg.feedback.oracle) == expected
+
+
+@pytest.mark.parametrize("epsilon", [0.0, 0.5, 1.0])
+def test_the_config_allows_the_label_smoothing_the_loss_allows(tmp_path, epsilon):
+    cfg = tiny_cfg(tmp_path, f"reward.label_smoothing={epsilon}")
+    validate_config(cfg)
+    assert AnnotatedPreferenceLoss(RewardModelEnsemble(2, 1, num_cells=4), label_smoothing=epsilon).label_smoothing == epsilon
 
 
 def test_a_pebble_run_with_an_annotated_coefficient_is_refused(tmp_path):

@@ -25,13 +25,18 @@ def make_reward_optimizer(
     return torch.optim.AdamW(loss_module.parameters(), lr=lr, betas=betas, weight_decay=weight_decay)
 
 
+#: ``train_reward_model``'s and ``PreferenceFeedback``'s default cap on epochs per round, the recipe's
+#: ``reward.max_epochs`` (B-Pref's training-accuracy rule stops a round earlier where it is met).
+MAX_EPOCHS = 50
+
+
 def train_reward_model(
     loss_module: AnnotatedPreferenceLoss,
     buffer: PreferenceBuffer,
     optimizer: torch.optim.Optimizer | None = None,
     *,
     batch_size: int = 32,
-    max_epochs: int = 200,
+    max_epochs: int = MAX_EPOCHS,
     target_accuracy: float | None = 0.97,
     max_updates: int | None = None,
     generator: torch.Generator | None = None,

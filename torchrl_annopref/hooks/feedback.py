@@ -17,7 +17,7 @@ from torchrl_annopref.objectives import AnnotatedPreferenceLoss
 from torchrl_annopref.queries import SELECTION_METHODS, sample_queries
 from torchrl_annopref.reward import RewardModelEnsemble, RewardModelTransform
 from torchrl_annopref.teachers import ScriptedTeacher
-from torchrl_annopref.training import make_reward_optimizer, train_reward_model
+from torchrl_annopref.training import MAX_EPOCHS, make_reward_optimizer, train_reward_model
 
 __all__ = ["PreferenceFeedback"]
 
@@ -159,7 +159,7 @@ class PreferenceFeedback(TrainerHookBase):
         large_batch: int = 10,
         max_episode_steps: int | None = None,
         batch_size: int = 32,
-        max_epochs: int = 50,
+        max_epochs: int = MAX_EPOCHS,
         target_accuracy: float = 0.97,
         generator: torch.Generator | None = None,
         seed: int | None = None,

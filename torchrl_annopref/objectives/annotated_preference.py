@@ -31,6 +31,9 @@ LOGIT_MODES = ("raw", "standardized")
 STRUCTURAL_SCOPES = ("annotated", "all")
 #: ``AnnotatedPreferenceLoss(explanation=...)``: what the marks are read against.
 EXPLANATION_MODES = ("saliency", "contribution")
+#: ``AnnotatedPreferenceLoss(label_smoothing=...)``: ε's interval, both ends included (ε = 1 smooths every
+#: mark's target to 1/2, so the marks then carry nothing); the recipe's config check uses it too.
+LABEL_SMOOTHING_RANGE = (0, 1)
 _DEFAULT_KEYS = PreferenceKeys()
 
 
@@ -209,7 +212,7 @@ class AnnotatedPreferenceLoss(LossModule):
             raise ValueError(f"structural_scope={structural_scope!r} is not one of {STRUCTURAL_SCOPES}.")
         for name, value in (("annotation_coef", annotation_coef), ("structural_coef", structural_coef)):
             check_number(name, value, 0)
-        check_number("label_smoothing", label_smoothing, 0, 1)
+        check_number("label_smoothing", label_smoothing, *LABEL_SMOOTHING_RANGE)
         self.reward_model = reward_model
         self.annotation_coef = float(annotation_coef)
         self.structural_coef = float(structural_coef)
