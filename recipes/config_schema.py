@@ -23,7 +23,12 @@ from envs import BATCHED_ENVS, max_episode_steps
 from reward_learning import METHODS, ORACLES
 from torchrl_annopref.device import checked_device
 from torchrl_annopref.human.queue import DB_FILE, HUMAN_DIR, QueryQueue
-from torchrl_annopref.objectives.annotated_preference import EXPLANATION_MODES, LOGIT_MODES, STRUCTURAL_SCOPES
+from torchrl_annopref.objectives.annotated_preference import (
+    EXPLANATION_MODES,
+    LABEL_SMOOTHING_RANGE,
+    LOGIT_MODES,
+    STRUCTURAL_SCOPES,
+)
 from torchrl_annopref.queries.selection import SELECTION_METHODS
 from torchrl_annopref.saliency import SALIENCY_METHODS
 from torchrl_annopref.teachers import PRESETS
@@ -112,7 +117,7 @@ class RewardConfig(_Section):
     structural_coef: NonNegativeFloat
     smoothgrad_samples: PositiveInt
     smoothgrad_noise: NonNegativeFloat
-    label_smoothing: Annotated[float, Field(ge=0, lt=0.5)]
+    label_smoothing: Annotated[float, Field(ge=LABEL_SMOOTHING_RANGE[0], le=LABEL_SMOOTHING_RANGE[1])]
     saliency: Literal[SALIENCY_METHODS]
     logits: Literal[LOGIT_MODES]
     explanation: Literal[EXPLANATION_MODES]
@@ -280,7 +285,12 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
             problems.append(f"collector.total_frames: {collector.total_frames} ends before the first feedback round "
                             f"(init_random_frames + unsup_frames = {first_round}): method={cfg.method} would learn "
                             "no reward")
-    if cfg.method == "annopref" and feedback.teacher != "human" and feedback.oracle == "ig" and not feedback.expert_path:
+    if cfg.method == "pebble" and (cfg.reward.annotation_coef or cfg.reward.structural_coef):
+        problems.append(f"reward.annotation_coef: method=pebble learns from the preferences alone, but "
+                        f"reward.annotation_coef={cfg.reward.annotation_coef} and "
+                        f"reward.structural_coef={cfg.reward.structural_coef}; set both to 0, or use "
+                        "method=annopref for an annotated loss at these coefficients")
+    if feedback.teacher != "human" and feedback.oracle == "ig" and not feedback.expert_path:
         problems.append("feedback.expert_path: feedback.oracle=ig needs an expert checkpoint "
                         "(train one with recipes/train_expert.py)")
     if feedback.expert_path and feedback.oracle in ("auto", "ig") and not os.path.isfile(feedback.expert_path):
