@@ -1,3 +1,4 @@
 # @package _global_
 # The true-reward ceiling: SAC on the environment's reward, no labels, at the same budget, sizes and seeds.
-method: sac
+defaults:
+  - override /method: sac
