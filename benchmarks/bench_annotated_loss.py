@@ -169,19 +169,59 @@ def count_flops(fn) -> tuple[float, dict]:
 
 # -- profile -----------------------------------------------------------------------
 _MATMUL = {
-    "aten::bmm", "aten::mm", "aten::addmm", "aten::baddbmm", "aten::addbmm", "aten::matmul", "aten::linear",
+    "aten::bmm",
+    "aten::mm",
+    "aten::addmm",
+    "aten::baddbmm",
+    "aten::addbmm",
+    "aten::matmul",
+    "aten::linear",
     "aten::dot",
 }
 _MEMORY = {
-    "aten::copy_", "aten::clone", "aten::contiguous", "aten::fill_", "aten::zero_", "aten::zeros", "aten::zeros_like",
-    "aten::constant_pad_nd", "aten::cat", "aten::stack", "aten::index", "aten::index_select", "aten::empty",
-    "aten::empty_like", "aten::empty_strided", "aten::new_zeros", "aten::_to_copy", "aten::expand", "aten::reshape",
-    "aten::view", "aten::as_strided", "aten::narrow", "aten::slice", "aten::select", "aten::transpose", "aten::permute",
-    "aten::squeeze", "aten::unsqueeze", "aten::t", "aten::detach", "aten::_unsafe_view", "aten::unbind",
+    "aten::copy_",
+    "aten::clone",
+    "aten::contiguous",
+    "aten::fill_",
+    "aten::zero_",
+    "aten::zeros",
+    "aten::zeros_like",
+    "aten::constant_pad_nd",
+    "aten::cat",
+    "aten::stack",
+    "aten::index",
+    "aten::index_select",
+    "aten::empty",
+    "aten::empty_like",
+    "aten::empty_strided",
+    "aten::new_zeros",
+    "aten::_to_copy",
+    "aten::expand",
+    "aten::reshape",
+    "aten::view",
+    "aten::as_strided",
+    "aten::narrow",
+    "aten::slice",
+    "aten::select",
+    "aten::transpose",
+    "aten::permute",
+    "aten::squeeze",
+    "aten::unsqueeze",
+    "aten::t",
+    "aten::detach",
+    "aten::_unsafe_view",
+    "aten::unbind",
     "aten::ones_like",
 }
 _REDUCTION = {
-    "aten::sum", "aten::mean", "aten::std", "aten::var", "aten::std_mean", "aten::var_mean", "aten::max", "aten::any",
+    "aten::sum",
+    "aten::mean",
+    "aten::std",
+    "aten::var",
+    "aten::std_mean",
+    "aten::var_mean",
+    "aten::max",
+    "aten::any",
 }
 
 
@@ -235,6 +275,7 @@ def make_steps(ens, members, batch, K, gen, chunks):
             # as the whole batch (every term is a mean over pairs), other noise draws.
             for part in batch.chunk(n_chunks):
                 (ours_total(loss_module, part) * (part.shape[0] / batch.shape[0])).backward()
+
         return step
 
     def naive_step(saliency, samples):
@@ -242,6 +283,7 @@ def make_steps(ens, members, batch, K, gen, chunks):
             for m in members:
                 m.zero_grad(set_to_none=True)
             naive_total(members, batch, saliency=saliency, samples=samples, generator=gen).backward()
+
         return step
 
     steps = {name: ours_step(loss) for name, loss in losses.items()}
@@ -303,8 +345,14 @@ def child_measure(n_pairs: int, K: int, seed: int, timed: int = 2) -> None:
         step()
         wall = time.perf_counter() - t0
         r1 = resource.getrusage(resource.RUSAGE_SELF)
-        rows.append({"wall": wall, "user": r1.ru_utime - r0.ru_utime, "sys": r1.ru_stime - r0.ru_stime,
-                     "faults": r1.ru_minflt - r0.ru_minflt})
+        rows.append(
+            {
+                "wall": wall,
+                "user": r1.ru_utime - r0.ru_utime,
+                "sys": r1.ru_stime - r0.ru_stime,
+                "faults": r1.ru_minflt - r0.ru_minflt,
+            }
+        )
     a, b = torch.randn(4096, 4096), torch.randn(4096, 4096)
     torch.mm(a, b)
     t0 = time.perf_counter()
@@ -327,8 +375,17 @@ def allocator_compare(n_procs: int, n_pairs: int, K: int, seed: int, threads: in
             env = {k: v for k, v in os.environ.items() if k not in TUNED_MALLOC_ENV}
             if label == "tuned":
                 env.update(TUNED_MALLOC_ENV)
-            cmd = [sys.executable, os.path.abspath(__file__), "--child", "--pairs", str(n_pairs),
-                   "--samples", str(K), "--seed", str(seed)]
+            cmd = [
+                sys.executable,
+                os.path.abspath(__file__),
+                "--child",
+                "--pairs",
+                str(n_pairs),
+                "--samples",
+                str(K),
+                "--seed",
+                str(seed),
+            ]
             if threads is not None:
                 cmd += ["--threads", str(threads)]
             done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
@@ -338,10 +395,12 @@ def allocator_compare(n_procs: int, n_pairs: int, K: int, seed: int, threads: in
         batches = [b for r in runs for b in r["batches"]]
         wall = statistics.median(b["wall"] for b in batches)
         share = statistics.median((flops / b["wall"]) / (mm_flops / r["matmul"]) for r in runs for b in r["batches"])
-        print(f"  {label:<8} wall median {wall:6.2f} s; user {statistics.median(b['user'] for b in batches):.2f} s, "
-              f"sys {statistics.median(b['sys'] for b in batches):.2f} s, minor faults "
-              f"{statistics.median(b['faults'] for b in batches):,.0f} per batch; {flops / wall / 1e9:.1f} GFLOP/s "
-              f"= {100 * share:.0f}% of the matmul rate; peak RSS {max(r['maxrss_mb'] for r in runs):,.0f} MB")
+        print(
+            f"  {label:<8} wall median {wall:6.2f} s; user {statistics.median(b['user'] for b in batches):.2f} s, "
+            f"sys {statistics.median(b['sys'] for b in batches):.2f} s, minor faults "
+            f"{statistics.median(b['faults'] for b in batches):,.0f} per batch; {flops / wall / 1e9:.1f} GFLOP/s "
+            f"= {100 * share:.0f}% of the matmul rate; peak RSS {max(r['maxrss_mb'] for r in runs):,.0f} MB"
+        )
     per_pair = [
         statistics.median(b["wall"] for b in d["batches"]) / statistics.median(b["wall"] for b in t["batches"])
         for d, t in zip(results["default"], results["tuned"])
@@ -360,8 +419,13 @@ def main():
     parser.add_argument("--pad-variant", action="store_true", help="also time ours with the width padding off")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile of our loss (slow to compile)")
     parser.add_argument("--no-profile", action="store_true")
-    parser.add_argument("--allocator-compare", type=int, default=0, metavar="P",
-                        help="only compare glibc malloc settings, P child processes per setting")
+    parser.add_argument(
+        "--allocator-compare",
+        type=int,
+        default=0,
+        metavar="P",
+        help="only compare glibc malloc settings, P child processes per setting",
+    )
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -375,8 +439,10 @@ def main():
     K = args.samples
     chunks = min(args.chunks, n_pairs)
     print(machine_line())
-    print(f"mode: {'quick' if args.quick else 'default'}; {n_pairs} pairs x 2 x {T} steps, all annotated, "
-          f"SmoothGrad K={K} noise {NOISE}; {rounds} interleaved rounds")
+    print(
+        f"mode: {'quick' if args.quick else 'default'}; {n_pairs} pairs x 2 x {T} steps, all annotated, "
+        f"SmoothGrad K={K} noise {NOISE}; {rounds} interleaved rounds"
+    )
     torch.manual_seed(args.seed)
     t_start = time.perf_counter()
 
@@ -398,8 +464,14 @@ def main():
     small_fns, _ = make_steps(ens, members, make_batch(small_pairs, args.seed + 3), K, gen, 1)
     scale = n_pairs / small_pairs
     flops = {}
-    counted = (main_name, "plain (coefs 0)", "ours K=1", "ours gradient", naive_name,
-               "naive gradient (double backward)")
+    counted = (
+        main_name,
+        "plain (coefs 0)",
+        "ours K=1",
+        "ours gradient",
+        naive_name,
+        "naive gradient (double backward)",
+    )
     for name in counted:
         flops[name], by_op = count_flops(small_fns[name])
         flops[name] *= scale
@@ -413,8 +485,10 @@ def main():
     flops_main = flops[main_name]
     print("\nFLOPs (FlopCounterMode, matmuls only) of one batch:")
     ops = ", ".join(f"{k} {v / 1e9:.1f}" for k, v in main_by_op.items())
-    print(f"  {main_name}: {flops_main / 1e9:.1f} GFLOP as executed ({ops}); "
-          f"{flops_useful / 1e9:.1f} GFLOP without the width padding (useful work)")
+    print(
+        f"  {main_name}: {flops_main / 1e9:.1f} GFLOP as executed ({ops}); "
+        f"{flops_useful / 1e9:.1f} GFLOP without the width padding (useful work)"
+    )
     for name, f in flops.items():
         if name != main_name:
             print(f"  {name}: {f / 1e9:.2f} GFLOP")
@@ -426,12 +500,14 @@ def main():
     b = torch.randn(4096, 4096)
     fns["matmul 4096x4096 fp32"] = lambda: torch.mm(a, b)
     if args.pad_variant:
+
         def nopad():
             ensemble_module._PAD_TO = 1
             try:
                 fns[main_name]()
             finally:
                 ensemble_module._PAD_TO = 16
+
         fns[f"{main_name}, no width padding"] = nopad
     if args.compile:
         compiled = torch.compile(ours_total)
@@ -440,6 +516,7 @@ def main():
         def compiled_step():
             ens.zero_grad(set_to_none=True)
             compiled(main_loss, batch).backward()
+
         t0 = time.perf_counter()
         compiled_step()
         print(f"torch.compile: first call (compilation) {time.perf_counter() - t0:.1f} s")
@@ -479,8 +556,10 @@ def main():
     print(f"\nachieved arithmetic rate (4096^2 fp32 matmul in the same rounds: {mm_rate:.1f} GFLOP/s), goal >= 60%:")
     for name in [main_name] + ([chunk_name] if chunks > 1 else []):
         rate, share = rate_share(name)
-        print(f"  {name}: {rate:.1f} GFLOP/s as executed = {100 * share:.0f}% of the matmul rate "
-              f"({100 * share * flops_useful / flops_main:.0f}% counting only unpadded, useful FLOPs)")
+        print(
+            f"  {name}: {rate:.1f} GFLOP/s as executed = {100 * share:.0f}% of the matmul rate "
+            f"({100 * share * flops_useful / flops_main:.0f}% counting only unpadded, useful FLOPs)"
+        )
     naive_rate = statistics.median(flops[naive_name] / t for t in times[naive_name]) / 1e9
     print(f"  {naive_name}: {naive_rate:.1f} GFLOP/s on {flops[naive_name] / 1e9:.1f} GFLOP")
 

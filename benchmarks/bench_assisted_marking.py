@@ -88,8 +88,14 @@ class SimulatedLabeller:
     ``seed``) and those become its stored marks. One dict of counts per call in :attr:`rounds`.
     """
 
-    def __init__(self, accept_prob: float = 0.0, accept_preference: str = "predicted", *, seed: int = 0,
-                 restrictions: MarkRestrictions = RESTRICTIONS):
+    def __init__(
+        self,
+        accept_prob: float = 0.0,
+        accept_preference: str = "predicted",
+        *,
+        seed: int = 0,
+        restrictions: MarkRestrictions = RESTRICTIONS,
+    ):
         self.accept_prob = accept_prob
         self.accept_preference = accept_preference
         self.restrictions = restrictions
@@ -102,12 +108,19 @@ class SimulatedLabeller:
         intent = torch.stack([labelled.get(k) for k in entries], 1)  # [N, 2, T]
         annotated = labelled.get(keys.annotated)
         a = annotated[:, None, None]
-        counts = {"queries": labelled.shape[0], "annotated": int(annotated.sum()), "intended": int((intent & a).sum()),
-                  "shown": bool(self.rounds)}
+        counts = {
+            "queries": labelled.shape[0],
+            "annotated": int(annotated.sum()),
+            "intended": int((intent & a).sum()),
+            "shown": bool(self.rounds),
+        }
         proposals = {}
         for mode in PROPOSAL_PREFERENCES:
-            p = (propose_marks(reward_model, labelled, self.restrictions, preference=mode) if self.rounds
-                 else torch.zeros_like(intent))
+            p = (
+                propose_marks(reward_model, labelled, self.restrictions, preference=mode)
+                if self.rounds
+                else torch.zeros_like(intent)
+            )
             proposals[mode] = p
             counts[f"{mode}_toggles"] = int(((p ^ intent) & a).sum())
             counts[f"{mode}_kept"] = int((p & intent & a).sum())
@@ -141,12 +154,14 @@ class Protocol:
         return g
 
 
-def run_variant(task_name: str, task: rb.TaskData, seed: int, variant: str, protocol: Protocol = Protocol(),
-                budgets=BUDGETS) -> list[dict]:
+def run_variant(
+    task_name: str, task: rb.TaskData, seed: int, variant: str, protocol: Protocol = Protocol(), budgets=BUDGETS
+) -> list[dict]:
     """One reward-benchmark run under ``variant``: its rows (one per budget), with the person's counts."""
     v = VARIANTS[variant]
-    labeller = None if v.accept_prob is None else SimulatedLabeller(v.accept_prob, v.accept_preference,
-                                                                    seed=10_000 + seed)
+    labeller = (
+        None if v.accept_prob is None else SimulatedLabeller(v.accept_prob, v.accept_preference, seed=10_000 + seed)
+    )
     condition = "pebble" if v.accept_prob is None else protocol.condition
     job = rb.Job(task_name, "oracle", condition, seed, tuple(budgets))
     rows = rb.run_job(job, protocol.grid([task_name]), task, labeller=labeller)
@@ -212,9 +227,11 @@ def _fmt(ci, digits=2, signed=False) -> str:
 def toggle_table(rows, tasks) -> list[str]:
     """Toggles per annotated label of each round, from nothing and from each kind of proposals."""
     checked = [r for r in rows if r["variant"] == "checked"]
-    lines = ["| task | labels | from nothing | from proposals, predicted preference | cut | "
-             "from proposals, given preference | cut | precision (= recall), predicted / given |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| task | labels | from nothing | from proposals, predicted preference | cut | "
+        "from proposals, given preference | cut | precision (= recall), predicted / given |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for scope in [*([[t] for t in tasks] if len(tasks) > 1 else []), list(tasks)]:
         name = scope[0] if len(scope) == 1 else "all tasks"
         for budget in BUDGETS:
@@ -224,22 +241,32 @@ def toggle_table(rows, tasks) -> list[str]:
             cells = [_fmt(_ci(_per_seed(where, lambda r: r["intended"] / r["annotated"]), scope))]
             for mode in PROPOSAL_PREFERENCES:
                 cells.append(_fmt(_ci(_per_seed(where, lambda r, m=mode: r[f"{m}_toggles"] / r["annotated"]), scope)))
-                cells.append(_fmt(_ci(_per_seed(where, lambda r, m=mode: 1 - r[f"{m}_toggles"] / r["intended"]), scope)))
+                cells.append(
+                    _fmt(_ci(_per_seed(where, lambda r, m=mode: 1 - r[f"{m}_toggles"] / r["intended"]), scope))
+                )
             shown = all(r["shown"] for r in where)
-            precision = [_ci(_per_seed(where, lambda r, m=mode: r[f"{m}_kept"] / r[f"{m}_proposed"]), scope)
-                         if shown else None for mode in PROPOSAL_PREFERENCES]
+            precision = [
+                _ci(_per_seed(where, lambda r, m=mode: r[f"{m}_kept"] / r[f"{m}_proposed"]), scope) if shown else None
+                for mode in PROPOSAL_PREFERENCES
+            ]
             recall_equal = all(r[f"{m}_proposed"] == r["intended"] for r in where for m in PROPOSAL_PREFERENCES)
-            cells.append(" / ".join(f"{p[0]:.2f}" for p in precision) + ("" if recall_equal else " (recall differs)")
-                         if shown else "none shown")
+            cells.append(
+                " / ".join(f"{p[0]:.2f}" for p in precision) + ("" if recall_equal else " (recall differs)")
+                if shown
+                else "none shown"
+            )
             lines.append(f"| {name} | {budget} | " + " | ".join(cells) + " |")
     return lines
 
 
 def bias_table(rows, tasks, metric: str) -> list[str]:
     """``metric`` per variant and budget (mean over tasks), and each variant minus ``checked``, paired by seed."""
-    lines = ["| variant | " + " | ".join(f"{b} labels" for b in BUDGETS)
-             + f" | − checked, mean over {BUDGETS[1]}–{BUDGETS[-1]} labels |",
-             "|---|" + "---|" * (len(BUDGETS) + 1)]
+    lines = [
+        "| variant | "
+        + " | ".join(f"{b} labels" for b in BUDGETS)
+        + f" | − checked, mean over {BUDGETS[1]}–{BUDGETS[-1]} labels |",
+        "|---|" + "---|" * (len(BUDGETS) + 1),
+    ]
     checked = {b: _per_seed(rows, lambda r: r[metric], variant="checked", labels=b) for b in BUDGETS}
     for variant in [v for v in VARIANTS if any(r["variant"] == v for r in rows)]:
         cells = [_fmt(_ci(_per_seed(rows, lambda r: r[metric], variant=variant, labels=b), tasks), 3) for b in BUDGETS]
@@ -270,15 +297,21 @@ def accepted_share(rows) -> str:
 def report(rows, tasks, command: str, seconds: float | None = None) -> str:
     """The markdown page: the toggles table (from the ``checked`` runs) and the bias tables (if other variants ran)."""
     seeds = len({r["seed"] for r in rows})
-    lines = [f"# Proposed marks, simulated\n\nMade by `{command}`: {len(tasks)} task(s) ({', '.join(tasks)}), "
-             f"{seeds} seeds" + (f", {seconds / 60:.1f} min wall" if seconds is not None else "") + ".",
-             "Intervals: 95 % bootstrap over seeds, stratified by task. A row at B labels is the round that "
-             "brings the run to B labels (its proposals come from the model trained on the rounds before).\n"]
+    lines = [
+        f"# Proposed marks, simulated\n\nMade by `{command}`: {len(tasks)} task(s) ({', '.join(tasks)}), "
+        f"{seeds} seeds" + (f", {seconds / 60:.1f} min wall" if seconds is not None else "") + ".",
+        "Intervals: 95 % bootstrap over seeds, stratified by task. A row at B labels is the round that "
+        "brings the run to B labels (its proposals come from the model trained on the rounds before).\n",
+    ]
     if any(r["variant"] == "checked" for r in rows):
-        lines += ["## Mark toggles per annotated label\n", *toggle_table(rows, tasks), "",
-                  "`cut`: 1 − toggles from proposals / toggles from nothing. Precision: the share of proposed steps "
-                  "the person meant to mark; both mark as many steps, so recall is the same number and the cut "
-                  "is 2 · precision − 1.\n"]
+        lines += [
+            "## Mark toggles per annotated label\n",
+            *toggle_table(rows, tasks),
+            "",
+            "`cut`: 1 − toggles from proposals / toggles from nothing. Precision: the share of proposed steps "
+            "the person meant to mark; both mark as many steps, so recall is the same number and the cut "
+            "is 2 · precision − 1.\n",
+        ]
     if {r["variant"] for r in rows} - {"checked"}:
         for metric, title in rb.METRICS.items():
             lines += [f"## Accepting proposals unchecked: {title}\n", *bias_table(rows, tasks, metric), ""]
@@ -293,12 +326,21 @@ def main(argv=None) -> None:
     parser.add_argument("--tasks", nargs="+", default=list(rb.TASKS))
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--workers", type=int, default=2, help="parallel runs (one thread each). Default 2")
-    parser.add_argument("--condition", default=CONDITION, choices=sorted(rb.ALL_CONDITIONS),
-                        help=f"the marked runs' loss, a reward-benchmark condition. Default {CONDITION}")
+    parser.add_argument(
+        "--condition",
+        default=CONDITION,
+        choices=sorted(rb.ALL_CONDITIONS),
+        help=f"the marked runs' loss, a reward-benchmark condition. Default {CONDITION}",
+    )
     parser.add_argument("--fixed-updates", type=int, help="exactly this many updates a round instead of until 97%%")
     parser.add_argument("--paper-model", action="store_true", help="the paper's reward model (3 x 300 x 3)")
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
-                        help="run these only (the toggles need 'checked', the bias tables compare with it)")
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        choices=list(VARIANTS),
+        default=list(VARIANTS),
+        help="run these only (the toggles need 'checked', the bias tables compare with it)",
+    )
     parser.add_argument("--markdown", type=Path, help="also write the tables to this file")
     args = parser.parse_args(argv)
     for task in args.tasks:

@@ -141,8 +141,12 @@ def bench_iteration(ens, members, rounds, n_pairs, T, generator):
         bpref_loop_loss(members, [x0] * n, [x1] * n, [pref] * n).backward()
 
     times = interleaved(
-        {"vectorised": vec, "vectorised, no padding": vec_nopad, "loop (1 fwd/member)": loop,
-         "loop B-Pref (1 fwd/segment)": loop_bpref},
+        {
+            "vectorised": vec,
+            "vectorised, no padding": vec_nopad,
+            "loop (1 fwd/member)": loop,
+            "loop B-Pref (1 fwd/segment)": loop_bpref,
+        },
         rounds,
     )
     summary(times)
@@ -215,9 +219,7 @@ def bench_epoch(ens, members, rounds, n_queries, batch_size, T, generator):
     summary(times, 1.0, "s")
     ratio_line(times, "ratio B-Pref loop / vectorised", "B-Pref loop", "vectorised (tensors)")
     ratio_line(times, "ratio B-Pref loop / library", "B-Pref loop", "library (train_reward_model)")
-    ratio_line(
-        times, "ratio library / vectorised (overhead)", "library (train_reward_model)", "vectorised (tensors)"
-    )
+    ratio_line(times, "ratio library / vectorised (overhead)", "library (train_reward_model)", "vectorised (tensors)")
 
 
 def bench_small_batch(ens, members, rounds, generator):

@@ -43,8 +43,11 @@ from sac_annopref import run
 from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, train_reward_model
 
 #: ``--modes``: how the SAC update runs.
-MODES = {"eager": ["optim.compile=false"], "compiled": ["optim.compile=true"],
-         "cudagraphs": ["optim.compile=true", "optim.compile_mode=reduce-overhead"]}
+MODES = {
+    "eager": ["optim.compile=false"],
+    "compiled": ["optim.compile=true"],
+    "cudagraphs": ["optim.compile=true", "optim.compile_mode=reduce-overhead"],
+}
 ROUND_VARIANTS = ("pebble", "paper K=16", "contribution")
 
 
@@ -68,21 +71,33 @@ def reward_epoch_seconds(device: torch.device, queries: int, epochs: int, warm_u
             train_reward_model(loss, buffer, max_epochs=1, generator=torch.Generator().manual_seed(1))
             synchronize(device)
             times.append(time.perf_counter() - start)
-        timed = times[int(warm_up):]
+        timed = times[int(warm_up) :]
         out[name] = sorted(timed)[len(timed) // 2]
     return out
 
 
-def recipe_steps_per_second(device: torch.device, method: str, mode: str, frames: int, every: int,
-                            preset: str | None = None) -> tuple[float, float]:
+def recipe_steps_per_second(
+    device: torch.device, method: str, mode: str, frames: int, every: int, preset: str | None = None
+) -> tuple[float, float]:
     """(env steps/s of the run's loop, wall seconds of the whole run) for one recipe run (the paper's sizes,
     or ``preset``'s)."""
     with tempfile.TemporaryDirectory() as run_dir:
         cfg = recipe_config(
-            *([f"preset={preset}"] if preset else []), f"method={method}", f"device={device}", f"run_dir={run_dir}", *MODES[mode],
-            f"collector.total_frames={frames}", "collector.init_random_frames=1000", "collector.unsup_frames=1000",
-            f"feedback.every={every}", f"eval.every={frames}", "eval.episodes=1", f"checkpoint.every={frames}",
-            "logger.backend=csv", "logger.progress_bar=false", f"logger.log_every={frames}",
+            *([f"preset={preset}"] if preset else []),
+            f"method={method}",
+            f"device={device}",
+            f"run_dir={run_dir}",
+            *MODES[mode],
+            f"collector.total_frames={frames}",
+            "collector.init_random_frames=1000",
+            "collector.unsup_frames=1000",
+            f"feedback.every={every}",
+            f"eval.every={frames}",
+            "eval.episodes=1",
+            f"checkpoint.every={frames}",
+            "logger.backend=csv",
+            "logger.progress_bar=false",
+            f"logger.log_every={frames}",
         )
         start = time.perf_counter()
         run(cfg)
@@ -98,8 +113,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=10_000, help="agent steps of each recipe run on --device")
     parser.add_argument("--every", type=int, default=5_000, help="steps between feedback rounds")
     parser.add_argument("--cpu-frames", type=int, default=1_500, help="agent steps of the short run on both devices")
-    parser.add_argument("--ratio-method", default="sac", choices=["annopref", "pebble", "sac"],
-                        help="the short run's method (annopref needs --cpu-frames > 2000 for its first round)")
+    parser.add_argument(
+        "--ratio-method",
+        default="sac",
+        choices=["annopref", "pebble", "sac"],
+        help="the short run's method (annopref needs --cpu-frames > 2000 for its first round)",
+    )
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     parser.add_argument("--methods", nargs="+", default=["annopref", "sac"], choices=["annopref", "pebble", "sac"])
     parser.add_argument("--queries", type=int, default=700)
@@ -117,11 +136,14 @@ def main() -> None:
     print(f"\n1. The paper's reward round ({args.queries} queries, 3 x 300 x 3, batch 32): s/epoch")
     on_device = reward_epoch_seconds(device, args.queries, args.epochs)
     # One epoch, no warm-up, on the CPU: a K = 16 epoch there takes minutes on one core.
-    on_cpu = reward_epoch_seconds(torch.device("cpu"), args.queries, 1, warm_up=False) if device.type != "cpu" \
-        else on_device
+    on_cpu = (
+        reward_epoch_seconds(torch.device("cpu"), args.queries, 1, warm_up=False) if device.type != "cpu" else on_device
+    )
     for name in ROUND_VARIANTS:
-        print(f"  {name:<14} {device.type}: {on_device[name]:7.3f} s   cpu: {on_cpu[name]:7.3f} s   "
-              f"cpu / {device.type}: {on_cpu[name] / on_device[name]:6.1f}x")
+        print(
+            f"  {name:<14} {device.type}: {on_device[name]:7.3f} s   cpu: {on_cpu[name]:7.3f} s   "
+            f"cpu / {device.type}: {on_cpu[name] / on_device[name]:6.1f}x"
+        )
 
     sizes = f"the {args.preset} preset's sizes" if args.preset else "the paper's sizes"
     print(f"\n2. The recipe at {sizes}, {args.frames} steps on {device}: env steps/s (wall s)")
@@ -131,10 +153,13 @@ def main() -> None:
             hours = 2_000_000 / fps / 3600
             print(f"  {method:<9} {mode:<11} {fps:8.1f} steps/s ({wall:6.0f} s; 2M steps: {hours:5.1f} h)", flush=True)
 
-    print(f"\n3. The short run ({args.cpu_frames} steps, method={args.ratio_method}, eager): {device.type} against the CPU")
+    print(
+        f"\n3. The short run ({args.cpu_frames} steps, method={args.ratio_method}, eager): {device.type} against the CPU"
+    )
     fast, _ = recipe_steps_per_second(device, args.ratio_method, "eager", args.cpu_frames, args.every, args.preset)
-    slow, _ = recipe_steps_per_second(torch.device("cpu"), args.ratio_method, "eager", args.cpu_frames, args.every,
-                                      args.preset)
+    slow, _ = recipe_steps_per_second(
+        torch.device("cpu"), args.ratio_method, "eager", args.cpu_frames, args.every, args.preset
+    )
     print(f"  {device.type}: {fast:.1f} steps/s, cpu: {slow:.1f} steps/s, {device.type} / cpu: {fast / slow:.1f}x")
     print(f"\ntotal {time.perf_counter() - start:.0f} s")
 

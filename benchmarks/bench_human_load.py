@@ -47,7 +47,7 @@ IDLE_PAYLOADS = {
     "nothing": b"",
     "head": b"GET /api/status HTTP/1.1\r\nHost: localhost\r\n",
     "body": b"POST /api/undo HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
-            b"Content-Length: 64\r\n\r\n{",
+    b"Content-Length: 64\r\n\r\n{",
 }
 
 
@@ -57,8 +57,9 @@ def _raise_fd_limit():
 
 
 # -- process 1: the server ----------------------------------------------------------------------------
-def serve(run_dir: str, port_file: str, plain: bool, fd_limit: int | None, max_connections: int | None,
-          request_timeout: float) -> None:
+def serve(
+    run_dir: str, port_file: str, plain: bool, fd_limit: int | None, max_connections: int | None, request_timeout: float
+) -> None:
     if fd_limit:
         resource.setrlimit(resource.RLIMIT_NOFILE, (fd_limit, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
     else:
@@ -174,10 +175,22 @@ def _proc_stats(pid: int) -> dict:
     return {"server_fds": len(os.listdir(f"/proc/{pid}/fd")), "server_rss_mib": rss}
 
 
-def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: float = 5.0, rounds: int = 2,
-                  idle_mode: str = "mixed", pause: float = 0.0, queries: int | None = None, plain: bool = False,
-                  server_fd_limit: int | None = None, max_connections: int | None = None,
-                  request_timeout: float = 10.0, expected_rate: float = 50.0) -> dict:
+def run_benchmark(
+    workdir,
+    *,
+    labellers: int = 4,
+    idle: int = 1000,
+    seconds: float = 5.0,
+    rounds: int = 2,
+    idle_mode: str = "mixed",
+    pause: float = 0.0,
+    queries: int | None = None,
+    plain: bool = False,
+    server_fd_limit: int | None = None,
+    max_connections: int | None = None,
+    request_timeout: float = 10.0,
+    expected_rate: float = 50.0,
+) -> dict:
     """Runs the phases; returns ``{"no idle": stats, "with idle": stats}`` (see the module docstring).
 
     ``queries`` defaults to what ``expected_rate`` labels/s would use up, with room to spare.
@@ -195,9 +208,20 @@ def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: flo
     log = open(workdir / "server.log", "wb")
     port_file = workdir / "port"
     server = subprocess.Popen(
-        [sys.executable, __file__, "--serve", str(workdir / "run"), str(port_file), str(int(plain)),
-         str(server_fd_limit or 0), str(max_connections or 0), str(request_timeout)],
-        stdout=log, stderr=subprocess.STDOUT)
+        [
+            sys.executable,
+            __file__,
+            "--serve",
+            str(workdir / "run"),
+            str(port_file),
+            str(int(plain)),
+            str(server_fd_limit or 0),
+            str(max_connections or 0),
+            str(request_timeout),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         deadline = time.time() + 60
         while not (port_file.exists() and port_file.read_text()) and time.time() < deadline:
@@ -210,8 +234,12 @@ def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: flo
             for phase in results:
                 holder = None
                 if phase == "with idle":
-                    holder = subprocess.Popen([sys.executable, __file__, "--hold", str(port), str(idle), idle_mode],
-                                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                    holder = subprocess.Popen(
+                        [sys.executable, __file__, "--hold", str(port), str(idle), idle_mode],
+                        stdin=subprocess.PIPE,
+                        stdout=subprocess.PIPE,
+                        text=True,
+                    )
                     assert holder.stdout.readline().strip() == "ready"
                     # connected on the client's side; wait until the server has accepted them too
                     # (all of them, or as many as its cap keeps: the count stops growing)
@@ -225,19 +253,26 @@ def run_benchmark(workdir, *, labellers: int = 4, idle: int = 1000, seconds: flo
                     time.sleep(0.5)
                 outs = [{"latency": [], "at": [], "errors": [], "ran_out": False} for _ in range(labellers)]
                 end = time.perf_counter() + seconds
-                threads = [threading.Thread(target=_labeller, args=(port, per_labeller[i], end, pause, outs[i]))
-                           for i in range(labellers)]
+                threads = [
+                    threading.Thread(target=_labeller, args=(port, per_labeller[i], end, pause, outs[i]))
+                    for i in range(labellers)
+                ]
                 t0 = time.perf_counter()
                 [t.start() for t in threads]
                 [t.join() for t in threads]
                 elapsed = time.perf_counter() - t0
                 for i, out in enumerate(outs):  # later phases answer the queries after these
-                    per_labeller[i] = per_labeller[i][len(out["latency"]) + len(out["errors"]):]
+                    per_labeller[i] = per_labeller[i][len(out["latency"]) + len(out["errors"]) :]
                 slowest = sorted(((x, at - t0) for o in outs for x, at in zip(o["latency"], o["at"])), reverse=True)
-                stats = {"latency": [x for o in outs for x in o["latency"]], "slowest": slowest[:5],
-                         "errors": [x for o in outs for x in o["errors"]],
-                         "ran_out": any(o["ran_out"] for o in outs), "seconds": elapsed,
-                         **_proc_stats(server.pid), "log_bytes": os.path.getsize(workdir / "server.log")}
+                stats = {
+                    "latency": [x for o in outs for x in o["latency"]],
+                    "slowest": slowest[:5],
+                    "errors": [x for o in outs for x in o["errors"]],
+                    "ran_out": any(o["ran_out"] for o in outs),
+                    "seconds": elapsed,
+                    **_proc_stats(server.pid),
+                    "log_bytes": os.path.getsize(workdir / "server.log"),
+                }
                 if holder is not None:
                     stats.update(json.loads(holder.communicate(input="", timeout=60)[0]))
                 results[phase].append(stats)
@@ -260,14 +295,18 @@ def _summary(rounds: list[dict]) -> dict:
 
     return {
         "labels_per_s": len(lat) / sum(r["seconds"] for r in rounds),
-        "labels": len(lat), "p50_ms": q(0.50), "p99_ms": q(0.99), "max_ms": 1e3 * lat[-1] if lat else float("nan"),
+        "labels": len(lat),
+        "p50_ms": q(0.50),
+        "p99_ms": q(0.99),
+        "max_ms": 1e3 * lat[-1] if lat else float("nan"),
         "errors": sum(len(r["errors"]) for r in rounds),
         "error_kinds": sorted({e for r in rounds for e in r["errors"]}),
         "ran_out": any(r["ran_out"] for r in rounds),
         "held": min((r["held_min"] for r in rounds if "held_min" in r), default=0),
         "held_mean": statistics.fmean([r["held_mean"] for r in rounds]) if "held_mean" in rounds[0] else 0,
         "reopened": sum(r.get("reopened", 0) for r in rounds),
-        "server_fds": max(r["server_fds"] for r in rounds), "server_rss_mib": max(r["server_rss_mib"] for r in rounds),
+        "server_fds": max(r["server_fds"] for r in rounds),
+        "server_rss_mib": max(r["server_rss_mib"] for r in rounds),
         "log_bytes": rounds[-1]["log_bytes"],
     }
 
@@ -297,24 +336,42 @@ def main(argv=None) -> None:
     from _common import machine_line
 
     print(machine_line())
-    print(f"server: {'uvicorn defaults' if args.plain_uvicorn else 'server_config'}"
-          f"{f', fd soft limit {args.server_fd_limit}' if args.server_fd_limit else ''}"
-          f"{f', max_connections {args.max_connections}' if args.max_connections else ''}; run directory on "
-          f"{'/dev/shm' if args.tmpfs else tempfile.gettempdir()}; {args.labellers} labellers; "
-          f"{args.idle} idle connections ({args.idle_mode}); {args.rounds} x {args.seconds:g} s per phase"
-          f"{f'; {args.pause:g} s pause after each answer' if args.pause else ''}")
+    print(
+        f"server: {'uvicorn defaults' if args.plain_uvicorn else 'server_config'}"
+        f"{f', fd soft limit {args.server_fd_limit}' if args.server_fd_limit else ''}"
+        f"{f', max_connections {args.max_connections}' if args.max_connections else ''}; run directory on "
+        f"{'/dev/shm' if args.tmpfs else tempfile.gettempdir()}; {args.labellers} labellers; "
+        f"{args.idle} idle connections ({args.idle_mode}); {args.rounds} x {args.seconds:g} s per phase"
+        f"{f'; {args.pause:g} s pause after each answer' if args.pause else ''}"
+    )
     with tempfile.TemporaryDirectory(dir="/dev/shm" if args.tmpfs else None) as tmp:
-        res = run_benchmark(tmp, labellers=args.labellers, idle=args.idle, seconds=args.seconds, rounds=args.rounds,
-                            idle_mode=args.idle_mode, pause=args.pause, plain=args.plain_uvicorn,
-                            server_fd_limit=args.server_fd_limit, max_connections=args.max_connections,
-                            request_timeout=args.request_timeout)
+        res = run_benchmark(
+            tmp,
+            labellers=args.labellers,
+            idle=args.idle,
+            seconds=args.seconds,
+            rounds=args.rounds,
+            idle_mode=args.idle_mode,
+            pause=args.pause,
+            plain=args.plain_uvicorn,
+            server_fd_limit=args.server_fd_limit,
+            max_connections=args.max_connections,
+            request_timeout=args.request_timeout,
+        )
     a, b = res["no idle"], res["with idle"]
-    rows = [("labels/s", "labels_per_s", "{:.1f}"), ("label POST p50 (ms)", "p50_ms", "{:.1f}"),
-            ("label POST p99 (ms)", "p99_ms", "{:.1f}"), ("label POST max (ms)", "max_ms", "{:.1f}"),
-            ("labels answered", "labels", "{}"), ("failed requests", "errors", "{}"),
-            ("idle connections held (min)", "held", "{}"), ("idle connections reopened", "reopened", "{}"),
-            ("server open fds (max)", "server_fds", "{}"), ("server RSS (MiB)", "server_rss_mib", "{:.0f}"),
-            ("server log (bytes, cumulative)", "log_bytes", "{}")]
+    rows = [
+        ("labels/s", "labels_per_s", "{:.1f}"),
+        ("label POST p50 (ms)", "p50_ms", "{:.1f}"),
+        ("label POST p99 (ms)", "p99_ms", "{:.1f}"),
+        ("label POST max (ms)", "max_ms", "{:.1f}"),
+        ("labels answered", "labels", "{}"),
+        ("failed requests", "errors", "{}"),
+        ("idle connections held (min)", "held", "{}"),
+        ("idle connections reopened", "reopened", "{}"),
+        ("server open fds (max)", "server_fds", "{}"),
+        ("server RSS (MiB)", "server_rss_mib", "{:.0f}"),
+        ("server log (bytes, cumulative)", "log_bytes", "{}"),
+    ]
     print(f"{'':32}{'no idle':>14}{f'{args.idle} idle':>14}")
     for label, key, fmt in rows:
         print(f"{label:32}{fmt.format(a[key]):>14}{fmt.format(b[key]):>14}")

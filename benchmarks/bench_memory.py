@@ -83,8 +83,12 @@ def measure_replay(n: int) -> dict:
     buffer = make_replay_buffer(cfg)
     for _ in range(n // chunk.shape[0]):
         buffer.extend(chunk)
-    return {"bytes": rss() - before, "count": len(buffer), "payload_per_item": per_transition,
-            "keys": len(list(chunk.keys(True, True)))}
+    return {
+        "bytes": rss() - before,
+        "count": len(buffer),
+        "payload_per_item": per_transition,
+        "keys": len(list(chunk.keys(True, True))),
+    }
 
 
 def measure_preferences(n: int) -> dict:
@@ -94,11 +98,21 @@ def measure_preferences(n: int) -> dict:
     from torchrl_annopref import PreferenceBuffer
 
     T, obs, act = 50, 24, 6
-    segment = {"observation": torch.randn(n, T, obs), "action": torch.rand(n, T, act) * 2 - 1,
-               "explanation": torch.rand(n, T) < 0.1, "env_reward": torch.rand(n, T)}
-    queries = TensorDict({"segment_0": dict(segment), "segment_1": {k: v.clone() for k, v in segment.items()},
-                          "preference": torch.randint(0, 2, (n,)).float(), "annotated": torch.ones(n, dtype=torch.bool)},
-                         batch_size=[n])
+    segment = {
+        "observation": torch.randn(n, T, obs),
+        "action": torch.rand(n, T, act) * 2 - 1,
+        "explanation": torch.rand(n, T) < 0.1,
+        "env_reward": torch.rand(n, T),
+    }
+    queries = TensorDict(
+        {
+            "segment_0": dict(segment),
+            "segment_1": {k: v.clone() for k, v in segment.items()},
+            "preference": torch.randint(0, 2, (n,)).float(),
+            "annotated": torch.ones(n, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
     payload = sum(v.element_size() * v[0].numel() for v in queries.values(True, True))
     before = rss()
     buffer = PreferenceBuffer(n)
@@ -115,7 +129,7 @@ def measure_episodes(n: int, steps: int = 1000) -> dict:
     episode = step.expand(steps).clone()
     episode["next", "done"][-1] = True
     payload = sum(step[k].element_size() * step[k].numel() for k in ["observation", "action", ("next", "env_reward")])
-    batches = [episode[i:i + 1] for i in range(steps)]  # one step at a time (the recipe now extends whole episodes)
+    batches = [episode[i : i + 1] for i in range(steps)]  # one step at a time (the recipe now extends whole episodes)
     before = rss()
     buffer = TrajectoryBuffer(n, 50, reward_key=("next", "env_reward"), seed=0)
     for _ in range(n):
@@ -156,17 +170,33 @@ def measure_reward_batch() -> dict:
     pairs, T = 32, 50
     ensemble = RewardModelEnsemble(24, 6, seed=0)  # the paper's 3 members x 3 x 300
     loss = AnnotatedPreferenceLoss(ensemble, smoothgrad_samples=16, generator=torch.Generator().manual_seed(1))
-    def seg():
-        return {"observation": torch.randn(pairs, T, 24), "action": torch.rand(pairs, T, 6) * 2 - 1,
-                "explanation": torch.rand(pairs, T) < 0.1}
 
-    batch = TensorDict({"segment_0": seg(), "segment_1": seg(), "preference": torch.randint(0, 2, (pairs,)).float(),
-                        "annotated": torch.ones(pairs, dtype=torch.bool)}, batch_size=[pairs])
+    def seg():
+        return {
+            "observation": torch.randn(pairs, T, 24),
+            "action": torch.rand(pairs, T, 6) * 2 - 1,
+            "explanation": torch.rand(pairs, T) < 0.1,
+        }
+
+    batch = TensorDict(
+        {
+            "segment_0": seg(),
+            "segment_1": seg(),
+            "preference": torch.randint(0, 2, (pairs,)).float(),
+            "annotated": torch.ones(pairs, dtype=torch.bool),
+        },
+        batch_size=[pairs],
+    )
     before, start = rss(), time.perf_counter()
     out = loss(batch)
     sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-    return {"bytes": peak_rss() - before, "count": 1, "payload_per_item": 0, "seconds": time.perf_counter() - start,
-            "rss_after": rss() - before}
+    return {
+        "bytes": peak_rss() - before,
+        "count": 1,
+        "payload_per_item": 0,
+        "seconds": time.perf_counter() - start,
+        "rss_after": rss() - before,
+    }
 
 
 def child(kind: str, n: int) -> None:
@@ -174,19 +204,25 @@ def child(kind: str, n: int) -> None:
 
     sys.path.insert(0, str(RECIPES))
     torch.set_num_threads(1)
-    fn = {"replay": measure_replay, "preferences": measure_preferences, "episodes": measure_episodes,
-          "baseline": lambda _: measure_baseline(), "reward_batch": lambda _: measure_reward_batch()}[kind]
+    fn = {
+        "replay": measure_replay,
+        "preferences": measure_preferences,
+        "episodes": measure_episodes,
+        "baseline": lambda _: measure_baseline(),
+        "reward_batch": lambda _: measure_reward_batch(),
+    }[kind]
     print("RESULT " + json.dumps(fn(n)), flush=True)
 
 
 def run_child(kind: str, n: int = 0) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    proc = subprocess.run([sys.executable, __file__, "--child", kind, "--n", str(n)], capture_output=True, text=True,
-                          env=env)
+    proc = subprocess.run(
+        [sys.executable, __file__, "--child", kind, "--n", str(n)], capture_output=True, text=True, env=env
+    )
     line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
     if line is None:
         sys.exit(f"{kind} {n} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
-    return json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT ") :])
 
 
 def main():
@@ -207,23 +243,33 @@ def main():
 
     def row(name, res):
         per = res["bytes"] / res["count"]
-        print(f"{name:34s} {res['count']:9d} {res['bytes'] / MB:9.1f} MiB {per:11.0f} {res['payload_per_item']:13d}",
-              flush=True)
+        print(
+            f"{name:34s} {res['count']:9d} {res['bytes'] / MB:9.1f} MiB {per:11.0f} {res['payload_per_item']:13d}",
+            flush=True,
+        )
         return per
 
     replay = [row("replay buffer (LazyTensorStorage)", run_child("replay", int(n))) for n in args.sizes.split(",")]
     prefs = [row("PreferenceBuffer (2 x 50 steps)", run_child("preferences", n)) for n in (70, 350, 700)]
     episodes = row("TrajectoryBuffer (1000-step eps.)", run_child("episodes", 100))
     base = run_child("baseline")
-    print(f"\nbaseline recipe process (imports, 2 envs, 1024x2 SAC + optimisers, 3x300 ensemble): "
-          f"{base['bytes'] / MB:.0f} MiB (parameters {base['payload_per_item'] / MB:.1f} MiB)")
+    print(
+        f"\nbaseline recipe process (imports, 2 envs, 1024x2 SAC + optimisers, 3x300 ensemble): "
+        f"{base['bytes'] / MB:.0f} MiB (parameters {base['payload_per_item'] / MB:.1f} MiB)"
+    )
     batch = None
     if not args.no_reward_batch:
         batch = run_child("reward_batch")
-        print(f"one annotated reward batch (32 pairs, K=16, 3x300), keep_freed_memory: peak +{batch['bytes'] / MB:.0f} MiB "
-              f"over the process before it ({batch['seconds']:.1f} s; {batch['rss_after'] / MB:.0f} MiB still held after)")
-    full = {"replay buffer, 1e6 transitions": replay[-1] * 1e6, "PreferenceBuffer, 700 queries": prefs[-1] * 700,
-            "TrajectoryBuffer, 100 x 1000 steps": episodes * 100_000, "baseline process": base["bytes"]}
+        print(
+            f"one annotated reward batch (32 pairs, K=16, 3x300), keep_freed_memory: peak +{batch['bytes'] / MB:.0f} MiB "
+            f"over the process before it ({batch['seconds']:.1f} s; {batch['rss_after'] / MB:.0f} MiB still held after)"
+        )
+    full = {
+        "replay buffer, 1e6 transitions": replay[-1] * 1e6,
+        "PreferenceBuffer, 700 queries": prefs[-1] * 700,
+        "TrajectoryBuffer, 100 x 1000 steps": episodes * 100_000,
+        "baseline process": base["bytes"],
+    }
     if batch:
         full["annotated reward batch (peak, held for reuse)"] = batch["bytes"]
     print("\nprojected RSS of one run at the paper's scale:")

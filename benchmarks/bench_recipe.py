@@ -78,10 +78,27 @@ RECIPES = HERE.parent / "recipes"
 PAPER_LOSS = ["reward.explanation=saliency", "reward.annotation_coef=0.25", "reward.structural_coef=0.1"]
 # Four copies of the task in one process (SerialEnv, so each loop keeps to its one core), a step of each per batch.
 BATCHED = ["env.num_envs=4", "env.batched=serial", "collector.frames_per_batch=4"]
-VARIANTS = {"": [], "eager": ["optim.compile=false"], "slow": ["optim.fast_update=false", "optim.compile=false"],
-            "paperloss": PAPER_LOSS, "4envs": BATCHED}
-LOOPS = ("example", "example-compile", "sac", "pebble", "annopref", "sac-eager", "annopref-eager", "sac-slow",
-         "annopref-slow", "annopref-paperloss", "sac-4envs", "annopref-4envs")
+VARIANTS = {
+    "": [],
+    "eager": ["optim.compile=false"],
+    "slow": ["optim.fast_update=false", "optim.compile=false"],
+    "paperloss": PAPER_LOSS,
+    "4envs": BATCHED,
+}
+LOOPS = (
+    "example",
+    "example-compile",
+    "sac",
+    "pebble",
+    "annopref",
+    "sac-eager",
+    "annopref-eager",
+    "sac-slow",
+    "annopref-slow",
+    "annopref-paperloss",
+    "sac-4envs",
+    "annopref-4envs",
+)
 LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
 
 
@@ -90,10 +107,17 @@ def quick_config(frames: int, init: int, *overrides):
     from _common import recipe_config
 
     return recipe_config(
-        "preset=quick", f"collector.total_frames={frames}", f"collector.init_random_frames={init}",
-        f"collector.unsup_frames={init}", f"eval.every={10 * frames}", f"checkpoint.every={10 * frames}",
-        "logger.backend=csv", "logger.progress_bar=false", f"logger.log_every={LOG_EVERY}",
-        f"run_dir={tempfile.mkdtemp()}", *overrides,
+        "preset=quick",
+        f"collector.total_frames={frames}",
+        f"collector.init_random_frames={init}",
+        f"collector.unsup_frames={init}",
+        f"eval.every={10 * frames}",
+        f"checkpoint.every={10 * frames}",
+        "logger.backend=csv",
+        "logger.progress_bar=false",
+        f"logger.log_every={LOG_EVERY}",
+        f"run_dir={tempfile.mkdtemp()}",
+        *overrides,
     )
 
 
@@ -156,8 +180,9 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
 
     parallel = ParallelEnv(1, EnvCreator(functools.partial(env_maker, cfg.env)), serial_for_single=True)
     parallel.set_seed(cfg.env.seed)
-    env = TransformedEnv(parallel, Compose(InitTracker(), StepCounter(max_episode_steps(cfg.env)), DoubleToFloat(),
-                                           RewardSum()))
+    env = TransformedEnv(
+        parallel, Compose(InitTracker(), StepCounter(max_episode_steps(cfg.env)), DoubleToFloat(), RewardSum())
+    )
 
     # Agent as the example's make_sac_agent: lazy MLPs initialised on a fake tensordict.
     action_spec = env.action_spec_unbatched
@@ -167,27 +192,41 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
     )
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
-        in_keys=["loc", "scale"], spec=action_spec, distribution_class=TanhNormal,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high, "tanh_loc": False},
-        default_interaction_type=InteractionType.RANDOM, return_log_prob=False,
+        default_interaction_type=InteractionType.RANDOM,
+        return_log_prob=False,
     )
-    qvalue = ValueOperator(MLP(num_cells=list(cfg.network.num_cells), out_features=1, activation_class=nn.ReLU),
-                           in_keys=["action", "observation"])
+    qvalue = ValueOperator(
+        MLP(num_cells=list(cfg.network.num_cells), out_features=1, activation_class=nn.ReLU),
+        in_keys=["action", "observation"],
+    )
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         fake = env.fake_tensordict()
         actor(fake)
         qvalue(fake)
 
     # Loss, target updater and optimisers as its make_loss_module / make_sac_optimizer.
-    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", delay_actor=False, delay_qvalue=True,
-                   alpha_init=cfg.optim.alpha_init)
+    loss = SACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        delay_actor=False,
+        delay_qvalue=True,
+        alpha_init=cfg.optim.alpha_init,
+    )
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_updater = SoftUpdate(loss, eps=1 - cfg.optim.tau)
     optimizer = group_optimizers(
-        torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=cfg.optim.lr, weight_decay=0.0,
-                         eps=1e-8),
-        torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=cfg.optim.lr, weight_decay=0.0,
-                         eps=1e-8),
+        torch.optim.Adam(
+            list(loss.actor_network_params.flatten_keys().values()), lr=cfg.optim.lr, weight_decay=0.0, eps=1e-8
+        ),
+        torch.optim.Adam(
+            list(loss.qvalue_network_params.flatten_keys().values()), lr=cfg.optim.lr, weight_decay=0.0, eps=1e-8
+        ),
         torch.optim.Adam([loss.log_alpha], lr=3.0e-4),
     )
 
@@ -203,13 +242,19 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
     if compile_update:
         update = compile_with_warmup(update, mode=compile_mode, warmup=1)
     collector = Collector(
-        env, actor, init_random_frames=init, frames_per_batch=frames_per_batch, total_frames=frames,
-        device=torch.device("cpu"), compile_policy={"mode": compile_mode} if compile_mode else False,
+        env,
+        actor,
+        init_random_frames=init,
+        frames_per_batch=frames_per_batch,
+        total_frames=frames,
+        device=torch.device("cpu"),
+        compile_policy={"mode": compile_mode} if compile_mode else False,
         cudagraph_policy=False,
     )
     collector.set_seed(cfg.env.seed)
-    replay = TensorDictReplayBuffer(pin_memory=False, prefetch=3, storage=LazyTensorStorage(cfg.replay_buffer.size),
-                                    batch_size=cfg.optim.batch_size)
+    replay = TensorDictReplayBuffer(
+        pin_memory=False, prefetch=3, storage=LazyTensorStorage(cfg.replay_buffer.size), batch_size=cfg.optim.batch_size
+    )
     num_updates = int(frames_per_batch * cfg.optim.utd_ratio)
 
     collected = 0
@@ -254,11 +299,15 @@ def time_updates(rounds: int) -> None:
 
     torch.set_num_threads(1)
     print(machine_line(), time.strftime("%Y-%m-%d %H:%M"))
-    paths = {"slow": ["optim.fast_update=false", "optim.compile=false"], "fast": ["optim.compile=false"],
-             "fast+compile": ["optim.compile=true"]}
-    for label, sizes in (("quick preset: 256x2, batch 256", ["preset=quick"]),
-                         ("paper: 1024x2, batch 512", ["preset=quick", "network.num_cells=[1024,1024]",
-                                                       "optim.batch_size=512"])):
+    paths = {
+        "slow": ["optim.fast_update=false", "optim.compile=false"],
+        "fast": ["optim.compile=false"],
+        "fast+compile": ["optim.compile=true"],
+    }
+    for label, sizes in (
+        ("quick preset: 256x2, batch 256", ["preset=quick"]),
+        ("paper: 1024x2, batch 512", ["preset=quick", "network.num_cells=[1024,1024]", "optim.batch_size=512"]),
+    ):
         cfg = quick_config(2000, 1000, "method=sac", *sizes)
         obs_dim, act_dim = env_dims(cfg.env)
         env = make_env(cfg.env, cfg.env.seed)
@@ -269,14 +318,16 @@ def time_updates(rounds: int) -> None:
         agents = {}
         for name, overrides in paths.items():
             torch.manual_seed(0)
-            agents[name] = SACAgent(obs_dim, act_dim, env_spec, quick_config(2000, 1000, "method=sac", *sizes, *overrides))
+            agents[name] = SACAgent(
+                obs_dim, act_dim, env_spec, quick_config(2000, 1000, "method=sac", *sizes, *overrides)
+            )
             for b in batches[:3]:  # warm-up (and compilation)
                 agents[name].update(b)
         n = 40 if cfg.optim.batch_size <= 256 else 6
         cpu = {name: [] for name in agents}
         names = list(agents)
         for r in range(rounds):
-            for name in names[r % len(names):] + names[: r % len(names)]:
+            for name in names[r % len(names) :] + names[: r % len(names)]:
                 c0 = time.process_time()
                 for i in range(n):
                     agents[name].update(batches[i % len(batches)])
@@ -325,23 +376,39 @@ def main():
 
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
     print(machine_line().replace("torch threads", "torch threads here"), "; each loop: 1 thread, own process")
-    print(f"walker-walk, action repeat 4, 256x2 nets, batch 256, UTD 1, {args.frames} frames, {args.init} seed frames, "
-          f"{args.rounds} rounds, {time.strftime('%Y-%m-%d %H:%M')}\n", flush=True)
+    print(
+        f"walker-walk, action repeat 4, 256x2 nets, batch 256, UTD 1, {args.frames} frames, {args.init} seed frames, "
+        f"{args.rounds} rounds, {time.strftime('%Y-%m-%d %H:%M')}\n",
+        flush=True,
+    )
     results: dict[str, list[dict]] = {loop: [] for loop in loops}
     for r in range(args.rounds):
-        order = loops[r % len(loops):] + loops[: r % len(loops)]
+        order = loops[r % len(loops) :] + loops[: r % len(loops)]
         for loop in order:
-            cmd = [sys.executable, __file__, "--child", loop, "--frames", str(args.frames), "--init", str(args.init),
-                   "--example-frames-per-batch", str(args.example_frames_per_batch)]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--child",
+                loop,
+                "--frames",
+                str(args.frames),
+                "--init",
+                str(args.init),
+                "--example-frames-per-batch",
+                str(args.example_frames_per_batch),
+            ]
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
             if line is None:
                 sys.exit(f"{loop} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-            res = json.loads(line[len("RESULT "):])
+            res = json.loads(line[len("RESULT ") :])
             results[loop].append(res)
-            print(f"round {r + 1} {loop:16s} {res['steps'] / res['wall']:6.1f} env steps/s   "
-                  f"{1e3 * res['cpu'] / res['steps']:6.1f} ms CPU/step   ({res['steps']} steps in {res['wall']:.0f} s, "
-                  f"load {res['load'][0]:.1f} -> {res['load'][1]:.1f})", flush=True)
+            print(
+                f"round {r + 1} {loop:16s} {res['steps'] / res['wall']:6.1f} env steps/s   "
+                f"{1e3 * res['cpu'] / res['steps']:6.1f} ms CPU/step   ({res['steps']} steps in {res['wall']:.0f} s, "
+                f"load {res['load'][0]:.1f} -> {res['load'][1]:.1f})",
+                flush=True,
+            )
 
     def fps(loop, r):
         return results[loop][r]["steps"] / results[loop][r]["wall"]
@@ -350,17 +417,36 @@ def main():
     for loop in loops:
         rates = [fps(loop, r) for r in range(args.rounds)]
         cpu = [1e3 * x["cpu"] / x["steps"] for x in results[loop]]
-        print(f"  {loop:16s} {statistics.median(rates):6.1f} env steps/s (runs {min(rates):.1f}-{max(rates):.1f})   "
-              f"{statistics.median(cpu):6.1f} ms CPU/step")
+        print(
+            f"  {loop:16s} {statistics.median(rates):6.1f} env steps/s (runs {min(rates):.1f}-{max(rates):.1f})   "
+            f"{statistics.median(cpu):6.1f} ms CPU/step"
+        )
     print("ratios (median of per-round ratios of env steps/s):")
-    pairs = [(a, b) for a, b in [("sac", "example"), ("pebble", "example"), ("annopref", "example"),
-                                 ("annopref-paperloss", "example"), ("annopref", "sac"), ("annopref", "pebble"),
-                                 ("sac-eager", "example"), ("annopref-eager", "example"), ("sac", "sac-eager"),
-                                 ("sac", "sac-slow"), ("annopref", "annopref-slow"), ("sac-slow", "example"),
-                                 ("annopref-slow", "example"), ("example-compile", "example"),
-                                 ("annopref", "example-compile"), ("sac-4envs", "example"), ("annopref-4envs", "example"),
-                                 ("sac-4envs", "sac"), ("annopref-4envs", "annopref")]
-             if a in loops and b in loops]
+    pairs = [
+        (a, b)
+        for a, b in [
+            ("sac", "example"),
+            ("pebble", "example"),
+            ("annopref", "example"),
+            ("annopref-paperloss", "example"),
+            ("annopref", "sac"),
+            ("annopref", "pebble"),
+            ("sac-eager", "example"),
+            ("annopref-eager", "example"),
+            ("sac", "sac-eager"),
+            ("sac", "sac-slow"),
+            ("annopref", "annopref-slow"),
+            ("sac-slow", "example"),
+            ("annopref-slow", "example"),
+            ("example-compile", "example"),
+            ("annopref", "example-compile"),
+            ("sac-4envs", "example"),
+            ("annopref-4envs", "example"),
+            ("sac-4envs", "sac"),
+            ("annopref-4envs", "annopref"),
+        ]
+        if a in loops and b in loops
+    ]
     for a, b in pairs:
         ratios = [fps(a, r) / fps(b, r) for r in range(args.rounds)]
         print(f"  {a} / {b}: x{statistics.median(ratios):.2f} (rounds {min(ratios):.2f}-{max(ratios):.2f})")

@@ -55,16 +55,20 @@ def main() -> None:
     print(machine_line())
     ensemble = RewardModelEnsemble(3, 1, num_cells=args.cells, depth=3, seed=0)
     envs = {
-        "outside": TransformedEnv(ParallelEnv(args.workers, make_base_env, mp_start_method=args.start_method),
-                                  RewardModelTransform(ensemble)),
+        "outside": TransformedEnv(
+            ParallelEnv(args.workers, make_base_env, mp_start_method=args.start_method), RewardModelTransform(ensemble)
+        ),
         "inside": ParallelEnv(args.workers, functools.partial(make_env, ensemble), mp_start_method=args.start_method),
     }
     try:
         for env in envs.values():
             env.set_seed(0)
             env.rollout(10)  # workers started, warm
-        times = interleaved({name: functools.partial(env.rollout, args.steps, break_when_any_done=False)
-                             for name, env in envs.items()}, args.rounds, warm=set(envs))
+        times = interleaved(
+            {name: functools.partial(env.rollout, args.steps, break_when_any_done=False) for name, env in envs.items()},
+            args.rounds,
+            warm=set(envs),
+        )
         relabeller = RewardModelTransform(ensemble)
         sync = []
         for _ in range(args.rounds):
@@ -75,16 +79,21 @@ def main() -> None:
         for env in envs.values():
             env.close()
     frames = args.workers * args.steps
-    print(f"ParallelEnv({args.workers}) of Pendulum-v1 ({args.start_method}), ensemble 3 x {args.cells} x 3, "
-          f"rollouts of {args.steps} steps, {args.rounds} interleaved rounds")
+    print(
+        f"ParallelEnv({args.workers}) of Pendulum-v1 ({args.start_method}), ensemble 3 x {args.cells} x 3, "
+        f"rollouts of {args.steps} steps, {args.rounds} interleaved rounds"
+    )
     print(f"  {'layout':<8} {'env steps/s (median)':>22} {'range':>20}")
     for name, ts in times.items():
         rates = [frames / t for t in ts]
         print(f"  {name:<8} {statistics.median(rates):>22.0f} {min(rates):>9.0f}-{max(rates):<10.0f}")
-    print(f"  inside / outside env steps/s (median of per-round ratios): "
-          f"{paired_ratio(times, 'outside', 'inside'):.2f}x")
-    print(f"  sync_workers per reward update: median {statistics.median(sync) * 1e3:.1f} ms "
-          f"(min {min(sync) * 1e3:.1f}, max {max(sync) * 1e3:.1f})")
+    print(
+        f"  inside / outside env steps/s (median of per-round ratios): {paired_ratio(times, 'outside', 'inside'):.2f}x"
+    )
+    print(
+        f"  sync_workers per reward update: median {statistics.median(sync) * 1e3:.1f} ms "
+        f"(min {min(sync) * 1e3:.1f}, max {max(sync) * 1e3:.1f})"
+    )
 
 
 if __name__ == "__main__":

@@ -57,8 +57,13 @@ VARIANTS = {
 
 
 def labelled_queries(n: int, generator: torch.Generator) -> TensorDict:
-    td = TensorDict({"preference": (torch.rand(n, generator=generator) < 0.5).float(),
-                     "annotated": torch.ones(n, dtype=torch.bool)}, batch_size=[n])
+    td = TensorDict(
+        {
+            "preference": (torch.rand(n, generator=generator) < 0.5).float(),
+            "annotated": torch.ones(n, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
     for seg in PreferenceKeys().segments:
         td[seg, "observation"] = torch.randn(n, T, OBS, generator=generator)
         td[seg, "action"] = torch.rand(n, T, ACT, generator=generator) * 2 - 1
@@ -103,8 +108,10 @@ def main() -> None:
     epoch_flops = counter.get_total_flops() * batches
     matmul_rate = 2 * 4096**3 / statistics.median(times["matmul 4096^2"])
     k16_rate = epoch_flops / statistics.median(times["paper K=16"])
-    print(f"\npaper K=16 epoch: {epoch_flops / 1e9:.0f} GFLOP, {k16_rate / 1e9:.1f} GFLOP/s "
-          f"= {k16_rate / matmul_rate:.0%} of the 4096^2 matmul's {matmul_rate / 1e9:.1f} GFLOP/s")
+    print(
+        f"\npaper K=16 epoch: {epoch_flops / 1e9:.0f} GFLOP, {k16_rate / 1e9:.1f} GFLOP/s "
+        f"= {k16_rate / matmul_rate:.0%} of the 4096^2 matmul's {matmul_rate / 1e9:.1f} GFLOP/s"
+    )
     print("epoch time / PEBBLE epoch (median of per-round ratios):")
     for name in VARIANTS:
         print(f"  {name:<16} {statistics.median(times[name]):7.2f} s   {paired_ratio(times, name, 'pebble'):6.1f}x")

@@ -44,9 +44,12 @@ nitpicky = True
 nitpick_ignore_regex = [
     ("py:.*", r"(torch|tensordict|torchrl|numpy|np|nn|captum|fastapi|starlette|pydantic|uvicorn|PIL|logging)(\..*)?"),
     # Abbreviated forms napoleon and autodoc leave in type hints of those packages' objects.
-    ("py:class", r"(Tensor|TensorDict|TensorDictBase|NestedKey|Module|Generator|Transform|ReplayBuffer|LossModule|"
-                 r"TensorSpec|Composite|EnvBase|Trainer|Storage|ndarray|Path|TestClient|FastAPI|BaseModel|"
-                 r"DeviceLikeType|optional)"),
+    (
+        "py:class",
+        r"(Tensor|TensorDict|TensorDictBase|NestedKey|Module|Generator|Transform|ReplayBuffer|LossModule|"
+        r"TensorSpec|Composite|EnvBase|Trainer|Storage|ndarray|Path|TestClient|FastAPI|BaseModel|"
+        r"DeviceLikeType|optional)",
+    ),
     # Standard-library objects: intersphinx would link them to the Python docs.
     ("py:.*", r"(pathlib|os|collections\.abc|typing|threading|sqlite3|re|datetime|enum)\..*"),
     # Methods the project's modules inherit from torch.nn.Module and torchrl's LossModule, which
@@ -139,8 +142,11 @@ def _resolve_project_alias(app, env, node, contnode):
     target = node["reftarget"].lstrip(".~")
     tail = target.removeprefix("torchrl_annopref.")
     domain = env.get_domain("py")
-    matches = [name for name, entry in domain.objects.items() if not entry.aliased and
-               name.startswith("torchrl_annopref.") and (name == target or name.endswith("." + tail))]
+    matches = [
+        name
+        for name, entry in domain.objects.items()
+        if not entry.aliased and name.startswith("torchrl_annopref.") and (name == target or name.endswith("." + tail))
+    ]
     if len(matches) != 1:
         return None
     node["reftarget"] = matches[0]

@@ -53,10 +53,25 @@ AGGREGATE_LABELS = {"mean": "mean", "median": "median", "iqm": "IQM", "optimalit
 # Config keys that differ between the runs of one grid by design; any other difference is reported.
 #: Columns kept at each evaluation besides the score: the learned reward's return, SAC's entropy weight and
 #: the learned reward's quality on the agent's recent data (``reward_quality/*``, sac_annopref.py).
-EVAL_EXTRAS = ("eval/learned_return", "alpha", "reward_quality/pearson", "reward_quality/spearman",
-               "reward_quality/accuracy")
-PER_RUN_KEYS = {"run_dir", "expert_out", "seed", "env.seed", "env.eval_seed", "env.name", "feedback.teacher",
-                "method", "resume", "threads"}
+EVAL_EXTRAS = (
+    "eval/learned_return",
+    "alpha",
+    "reward_quality/pearson",
+    "reward_quality/spearman",
+    "reward_quality/accuracy",
+)
+PER_RUN_KEYS = {
+    "run_dir",
+    "expert_out",
+    "seed",
+    "env.seed",
+    "env.eval_seed",
+    "env.name",
+    "feedback.teacher",
+    "method",
+    "resume",
+    "threads",
+}
 
 
 class AnalysisError(Exception):
@@ -142,7 +157,9 @@ def read_metrics(path: Path, run: Run) -> None:
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise AnalysisError(f"{path}: cannot read ({err})") from err
     if not lines or "step" not in lines[0] or "eval/score" not in lines[0]:
-        raise AnalysisError(f"{path}: not a metrics.csv of recipes/sac_annopref.py (no 'step' and 'eval/score' columns)")
+        raise AnalysisError(
+            f"{path}: not a metrics.csv of recipes/sac_annopref.py (no 'step' and 'eval/score' columns)"
+        )
     header = lines[0]
     col = {name: header.index(name) for name in ("step", "eval/score", "feedback/labels") if name in header}
     extras = [name for name in EVAL_EXTRAS if name in header]
@@ -200,8 +217,16 @@ def _loss_label(cfg: dict) -> str:
 def load_run(directory: Path) -> Run:
     """The run in ``directory`` (``config.yaml`` and ``metrics.csv``)."""
     cfg = read_config(directory / "config.yaml")
-    run = Run(directory, str(cfg["env.name"]), str(cfg["feedback.teacher"]), method_label(cfg), int(cfg["seed"]),
-              int(cfg["collector.total_frames"]), int(cfg.get("env.frame_skip") or 1), cfg)
+    run = Run(
+        directory,
+        str(cfg["env.name"]),
+        str(cfg["feedback.teacher"]),
+        method_label(cfg),
+        int(cfg["seed"]),
+        int(cfg["collector.total_frames"]),
+        int(cfg.get("env.frame_skip") or 1),
+        cfg,
+    )
     read_metrics(directory / "metrics.csv", run)
     return run
 
@@ -242,10 +267,13 @@ def find_runs(roots: list[Path]) -> tuple[list[Run], list[str]]:
     by_key: dict[tuple, list[Run]] = defaultdict(list)
     for run in runs:
         by_key[run.key].append(run)
-    duplicates = [f"{runs_[0].name}: {', '.join(str(r.path) for r in runs_)}" for runs_ in by_key.values() if len(runs_) > 1]
+    duplicates = [
+        f"{runs_[0].name}: {', '.join(str(r.path) for r in runs_)}" for runs_ in by_key.values() if len(runs_) > 1
+    ]
     if duplicates:
-        raise AnalysisError("more than one run for a grid point (pass the directories of one sweep): "
-                            + "; ".join(duplicates))
+        raise AnalysisError(
+            "more than one run for a grid point (pass the directories of one sweep): " + "; ".join(duplicates)
+        )
     return runs, problems
 
 
@@ -277,10 +305,14 @@ class Grid:
 
     def cell(self, task: str, teacher: str, method: str) -> list[Run]:
         """The runs of one (task, teacher, method), by seed."""
-        return [self.by_key[(task, teacher, method, s)] for s in self.seeds if (task, teacher, method, s) in self.by_key]
+        return [
+            self.by_key[(task, teacher, method, s)] for s in self.seeds if (task, teacher, method, s) in self.by_key
+        ]
 
     def final_scores(self, task: str, teacher: str, method: str) -> dict[int, float]:
-        return {s: self.final[(task, teacher, method, s)] for s in self.seeds if (task, teacher, method, s) in self.final}
+        return {
+            s: self.final[(task, teacher, method, s)] for s in self.seeds if (task, teacher, method, s) in self.final
+        }
 
     def tasks_for(self, teacher: str) -> list[str]:
         """The tasks on which every method of ``teacher`` with a final score has one: they are compared there."""
@@ -321,10 +353,15 @@ class Grid:
                 scored = sum(len(self.final_scores(t, teacher, method)) for t in self.tasks)
                 used = 0 if matrix is None else matrix.size
                 if scored > used:
-                    out.append(f"{teacher}/{method}: {scored - used} final score(s) left out of the aggregates, which "
-                               "use the tasks every method of the teacher has and the seeds those tasks share")
-        differing = sorted(k for k in {k for r in self.runs for k in r.config} - PER_RUN_KEYS
-                           if len({repr(r.config.get(k)) for r in self.runs}) > 1)
+                    out.append(
+                        f"{teacher}/{method}: {scored - used} final score(s) left out of the aggregates, which "
+                        "use the tasks every method of the teacher has and the seeds those tasks share"
+                    )
+        differing = sorted(
+            k
+            for k in {k for r in self.runs for k in r.config} - PER_RUN_KEYS
+            if len({repr(r.config.get(k)) for r in self.runs}) > 1
+        )
         if differing:
             out.append(f"the runs' configs differ in {', '.join(differing)}: are they one sweep?")
         return out
@@ -351,8 +388,10 @@ def method_styles(methods: list[str]) -> dict[str, dict]:
     palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     dashes = ["-", "--", ":", "-."]
     order = list(METHODS) + [m for m in methods if m not in METHODS]
-    return {m: {"color": palette[order.index(m) % len(palette)], "ls": dashes[order.index(m) % len(dashes)]}
-            for m in methods}
+    return {
+        m: {"color": palette[order.index(m) % len(palette)], "ls": dashes[order.index(m) % len(dashes)]}
+        for m in methods
+    }
 
 
 def step_label(grid: Grid) -> str:
@@ -368,8 +407,9 @@ def counted(n: int, noun: str) -> str:
 def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
     """Tasks as rows, teachers as columns; per method the mean score and its band against ``x``."""
     nrows, ncols = len(grid.tasks), len(grid.teachers)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.3 * ncols + 0.6, 2.7 * nrows + 0.9), sharey=True,
-                             sharex=True, squeeze=False)
+    fig, axes = plt.subplots(
+        nrows, ncols, figsize=(3.3 * ncols + 0.6, 2.7 * nrows + 0.9), sharey=True, sharex=True, squeeze=False
+    )
     styles = method_styles(grid.methods)
     for i, task in enumerate(grid.tasks):
         for j, teacher in enumerate(grid.teachers):
@@ -381,10 +421,18 @@ def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
                 xs, end = c["step"], len(c["step"])
                 if x == "labels":  # up to the first evaluation after the last label: the rest is one x
                     xs, end = c["labels"], int(np.argmax(c["labels"] >= c["labels"].max())) + 1
-                ax.plot(xs[:end], c["mean"][:end], **styles[method], lw=1.8, marker="o" if end <= 30 else None,
-                        ms=3.5, label=f"{method} ({counted(int(c['n'].max()), 'seed')})")
-                ax.fill_between(xs[:end], c["low"][:end], c["high"][:end], color=styles[method]["color"], alpha=0.2,
-                                lw=0)
+                ax.plot(
+                    xs[:end],
+                    c["mean"][:end],
+                    **styles[method],
+                    lw=1.8,
+                    marker="o" if end <= 30 else None,
+                    ms=3.5,
+                    label=f"{method} ({counted(int(c['n'].max()), 'seed')})",
+                )
+                ax.fill_between(
+                    xs[:end], c["low"][:end], c["high"][:end], color=styles[method]["color"], alpha=0.2, lw=0
+                )
             ax.set_title(f"{task} · {teacher}", fontsize=10)
             ax.grid(alpha=0.3)
             if ax.has_data():
@@ -395,8 +443,9 @@ def plot_curves(grid: Grid, curves: dict, path: Path, x: str) -> None:
                 ax.set_xlabel(step_label(grid) if x == "step" else "labels given (feedback/labels)")
     what = "against training steps" if x == "step" else "against the labels given (until the last label)"
     # Wrapped: a one-panel figure is narrower than the title.
-    fig.suptitle(f"Mean evaluation score over seeds {what}\n(band: 95% bootstrap CI over seeds)",
-                 fontsize=10 if ncols > 1 else 8)
+    fig.suptitle(
+        f"Mean evaluation score over seeds {what}\n(band: 95% bootstrap CI over seeds)", fontsize=10 if ncols > 1 else 8
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -414,8 +463,15 @@ def plot_optimality_gap(grid: Grid, aggregates: dict, path: Path) -> None:
                 continue
             y = i + (j - (len(grid.methods) - 1) / 2) * height
             est, low, high = agg["optimality_gap"]
-            ax.barh(y, high - low, left=low, height=height * 0.8, color=colors[method], alpha=0.45,
-                    label=None if method in labelled else method)
+            ax.barh(
+                y,
+                high - low,
+                left=low,
+                height=height * 0.8,
+                color=colors[method],
+                alpha=0.45,
+                label=None if method in labelled else method,
+            )
             labelled.add(method)
             ax.vlines(est, y - height * 0.4, y + height * 0.4, color=colors[method], lw=2.5)
     if aggregates:  # bars stick to their left end: pad the limits by hand
@@ -434,8 +490,10 @@ def plot_optimality_gap(grid: Grid, aggregates: dict, path: Path) -> None:
         ax.text(0.5, 0.5, "no finished run with an evaluation", ha="center", va="center", transform=ax.transAxes)
     shape = {(a["tasks"], a["runs"]) for a in aggregates.values()}
     over = "{} task(s) × {} seed(s)".format(*shape.pop()) if len(shape) == 1 else "the tasks"
-    ax.set_title(f"Optimality gap of the final scores over {over}\n(line: estimate, bar: 95% stratified-bootstrap CI)",
-                 fontsize=10)
+    ax.set_title(
+        f"Optimality gap of the final scores over {over}\n(line: estimate, bar: 95% stratified-bootstrap CI)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -446,58 +504,107 @@ def fmt(estimate: tuple[float, float, float]) -> str:
     return f"{est:.3f} [{low:.3f}, {high:.3f}]"
 
 
-def write_results(grid: Grid, aggregates: dict, improvement: dict, per_task: dict, problems: list[str],
-                  compare: tuple[str, str], command: str, path: Path) -> None:
+def write_results(
+    grid: Grid,
+    aggregates: dict,
+    improvement: dict,
+    per_task: dict,
+    problems: list[str],
+    compare: tuple[str, str],
+    command: str,
+    path: Path,
+) -> None:
     """``results.md``: the aggregates, P(A > B), per-task final scores, run counts, problems, the command."""
     k = "every evaluation" if grid.last_k is None else f"the last {grid.last_k} evaluations"
     lines = [
-        "# Results", "",
+        "# Results",
+        "",
         f"Final score of a run: the mean `eval/score` of {k} (all if it has fewer); "
         + ("unfinished runs included." if grid.include_unfinished else "finished runs only."),
         "Intervals: 95 % percentile stratified bootstrap (each task's runs resampled independently), "
-        "`torchrl_annopref.evaluation`; see docs/statistics.md.", "",
-        "## Aggregates over tasks", "",
+        "`torchrl_annopref.evaluation`; see docs/statistics.md.",
+        "",
+        "## Aggregates over tasks",
+        "",
         "| teacher | method | tasks | runs per task | " + " | ".join(AGGREGATE_LABELS.values()) + " |",
         "|---|---|---|---|" + "---|" * len(AGGREGATE_LABELS),
     ]
     for (teacher, method), agg in aggregates.items():
-        lines.append(f"| {teacher} | {method} | {agg['tasks']} | {agg['runs']} | "
-                     + " | ".join(fmt(agg[name]) for name in AGGREGATE_LABELS) + " |")
+        lines.append(
+            f"| {teacher} | {method} | {agg['tasks']} | {agg['runs']} | "
+            + " | ".join(fmt(agg[name]) for name in AGGREGATE_LABELS)
+            + " |"
+        )
     a, b = compare
-    lines += ["", f"## Probability of improvement P({a} > {b})", "",
-              f"| teacher | tasks | runs per task ({a} / {b}) | P({a} > {b}) |", "|---|---|---|---|"]
+    lines += [
+        "",
+        f"## Probability of improvement P({a} > {b})",
+        "",
+        f"| teacher | tasks | runs per task ({a} / {b}) | P({a} > {b}) |",
+        "|---|---|---|---|",
+    ]
     for teacher, (poi, tasks, runs_a, runs_b) in improvement.items():
         lines.append(f"| {teacher} | {tasks} | {runs_a} / {runs_b} | {fmt(poi)} |")
     if not improvement:
         lines.append(f"| (no teacher with final scores of both {a} and {b}) | | | |")
-    lines += ["", "## Final score per task", "", "Mean over seeds [95 % bootstrap CI] (runs).", "",
-              "| task | teacher | " + " | ".join(grid.methods) + " |", "|---|---|" + "---|" * len(grid.methods)]
+    lines += [
+        "",
+        "## Final score per task",
+        "",
+        "Mean over seeds [95 % bootstrap CI] (runs).",
+        "",
+        "| task | teacher | " + " | ".join(grid.methods) + " |",
+        "|---|---|" + "---|" * len(grid.methods),
+    ]
     for task in grid.tasks:
         for teacher in grid.teachers:
-            cells = [f"{fmt(per_task[(task, teacher, m)][0])} ({per_task[(task, teacher, m)][1]})"
-                     if (task, teacher, m) in per_task else "–" for m in grid.methods]
+            cells = [
+                f"{fmt(per_task[(task, teacher, m)][0])} ({per_task[(task, teacher, m)][1]})"
+                if (task, teacher, m) in per_task
+                else "–"
+                for m in grid.methods
+            ]
             lines.append(f"| {task} | {teacher} | " + " | ".join(cells) + " |")
-    lines += ["", "## Runs", "", "Runs found (finished / with a final score / all).", "",
-              "| task | teacher | " + " | ".join(grid.methods) + " |", "|---|---|" + "---|" * len(grid.methods)]
+    lines += [
+        "",
+        "## Runs",
+        "",
+        "Runs found (finished / with a final score / all).",
+        "",
+        "| task | teacher | " + " | ".join(grid.methods) + " |",
+        "|---|---|" + "---|" * len(grid.methods),
+    ]
     for task in grid.tasks:
         for teacher in grid.teachers:
             counts = []
             for method in grid.methods:
                 cell = grid.cell(task, teacher, method)
-                counts.append(f"{sum(r.finished for r in cell)} / {len(grid.final_scores(task, teacher, method))}"
-                              f" / {len(cell)}")
+                counts.append(
+                    f"{sum(r.finished for r in cell)} / {len(grid.final_scores(task, teacher, method))} / {len(cell)}"
+                )
             lines.append(f"| {task} | {teacher} | " + " | ".join(counts) + " |")
-    lines += ["", f"{len(grid.runs)} runs: {len(grid.tasks)} task(s), {len(grid.teachers)} teacher(s), "
-              f"{len(grid.methods)} method(s), seeds {', '.join(map(str, grid.seeds))}.", "",
-              "## Missing or left out", ""]
+    lines += [
+        "",
+        f"{len(grid.runs)} runs: {len(grid.tasks)} task(s), {len(grid.teachers)} teacher(s), "
+        f"{len(grid.methods)} method(s), seeds {', '.join(map(str, grid.seeds))}.",
+        "",
+        "## Missing or left out",
+        "",
+    ]
     lines += [f"- {p}" for p in problems] or ["Nothing: every grid point has a finished run."]
     lines += ["", "## Command", "", "```bash", command, "```", ""]
     path.write_text("\n".join(lines))
 
 
-def analyze(roots: list[Path], out: Path, last_k: int | None = 10, reps: int = 2000,
-            include_unfinished: bool = False, compare: tuple[str, str] = ("annopref", "pebble"),
-            command: str = "") -> dict:
+def analyze(
+    roots: list[Path],
+    out: Path,
+    last_k: int | None = 10,
+    reps: int = 2000,
+    include_unfinished: bool = False,
+    compare: tuple[str, str] = ("annopref", "pebble"),
+    command: str = "",
+) -> dict:
     """Finds the runs under ``roots`` and writes the figures and ``results.md`` to ``out``.
 
     Returns ``{"grid", "aggregates", "improvement", "per_task", "problems"}``: ``aggregates[(teacher,
@@ -537,8 +644,13 @@ def analyze(roots: list[Path], out: Path, last_k: int | None = 10, reps: int = 2
     plot_optimality_gap(grid, aggregates, out / "figure2_optimality_gap.png")
     plot_curves(grid, curves, out / "score_vs_labels.png", x="labels")
     write_results(grid, aggregates, improvement, per_task, problems, compare, command, out / "results.md")
-    return {"grid": grid, "aggregates": aggregates, "improvement": improvement, "per_task": per_task,
-            "problems": problems}
+    return {
+        "grid": grid,
+        "aggregates": aggregates,
+        "improvement": improvement,
+        "per_task": per_task,
+        "problems": problems,
+    }
 
 
 def _last_k(text: str) -> int | None:
@@ -551,32 +663,50 @@ def _last_k(text: str) -> int | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(prog="analyze.py", description=__doc__.split("\n", 1)[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR",
-                        help="directories searched for runs (e.g. runs/paper_grid)")
+    parser = argparse.ArgumentParser(
+        prog="analyze.py", description=__doc__.split("\n", 1)[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "run_dirs", nargs="+", type=Path, metavar="RUN_DIR", help="directories searched for runs (e.g. runs/paper_grid)"
+    )
     parser.add_argument("--out", type=Path, default=Path("analysis"), help="output directory (default: analysis)")
-    parser.add_argument("--last-k", type=_last_k, default=10, metavar="K",
-                        help="final score = mean of the last K evaluations, or 'all' (default: 10)")
+    parser.add_argument(
+        "--last-k",
+        type=_last_k,
+        default=10,
+        metavar="K",
+        help="final score = mean of the last K evaluations, or 'all' (default: 10)",
+    )
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replicates (default: 2000)")
-    parser.add_argument("--include-unfinished", action="store_true",
-                        help="give unfinished runs a final score from their evaluations so far")
-    parser.add_argument("--compare", nargs=2, default=("annopref", "pebble"), metavar=("A", "B"),
-                        help="the probability of improvement P(A > B) (default: annopref pebble)")
+    parser.add_argument(
+        "--include-unfinished",
+        action="store_true",
+        help="give unfinished runs a final score from their evaluations so far",
+    )
+    parser.add_argument(
+        "--compare",
+        nargs=2,
+        default=("annopref", "pebble"),
+        metavar=("A", "B"),
+        help="the probability of improvement P(A > B) (default: annopref pebble)",
+    )
     args = parser.parse_args(argv)
     if args.reps < 1:
         parser.error(f"--reps must be >= 1, got {args.reps}")
     command = shlex.join(["python", "recipes/analyze.py", *argv])
     try:
-        result = analyze(args.run_dirs, args.out, args.last_k, args.reps, args.include_unfinished,
-                         tuple(args.compare), command)
+        result = analyze(
+            args.run_dirs, args.out, args.last_k, args.reps, args.include_unfinished, tuple(args.compare), command
+        )
     except AnalysisError as err:
         parser.error(str(err))
     for problem in result["problems"]:
         print(f"note: {problem}", file=sys.stderr)
     grid = result["grid"]
-    print(f"{len(grid.runs)} runs ({len(grid.final)} with a final score); wrote figure1_curves.png, "
-          f"figure2_optimality_gap.png, score_vs_labels.png, results.md to {args.out}")
+    print(
+        f"{len(grid.runs)} runs ({len(grid.final)} with a final score); wrote figure1_curves.png, "
+        f"figure2_optimality_gap.png, score_vs_labels.png, results.md to {args.out}"
+    )
     return 0
 
 

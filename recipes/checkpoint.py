@@ -17,8 +17,14 @@ from torchrl_annopref.data.durable import atomic_write, fsync_folder, fsync_tree
 # What the SAC update, PEBBLE's relabelling and its state-entropy reward read from a transition; the
 # rest the env writes (step counts, truncation, the flags at t) is not stored: less memory, less to copy.
 REPLAY_KEYS = (
-    "observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
-    ("next", "terminated"), ("next", "env_reward"), ("next", "reward_std"),
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "env_reward"),
+    ("next", "reward_std"),
 )
 
 
@@ -77,18 +83,25 @@ def load_replay_buffer(cfg, run_dir: Path, checkpoint: dict, replay_buffer: Repl
     SHA-256 the checkpoint holds (a checkpoint written before it held them loads unchecked)."""
     name = checkpoint.get("replay_buffer")
     if name is None:
-        raise ValueError(f"the checkpoint of {run_dir} names no replay buffer: it was written before checkpoints "
-                         "named their replay folder, so the run can be neither resumed nor exported.")
+        raise ValueError(
+            f"the checkpoint of {run_dir} names no replay buffer: it was written before checkpoints "
+            "named their replay folder, so the run can be neither resumed nor exported."
+        )
     folder = Path(run_dir) / "replay_buffer" / name
     expected = checkpoint.get("replay_digests")
     if expected is not None:
         found = _digests(folder) if folder.is_dir() else {}
-        damaged = [f"{file} ({'missing' if file not in found else 'changed since it was written'})"
-                   for file, digest in expected.items() if found.get(file) != digest]
+        damaged = [
+            f"{file} ({'missing' if file not in found else 'changed since it was written'})"
+            for file, digest in expected.items()
+            if found.get(file) != digest
+        ]
         if damaged:
-            raise ValueError(f"the replay buffer {folder} does not match the SHA-256 its checkpoint holds: "
-                             f"{', '.join(damaged)}. Nothing was loaded or changed: restore the folder, or start "
-                             "the run again in a new run_dir.")
+            raise ValueError(
+                f"the replay buffer {folder} does not match the SHA-256 its checkpoint holds: "
+                f"{', '.join(damaged)}. Nothing was loaded or changed: restore the folder, or start "
+                "the run again in a new run_dir."
+            )
     replay_buffer = make_replay_buffer(cfg) if replay_buffer is None else replay_buffer
     replay_buffer.loads(folder)
     return replay_buffer
@@ -127,11 +140,16 @@ class Checkpointer:
         if saved_at != self._saved_at:
             self.saved_replay, self.saved_digests = save_replay_buffer(replay_buffer, self.run_dir)
             self._saved_at = saved_at
-        checkpoint = {"state": dict(state), "agent": agent.state_dict(), "entropy_reward": entropy_reward.state_dict(),
-                      "feedback": None if feedback is None else feedback.state_dict(),
-                      "torch_rng": torch.get_rng_state(), "replay_buffer": self.saved_replay,
-                      "replay_digests": self.saved_digests,
-                      "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None}
+        checkpoint = {
+            "state": dict(state),
+            "agent": agent.state_dict(),
+            "entropy_reward": entropy_reward.state_dict(),
+            "feedback": None if feedback is None else feedback.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "replay_buffer": self.saved_replay,
+            "replay_digests": self.saved_digests,
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None,
+        }
         data = io.BytesIO()
         torch.save(checkpoint, data)
         atomic_write(self.path, data.getbuffer())  # commits it with its replay folder
@@ -142,8 +160,10 @@ class Checkpointer:
         # Onto the CPU first: a run saved on a GPU resumes anywhere, each part copies its state to its own device.
         checkpoint = torch.load(self.path, weights_only=False, map_location="cpu")
         if "critic_reset" in checkpoint["state"]:  # a counter of the loop before PreferenceFeedback held them
-            raise ValueError(f"{self.path} was written before the recipe ran on PreferenceFeedback: resume it with "
-                             "that version, or start the run again in a new run_dir.")
+            raise ValueError(
+                f"{self.path} was written before the recipe ran on PreferenceFeedback: resume it with "
+                "that version, or start the run again in a new run_dir."
+            )
         load_replay_buffer(cfg, self.run_dir, checkpoint, replay_buffer)  # first: it checks the folder's files
         agent.load_state_dict(checkpoint["agent"])
         entropy_reward.load_state_dict(checkpoint["entropy_reward"])

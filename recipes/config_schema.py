@@ -44,8 +44,18 @@ Probability = Annotated[float, Field(ge=0, le=1)]
 OmegaConf.register_new_resolver("ceil_div", lambda a, b: -(-int(a) // int(b)), replace=True)
 
 #: Keys a resumed run may change; any other difference from the stored config is refused.
-RESUMABLE_KEYS = ("resume", "threads", "device", "keep_freed_memory", "logger", "stop_after", "collector.total_frames",
-                  "run_dir", "expert_out", "hydra")
+RESUMABLE_KEYS = (
+    "resume",
+    "threads",
+    "device",
+    "keep_freed_memory",
+    "logger",
+    "stop_after",
+    "collector.total_frames",
+    "run_dir",
+    "expert_out",
+    "hydra",
+)
 #: What in a run directory shows that a run was there (``human``: the labelling queue, once it holds queries).
 RUN_MARKERS = ("checkpoint.pt", "preferences", "human", "metrics.csv")
 
@@ -255,44 +265,64 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
         if (domain, task) not in suite.ALL_TASKS:
             problems.append(f"env.name: {env.name!r} is not a dm_control suite task (domain-task, e.g. walker-walk)")
     if env.reward_in_workers and env.num_envs == 1:
-        problems.append("env.reward_in_workers: true needs env.num_envs > 1 (a batched env's workers); "
-                        "with one env the learned reward is computed in this process anyway")
+        problems.append(
+            "env.reward_in_workers: true needs env.num_envs > 1 (a batched env's workers); "
+            "with one env the learned reward is computed in this process anyway"
+        )
     if collector.frames_per_batch % env.num_envs:
-        problems.append(f"collector.frames_per_batch: {collector.frames_per_batch} must be a multiple of env.num_envs "
-                        f"({env.num_envs}): a batch holds the same number of steps of every env")
+        problems.append(
+            f"collector.frames_per_batch: {collector.frames_per_batch} must be a multiple of env.num_envs "
+            f"({env.num_envs}): a batch holds the same number of steps of every env"
+        )
     elif episode_steps % (collector.frames_per_batch // env.num_envs):
         per_env = "" if env.num_envs == 1 else f" / env.num_envs {env.num_envs} steps per env"
-        problems.append(f"collector.frames_per_batch: {collector.frames_per_batch}{per_env} must divide the episode "
-                        f"length ({episode_steps} steps): rounds, evaluations and checkpoints happen at batch ends "
-                        "that end an episode")
+        problems.append(
+            f"collector.frames_per_batch: {collector.frames_per_batch}{per_env} must divide the episode "
+            f"length ({episode_steps} steps): rounds, evaluations and checkpoints happen at batch ends "
+            "that end an episode"
+        )
     try:
         resolve_device(cfg.device)  # the library's device check: refuses what this machine lacks
     except ValueError:
-        problems.append(f"device: {cfg.device!r} is not available here ({torch.cuda.device_count()} CUDA "
-                        "device(s)); device=auto takes CUDA where there is one, else the CPU")
+        problems.append(
+            f"device: {cfg.device!r} is not available here ({torch.cuda.device_count()} CUDA "
+            "device(s)); device=auto takes CUDA where there is one, else the CPU"
+        )
     if cfg.optim.compile_mode != "default" and not (cfg.optim.compile and cfg.optim.fast_update):
-        problems.append(f"optim.compile_mode: {cfg.optim.compile_mode} needs optim.compile=true and "
-                        "optim.fast_update=true (it is a mode of the compiled update)")
+        problems.append(
+            f"optim.compile_mode: {cfg.optim.compile_mode} needs optim.compile=true and "
+            "optim.fast_update=true (it is a mode of the compiled update)"
+        )
     if int(collector.frames_per_batch * cfg.optim.utd_ratio) < 1:
-        problems.append(f"optim.utd_ratio: {cfg.optim.utd_ratio} x collector.frames_per_batch "
-                        f"{collector.frames_per_batch} makes no update per batch")
+        problems.append(
+            f"optim.utd_ratio: {cfg.optim.utd_ratio} x collector.frames_per_batch "
+            f"{collector.frames_per_batch} makes no update per batch"
+        )
     if cfg.method != "sac":
         if feedback.segment_length > episode_steps:
-            problems.append(f"feedback.segment_length: {feedback.segment_length} is longer than an episode "
-                            f"({episode_steps} steps at env.frame_skip={env.frame_skip})")
+            problems.append(
+                f"feedback.segment_length: {feedback.segment_length} is longer than an episode "
+                f"({episode_steps} steps at env.frame_skip={env.frame_skip})"
+            )
         first_round = collector.init_random_frames + collector.unsup_frames
         if first_round >= collector.total_frames:
-            problems.append(f"collector.total_frames: {collector.total_frames} ends before the first feedback round "
-                            f"(init_random_frames + unsup_frames = {first_round}): method={cfg.method} would learn "
-                            "no reward")
+            problems.append(
+                f"collector.total_frames: {collector.total_frames} ends before the first feedback round "
+                f"(init_random_frames + unsup_frames = {first_round}): method={cfg.method} would learn "
+                "no reward"
+            )
     if cfg.method == "pebble" and (cfg.reward.annotation_coef or cfg.reward.structural_coef):
-        problems.append(f"reward.annotation_coef: method=pebble learns from the preferences alone, but "
-                        f"reward.annotation_coef={cfg.reward.annotation_coef} and "
-                        f"reward.structural_coef={cfg.reward.structural_coef}; set both to 0, or use "
-                        "method=annopref for an annotated loss at these coefficients")
+        problems.append(
+            f"reward.annotation_coef: method=pebble learns from the preferences alone, but "
+            f"reward.annotation_coef={cfg.reward.annotation_coef} and "
+            f"reward.structural_coef={cfg.reward.structural_coef}; set both to 0, or use "
+            "method=annopref for an annotated loss at these coefficients"
+        )
     if feedback.teacher != "human" and feedback.oracle == "ig" and not feedback.expert_path:
-        problems.append("feedback.expert_path: feedback.oracle=ig needs an expert checkpoint "
-                        "(train one with recipes/train_expert.py)")
+        problems.append(
+            "feedback.expert_path: feedback.oracle=ig needs an expert checkpoint "
+            "(train one with recipes/train_expert.py)"
+        )
     if feedback.expert_path and feedback.oracle in ("auto", "ig") and not os.path.isfile(feedback.expert_path):
         problems.append(f"feedback.expert_path: {feedback.expert_path!r} is not a file")
     return problems
@@ -312,21 +342,29 @@ def check_run_dir(cfg: DictConfig) -> bool:
     has_checkpoint = (run_dir / "checkpoint.pt").exists()
     found = [name for name in RUN_MARKERS if _holds(run_dir, name)]
     if cfg.resume is False and found:
-        raise ConfigError(f"run_dir {run_dir} holds a run ({', '.join(found)}): continue it with resume=true, "
-                          "or give another run_dir.")
+        raise ConfigError(
+            f"run_dir {run_dir} holds a run ({', '.join(found)}): continue it with resume=true, "
+            "or give another run_dir."
+        )
     if cfg.resume is True and not has_checkpoint:
-        raise ConfigError(f"resume=true, but run_dir {run_dir} has no checkpoint.pt to continue from "
-                          "(resume=auto starts a run where there is none).")
+        raise ConfigError(
+            f"resume=true, but run_dir {run_dir} has no checkpoint.pt to continue from "
+            "(resume=auto starts a run where there is none)."
+        )
     if not has_checkpoint:
         labels = [name for name in ("preferences", "human") if name in found]
         if labels:
-            raise ConfigError(f"run_dir {run_dir} holds labels ({', '.join(labels)}) but no checkpoint: "
-                              "a new run would adopt them; give another run_dir.")
+            raise ConfigError(
+                f"run_dir {run_dir} holds labels ({', '.join(labels)}) but no checkpoint: "
+                "a new run would adopt them; give another run_dir."
+            )
         return False
     stored = run_dir / "config.yaml"
     if stored.exists():
-        raise_if_any(_changed_keys(OmegaConf.to_container(OmegaConf.load(stored)), OmegaConf.to_container(cfg, resolve=True)),
-                     f"run_dir {run_dir} holds a run with another config (resume it unchanged, or give another run_dir)")
+        raise_if_any(
+            _changed_keys(OmegaConf.to_container(OmegaConf.load(stored)), OmegaConf.to_container(cfg, resolve=True)),
+            f"run_dir {run_dir} holds a run with another config (resume it unchanged, or give another run_dir)",
+        )
     return True
 
 

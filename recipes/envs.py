@@ -49,8 +49,14 @@ def make_base_env(env_cfg, device: torch.device | str = "cpu") -> TransformedEnv
 
 
 def make_env(
-    env_cfg, seed: int, reward_model: RewardModelEnsemble | None = None, *, standardize_reward: bool = False,
-    record_physics: bool = False, num_envs: int = 1, device: torch.device | str = "cpu",
+    env_cfg,
+    seed: int,
+    reward_model: RewardModelEnsemble | None = None,
+    *,
+    standardize_reward: bool = False,
+    record_physics: bool = False,
+    num_envs: int = 1,
+    device: torch.device | str = "cpu",
     reward_in_workers: bool = False,
 ) -> TransformedEnv:
     """A seeded env on ``device``; with ``reward_model`` its ``("next", "reward")`` is the learned one.
@@ -85,8 +91,13 @@ def make_env(
     return env
 
 
-def make_task_env(env_cfg, record_physics: bool, device, reward_model: RewardModelEnsemble | None = None,
-                  standardize_reward: bool = False) -> TransformedEnv:
+def make_task_env(
+    env_cfg,
+    record_physics: bool,
+    device,
+    reward_model: RewardModelEnsemble | None = None,
+    standardize_reward: bool = False,
+) -> TransformedEnv:
     """One copy of the task (:func:`make_base_env`), with dm_control's physics state when ``record_physics``,
     and the learned reward of ``reward_model`` last when given (the copy in a worker)."""
     env = make_base_env(env_cfg, device)
@@ -140,8 +151,9 @@ def random_policy_return(env_cfg, num_episodes: int, max_steps: int, seed: int) 
 
 
 @torch.no_grad()
-def evaluate(env: EnvBase, actor, num_episodes: int, max_steps: int, ensemble=None,
-             score_max: float | None = None) -> dict[str, float]:
+def evaluate(
+    env: EnvBase, actor, num_episodes: int, max_steps: int, ensemble=None, score_max: float | None = None
+) -> dict[str, float]:
     """Mean true return of the deterministic policy over ``num_episodes`` (``eval/return``), its
     learned return with ``ensemble`` and, with ``score_max``, the normalised ``eval/score``."""
     returns, learned = [], []

@@ -8,11 +8,31 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 CSV_FIELDS = [
-    "step", "time", "fps", "train/return", "train/learned_return", "eval/return", "eval/score",
-    "eval/learned_return", "loss/actor", "loss/qvalue", "loss/alpha", "alpha", "reward/loss_preference",
-    "reward/loss_annotation", "reward/loss_structural", "reward/preference_accuracy", "reward/epoch",
-    "feedback/labels", "feedback/queries", "feedback/annotated", "feedback/rounds",
-    "reward_quality/pearson", "reward_quality/spearman", "reward_quality/accuracy", "reward_quality/pairs",
+    "step",
+    "time",
+    "fps",
+    "train/return",
+    "train/learned_return",
+    "eval/return",
+    "eval/score",
+    "eval/learned_return",
+    "loss/actor",
+    "loss/qvalue",
+    "loss/alpha",
+    "alpha",
+    "reward/loss_preference",
+    "reward/loss_annotation",
+    "reward/loss_structural",
+    "reward/preference_accuracy",
+    "reward/epoch",
+    "feedback/labels",
+    "feedback/queries",
+    "feedback/annotated",
+    "feedback/rounds",
+    "reward_quality/pearson",
+    "reward_quality/spearman",
+    "reward_quality/accuracy",
+    "reward_quality/pairs",
 ]
 
 
@@ -31,8 +51,12 @@ class MetricsLog:
             id_file = run_dir / "wandb_id"
             run_id = id_file.read_text() if resume and id_file.exists() else None
             self.wandb = WandbLogger(
-                exp_name=run_dir.as_posix().replace("/", "-"), offline=cfg.logger.mode == "offline",
-                save_dir=str(run_dir), project=cfg.logger.project, id=run_id, resume="allow",
+                exp_name=run_dir.as_posix().replace("/", "-"),
+                offline=cfg.logger.mode == "offline",
+                save_dir=str(run_dir),
+                project=cfg.logger.project,
+                id=run_id,
+                resume="allow",
                 config=OmegaConf.to_container(cfg, resolve=True),
             )
             id_file.write_text(self.wandb.experiment.id)

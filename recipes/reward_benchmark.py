@@ -141,22 +141,45 @@ class Grid:
 TASKS = ["walker-walk", "cheetah-run", "cartpole-swingup"]
 BUDGETS = [25, 100, 300, 700]
 GRIDS = {
-    "smoke": Grid(tasks=["walker-walk"], seeds=2, budgets=[25, 50], conditions=["pebble", "structural_only", "paper", "contribution"]),
+    "smoke": Grid(
+        tasks=["walker-walk"],
+        seeds=2,
+        budgets=[25, 50],
+        conditions=["pebble", "structural_only", "paper", "contribution"],
+    ),
     "default": Grid(
-        tasks=TASKS, seeds=5, budgets=BUDGETS, conditions=list(CONDITIONS),
-        teachers=list(TEACHERS[1:]), teacher_conditions=list(TEACHER_CONDITIONS), teacher_seeds=3,
-        ablations=list(ABLATIONS), ablation_budgets=[25, 100],
+        tasks=TASKS,
+        seeds=5,
+        budgets=BUDGETS,
+        conditions=list(CONDITIONS),
+        teachers=list(TEACHERS[1:]),
+        teacher_conditions=list(TEACHER_CONDITIONS),
+        teacher_seeds=3,
+        ablations=list(ABLATIONS),
+        ablation_budgets=[25, 100],
     ),
     # The RL benchmark's tasks and conditions, to run under either training protocol and model size.
     "protocol": Grid(
-        tasks=["walker-walk", "cheetah-run"], seeds=5, budgets=[25, 50, 100, 300],
+        tasks=["walker-walk", "cheetah-run"],
+        seeds=5,
+        budgets=[25, 50, 100, 300],
         conditions=["pebble", "paper", "contribution", "contribution+random"],
-        ablations=["contribution a1=1"], ablation_budgets=[25, 50, 100, 300],
+        ablations=["contribution a1=1"],
+        ablation_budgets=[25, 50, 100, 300],
     ),
     "full": Grid(
-        tasks=TASKS, seeds=10, budgets=BUDGETS, conditions=list(CONDITIONS),
-        teachers=list(TEACHERS[1:]), teacher_conditions=list(TEACHER_CONDITIONS), teacher_seeds=10,
-        ablations=list(ABLATIONS), ablation_budgets=BUDGETS, members=3, hidden=300, depth=3,
+        tasks=TASKS,
+        seeds=10,
+        budgets=BUDGETS,
+        conditions=list(CONDITIONS),
+        teachers=list(TEACHERS[1:]),
+        teacher_conditions=list(TEACHER_CONDITIONS),
+        teacher_seeds=10,
+        ablations=list(ABLATIONS),
+        ablation_budgets=BUDGETS,
+        members=3,
+        hidden=300,
+        depth=3,
         saliency="smoothgrad",
     ),
 }
@@ -176,13 +199,24 @@ def jobs(grid: Grid) -> list[Job]:
     the conditions under the oracle teacher, then the other teachers."""
     out = []
     if grid.ablation_task in grid.tasks:
-        out += [Job(grid.ablation_task, "oracle", c, s, tuple(grid.ablation_budgets))
-                for c in grid.ablations for s in range(grid.seeds)]
-    out += [Job(t, "oracle", c, s, tuple(grid.budgets)) for t in grid.tasks for c in grid.conditions for s in range(grid.seeds)]
+        out += [
+            Job(grid.ablation_task, "oracle", c, s, tuple(grid.ablation_budgets))
+            for c in grid.ablations
+            for s in range(grid.seeds)
+        ]
+    out += [
+        Job(t, "oracle", c, s, tuple(grid.budgets))
+        for t in grid.tasks
+        for c in grid.conditions
+        for s in range(grid.seeds)
+    ]
     out += [
         Job(t, teacher, c, s, tuple(grid.budgets))
-        for t in grid.tasks for teacher in grid.teachers if teacher != "oracle"
-        for c in grid.teacher_conditions for s in range(grid.teacher_seeds)
+        for t in grid.tasks
+        for teacher in grid.teachers
+        if teacher != "oracle"
+        for c in grid.teacher_conditions
+        for s in range(grid.teacher_seeds)
     ]
     return out
 
@@ -269,12 +303,20 @@ def run_job(job: Job, grid: Grid, task: TaskData, labeller=None) -> list[dict]:
     env_cfg = OmegaConf.create({"backend": "dm_control", **task.env})  # the benchmark's tasks are DMC's
     teacher.update_thresholds(task.mean_episode_return, SEGMENT_LENGTH, max_episode_steps(env_cfg))
     kind, restrictions = MARKS[condition.marks]
-    oracle = build_oracle(kind, restrictions, seed=job.seed, random_marks_seed=job.seed + 1,
-                          expert_path=DATA / f"{task.env['name']}_expert.pt", obs_dim=obs_dim, act_dim=act_dim,
-                          env_name=task.env["name"])
+    oracle = build_oracle(
+        kind,
+        restrictions,
+        seed=job.seed,
+        random_marks_seed=job.seed + 1,
+        expert_path=DATA / f"{task.env['name']}_expert.pt",
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        env_name=task.env["name"],
+    )
     buffer = PreferenceBuffer(max(job.budgets))
-    ensemble = RewardModelEnsemble(obs_dim, act_dim, num_members=grid.members, num_cells=grid.hidden,
-                                   depth=grid.depth, seed=job.seed)
+    ensemble = RewardModelEnsemble(
+        obs_dim, act_dim, num_members=grid.members, num_cells=grid.hidden, depth=grid.depth, seed=job.seed
+    )
     generator = torch.Generator().manual_seed(job.seed)
     loss = AnnotatedPreferenceLoss(ensemble, **{"saliency": grid.saliency, **condition.loss}, generator=generator)
     optimizer = make_reward_optimizer(loss)
@@ -291,16 +333,34 @@ def run_job(job: Job, grid: Grid, task: TaskData, labeller=None) -> list[dict]:
             if labelled.shape[0] > 0:
                 buffer.extend(labelled)
         if grid.fixed_updates:
-            train_reward_model(loss, buffer, optimizer, max_epochs=grid.steps_per_round, target_accuracy=None,
-                               max_updates=grid.steps_per_round, generator=generator)
+            train_reward_model(
+                loss,
+                buffer,
+                optimizer,
+                max_epochs=grid.steps_per_round,
+                target_accuracy=None,
+                max_updates=grid.steps_per_round,
+                generator=generator,
+            )
         else:
             batches = math.ceil(len(buffer) / 32)
-            train_reward_model(loss, buffer, optimizer, max_epochs=math.ceil(grid.steps_per_round / batches),
-                               generator=generator)
+            train_reward_model(
+                loss, buffer, optimizer, max_epochs=math.ceil(grid.steps_per_round / batches), generator=generator
+            )
         accuracy, correlation, reward_scale = scores(ensemble, task)
-        rows.append({"task": job.task, "teacher": job.teacher, "condition": job.condition, "seed": job.seed,
-                     "labels": len(buffer), "accuracy": accuracy, "correlation": correlation,
-                     "reward_scale": reward_scale, "seconds": time.perf_counter() - start})
+        rows.append(
+            {
+                "task": job.task,
+                "teacher": job.teacher,
+                "condition": job.condition,
+                "seed": job.seed,
+                "labels": len(buffer),
+                "accuracy": accuracy,
+                "correlation": correlation,
+                "reward_scale": reward_scale,
+                "seconds": time.perf_counter() - start,
+            }
+        )
     return rows
 
 
@@ -347,9 +407,12 @@ def run_grid(grid: Grid, out: Path, workers: int, resume: bool = False) -> list[
                 f.flush()
                 rows += job_rows
                 last = job_rows[-1]
-                print(f"[{i}/{len(todo)} {time.perf_counter() - start:6.0f}s] {last['task']} {last['teacher']} "
-                      f"{last['condition']} seed {last['seed']}: accuracy {last['accuracy']:.3f}, "
-                      f"correlation {last['correlation']:.3f} at {last['labels']} labels", flush=True)
+                print(
+                    f"[{i}/{len(todo)} {time.perf_counter() - start:6.0f}s] {last['task']} {last['teacher']} "
+                    f"{last['condition']} seed {last['seed']}: accuracy {last['accuracy']:.3f}, "
+                    f"correlation {last['correlation']:.3f} at {last['labels']} labels",
+                    flush=True,
+                )
     return rows
 
 
@@ -406,9 +469,11 @@ SCALE = {"reward_scale": "learned reward scale (std of the per-step reward over 
 
 def write_report(rows: list[dict], out: Path, command: str) -> None:
     """``results.md`` and ``reward_benchmark.png`` from the rows of :func:`run_grid`."""
-    lines = [f"# Reward-learning benchmark\n\nMade by `{command}`; {len(rows)} rows of `results.csv`.",
-             "Intervals: 95% percentile bootstrap over seeds. Differences are paired by seed "
-             "(the same queries, labels and initial weights), averaged over the label budgets unless a budget is named.\n"]
+    lines = [
+        f"# Reward-learning benchmark\n\nMade by `{command}`; {len(rows)} rows of `results.csv`.",
+        "Intervals: 95% percentile bootstrap over seeds. Differences are paired by seed "
+        "(the same queries, labels and initial weights), averaged over the label budgets unless a budget is named.\n",
+    ]
     oracle_rows = [r for r in rows if r["teacher"] == "oracle"]
     main = [c for c in CONDITIONS if any(r["condition"] == c for r in oracle_rows)]
     tasks = [t for t in TASKS if any(r["task"] == t for r in oracle_rows)] or sorted({r["task"] for r in rows})
@@ -438,7 +503,9 @@ def write_report(rows: list[dict], out: Path, command: str) -> None:
                     d = _paired_differences(oracle_rows, metric, c, baseline, task=task)
                     if c not in ("pebble", baseline) and not c.endswith("+random") and len(d) >= 2:
                         ci = _mean_ci(list(d.values()))
-                        lines.append(f"| {task} | {metric} | {c} − {baseline} | {_fmt(*ci)} | {_verdict(ci[1], ci[2])} |")
+                        lines.append(
+                            f"| {task} | {metric} | {c} − {baseline} | {_fmt(*ci)} | {_verdict(ci[1], ci[2])} |"
+                        )
     lines.append("")
     teachers = [t for t in TEACHERS if t != "oracle" and any(r["teacher"] == t for r in rows)]
     if teachers:
@@ -459,8 +526,10 @@ def write_report(rows: list[dict], out: Path, command: str) -> None:
             lines.append("| condition | " + " | ".join(f"{b} labels" for b in budgets) + " |")
             lines.append("|---|" + "---|" * len(budgets))
             for c in ["pebble", "structural_only", "paper", "standardized", "contribution", *ablations]:
-                values = [list(_by_seed(rows, metric, task=task, teacher="oracle", condition=c, labels=b).values())
-                          for b in budgets]
+                values = [
+                    list(_by_seed(rows, metric, task=task, teacher="oracle", condition=c, labels=b).values())
+                    for b in budgets
+                ]
                 if any(values):
                     lines.append(f"| {c} | " + " | ".join(_fmt(*_mean_ci(v)) if v else "" for v in values) + " |")
             lines.append("")
@@ -470,7 +539,9 @@ def write_report(rows: list[dict], out: Path, command: str) -> None:
 
 def _teacher_cell(rows, metric, tasks, teacher, condition) -> str:
     """Mean over tasks of the per-seed paired difference to PEBBLE; tasks are the bootstrap's strata."""
-    columns = [list(_paired_differences(rows, metric, condition, "pebble", task=t, teacher=teacher).values()) for t in tasks]
+    columns = [
+        list(_paired_differences(rows, metric, condition, "pebble", task=t, teacher=teacher).values()) for t in tasks
+    ]
     n = min(len(c) for c in columns)
     if n < 2:
         return ""
@@ -492,7 +563,9 @@ def plot_labels_curves(rows, conditions, tasks, path: Path) -> None:
             ax = axes[i, j]
             for k, c in enumerate(conditions):
                 budgets = sorted({r["labels"] for r in rows if r["task"] == task and r["condition"] == c})
-                stats = [_mean_ci(list(_by_seed(rows, metric, task=task, condition=c, labels=b).values())) for b in budgets]
+                stats = [
+                    _mean_ci(list(_by_seed(rows, metric, task=task, condition=c, labels=b).values())) for b in budgets
+                ]
                 if not stats:
                     continue
                 mean, low, high = np.array(stats).T
@@ -509,8 +582,11 @@ def plot_labels_curves(rows, conditions, tasks, path: Path) -> None:
             ax.grid(alpha=0.3)
     handles, names = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, names, loc="lower center", ncol=min(len(names), 8), fontsize=8, frameon=False)
-    fig.suptitle("Reward learning from preferences: mean over seeds, 95% bootstrap band "
-                 "(dashed: the same loss with random marks)", fontsize=10)
+    fig.suptitle(
+        "Reward learning from preferences: mean over seeds, 95% bootstrap band "
+        "(dashed: the same loss with random marks)",
+        fontsize=10,
+    )
     fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -529,18 +605,26 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, help="override the grid's seeds")
     parser.add_argument("--workers", type=int, default=2, help="parallel runs (one thread each). Default 2")
     parser.add_argument("--paper-model", action="store_true", help="the paper's reward model (3 x 300 x 3)")
-    parser.add_argument("--fixed-updates", action="store_true",
-                        help="exactly 50 updates a round instead of until 97%% training accuracy")
+    parser.add_argument(
+        "--fixed-updates",
+        action="store_true",
+        help="exactly 50 updates a round instead of until 97%% training accuracy",
+    )
     parser.add_argument("--out", type=Path, default=Path("results/reward_benchmark"))
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from OUT/results.csv")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the grid in OUT: keep its rows, run the jobs that have none (same command)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the grid in OUT: keep its rows, run the jobs that have none (same command)",
+    )
     args = parser.parse_args(argv)
     grid = GRIDS[args.grid]
     if args.tasks:
         unknown = [t for t in args.tasks if not (DATA / f"{t}.pt").exists()]
         if unknown:
-            parser.error(f"no trajectory set for {unknown} in {DATA}; available: {sorted(p.stem for p in DATA.glob('*-*.pt') if not p.stem.endswith('_expert'))}")
+            parser.error(
+                f"no trajectory set for {unknown} in {DATA}; available: {sorted(p.stem for p in DATA.glob('*-*.pt') if not p.stem.endswith('_expert'))}"
+            )
         grid.tasks = args.tasks
     if args.seeds:
         grid.seeds = args.seeds

@@ -41,10 +41,18 @@ def save_trajectories(run_dir: Path, out: Path) -> TensorDict:
     if not checkpoint_path.exists():
         raise FileNotFoundError(f"{checkpoint_path} is missing: the run saved no replay buffer (no checkpoint yet).")
     replay_buffer = load_replay_buffer(cfg, run_dir, torch.load(checkpoint_path, weights_only=False))
-    transitions = replay_buffer.storage[: len(replay_buffer)].select(*KEYS).clone()  # a copy: a view would save the whole storage
+    transitions = (
+        replay_buffer.storage[: len(replay_buffer)].select(*KEYS).clone()
+    )  # a copy: a view would save the whole storage
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"transitions": transitions.to_dict(), "env": OmegaConf.to_container(cfg.env, resolve=True),
-                "source": {"seed": cfg.seed, "total_frames": cfg.collector.total_frames}}, out)
+    torch.save(
+        {
+            "transitions": transitions.to_dict(),
+            "env": OmegaConf.to_container(cfg.env, resolve=True),
+            "source": {"seed": cfg.seed, "total_frames": cfg.collector.total_frames},
+        },
+        out,
+    )
     return transitions
 
 

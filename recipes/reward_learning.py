@@ -52,7 +52,11 @@ def make_reward_learning(obs_dim: int, act_dim: int, cfg, seed: int, device=None
     rcfg = cfg.reward
     seeds = spawn_seeds(seed, "reward_model", "reward_loss")
     ensemble = RewardModelEnsemble(
-        obs_dim, act_dim, num_members=rcfg.num_members, num_cells=rcfg.num_cells, depth=rcfg.depth,
+        obs_dim,
+        act_dim,
+        num_members=rcfg.num_members,
+        num_cells=rcfg.num_cells,
+        depth=rcfg.depth,
         seed=seeds["reward_model"],
     ).to(device)
     loss = AnnotatedPreferenceLoss(
@@ -86,17 +90,38 @@ def make_oracle(cfg, obs_dim: int, act_dim: int, seed: int, device=None):
     if kind == "auto":
         kind = "ig" if fcfg.expert_path else "ground_truth"
     restrictions = MarkRestrictions(
-        fraction=fcfg.marks.fraction, max_marks=fcfg.marks.max_marks, num_spans=fcfg.marks.num_spans,
-        miss_prob=fcfg.marks.miss_prob, stray_prob=fcfg.marks.stray_prob,
+        fraction=fcfg.marks.fraction,
+        max_marks=fcfg.marks.max_marks,
+        num_spans=fcfg.marks.num_spans,
+        miss_prob=fcfg.marks.miss_prob,
+        stray_prob=fcfg.marks.stray_prob,
     )
     seeds = spawn_seeds(seed, "oracle", "random_marks")
-    return build_oracle(kind, restrictions, seed=seeds["oracle"], random_marks_seed=seeds["random_marks"],
-                        expert_path=fcfg.expert_path, obs_dim=obs_dim, act_dim=act_dim, env_name=cfg.env.name,
-                        device=device)
+    return build_oracle(
+        kind,
+        restrictions,
+        seed=seeds["oracle"],
+        random_marks_seed=seeds["random_marks"],
+        expert_path=fcfg.expert_path,
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        env_name=cfg.env.name,
+        device=device,
+    )
 
 
-def build_oracle(kind: str, restrictions: MarkRestrictions, *, seed: int, random_marks_seed: int, expert_path,
-                 obs_dim: int, act_dim: int, env_name: str, device=None):
+def build_oracle(
+    kind: str,
+    restrictions: MarkRestrictions,
+    *,
+    seed: int,
+    random_marks_seed: int,
+    expert_path,
+    obs_dim: int,
+    act_dim: int,
+    env_name: str,
+    device=None,
+):
     """The explainer of ``kind`` (one of :data:`~torchrl_annopref.teachers.ORACLES`), or None for ``"none"``:
     :func:`~torchrl_annopref.teachers.make_explanation_oracle` with, for ``"ig"``, the expert critic
     loaded from ``expert_path`` (checked against the dims and ``env_name``) onto ``device``. The one
@@ -105,8 +130,9 @@ def build_oracle(kind: str, restrictions: MarkRestrictions, *, seed: int, random
     if kind == "ig":
         if not expert_path:
             raise ValueError("feedback.oracle=ig needs feedback.expert_path (train one with recipes/train_expert.py).")
-        critic = load_expert_critic(expert_path, observation_dim=obs_dim, action_dim=act_dim,
-                                    env_name=env_name).to(device)
+        critic = load_expert_critic(expert_path, observation_dim=obs_dim, action_dim=act_dim, env_name=env_name).to(
+            device
+        )
     return make_explanation_oracle(kind, restrictions, seed=seed, random_marks_seed=random_marks_seed, critic=critic)
 
 
@@ -122,18 +148,34 @@ def make_teacher(cfg, run_dir, preference_buffer: PreferenceBuffer, seed: int, r
         proposer = None
         if fcfg.human.propose_marks:
             marks = fcfg.marks
-            proposer = MarkProposer(reward_model, MarkRestrictions(fraction=marks.fraction, max_marks=marks.max_marks,
-                                                                   num_spans=marks.num_spans))
+            proposer = MarkProposer(
+                reward_model,
+                MarkRestrictions(fraction=marks.fraction, max_marks=marks.max_marks, num_spans=marks.num_spans),
+            )
         return HumanTeacher(
-            run_dir, env_name=cfg.env.name, wait=fcfg.human.wait, timeout=fcfg.human.timeout,
-            min_labels=fcfg.human.min_labels, poll_interval=fcfg.human.poll_interval, buffer=preference_buffer,
+            run_dir,
+            env_name=cfg.env.name,
+            wait=fcfg.human.wait,
+            timeout=fcfg.human.timeout,
+            min_labels=fcfg.human.min_labels,
+            poll_interval=fcfg.human.poll_interval,
+            buffer=preference_buffer,
             proposer=proposer,
         )
     return ScriptedTeacher.from_preset(fcfg.teacher, seed=seed)
 
 
-def make_feedback(cfg, run_dir, loss: AnnotatedPreferenceLoss, optimizer, replay_buffer, reward_transform,
-                  episode_steps: int, obs_dim: int, act_dim: int) -> PreferenceFeedback:
+def make_feedback(
+    cfg,
+    run_dir,
+    loss: AnnotatedPreferenceLoss,
+    optimizer,
+    replay_buffer,
+    reward_transform,
+    episode_steps: int,
+    obs_dim: int,
+    act_dim: int,
+) -> PreferenceFeedback:
     """PEBBLE's feedback rounds as ``cfg.feedback`` sets them: a :class:`~torchrl_annopref.PreferenceFeedback`.
 
     The pool, the teacher, the oracle and the component draw from children of ``cfg.seed``. The pool
@@ -147,15 +189,33 @@ def make_feedback(cfg, run_dir, loss: AnnotatedPreferenceLoss, optimizer, replay
     seeds = spawn_seeds(cfg.seed, "query_pool", "teacher", "explanations", "feedback")
     preferences = PreferenceBuffer(fcfg.max, path=Path(run_dir) / "preferences")
     device = loss.reward_model.device
-    pool = TrajectoryBuffer(fcfg.max_episodes, fcfg.segment_length, reward_key=("next", "env_reward"),
-                            seed=seeds["query_pool"], extra_keys=["physics"] if human else (), device=device)
+    pool = TrajectoryBuffer(
+        fcfg.max_episodes,
+        fcfg.segment_length,
+        reward_key=("next", "env_reward"),
+        seed=seeds["query_pool"],
+        extra_keys=["physics"] if human else (),
+        device=device,
+    )
     return PreferenceFeedback(
-        pool, loss, preferences, make_teacher(cfg, run_dir, preferences, seeds["teacher"], loss.reward_model),
+        pool,
+        loss,
+        preferences,
+        make_teacher(cfg, run_dir, preferences, seeds["teacher"], loss.reward_model),
         oracle=None if human else make_oracle(cfg, obs_dim, act_dim, seeds["explanations"], device),
-        optimizer=optimizer, replay_buffer=replay_buffer, reward_transform=reward_transform,
-        start_frames=cfg.collector.init_random_frames + cfg.collector.unsup_frames, every=fcfg.every,
-        max_queries=fcfg.max, per_round=fcfg.per_round, selection=fcfg.selection,
-        first_selection=fcfg.first_selection, large_batch=fcfg.large_batch, max_episode_steps=episode_steps,
-        batch_size=cfg.reward.batch_size, max_epochs=cfg.reward.max_epochs,
-        target_accuracy=cfg.reward.target_accuracy, seed=seeds["feedback"],
+        optimizer=optimizer,
+        replay_buffer=replay_buffer,
+        reward_transform=reward_transform,
+        start_frames=cfg.collector.init_random_frames + cfg.collector.unsup_frames,
+        every=fcfg.every,
+        max_queries=fcfg.max,
+        per_round=fcfg.per_round,
+        selection=fcfg.selection,
+        first_selection=fcfg.first_selection,
+        large_batch=fcfg.large_batch,
+        max_episode_steps=episode_steps,
+        batch_size=cfg.reward.batch_size,
+        max_epochs=cfg.reward.max_epochs,
+        target_accuracy=cfg.reward.target_accuracy,
+        seed=seeds["feedback"],
     )

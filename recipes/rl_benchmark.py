@@ -72,15 +72,23 @@ QUALITY_FIELDS = [f"{q}_{kind}" for q in QUALITY for kind in ("final", "mean")]
 FIELDS = ["task", "condition", "labels", "seed", "final_score", "auc", *QUALITY_FIELDS, "steps", "minutes", "run_dir"]
 #: The curves CSV's columns from ``analyze.EVAL_EXTRAS``: the learned reward's eval return, SAC's alpha and the
 #: reward's quality.
-EXTRA_FIELDS = {"learned_return": "eval/learned_return", "alpha": "alpha",
-                **{q: f"reward_quality/{q}" for q in QUALITY}}
+EXTRA_FIELDS = {
+    "learned_return": "eval/learned_return",
+    "alpha": "alpha",
+    **{q: f"reward_quality/{q}" for q in QUALITY},
+}
 EVAL_FIELDS = ["task", "condition", "seed", "step", "labels", "score", *EXTRA_FIELDS]
 FRAME_SKIP = 4  # the sweep's preset (quick) action repeat: the curves' x axis is agent steps
 #: (condition, baseline) pairs the report compares, paired by seed.
-COMPARISONS = [("contribution", "pebble"), ("contribution", "contribution_random"),
-               ("contribution_standardized", "contribution"),
-               ("contribution_50labels", "pebble"), ("paper", "pebble"),
-               ("pebble_200labels", "pebble"), ("contribution", "pebble_200labels")]
+COMPARISONS = [
+    ("contribution", "pebble"),
+    ("contribution", "contribution_random"),
+    ("contribution_standardized", "contribution"),
+    ("contribution_50labels", "pebble"),
+    ("paper", "pebble"),
+    ("pebble_200labels", "pebble"),
+    ("contribution", "pebble_200labels"),
+]
 #: Label efficiency: the contribution loss at each of its budgets against PEBBLE's 100 labels.
 EFFICIENCY_BASELINE, EFFICIENCY_CONDITIONS = "pebble", ("contribution_50labels", "contribution")
 JUDGED_FROM = 3  # seeds: fewer give a bootstrap interval that is only the differences themselves
@@ -93,12 +101,14 @@ def sweep_grid(protocol: str = "rl_benchmark") -> tuple[list[str], list[str], li
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
     sweep = OmegaConf.load(RECIPES / "sweeps" / f"{protocol}.yaml")
     base = [d for d in sweep.get("defaults", []) if isinstance(d, str) and d in PROTOCOLS]
-    params = OmegaConf.merge(*(OmegaConf.load(RECIPES / "sweeps" / f"{b}.yaml") for b in base), sweep).hydra.sweeper.params
+    params = OmegaConf.merge(
+        *(OmegaConf.load(RECIPES / "sweeps" / f"{b}.yaml") for b in base), sweep
+    ).hydra.sweeper.params
     tasks, conditions = str(params["env.name"]).split(","), str(params["+rl_condition"]).split(",")
     seeds = str(params["seed"])
     if not (seeds.startswith("range(") and seeds.endswith(")")):
         raise ValueError(f"sweeps/{protocol}.yaml: seed must be range(N), got {seeds!r}")
-    return tasks, conditions, list(range(int(seeds[len("range("):-1])))
+    return tasks, conditions, list(range(int(seeds[len("range(") : -1])))
 
 
 def run_dir(runs: Path, task: str, condition: str, seed: int) -> Path:
@@ -116,10 +126,18 @@ def row_of(run: Run, condition: str, last_k: int, minutes: float | None = None) 
         values = run.extras.get(f"reward_quality/{q}", np.full(len(run.scores), np.nan))
         for kind, v in (("final", values[-last_k:]), ("mean", values)):
             quality[f"{q}_{kind}"] = round(float(np.nanmean(v)), 6) if np.isfinite(v).any() else ""
-    return {"task": run.task, "condition": condition, "labels": int(run.config["feedback.max"]) if run.method != "sac" else 0,
-            "seed": run.seed, "final_score": round(run.final_score(last_k), 6), "auc": round(run.final_score(None), 6),
-            **quality, "steps": run.last_step, "minutes": "" if minutes is None else round(minutes, 1),
-            "run_dir": str(directory.relative_to(ROOT) if directory.is_relative_to(ROOT) else directory)}
+    return {
+        "task": run.task,
+        "condition": condition,
+        "labels": int(run.config["feedback.max"]) if run.method != "sac" else 0,
+        "seed": run.seed,
+        "final_score": round(run.final_score(last_k), 6),
+        "auc": round(run.final_score(None), 6),
+        **quality,
+        "steps": run.last_step,
+        "minutes": "" if minutes is None else round(minutes, 1),
+        "run_dir": str(directory.relative_to(ROOT) if directory.is_relative_to(ROOT) else directory),
+    }
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -147,8 +165,10 @@ def append_rows(path: Path, rows: list[dict], fields: list[str]) -> None:
         with path.open(newline="") as f:
             header = next(csv.reader(f), [])
         if header != fields:
-            raise ValueError(f"{path}: its columns are {','.join(header)}, this version writes {','.join(fields)}; "
-                             "move it aside and run --collect on the run directories to rewrite it")
+            raise ValueError(
+                f"{path}: its columns are {','.join(header)}, this version writes {','.join(fields)}; "
+                "move it aside and run --collect on the run directories to rewrite it"
+            )
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fields)
@@ -170,9 +190,18 @@ def evals_path(results: Path) -> Path:
 def eval_rows(run: Run, condition: str) -> list[dict]:
     """A run's evaluations as rows of the curves CSV: step, labels given by then, true score, the extras."""
     extras = {field: run.extras.get(column, np.full(len(run.steps), np.nan)) for field, column in EXTRA_FIELDS.items()}
-    return [{"task": run.task, "condition": condition, "seed": run.seed, "step": int(step), "labels": int(labels),
-             "score": round(float(score), 6), **{f: "" if np.isnan(v[i]) else round(float(v[i]), 6) for f, v in extras.items()}}
-            for i, (step, score, labels) in enumerate(zip(run.steps, run.scores, run.labels))]
+    return [
+        {
+            "task": run.task,
+            "condition": condition,
+            "seed": run.seed,
+            "step": int(step),
+            "labels": int(labels),
+            "score": round(float(score), 6),
+            **{f: "" if np.isnan(v[i]) else round(float(v[i]), 6) for f, v in extras.items()},
+        }
+        for i, (step, score, labels) in enumerate(zip(run.steps, run.scores, run.labels))
+    ]
 
 
 def record_run(results: Path, run: Run, condition: str, last_k: int, minutes: float | None = None) -> dict:
@@ -200,19 +229,42 @@ def read_evals(results: Path) -> list[Run]:
         def column(name: str, cast=float, evals=evals, steps=steps) -> np.ndarray:  # bound now, not at call
             return np.array([cast(evals[s].get(name) or "nan") for s in steps])  # NaN where an older CSV lacks it
 
-        runs.append(Run(path=path, task=task, teacher="oracle", method=condition, seed=seed, total_frames=steps[-1],
-                        frame_skip=FRAME_SKIP, config={}, last_step=steps[-1], steps=np.array(steps),
-                        scores=column("score"), labels=column("labels", int),
-                        extras={c: column(f) for f, c in EXTRA_FIELDS.items()}))
+        runs.append(
+            Run(
+                path=path,
+                task=task,
+                teacher="oracle",
+                method=condition,
+                seed=seed,
+                total_frames=steps[-1],
+                frame_skip=FRAME_SKIP,
+                config={},
+                last_step=steps[-1],
+                steps=np.array(steps),
+                scores=column("score"),
+                labels=column("labels", int),
+                extras={c: column(f) for f, c in EXTRA_FIELDS.items()},
+            )
+        )
     return runs
 
 
-def run_cell(runs: Path, protocol: str, task: str, condition: str, seed: int, extra: list[str]) -> tuple[int, float, Path]:
+def run_cell(
+    runs: Path, protocol: str, task: str, condition: str, seed: int, extra: list[str]
+) -> tuple[int, float, Path]:
     """Runs (or continues) one cell of ``protocol`` as its own process; returns (exit code, minutes, log file)."""
     log = runs / "logs" / f"{task}_{condition}_seed{seed}.log"
-    command = [sys.executable, str(RECIPES / "sac_annopref.py"), f"+sweeps={protocol}", f"+rl_condition={condition}",
-               f"env.name={task}", f"seed={seed}", "resume=auto", f"run_dir={run_dir(runs, task, condition, seed)}",
-               *extra]
+    command = [
+        sys.executable,
+        str(RECIPES / "sac_annopref.py"),
+        f"+sweeps={protocol}",
+        f"+rl_condition={condition}",
+        f"env.name={task}",
+        f"seed={seed}",
+        "resume=auto",
+        f"run_dir={run_dir(runs, task, condition, seed)}",
+        *extra,
+    ]
     # The library of this checkout, not whichever one the interpreter has installed (a grid run from a fixed clone).
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     start = time.time()
@@ -241,9 +293,12 @@ def run_grid(args) -> None:
             if code != 0:
                 print(f"{prefix}: failed (exit {code}), see {log}", flush=True)
                 continue
-            row = record_run(args.csv, load_run(run_dir(args.runs, task, condition, seed)), condition, args.last_k,
-                             minutes)
-            print(f"{prefix}: final score {row['final_score']:.3f}, AUC {row['auc']:.3f} ({minutes:.1f} min)", flush=True)
+            row = record_run(
+                args.csv, load_run(run_dir(args.runs, task, condition, seed)), condition, args.last_k, minutes
+            )
+            print(
+                f"{prefix}: final score {row['final_score']:.3f}, AUC {row['auc']:.3f} ({minutes:.1f} min)", flush=True
+            )
 
 
 def collect(args) -> None:
@@ -272,8 +327,14 @@ def collect(args) -> None:
 # -- report ---------------------------------------------------------------------------------
 def _scores(rows, metric, condition, tasks) -> dict[str, dict[int, float]]:
     """Per task, ``{seed: value}`` of the runs of ``condition`` that have the measure (not NaN)."""
-    return {t: {r["seed"]: r[metric] for r in rows if r["task"] == t and r["condition"] == condition
-                and np.isfinite(r.get(metric, np.nan))} for t in tasks}
+    return {
+        t: {
+            r["seed"]: r[metric]
+            for r in rows
+            if r["task"] == t and r["condition"] == condition and np.isfinite(r.get(metric, np.nan))
+        }
+        for t in tasks
+    }
 
 
 def _fmt(ci) -> str:
@@ -330,8 +391,13 @@ def rescored(rows: list[dict], curves: list[Run], last_k: int) -> list[dict]:
 
 
 #: The rulers of the paired comparisons: the return's two and the reward-quality measures' final values.
-RULERS = {"final_score": "final score", "auc": "AUC", "pearson_final": "Pearson (final)",
-          "spearman_final": "Spearman (final)", "accuracy_final": "held-out accuracy (final)"}
+RULERS = {
+    "final_score": "final score",
+    "auc": "AUC",
+    "pearson_final": "Pearson (final)",
+    "spearman_final": "Spearman (final)",
+    "accuracy_final": "held-out accuracy (final)",
+}
 CEILING = "sac"
 
 
@@ -347,8 +413,11 @@ def _condition_table(rows, metric: str, conditions: list[str], tasks: list[str])
         per_task = _scores(rows, metric, c, tasks)
         cells = [_fmt(ci) if (ci := _mean_ci([list(per_task[t].values())])) else "" for t in tasks]
         labels = sorted({r["labels"] for r in rows if r["condition"] == c})
-        lines.append(f"| {c} | {', '.join(map(str, labels))} | " + " | ".join(cells)
-                     + f" | {_pooled([list(per_task[t].values()) for t in tasks])} |")
+        lines.append(
+            f"| {c} | {', '.join(map(str, labels))} | "
+            + " | ".join(cells)
+            + f" | {_pooled([list(per_task[t].values()) for t in tasks])} |"
+        )
     return lines + [""]
 
 
@@ -361,30 +430,46 @@ def write_report(rows: list[dict], out: Path, last_k: int, protocol: str = "rl_b
     tasks = sorted({r["task"] for r in rows})
     conditions = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
     quality = any(_has(rows, f"{q}_final", c) for q in QUALITY for c in conditions)
-    lines = [f"# RL benchmark ({protocol})", "",
-             f"Made by `python recipes/rl_benchmark.py --protocol {protocol}` (rows: `{out.name}`), reported by "
-             f"`python recipes/rl_benchmark.py --protocol {protocol} --report`; {len(rows)} finished runs. final "
-             f"score: mean true `eval/score` of the last {last_k} evaluations; AUC: mean over all evaluations. "
-             "Intervals: 95% percentile bootstrap over seeds, stratified by task where tasks are pooled.", ""]
+    lines = [
+        f"# RL benchmark ({protocol})",
+        "",
+        f"Made by `python recipes/rl_benchmark.py --protocol {protocol}` (rows: `{out.name}`), reported by "
+        f"`python recipes/rl_benchmark.py --protocol {protocol} --report`; {len(rows)} finished runs. final "
+        f"score: mean true `eval/score` of the last {last_k} evaluations; AUC: mean over all evaluations. "
+        "Intervals: 95% percentile bootstrap over seeds, stratified by task where tasks are pooled.",
+        "",
+    ]
     for metric, title in (("final_score", "Final score"), ("auc", "AUC")):
         lines += [f"## {title}", ""] + _condition_table(rows, metric, conditions, tasks)
     lines += ceiling_share(rows, conditions, tasks)
     if quality:
-        lines += ["## The learned reward's quality on the agent's own data", "",
-                  f"Means over the last {last_k} evaluations (`_final` in the CSV; `_mean`, over all of them, is beside "
-                  "it): per-step Pearson and Spearman correlation of the learned reward with the true one over the "
-                  "replay buffer's last `eval.reward_quality.transitions` transitions, and preference accuracy on "
-                  "`eval.reward_quality.pairs` segment pairs of the query pool that share no step with a labelled "
-                  "query.", ""]
+        lines += [
+            "## The learned reward's quality on the agent's own data",
+            "",
+            f"Means over the last {last_k} evaluations (`_final` in the CSV; `_mean`, over all of them, is beside "
+            "it): per-step Pearson and Spearman correlation of the learned reward with the true one over the "
+            "replay buffer's last `eval.reward_quality.transitions` transitions, and preference accuracy on "
+            "`eval.reward_quality.pairs` segment pairs of the query pool that share no step with a labelled "
+            "query.",
+            "",
+        ]
         for q in QUALITY:
             lines += [f"### {RULERS[f'{q}_final']}", ""] + _condition_table(rows, f"{q}_final", conditions, tasks)
     lines += paired_comparisons(rows, conditions, tasks) + improvement_probabilities(rows, conditions, tasks)
-    lines += label_efficiency(rows, tasks) + exchange_rates(rows, conditions, tasks) + seed_spread(rows, conditions, tasks)
+    lines += (
+        label_efficiency(rows, tasks) + exchange_rates(rows, conditions, tasks) + seed_spread(rows, conditions, tasks)
+    )
     lines += reward_seen(curves, last_k) + spread(rows, curves, last_k) + run_time(rows, protocol)
     if curves:
-        lines += ["## Curves", "", f"![mean eval score over seeds against agent steps]({curves_path(out).name})", "",
-                  f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
-                  "interval over seeds.", ""]
+        lines += [
+            "## Curves",
+            "",
+            f"![mean eval score over seeds against agent steps]({curves_path(out).name})",
+            "",
+            f"From `{evals_path(out).name}` (every evaluation of every finished run); band: 95% bootstrap "
+            "interval over seeds.",
+            "",
+        ]
     text = "\n".join(lines)
     out.with_suffix(".md").write_text(text)
     return text
@@ -395,15 +480,19 @@ def paired_comparisons(rows, conditions, tasks) -> list[str]:
     mean difference with its percentile-bootstrap and its t interval, the paired SD, the smallest true
     difference the seeds detect with 80% power at that SD (a two-sided paired t-test at 5%,
     :func:`~torchrl_annopref.evaluation.minimal_detectable_difference`) and the paired win rate."""
-    lines = ["## Paired differences (by seed)", "",
-             "condition − baseline, paired by seed (the same env seeds). *bootstrap*: 95% percentile bootstrap of the "
-             "mean difference over seeds (stratified by task for both tasks); *t*: the paired t-interval (both tasks: "
-             "tasks as strata, the within-task SD pooled); *SD*: the SD of the paired differences (pooled within "
-             "tasks); *detectable*: the smallest true difference a two-sided paired t-test at 5% detects with 80% "
-             "power at that SD and seed count; *wins*: the share of seeds where the condition is ahead of its own "
-             "pair (ties half), the paired counterpart of P(improvement).", "",
-             "| comparison | ruler | tasks | seeds | mean | bootstrap | t | SD | detectable | wins |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Paired differences (by seed)",
+        "",
+        "condition − baseline, paired by seed (the same env seeds). *bootstrap*: 95% percentile bootstrap of the "
+        "mean difference over seeds (stratified by task for both tasks); *t*: the paired t-interval (both tasks: "
+        "tasks as strata, the within-task SD pooled); *SD*: the SD of the paired differences (pooled within "
+        "tasks); *detectable*: the smallest true difference a two-sided paired t-test at 5% detects with 80% "
+        "power at that SD and seed count; *wins*: the share of seeds where the condition is ahead of its own "
+        "pair (ties half), the paired counterpart of P(improvement).",
+        "",
+        "| comparison | ruler | tasks | seeds | mean | bootstrap | t | SD | detectable | wins |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for condition, baseline in COMPARISONS:
         if condition not in conditions or baseline not in conditions:
             continue
@@ -417,28 +506,37 @@ def paired_comparisons(rows, conditions, tasks) -> list[str]:
                     continue
                 d = np.array([c[:n] for c in cols]).T  # [seeds, tasks]
                 if n == 1:  # a value, nothing to resolve it with
-                    lines.append(f"| {condition} − {baseline} | {name} | {scope} | 1 | {d.mean():+.3f} | | | | | "
-                                 f"{paired_win_rate(d):.2f} |")
+                    lines.append(
+                        f"| {condition} − {baseline} | {name} | {scope} | 1 | {d.mean():+.3f} | | | | | "
+                        f"{paired_win_rate(d):.2f} |"
+                    )
                     continue
                 _, blow, bhigh = bootstrap_ci(lambda x: float(x.mean()), d)
                 est, tlow, thigh = paired_t_interval(d)
                 sd = pooled_sd(d)
                 mdd = minimal_detectable_difference(sd, n, d.shape[1]) if sd > 0 else 0.0
                 bold = "**" if blow > 0 or bhigh < 0 else ""
-                lines.append(f"| {condition} − {baseline} | {name} | {scope} | {n} | {bold}{est:+.3f}{bold} | "
-                             f"[{blow:+.3f}, {bhigh:+.3f}] | [{tlow:+.3f}, {thigh:+.3f}] | {sd:.3f} | {mdd:.3f} | "
-                             f"{paired_win_rate(d):.2f} |")
+                lines.append(
+                    f"| {condition} − {baseline} | {name} | {scope} | {n} | {bold}{est:+.3f}{bold} | "
+                    f"[{blow:+.3f}, {bhigh:+.3f}] | [{tlow:+.3f}, {thigh:+.3f}] | {sd:.3f} | {mdd:.3f} | "
+                    f"{paired_win_rate(d):.2f} |"
+                )
     return lines + ["", "Bold: the bootstrap interval excludes 0.", ""]
 
 
 def improvement_probabilities(rows, conditions, tasks) -> list[str]:
     """The report's table of the unpaired probability of improvement (rliable's): P(a run of the condition
     scores above a run of the baseline), every run against every run, per task and averaged over tasks."""
-    lines = ["## P(improvement), unpaired", "",
-             "P(X > Y) for X a run of the condition and Y one of the baseline, every run against every run of the same "
-             "task (ties half; rliable's probability of improvement, the Mann-Whitney U / (n m)); both tasks: the mean "
-             "over tasks. It does not use the pairing by seed (the paired table's *wins* does).", "",
-             "| comparison | ruler | " + " | ".join(tasks) + " | both tasks |", "|---|---|" + "---|" * (len(tasks) + 1)]
+    lines = [
+        "## P(improvement), unpaired",
+        "",
+        "P(X > Y) for X a run of the condition and Y one of the baseline, every run against every run of the same "
+        "task (ties half; rliable's probability of improvement, the Mann-Whitney U / (n m)); both tasks: the mean "
+        "over tasks. It does not use the pairing by seed (the paired table's *wins* does).",
+        "",
+        "| comparison | ruler | " + " | ".join(tasks) + " | both tasks |",
+        "|---|---|" + "---|" * (len(tasks) + 1),
+    ]
     for condition, baseline in COMPARISONS:
         if condition not in conditions or baseline not in conditions:
             continue
@@ -446,11 +544,16 @@ def improvement_probabilities(rows, conditions, tasks) -> list[str]:
             if not (_has(rows, metric, condition) and _has(rows, metric, baseline)):
                 continue
             a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
-            cells = [probability_of_improvement(list(a[t].values()), list(b[t].values())) if a[t] and b[t] else None
-                     for t in tasks]
+            cells = [
+                probability_of_improvement(list(a[t].values()), list(b[t].values())) if a[t] and b[t] else None
+                for t in tasks
+            ]
             both = "" if None in cells else f"{np.mean(cells):.2f}"
-            lines.append(f"| {condition} − {baseline} | {name} | "
-                         + " | ".join("" if c is None else f"{c:.2f}" for c in cells) + f" | {both} |")
+            lines.append(
+                f"| {condition} − {baseline} | {name} | "
+                + " | ".join("" if c is None else f"{c:.2f}" for c in cells)
+                + f" | {both} |"
+            )
     return lines + [""]
 
 
@@ -460,17 +563,24 @@ def ceiling_share(rows, conditions, tasks) -> list[str]:
     runs of one seed share their env seeds); both tasks: the mean of the per-task shares."""
     if CEILING not in conditions:
         return []
-    lines = [f"## Share of true-reward SAC (`{CEILING}`)", "",
-             f"Final score over `{CEILING}`'s at the same budget, sizes and seeds: the ratio of the means over the "
-             "seeds both have, 95% paired bootstrap interval; both tasks: the mean of the two tasks' shares.", "",
-             "| condition | " + " | ".join(tasks) + " | both tasks |", "|---|" + "---|" * (len(tasks) + 1)]
+    lines = [
+        f"## Share of true-reward SAC (`{CEILING}`)",
+        "",
+        f"Final score over `{CEILING}`'s at the same budget, sizes and seeds: the ratio of the means over the "
+        "seeds both have, 95% paired bootstrap interval; both tasks: the mean of the two tasks' shares.",
+        "",
+        "| condition | " + " | ".join(tasks) + " | both tasks |",
+        "|---|" + "---|" * (len(tasks) + 1),
+    ]
     ceiling = _scores(rows, "final_score", CEILING, tasks)
     for c in conditions:
         if c == CEILING:
             continue
         score = _scores(rows, "final_score", c, tasks)
         seeds = [sorted(set(score[t]) & set(ceiling[t])) for t in tasks]
-        columns = [(np.array([score[t][s] for s in ss]), np.array([ceiling[t][s] for s in ss])) for t, ss in zip(tasks, seeds)]
+        columns = [
+            (np.array([score[t][s] for s in ss]), np.array([ceiling[t][s] for s in ss])) for t, ss in zip(tasks, seeds)
+        ]
         cells = [_ratio_ci([col]) for col in columns]
         n = min(len(ss) for ss in seeds)
         both = _ratio_ci([(x[:n], y[:n]) for x, y in columns]) if n and len(tasks) > 1 else ""
@@ -506,14 +616,19 @@ def exchange_rates(rows, conditions, tasks) -> list[str]:
     if not all(c in conditions for c in [*EXCHANGE_MARKED, *EXCHANGE_PLAIN]):
         return []
     (low_c, low_n), (high_c, high_n) = sorted(EXCHANGE_PLAIN.items(), key=lambda kv: kv[1])
-    lines = ["## Label exchange rate on the reward's quality", "",
-             f"How many PEBBLE labels one marked label is worth: the number of PEBBLE labels whose quality (interpolated "
-             f"linearly in log2(labels) between `{low_c}`'s {low_n} and `{high_c}`'s {high_n}, extrapolated beyond them) "
-             "equals the marked condition's mean, over its labels. 2 means a marked label does the work of two plain "
-             "ones. 95% paired bootstrap interval over seeds (stratified by task for both tasks); *n/a*: PEBBLE's "
-             f"quality does not rise from {low_n} to {high_n} labels, so no rate can be read (the interval's share of "
-             "such replicates is named).", "",
-             "| ruler | condition | labels | " + " | ".join(tasks) + " | both tasks |", "|---|---|---|" + "---|" * (len(tasks) + 1)]
+    lines = [
+        "## Label exchange rate on the reward's quality",
+        "",
+        f"How many PEBBLE labels one marked label is worth: the number of PEBBLE labels whose quality (interpolated "
+        f"linearly in log2(labels) between `{low_c}`'s {low_n} and `{high_c}`'s {high_n}, extrapolated beyond them) "
+        "equals the marked condition's mean, over its labels. 2 means a marked label does the work of two plain "
+        "ones. 95% paired bootstrap interval over seeds (stratified by task for both tasks); *n/a*: PEBBLE's "
+        f"quality does not rise from {low_n} to {high_n} labels, so no rate can be read (the interval's share of "
+        "such replicates is named).",
+        "",
+        "| ruler | condition | labels | " + " | ".join(tasks) + " | both tasks |",
+        "|---|---|---|" + "---|" * (len(tasks) + 1),
+    ]
     for q in QUALITY:
         metric = f"{q}_final"
         if not all(_has(rows, metric, c) for c in [*EXCHANGE_MARKED, *EXCHANGE_PLAIN]):
@@ -567,12 +682,16 @@ def seed_spread(rows, conditions, tasks) -> list[str]:
     metrics = ["final_score", *(f"{q}_final" for q in QUALITY)]
     if not any(_has(rows, f"{q}_final", c) for q in QUALITY for c in conditions):
         return []
-    lines = ["## Spread between seeds: the return and the reward's quality", "",
-             "Per task and condition, the SD over seeds of each ruler; *range*: per task, the max − min of the "
-             "conditions' means on that ruler (`sac` left out), the differences the ruler has to tell apart; "
-             "*SD / range*: the mean SD over the range (smaller: a ruler that resolves more with the same seeds).", "",
-             "| task | condition | seeds | " + " | ".join(RULERS[m] for m in metrics) + " |",
-             "|---|---|---|" + "---|" * len(metrics)]
+    lines = [
+        "## Spread between seeds: the return and the reward's quality",
+        "",
+        "Per task and condition, the SD over seeds of each ruler; *range*: per task, the max − min of the "
+        "conditions' means on that ruler (`sac` left out), the differences the ruler has to tell apart; "
+        "*SD / range*: the mean SD over the range (smaller: a ruler that resolves more with the same seeds).",
+        "",
+        "| task | condition | seeds | " + " | ".join(RULERS[m] for m in metrics) + " |",
+        "|---|---|---|" + "---|" * len(metrics),
+    ]
     summary = []
     for t in tasks:
         sds = {m: [] for m in metrics}
@@ -608,12 +727,17 @@ def label_efficiency(rows: list[dict], tasks: list[str]) -> list[str]:
     budgets = sorted({(r["labels"], r["condition"]) for r in rows if r["condition"] in EFFICIENCY_CONDITIONS})
     if EFFICIENCY_BASELINE not in have or not budgets:
         return []
-    lines = ["## Label efficiency", "",
-             f"Final score of the contribution loss at each budget minus {EFFICIENCY_BASELINE}'s at 100 labels, paired "
-             "by seed. A budget *matches* when the upper end of the 95% interval is at or above 0 (a shortfall is not "
-             f"shown), and is *below* otherwise; it is judged from {JUDGED_FROM} seeds on (with two, the bootstrap "
-             "interval is just the two differences).", "",
-             "| labels | condition | " + " | ".join(tasks) + " | both tasks |", "|---|---|" + "---|" * (len(tasks) + 1)]
+    lines = [
+        "## Label efficiency",
+        "",
+        f"Final score of the contribution loss at each budget minus {EFFICIENCY_BASELINE}'s at 100 labels, paired "
+        "by seed. A budget *matches* when the upper end of the 95% interval is at or above 0 (a shortfall is not "
+        f"shown), and is *below* otherwise; it is judged from {JUDGED_FROM} seeds on (with two, the bootstrap "
+        "interval is just the two differences).",
+        "",
+        "| labels | condition | " + " | ".join(tasks) + " | both tasks |",
+        "|---|---|" + "---|" * (len(tasks) + 1),
+    ]
     verdicts: dict[str, dict[int, str | None]] = {t: {} for t in [*tasks, "both tasks"]}
     for labels, condition in budgets:
         diffs = paired(rows, "final_score", condition, EFFICIENCY_BASELINE, tasks)
@@ -651,22 +775,29 @@ def reward_seen(curves: list[Run], last_k: int) -> list[str]:
         cells.setdefault((r.task, r.method), []).append(r)
     if not any(np.isfinite(r.extras["alpha"]).any() for r in curves):
         return []
-    lines = ["## The reward SAC saw", "",
-             f"Means over seeds of the last {last_k} evaluations: true return (1000 × score), the learned reward's "
-             "return over the same episodes (the ensemble's mean; `contribution_standardized`'s SAC saw it "
-             "standardised over the replay buffer) and SAC's entropy weight alpha (tuned to a target entropy, so "
-             "it follows the scale of the reward SAC sees); *all labels by*: the first evaluation step by which every "
-             "seed had been given all its labels (the reward model is not trained after its last round).", "",
-             "| task | condition | seeds | true return | learned return | alpha | all labels by |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "## The reward SAC saw",
+        "",
+        f"Means over seeds of the last {last_k} evaluations: true return (1000 × score), the learned reward's "
+        "return over the same episodes (the ensemble's mean; `contribution_standardized`'s SAC saw it "
+        "standardised over the replay buffer) and SAC's entropy weight alpha (tuned to a target entropy, so "
+        "it follows the scale of the reward SAC sees); *all labels by*: the first evaluation step by which every "
+        "seed had been given all its labels (the reward model is not trained after its last round).",
+        "",
+        "| task | condition | seeds | true return | learned return | alpha | all labels by |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
     def mean(values: list[np.ndarray]) -> float:  # over seeds, of each run's last last_k evaluations
         return float(np.nanmean([np.nanmean(v[-last_k:]) for v in values]))
 
     for (task, condition), runs in sorted(cells.items()):
-        lines.append(f"| {task} | {condition} | {len(runs)} | {1000 * mean([r.scores for r in runs]):.0f} | "
-                     f"{mean([r.extras['eval/learned_return'] for r in runs]):.1f} | "
-                     f"{mean([r.extras['alpha'] for r in runs]):.4f} | "
-                     f"{max(int(r.steps[np.argmax(r.labels >= r.labels.max())]) for r in runs)} |")
+        lines.append(
+            f"| {task} | {condition} | {len(runs)} | {1000 * mean([r.scores for r in runs]):.0f} | "
+            f"{mean([r.extras['eval/learned_return'] for r in runs]):.1f} | "
+            f"{mean([r.extras['alpha'] for r in runs]):.4f} | "
+            f"{max(int(r.steps[np.argmax(r.labels >= r.labels.max())]) for r in runs)} |"
+        )
     return lines + [""]
 
 
@@ -676,19 +807,24 @@ def spread(rows: list[dict], curves: list[Run], last_k: int) -> list[str]:
     holds the evaluation noise and the policy's drift over those steps, so bounds the noise from above)
     against the spread of final scores between seeds (their std per task and condition, the mean over
     cells of two seeds or more)."""
-    within = [r.scores[-last_k:].std(ddof=1) / np.sqrt(len(r.scores[-last_k:])) for r in curves
-              if len(r.scores[-last_k:]) > 1]
+    within = [
+        r.scores[-last_k:].std(ddof=1) / np.sqrt(len(r.scores[-last_k:])) for r in curves if len(r.scores[-last_k:]) > 1
+    ]
     cells: dict[tuple, list[float]] = {}
     for r in rows:
         cells.setdefault((r["task"], r["condition"]), []).append(r["final_score"])
     between = [np.std(v, ddof=1) for v in cells.values() if len(v) > 1]
     if not within or not between:
         return []
-    return ["## Spread within a run and between seeds", "",
-            f"Within a run (std of its last {last_k} evaluations / sqrt(their number), evaluation noise and the "
-            f"policy's drift together; mean over {counted(len(within), 'run')}): {np.mean(within):.3f}. Between seeds "
-            f"(std of the final scores of one task and condition, mean over {counted(len(between), 'cell')}): "
-            f"{np.mean(between):.3f}.", ""]
+    return [
+        "## Spread within a run and between seeds",
+        "",
+        f"Within a run (std of its last {last_k} evaluations / sqrt(their number), evaluation noise and the "
+        f"policy's drift together; mean over {counted(len(within), 'run')}): {np.mean(within):.3f}. Between seeds "
+        f"(std of the final scores of one task and condition, mean over {counted(len(between), 'cell')}): "
+        f"{np.mean(between):.3f}.",
+        "",
+    ]
 
 
 def run_time(rows: list[dict], protocol: str = "rl_benchmark") -> list[str]:
@@ -699,11 +835,15 @@ def run_time(rows: list[dict], protocol: str = "rl_benchmark") -> list[str]:
         return []
     tasks, conditions, seeds = sweep_grid(protocol)
     cells = len(tasks) * len(conditions) * len(seeds)
-    return ["## Run time", "",
-            f"{counted(len(minutes), 'run')} timed: {sum(minutes) / 60:.1f} h of run time in all, median "
-            f"{np.median(minutes):.1f} min a run ({min(minutes):.1f}-{max(minutes):.1f}; a resumed run counts its last "
-            f"process only). At that median the sweep's {cells} runs take {cells * np.median(minutes) / 120:.1f} h "
-            "two at a time (`--workers 2`).", ""]
+    return [
+        "## Run time",
+        "",
+        f"{counted(len(minutes), 'run')} timed: {sum(minutes) / 60:.1f} h of run time in all, median "
+        f"{np.median(minutes):.1f} min a run ({min(minutes):.1f}-{max(minutes):.1f}; a resumed run counts its last "
+        f"process only). At that median the sweep's {cells} runs take {cells * np.median(minutes) / 120:.1f} h "
+        "two at a time (`--workers 2`).",
+        "",
+    ]
 
 
 def plot_benchmark_curves(results: Path, reps: int = 2000) -> Path | None:
@@ -714,8 +854,12 @@ def plot_benchmark_curves(results: Path, reps: int = 2000) -> Path | None:
     if not runs:
         return None
     grid = Grid(runs, last_k=None)
-    curves = {(t, "oracle", m): curve(cell, reps) for t in grid.tasks for m in grid.methods
-              if (cell := grid.cell(t, "oracle", m))}
+    curves = {
+        (t, "oracle", m): curve(cell, reps)
+        for t in grid.tasks
+        for m in grid.methods
+        if (cell := grid.cell(t, "oracle", m))
+    }
     path = curves_path(results)
     plot_curves(grid, curves, path, x="step")
     return path
@@ -726,16 +870,23 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=2, help="runs at a time (one torch thread each). Default 2")
     parser.add_argument("--tasks", nargs="+", help="override the sweep's tasks")
     parser.add_argument("--seeds", type=int, help="override the sweep's seed count")
-    parser.add_argument("--protocol", choices=PROTOCOLS, default="rl_benchmark",
-                        help="the sweep (sweeps/<protocol>.yaml), and the default --csv and --runs. Default rl_benchmark")
+    parser.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        default="rl_benchmark",
+        help="the sweep (sweeps/<protocol>.yaml), and the default --csv and --runs. Default rl_benchmark",
+    )
     parser.add_argument("--conditions", nargs="+", choices=CONDITIONS, help="override the sweep's conditions")
     parser.add_argument("--csv", type=Path, help="the results CSV. Default docs/results/<protocol>.csv")
     parser.add_argument("--runs", type=Path, help="where the runs are made. Default runs/<protocol>")
-    parser.add_argument("--last-k", type=int, default=5, help="evaluations in the final score. Default 5 (the last 10k steps)")
+    parser.add_argument(
+        "--last-k", type=int, default=5, help="evaluations in the final score. Default 5 (the last 10k steps)"
+    )
     parser.add_argument("--collect", type=Path, help="add the finished runs under this directory to the CSV")
     parser.add_argument("--report", action="store_true", help="write rl_benchmark.md beside the CSV")
-    parser.add_argument("overrides", nargs="*",
-                        help="config overrides for every run, after `--` (e.g. -- collector.total_frames=2000)")
+    parser.add_argument(
+        "overrides", nargs="*", help="config overrides for every run, after `--` (e.g. -- collector.total_frames=2000)"
+    )
     args = parser.parse_args(argv)
     args.csv = args.csv or ROOT / "docs" / "results" / f"{args.protocol}.csv"
     args.runs = args.runs or ROOT / "runs" / args.protocol

@@ -41,8 +41,13 @@ def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec, device
     device = action_spec.device if device is None else torch.device(device)
     if action_spec.device != device:
         action_spec = action_spec.to(device)
-    actor_mlp = MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=list(num_cells), activation_class=nn.ReLU,
-                    device=device)
+    actor_mlp = MLP(
+        in_features=obs_dim,
+        out_features=2 * act_dim,
+        num_cells=list(num_cells),
+        activation_class=nn.ReLU,
+        device=device,
+    )
     policy_net = nn.Sequential(actor_mlp, NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1))
     distribution_kwargs = {"low": action_spec.space.low, "high": action_spec.space.high}
     actor = ProbabilisticActor(
@@ -54,8 +59,13 @@ def make_sac_networks(obs_dim: int, act_dim: int, num_cells, action_spec, device
         default_interaction_type=ExplorationType.RANDOM,
         return_log_prob=False,
     )
-    q_mlp = MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(num_cells), activation_class=nn.ReLU,
-                device=device)
+    q_mlp = MLP(
+        in_features=obs_dim + act_dim,
+        out_features=1,
+        num_cells=list(num_cells),
+        activation_class=nn.ReLU,
+        device=device,
+    )
     qvalue = ValueOperator(q_mlp, in_keys=["observation", "action"])
     return SACNetworks(actor, qvalue, policy_net, actor_mlp, q_mlp, TanhNormal, dict(distribution_kwargs))
 
@@ -106,44 +116,71 @@ class FusedSACLoss:
     kernels on a GPU in one launch and leave CPU tensors to the plain compiled code.
     """
 
-    def __init__(self, loss: SACLoss, networks: SACNetworks, target_updater: SoftUpdate, compile: bool = False,
-                 cudagraphs: bool = False):
-        if loss.value_network_params is not None or loss.loss_function != "l2" or loss.reduction != "mean" \
-                or loss.skip_done_states or loss.delay_actor or loss.fixed_alpha or loss.min_log_alpha is not None \
-                or loss.max_log_alpha is not None:
-            raise ValueError("FusedSACLoss covers SACLoss v2 (no value network) with an l2 critic loss, mean "
-                             "reduction and a learned, unbounded temperature only (the recipe's SAC).")
+    def __init__(
+        self,
+        loss: SACLoss,
+        networks: SACNetworks,
+        target_updater: SoftUpdate,
+        compile: bool = False,
+        cudagraphs: bool = False,
+    ):
+        if (
+            loss.value_network_params is not None
+            or loss.loss_function != "l2"
+            or loss.reduction != "mean"
+            or loss.skip_done_states
+            or loss.delay_actor
+            or loss.fixed_alpha
+            or loss.min_log_alpha is not None
+            or loss.max_log_alpha is not None
+        ):
+            raise ValueError(
+                "FusedSACLoss covers SACLoss v2 (no value network) with an l2 critic loss, mean "
+                "reduction and a learned, unbounded temperature only (the recipe's SAC)."
+            )
         self.loss = loss
         self.keys = loss.tensor_keys
         self.actor_net = networks.policy_net  # observation -> (loc, scale)
         (self.obs_key,) = networks.actor.in_keys
         self.dist_class, self.dist_kwargs = networks.distribution_class, dict(networks.distribution_kwargs)
-        if self.dist_class is not TanhNormal or self.dist_kwargs.get("tanh_loc", False) \
-                or not self.dist_kwargs.get("safe_tanh", True):
+        if (
+            self.dist_class is not TanhNormal
+            or self.dist_kwargs.get("tanh_loc", False)
+            or not self.dist_kwargs.get("safe_tanh", True)
+        ):
             raise ValueError("FusedSACLoss expects the actor's TanhNormal without tanh_loc and with safe_tanh.")
         # TanhNormal's map from the normal draw to an action: the tanh clamped as SafeTanhTransform clamps it,
         # then the affine map onto the action bounds when they are not [-1, 1].
         low, high = (torch.as_tensor(self.dist_kwargs.get(k, v)) for k, v in (("low", -1.0), ("high", 1.0)))
-        self._action_bounds = None if bool((low == -1).all() and (high == 1).all()) else ((high + low) / 2,
-                                                                                          (high - low) / 2)
+        self._action_bounds = (
+            None if bool((low == -1).all() and (high == 1).all()) else ((high + low) / 2, (high - low) / 2)
+        )
         self.q_in_keys = list(networks.qvalue.in_keys)
         self.q_layers = list(networks.q_mlp)
         if sorted(self.q_in_keys) != sorted([self.obs_key, self.keys.action]) or not all(
-                isinstance(m, (nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Identity)) for m in self.q_layers):
-            raise ValueError("FusedSACLoss expects Q(observation, action) to be an MLP of Linear layers and activations.")
+            isinstance(m, (nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Identity)) for m in self.q_layers
+        ):
+            raise ValueError(
+                "FusedSACLoss expects Q(observation, action) to be an MLP of Linear layers and activations."
+            )
         live, target = loss.qvalue_network_params, loss.target_qvalue_network_params
 
         def linear_params(params):  # SACLoss stacks each Q parameter as [num_q, ...] under the module's own keys
-            return [(params["module", str(i), "weight"], params["module", str(i), "bias"])
-                    if isinstance(m, nn.Linear) else None for i, m in enumerate(self.q_layers)]
+            return [
+                (params["module", str(i), "weight"], params["module", str(i), "bias"])
+                if isinstance(m, nn.Linear)
+                else None
+                for i, m in enumerate(self.q_layers)
+            ]
 
         self.live, self.target = linear_params(live), linear_params(target)
         self.num_q = loss.num_qvalue_nets
         self.gamma = loss.value_estimator.gamma
         self.target_entropy = loss.target_entropy
         # SoftUpdate's step is p_target.lerp_(p_source, 1 - eps) on each Q parameter.
-        self.soft_pairs = [(t, s) for t_pair, s_pair in zip(self.target, self.live) if s_pair
-                           for t, s in zip(t_pair, s_pair)]
+        self.soft_pairs = [
+            (t, s) for t_pair, s_pair in zip(self.target, self.live) if s_pair for t, s in zip(t_pair, s_pair)
+        ]
         self.soft_weight = 1 - target_updater.eps
         self._relu = ReLUKeepingOutput.apply if compile else torch.relu  # eager's own relu is faster eager
         self._losses = self._plain_losses
@@ -186,15 +223,25 @@ class FusedSACLoss:
         q_pi = self._q(observation, new_action, self.live, detach=True).min(0)[0].squeeze(-1)  # no gradient into Q
         loss_actor = (alpha * log_prob - q_pi).mean()
         loss_alpha = (-log_alpha * (log_prob.detach() + self.target_entropy)).mean()
-        return {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha, "alpha": alpha,
-                "entropy": -log_prob.detach().mean()}
+        return {
+            "loss_actor": loss_actor,
+            "loss_qvalue": loss_qvalue,
+            "loss_alpha": loss_alpha,
+            "alpha": alpha,
+            "entropy": -log_prob.detach().mean(),
+        }
 
     def __call__(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         if self.cudagraphs:  # a new step: the graph's outputs of the last one may be overwritten
             torch.compiler.cudagraph_mark_step_begin()
         nxt = batch["next"]
-        return self._losses(batch[self.obs_key], batch[self.keys.action], nxt[self.obs_key], nxt[self.keys.reward],
-                            nxt[self.keys.terminated])
+        return self._losses(
+            batch[self.obs_key],
+            batch[self.keys.action],
+            nxt[self.obs_key],
+            nxt[self.keys.reward],
+            nxt[self.keys.terminated],
+        )
 
     @torch.no_grad()
     def sample_action(self, observation: torch.Tensor) -> torch.Tensor:
@@ -250,21 +297,31 @@ class SACAgent:
         self.loss.make_value_estimator(gamma=cfg.optim.gamma)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.optim.tau)
         self.cfg = cfg
-        self.fused_loss = FusedSACLoss(self.loss, self.networks, self.target_updater,
-                                       compile=bool(cfg.optim.get("compile", False)),
-                                       cudagraphs=cfg.optim.get("compile_mode", "default") == "reduce-overhead") \
-            if cfg.optim.get("fast_update", False) else None
+        self.fused_loss = (
+            FusedSACLoss(
+                self.loss,
+                self.networks,
+                self.target_updater,
+                compile=bool(cfg.optim.get("compile", False)),
+                cudagraphs=cfg.optim.get("compile_mode", "default") == "reduce-overhead",
+            )
+            if cfg.optim.get("fast_update", False)
+            else None
+        )
         self._make_optimizer()
 
     def _make_optimizer(self) -> None:
         # One Adam with a param group per part, as TorchRL's group_optimizers makes: one step call per update
         # instead of three. fused=True: one kernel per group instead of a Python loop over tensors (same maths).
         lr = self.cfg.optim.lr
-        self.optimizer = torch.optim.Adam([
-            {"params": list(self.loss.actor_network_params.values(True, True)), "lr": lr},
-            {"params": list(self.loss.qvalue_network_params.values(True, True)), "lr": lr},
-            {"params": [self.loss.log_alpha], "lr": self.cfg.optim.alpha_lr},
-        ], fused=True if self.fused_loss is not None else None)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": list(self.loss.actor_network_params.values(True, True)), "lr": lr},
+                {"params": list(self.loss.qvalue_network_params.values(True, True)), "lr": lr},
+                {"params": [self.loss.log_alpha], "lr": self.cfg.optim.alpha_lr},
+            ],
+            fused=True if self.fused_loss is not None else None,
+        )
 
     def update(self, batch: TensorDictBase) -> TensorDict:
         out = self.loss(batch) if self.fused_loss is None else self.fused_loss(batch)
@@ -291,8 +348,10 @@ class SACAgent:
 
     def load_state_dict(self, state: dict) -> None:
         if "optimizer" not in state:
-            raise ValueError("this agent state has one Adam per part ('optimizers'): it was saved before the "
-                             "agent's optimisers became one Adam with a param group each; resume it with that version.")
+            raise ValueError(
+                "this agent state has one Adam per part ('optimizers'): it was saved before the "
+                "agent's optimisers became one Adam with a param group each; resume it with that version."
+            )
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
 

@@ -67,9 +67,16 @@ def run(cfg: DictConfig) -> dict:
     ensemble = loss_reward = optim_reward = None
     if learned:
         ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed, device)
-    env = make_env(cfg.env, cfg.env.seed, ensemble, standardize_reward=cfg.reward.standardize,
-                   record_physics=learned and cfg.feedback.teacher == "human", num_envs=cfg.env.num_envs,
-                   device=device, reward_in_workers=cfg.env.reward_in_workers)
+    env = make_env(
+        cfg.env,
+        cfg.env.seed,
+        ensemble,
+        standardize_reward=cfg.reward.standardize,
+        record_physics=learned and cfg.feedback.teacher == "human",
+        num_envs=cfg.env.num_envs,
+        device=device,
+        reward_in_workers=cfg.env.reward_in_workers,
+    )
     eval_env = make_env(cfg.env, cfg.env.eval_seed, device=device)
     reward_key = ("next", "env_reward") if learned else ("next", "reward")
 
@@ -81,10 +88,14 @@ def run(cfg: DictConfig) -> dict:
     if learned:
         # With the reward in the workers, this process relabels through a transform of its own, whose
         # state reaches the workers' copies after every round (and after a checkpoint is loaded).
-        reward_transform = (RewardModelTransform(ensemble, standardize=cfg.reward.standardize)
-                            if cfg.env.reward_in_workers else env.transform[-1])
-        feedback = make_feedback(cfg, run_dir, loss_reward, optim_reward, replay_buffer, reward_transform,
-                                 episode_steps, obs_dim, act_dim)
+        reward_transform = (
+            RewardModelTransform(ensemble, standardize=cfg.reward.standardize)
+            if cfg.env.reward_in_workers
+            else env.transform[-1]
+        )
+        feedback = make_feedback(
+            cfg, run_dir, loss_reward, optim_reward, replay_buffer, reward_transform, episode_steps, obs_dim, act_dim
+        )
         if cfg.env.reward_in_workers:
             feedback.register_callback("round_end", lambda fb, metrics: reward_transform.sync_workers(env))
         feedback.register_callback("round_end", ResetCritic(agent.loss, agent.optimizer))  # PEBBLE, after round 1
@@ -106,12 +117,19 @@ def run(cfg: DictConfig) -> dict:
             feedback.query_pool.drop_running_episodes()
         torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
     if state["random_return"] is None:
-        state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, episode_steps,
-                                                      spawn_seeds(cfg.seed, "random_policy")["random_policy"])
-    torchrl_logger.info(f"a uniformly random policy's true return: {state['random_return']:.1f} "
-                        f"({cfg.eval.episodes} episodes, the reference for eval/return)")
+        state["random_return"] = random_policy_return(
+            cfg.env, cfg.eval.episodes, episode_steps, spawn_seeds(cfg.seed, "random_policy")["random_policy"]
+        )
+    torchrl_logger.info(
+        f"a uniformly random policy's true return: {state['random_return']:.1f} "
+        f"({cfg.eval.episodes} episodes, the reference for eval/return)"
+    )
 
-    total_frames, init_frames, stop_frames = cfg.collector.total_frames, cfg.collector.init_random_frames, cfg.stop_after.frames
+    total_frames, init_frames, stop_frames = (
+        cfg.collector.total_frames,
+        cfg.collector.init_random_frames,
+        cfg.stop_after.frames,
+    )
     last_eval, out = {}, None
 
     def save_checkpoint():
@@ -137,9 +155,16 @@ def run(cfg: DictConfig) -> dict:
         return metrics
 
     log = MetricsLog(cfg, run_dir, resume)
-    collector = Collector(env, agent.act, frames_per_batch=cfg.collector.frames_per_batch,
-                          total_frames=total_frames - state["step"], init_random_frames=max(0, init_frames - state["step"]),
-                          trust_policy=True, track_traj_ids=False, device=device)
+    collector = Collector(
+        env,
+        agent.act,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=total_frames - state["step"],
+        init_random_frames=max(0, init_frames - state["step"]),
+        trust_policy=True,
+        track_traj_ids=False,
+        device=device,
+    )
     updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
     pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
     episode = EpisodeReturns(reward_key)
@@ -161,8 +186,16 @@ def run(cfg: DictConfig) -> dict:
                 sample = replay_buffer.sample()
                 out = agent.update(entropy_reward(sample) if learned and feedback.reward_updates == 0 else sample)
         if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
-            log(step, {**metrics, **episode.read(), **loss_metrics(out), "fps": (step - start_step) / (time.time() - start_time),
-                       "time": time.time() - start_time})
+            log(
+                step,
+                {
+                    **metrics,
+                    **episode.read(),
+                    **loss_metrics(out),
+                    "fps": (step - start_step) / (time.time() - start_time),
+                    "time": time.time() - start_time,
+                },
+            )
             metrics, next_log = {}, step + cfg.logger.log_every
         if stop_frames is not None and step >= stop_frames:
             raise StopRun(f"stop_after.frames={stop_frames} reached")
@@ -238,8 +271,10 @@ class EpisodeEnds:
         if step % self.frames_per_episode:
             return False
         if not bool(last.all()):
-            raise RuntimeError(f"an episode did not end at step {step}, where dm_control's time limit ends it: the "
-                               "env ended one early (a physics error?) and its episodes are off the step count")
+            raise RuntimeError(
+                f"an episode did not end at step {step}, where dm_control's time limit ends it: the "
+                "env ended one early (a physics error?) and its episodes are off the step count"
+            )
         return True
 
 
@@ -248,7 +283,9 @@ def measure_reward_quality(qcfg, ensemble, replay_buffer, feedback, seed: int) -
     ``qcfg.transitions`` transitions and ``qcfg.pairs`` held-out pairs of the query pool (no step of a labelled
     query; drawn anew with ``seed`` at each call, docs/decisions.md), as ``reward_quality/*`` metrics."""
     labelled = feedback.preference_buffer
-    queries = held_out_pairs(feedback.query_pool, qcfg.pairs, labelled=labelled[:] if len(labelled) else None, seed=seed)
+    queries = held_out_pairs(
+        feedback.query_pool, qcfg.pairs, labelled=labelled[:] if len(labelled) else None, seed=seed
+    )
     quality = reward_quality(ensemble, recent_transitions(replay_buffer, qcfg.transitions), queries)
     return {f"reward_quality/{name}": value for name, value in quality.items()}
 
@@ -257,8 +294,12 @@ def loss_metrics(out) -> dict:
     """The last SAC update's losses and temperature, read at log time only."""
     if out is None:
         return {}
-    return {"loss/actor": out["loss_actor"].item(), "loss/qvalue": out["loss_qvalue"].item(),
-            "loss/alpha": out["loss_alpha"].item(), "alpha": out["alpha"].item()}
+    return {
+        "loss/actor": out["loss_actor"].item(),
+        "loss/qvalue": out["loss_qvalue"].item(),
+        "loss/alpha": out["loss_alpha"].item(),
+        "alpha": out["alpha"].item(),
+    }
 
 
 def stop_after_labels(count: int):

@@ -33,13 +33,26 @@ def main(cfg: DictConfig) -> None:
     env = make_env(cfg.env, cfg.env.seed)
     agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
     env.close()
-    agent.load_state_dict(torch.load(Path(cfg.run_dir) / "checkpoint.pt", weights_only=False, map_location="cpu")["agent"])
+    agent.load_state_dict(
+        torch.load(Path(cfg.run_dir) / "checkpoint.pt", weights_only=False, map_location="cpu")["agent"]
+    )
     actor, critic = agent.expert_networks()
-    config = {"num_cells": list(cfg.network.num_cells), "activation": "relu",
-              "frame_skip": cfg.env.frame_skip, "total_frames": cfg.collector.total_frames,
-              "eval_return": summary.get("eval/return")}
-    save_expert_checkpoint(cfg.expert_out, actor=actor, critic=critic, config=config, env_name=cfg.env.name,
-                           observation_dim=obs_dim, action_dim=act_dim)
+    config = {
+        "num_cells": list(cfg.network.num_cells),
+        "activation": "relu",
+        "frame_skip": cfg.env.frame_skip,
+        "total_frames": cfg.collector.total_frames,
+        "eval_return": summary.get("eval/return"),
+    }
+    save_expert_checkpoint(
+        cfg.expert_out,
+        actor=actor,
+        critic=critic,
+        config=config,
+        env_name=cfg.env.name,
+        observation_dim=obs_dim,
+        action_dim=act_dim,
+    )
     torchrl_logger.info(f"expert saved to {cfg.expert_out}: {OmegaConf.to_yaml(config)}")
 
 

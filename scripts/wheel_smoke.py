@@ -82,8 +82,10 @@ def check_feedback_round(workdir: Path) -> None:
     reloaded = PreferenceBuffer(capacity=50, path=workdir / "labels")
     if len(buffer) != 8 or len(reloaded) != 8 or not history:
         raise SystemExit(f"the feedback round stored {len(buffer)} labels ({len(reloaded)} reloaded), expected 8.")
-    print(f"ok  one feedback round on Pendulum-v1: 8 labels stored and reloaded, "
-          f"training accuracy {history[-1]['preference_accuracy']:.2f} after {len(history)} epochs")
+    print(
+        f"ok  one feedback round on Pendulum-v1: 8 labels stored and reloaded, "
+        f"training accuracy {history[-1]['preference_accuracy']:.2f} after {len(history)} epochs"
+    )
 
 
 def check_app(package: Path, workdir: Path) -> None:

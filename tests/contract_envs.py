@@ -17,7 +17,9 @@ def make_base_env() -> TransformedEnv:
 
 def make_env(ensemble: RewardModelEnsemble, standardize: bool = False) -> TransformedEnv:
     """The base env with the learned reward computed inside it (the in-worker layout)."""
-    return TransformedEnv(GymEnv("Pendulum-v1"), Compose(DoubleToFloat(), RewardModelTransform(ensemble, standardize=standardize)))
+    return TransformedEnv(
+        GymEnv("Pendulum-v1"), Compose(DoubleToFloat(), RewardModelTransform(ensemble, standardize=standardize))
+    )
 
 
 def make_ensemble(seed: int = 0, **kwargs) -> RewardModelEnsemble:

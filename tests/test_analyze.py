@@ -34,8 +34,9 @@ def final_value(task: str, teacher: str, method: str, seed: int) -> float:
     return 0.1 + 0.15 * TASKS.index(task) + 0.1 * TEACHERS.index(teacher) + 0.2 * (method == "annopref") + 0.05 * seed
 
 
-def write_run(root: Path, task: str, teacher: str, method: str, seed: int, evals=None, *, total=TOTAL,
-              rows=None) -> Path:
+def write_run(
+    root: Path, task: str, teacher: str, method: str, seed: int, evals=None, *, total=TOTAL, rows=None
+) -> Path:
     """A run directory as recipes/sac_annopref.py leaves it: config.yaml and metrics.csv.
 
     ``evals``: ``[(step, score)]``, by default four evaluations whose last three average to
@@ -44,9 +45,15 @@ def write_run(root: Path, task: str, teacher: str, method: str, seed: int, evals
     """
     run_dir = root / task / teacher / method / f"seed{seed}"
     run_dir.mkdir(parents=True)
-    cfg = {"method": method, "seed": seed, "run_dir": str(run_dir), "threads": 1,
-           "env": {"name": task, "frame_skip": 1, "seed": 1000 + seed, "eval_seed": 2000 + seed, "score_max": 1000},
-           "collector": {"total_frames": total}, "feedback": {"teacher": teacher, "max": 40}}
+    cfg = {
+        "method": method,
+        "seed": seed,
+        "run_dir": str(run_dir),
+        "threads": 1,
+        "env": {"name": task, "frame_skip": 1, "seed": 1000 + seed, "eval_seed": 2000 + seed, "score_max": 1000},
+        "collector": {"total_frames": total},
+        "feedback": {"teacher": teacher, "max": 40},
+    }
     OmegaConf.save(OmegaConf.create(cfg), run_dir / "config.yaml")
     if rows is None:
         v = final_value(task, teacher, method, seed)
@@ -54,8 +61,15 @@ def write_run(root: Path, task: str, teacher: str, method: str, seed: int, evals
         rows = []
         for step, score in evals:
             rows.append({"step": step - 50, "loss/actor": 1.0, "fps": 30.0})
-            rows.append({"step": step, "eval/score": score, "eval/return": 1000 * score,
-                         "feedback/labels": 10 * step // 100, "feedback/rounds": step // 100})
+            rows.append(
+                {
+                    "step": step,
+                    "eval/score": score,
+                    "eval/return": 1000 * score,
+                    "feedback/labels": 10 * step // 100,
+                    "feedback/rounds": step // 100,
+                }
+            )
     with (run_dir / "metrics.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, CSV_FIELDS)
         writer.writeheader()
@@ -105,14 +119,16 @@ def test_aggregates_match_an_independent_computation(full_grid, tmp_path):
     # annopref's final scores are 0.2 above pebble's: P(annopref > pebble) by a pairwise count.
     for teacher in TEACHERS:
         a, b = expected_matrix(teacher, "annopref"), expected_matrix(teacher, "pebble")
-        pairwise = np.mean([[np.mean([(i > j) + 0.5 * (i == j) for i in a[:, t] for j in b[:, t]])]
-                            for t in range(len(TASKS))])
+        pairwise = np.mean(
+            [[np.mean([(i > j) + 0.5 * (i == j) for i in a[:, t] for j in b[:, t]])] for t in range(len(TASKS))]
+        )
         poi, tasks, runs_a, runs_b = result["improvement"][teacher]
         assert poi[0] == pytest.approx(pairwise) and (tasks, runs_a, runs_b) == (2, 4, 4)
     text = (tmp_path / "out" / "results.md").read_text()
     agg = result["aggregates"][("noisy", "annopref")]
     row = "| noisy | annopref | 2 | 4 | " + " | ".join(
-        f"{e:.3f} [{lo:.3f}, {hi:.3f}]" for e, lo, hi in (agg[n] for n in ("mean", "median", "iqm", "optimality_gap")))
+        f"{e:.3f} [{lo:.3f}, {hi:.3f}]" for e, lo, hi in (agg[n] for n in ("mean", "median", "iqm", "optimality_gap"))
+    )
     assert row in text
     assert f"{expected_matrix('oracle', 'pebble').mean():.3f}" in text
     assert "Nothing: every grid point has a finished run." in text
@@ -172,10 +188,15 @@ def test_partial_grid_unfinished_and_missing_runs(tmp_path):
 
 
 def test_a_resumed_run_replaces_the_rows_after_its_checkpoint(tmp_path):
-    rows = [{"step": 100, "eval/score": 0.1}, {"step": 200, "eval/score": 0.2, "feedback/labels": 10},
-            {"step": 300, "eval/score": 0.9, "feedback/labels": 20},  # logged by the killed run after its checkpoint
-            {"step": 200, "fps": 1.0}, {"step": 300, "eval/score": 0.3}, {"step": 400, "eval/score": 0.4},
-            {"step": 400, "eval/score": 0.5}]  # a finished run resumed once more evaluates again
+    rows = [
+        {"step": 100, "eval/score": 0.1},
+        {"step": 200, "eval/score": 0.2, "feedback/labels": 10},
+        {"step": 300, "eval/score": 0.9, "feedback/labels": 20},  # logged by the killed run after its checkpoint
+        {"step": 200, "fps": 1.0},
+        {"step": 300, "eval/score": 0.3},
+        {"step": 400, "eval/score": 0.4},
+        {"step": 400, "eval/score": 0.5},
+    ]  # a finished run resumed once more evaluates again
     run = analyze.load_run(write_run(tmp_path, "walker-walk", "oracle", "annopref", 0, rows=rows))
     np.testing.assert_array_equal(run.steps, [100, 300, 400])
     np.testing.assert_allclose(run.scores, [0.1, 0.3, 0.5])
@@ -184,9 +205,12 @@ def test_a_resumed_run_replaces_the_rows_after_its_checkpoint(tmp_path):
 
 
 def test_each_evaluation_keeps_the_learned_return_and_alpha_of_its_row(tmp_path):
-    rows = [{"step": 100, "eval/score": 0.1, "eval/learned_return": 5.0, "alpha": 0.2},
-            {"step": 200, "eval/score": 0.9, "eval/learned_return": 99.0, "alpha": 0.9},  # rewound by the resume
-            {"step": 200, "alpha": 0.15}, {"step": 300, "eval/score": 0.3, "alpha": 0.1}]  # no learned return
+    rows = [
+        {"step": 100, "eval/score": 0.1, "eval/learned_return": 5.0, "alpha": 0.2},
+        {"step": 200, "eval/score": 0.9, "eval/learned_return": 99.0, "alpha": 0.9},  # rewound by the resume
+        {"step": 200, "alpha": 0.15},
+        {"step": 300, "eval/score": 0.3, "alpha": 0.1},
+    ]  # no learned return
     run = analyze.load_run(write_run(tmp_path, "walker-walk", "oracle", "annopref", 0, rows=rows))
     np.testing.assert_array_equal(run.steps, [100, 300])
     assert sorted(run.extras) == sorted(analyze.EVAL_EXTRAS)
@@ -198,7 +222,11 @@ def test_cli_writes_everything_and_records_the_command(full_grid, tmp_path, caps
     out = tmp_path / "analysis"
     assert analyze.main([str(full_grid), "--out", str(out), "--last-k", "all", "--reps", "50"]) == 0
     assert sorted(p.name for p in out.iterdir()) == [
-        "figure1_curves.png", "figure2_optimality_gap.png", "results.md", "score_vs_labels.png"]
+        "figure1_curves.png",
+        "figure2_optimality_gap.png",
+        "results.md",
+        "score_vs_labels.png",
+    ]
     for png in out.glob("*.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     text = (out / "results.md").read_text()
@@ -207,15 +235,18 @@ def test_cli_writes_everything_and_records_the_command(full_grid, tmp_path, caps
     assert "32 runs" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("case, message", [
-    ("empty", "no runs found under"),
-    ("missing_dir", "no such directory"),
-    ("bad_row", ", line 3: cannot read the row"),
-    ("not_metrics", ": not a metrics.csv of recipes/sac_annopref.py"),
-    ("bad_config", ": not a config of recipes/sac_annopref.py (no feedback.teacher)"),
-    ("duplicate", "more than one run for a grid point"),
-    ("last_k", "--last-k: must be a positive integer or 'all'"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("empty", "no runs found under"),
+        ("missing_dir", "no such directory"),
+        ("bad_row", ", line 3: cannot read the row"),
+        ("not_metrics", ": not a metrics.csv of recipes/sac_annopref.py"),
+        ("bad_config", ": not a config of recipes/sac_annopref.py (no feedback.teacher)"),
+        ("duplicate", "more than one run for a grid point"),
+        ("last_k", "--last-k: must be a positive integer or 'all'"),
+    ],
+)
 def test_cli_errors_name_the_problem(tmp_path, capsys, case, message):
     root = tmp_path / "runs"
     root.mkdir()
@@ -231,8 +262,9 @@ def test_cli_errors_name_the_problem(tmp_path, capsys, case, message):
         elif case == "not_metrics":
             csv_path.write_text("a,b\n1,2\n")
         else:
-            (run_dir / "config.yaml").write_text("method: pebble\nseed: 0\n"
-                                                 "env: {name: walker-walk}\ncollector: {total_frames: 10}\n")
+            (run_dir / "config.yaml").write_text(
+                "method: pebble\nseed: 0\nenv: {name: walker-walk}\ncollector: {total_frames: 10}\n"
+            )
         message = f"{run_dir / ('config.yaml' if case == 'bad_config' else 'metrics.csv')}{message}"
     elif case == "duplicate":
         write_run(root / "a", "walker-walk", "oracle", "annopref", 0)
@@ -277,8 +309,12 @@ def resolved(cfg, job: list[str]) -> dict:
     for override in job:
         key, value = override.split("=", 1)
         OmegaConf.update(cfg, key, yaml.safe_load(value))
-    return {"run_dir": cfg.run_dir, "sweep": f"{cfg.hydra.sweep.dir}/{cfg.hydra.sweep.subdir}",
-            "env_seeds": (cfg.env.seed, cfg.env.eval_seed), **{k: OmegaConf.select(cfg, k) for k in GRID_KEYS}}
+    return {
+        "run_dir": cfg.run_dir,
+        "sweep": f"{cfg.hydra.sweep.dir}/{cfg.hydra.sweep.subdir}",
+        "env_seeds": (cfg.env.seed, cfg.env.eval_seed),
+        **{k: OmegaConf.select(cfg, k) for k in GRID_KEYS},
+    }
 
 
 @pytest.mark.parametrize("name, size", [("paper_grid", 3 * 6 * 2 * 10), ("smoke", 6 * 2 * 2)])
@@ -287,8 +323,11 @@ def test_sweep_gives_every_grid_point_its_own_run_dir(name, size):
     assert len(jobs) == size
     points = [resolved(cfg, job) for job in jobs]
     for p in points:
-        assert p["run_dir"] == p["sweep"] == (f"runs/{name}/{p['env.name']}/{p['feedback.teacher']}/"
-                                              f"{p['method']}/seed{p['seed']}")  # hydra's files beside the run's
+        assert (
+            p["run_dir"]
+            == p["sweep"]
+            == (f"runs/{name}/{p['env.name']}/{p['feedback.teacher']}/{p['method']}/seed{p['seed']}")
+        )  # hydra's files beside the run's
         assert p["env_seeds"] == (int(f"100{p['seed']}"), int(f"200{p['seed']}"))
     assert len({p["run_dir"] for p in points}) == size
     # Both methods share a seed's env seeds; different seeds have different ones.
@@ -306,9 +345,12 @@ def test_paper_grid_is_the_paper_experiment():
     grid = {k: set() for k in GRID_KEYS}
     for key, value in (override.split("=", 1) for job in jobs for override in job):
         grid[key].add(value)
-    assert grid == {"env.name": {"walker-walk", "cheetah-run", "hopper-hop"},
-                    "feedback.teacher": {"oracle", "noisy", "mistake", "skip", "equal", "myopic"},
-                    "method": {"annopref", "pebble"}, "seed": {str(s) for s in range(10)}}
+    assert grid == {
+        "env.name": {"walker-walk", "cheetah-run", "hopper-hop"},
+        "feedback.teacher": {"oracle", "noisy", "mistake", "skip", "equal", "myopic"},
+        "method": {"annopref", "pebble"},
+        "seed": {str(s) for s in range(10)},
+    }
     assert cfg.collector.total_frames == 2_000_000 and cfg.feedback.max == 700  # the recipe's paper defaults
     _, smoke = sweep_points("smoke")
     assert smoke.threads == 1 and smoke.logger.backend == "csv" and smoke.env.frame_skip == 4  # quick preset
@@ -353,20 +395,32 @@ def test_wandb_sweep_runs_the_same_grid():
     assert agent_jobs == {frozenset(job) for job in jobs}
 
 
-@pytest.mark.parametrize("overrides, label", [
-    ({"method": "pebble"}, "pebble"),
-    ({"method": "annopref"}, "annopref"),
-    ({"method": "annopref", "reward.annotation_coef": 0.0, "reward.structural_scope": "all"}, "structural-only"),
-    ({"method": "annopref", "reward.explanation": "contribution"}, "annopref-contribution"),
-    ({"method": "annopref", "reward.explanation": "contribution", "feedback.oracle": "random"},
-     "annopref-contribution+random-marks"),
-    ({"method": "annopref", "feedback.oracle": "random"}, "annopref+random-marks"),
-    ({"method": "annopref", "reward.explanation": "contribution", "reward.standardize": True},
-     "annopref-contribution (standardized reward)"),
-    ({"method": "pebble", "reward.standardize": True}, "pebble (standardized reward)"),
-    ({"method": "sac", "reward.standardize": True}, "sac"),
-])
+@pytest.mark.parametrize(
+    "overrides, label",
+    [
+        ({"method": "pebble"}, "pebble"),
+        ({"method": "annopref"}, "annopref"),
+        ({"method": "annopref", "reward.annotation_coef": 0.0, "reward.structural_scope": "all"}, "structural-only"),
+        ({"method": "annopref", "reward.explanation": "contribution"}, "annopref-contribution"),
+        (
+            {"method": "annopref", "reward.explanation": "contribution", "feedback.oracle": "random"},
+            "annopref-contribution+random-marks",
+        ),
+        ({"method": "annopref", "feedback.oracle": "random"}, "annopref+random-marks"),
+        (
+            {"method": "annopref", "reward.explanation": "contribution", "reward.standardize": True},
+            "annopref-contribution (standardized reward)",
+        ),
+        ({"method": "pebble", "reward.standardize": True}, "pebble (standardized reward)"),
+        ({"method": "sac", "reward.standardize": True}, "sac"),
+    ],
+)
 def test_loss_variants_and_controls_get_their_own_label(overrides, label):
-    cfg = {"reward.annotation_coef": 0.25, "reward.structural_scope": "annotated", "reward.explanation": "saliency",
-           "feedback.oracle": "auto", **overrides}
+    cfg = {
+        "reward.annotation_coef": 0.25,
+        "reward.structural_scope": "annotated",
+        "reward.explanation": "saliency",
+        "feedback.oracle": "auto",
+        **overrides,
+    }
     assert analyze.method_label(cfg) == label

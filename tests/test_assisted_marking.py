@@ -36,9 +36,17 @@ class FirstFeatureReward(nn.Module):
 def marked_queries(n=6, seed=0):
     """Labelled queries [n] whose intended marks are the ground-truth oracle's (2 of 10 steps a segment)."""
     g = torch.Generator().manual_seed(seed)
-    td = TensorDict({s: {"observation": torch.randn(n, T, 3, generator=g), "action": torch.randn(n, T, 1, generator=g),
-                         "env_reward": torch.randn(n, T, generator=g)} for s in ("segment_0", "segment_1")},
-                    batch_size=[n])
+    td = TensorDict(
+        {
+            s: {
+                "observation": torch.randn(n, T, 3, generator=g),
+                "action": torch.randn(n, T, 1, generator=g),
+                "env_reward": torch.randn(n, T, generator=g),
+            }
+            for s in ("segment_0", "segment_1")
+        },
+        batch_size=[n],
+    )
     td["preference"] = torch.tensor([0.0, 1.0])[torch.randint(2, (n,), generator=g)]
     return GroundTruthOracle(FIFTH)(td)
 
@@ -51,9 +59,14 @@ def test_the_person_marks_from_nothing_first_then_counts_toggles_from_each_kind_
     model, person = FirstFeatureReward(), bench.SimulatedLabeller(restrictions=FIFTH)
     first = marked_queries(seed=0)
     person(first, model)
-    assert person.rounds[0] == {"queries": 6, "annotated": 6, "intended": 24, "shown": False, "accepted": 0,
-                                **{f"{m}_{c}": v for m in ("predicted", "given")
-                                   for c, v in (("toggles", 24), ("kept", 0), ("proposed", 0))}}
+    assert person.rounds[0] == {
+        "queries": 6,
+        "annotated": 6,
+        "intended": 24,
+        "shown": False,
+        "accepted": 0,
+        **{f"{m}_{c}": v for m in ("predicted", "given") for c, v in (("toggles", 24), ("kept", 0), ("proposed", 0))},
+    }
     second = marked_queries(seed=1)
     second["annotated"][0] = False  # an unannotated query is not counted
     second["segment_0", "explanation"][0] = False
@@ -104,9 +117,19 @@ def toy_task() -> rb.TaskData:
     n = 8 * 60
     obs = torch.randn(n, 3, generator=g)
     done = (torch.arange(n) % 60 == 59).unsqueeze(-1)
-    transitions = TensorDict({"observation": obs, "action": torch.randn(n, 2, generator=g),
-                              "next": {"reward": obs[:, :1].clone(), "done": done, "terminated": torch.zeros_like(done),
-                                       "truncated": done}}, batch_size=[n])
+    transitions = TensorDict(
+        {
+            "observation": obs,
+            "action": torch.randn(n, 2, generator=g),
+            "next": {
+                "reward": obs[:, :1].clone(),
+                "done": done,
+                "terminated": torch.zeros_like(done),
+                "truncated": done,
+            },
+        },
+        batch_size=[n],
+    )
     return rb.TaskData.from_transitions(transitions, {"name": "toy", "frame_skip": 10})
 
 
@@ -117,8 +140,16 @@ def toy_rows():
     torch.set_num_threads(1)
     task = toy_task()
     protocol = bench.Protocol(fixed_updates=5)
-    yield [row for variant in bench.VARIANTS for seed in (0, 1)
-           for row in bench.run_variant("toy", task, seed, variant, protocol, budgets=(6, 12))], task, protocol
+    yield (
+        [
+            row
+            for variant in bench.VARIANTS
+            for seed in (0, 1)
+            for row in bench.run_variant("toy", task, seed, variant, protocol, budgets=(6, 12))
+        ],
+        task,
+        protocol,
+    )
     torch.set_num_threads(threads)
 
 
@@ -128,7 +159,9 @@ def test_the_checked_person_trains_the_reward_benchmarks_contribution_run_unchan
     checked = [r for r in rows if r["variant"] == "checked" and r["seed"] == 1]
     assert [(r["accuracy"], r["correlation"]) for r in checked] == [(r["accuracy"], r["correlation"]) for r in plain]
     pebble = rb.run_job(rb.Job("toy", "oracle", "pebble", 1, (6, 12)), protocol.grid(["toy"]), task)
-    assert [r["accuracy"] for r in rows if r["variant"] == "pebble" and r["seed"] == 1] == [r["accuracy"] for r in pebble]
+    assert [r["accuracy"] for r in rows if r["variant"] == "pebble" and r["seed"] == 1] == [
+        r["accuracy"] for r in pebble
+    ]
     assert [r["shown"] for r in checked] == [False, True]
     assert [r["annotated"] for r in checked] == [6, 6] and [r["intended"] for r in checked] == [60, 60]
 

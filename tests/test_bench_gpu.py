@@ -16,10 +16,34 @@ SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_gpu.py"
 @pytest.mark.slow
 def test_the_gpu_benchmark_runs_on_the_cpu_and_prints_each_measurement():
     out = subprocess.run(
-        [sys.executable, str(SCRIPT), "--device", "cpu", "--preset", "quick", "--frames", "1100", "--cpu-frames", "2100",
-         "--every", "1000", "--modes", "eager", "--methods", "sac", "--queries", "64", "--epochs", "1",
-         "--ratio-method", "annopref"],
-        capture_output=True, text=True, timeout=1200, env=dict(os.environ, OMP_NUM_THREADS="1"),
+        [
+            sys.executable,
+            str(SCRIPT),
+            "--device",
+            "cpu",
+            "--preset",
+            "quick",
+            "--frames",
+            "1100",
+            "--cpu-frames",
+            "2100",
+            "--every",
+            "1000",
+            "--modes",
+            "eager",
+            "--methods",
+            "sac",
+            "--queries",
+            "64",
+            "--epochs",
+            "1",
+            "--ratio-method",
+            "annopref",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
     )
     assert out.returncode == 0, out.stderr[-3000:]
     text = out.stdout

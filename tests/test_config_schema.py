@@ -28,46 +28,72 @@ def compose_recipe(*overrides):
         return compose("config", overrides=list(overrides))
 
 
-@pytest.mark.parametrize("overrides, episode_steps", [
-    ((), 1000),                                   # the paper's experiment
-    (("preset=quick",), 250),
-    (("+sweeps=paper_grid", "env.name=cheetah-run", "feedback.teacher=myopic", "seed=3"), 1000),
-    (("+sweeps=smoke",), 250),
-    (("+sweeps=paper_grid", "+sweeps/launcher=slurm"), 1000),
-    (("env.backend=gym", "env.name=Pendulum-v1", "env.frame_skip=2"), 100),
-])
+@pytest.mark.parametrize(
+    "overrides, episode_steps",
+    [
+        ((), 1000),  # the paper's experiment
+        (("preset=quick",), 250),
+        (("+sweeps=paper_grid", "env.name=cheetah-run", "feedback.teacher=myopic", "seed=3"), 1000),
+        (("+sweeps=smoke",), 250),
+        (("+sweeps=paper_grid", "+sweeps/launcher=slurm"), 1000),
+        (("env.backend=gym", "env.name=Pendulum-v1", "env.frame_skip=2"), 100),
+    ],
+)
 def test_every_shipped_config_passes_and_gives_the_episode_length(overrides, episode_steps):
     assert validate_config(compose_recipe(*overrides)) == episode_steps
 
 
-@pytest.mark.parametrize("override, message", [
-    ("collector.total_frames=0", "collector.total_frames: Input should be greater than 0 (got 0)"),
-    ("collector.total_frames=-5", "collector.total_frames: Input should be greater than 0 (got -5)"),
-    ("env.frame_skip=0", "env.frame_skip: Input should be greater than 0 (got 0)"),
-    ("feedback.selection=disagrement",
-     "feedback.selection: Input should be 'uniform', 'disagreement', 'entropy' or 'predictive_entropy' (got 'disagrement')"),
-    ("feedback.first_selection=random", "feedback.first_selection: Input should be 'uniform'"),
-    ("feedback.teacher=oracel", "feedback.teacher: Input should be 'oracle', 'noisy', 'mistake', 'skip', 'equal', 'myopic' or 'human'"),
-    ("feedback.oracle=integrated", "feedback.oracle: Input should be 'auto', 'ground_truth', 'ig', 'random' or 'none'"),
-    ("reward.saliency=smoothgard", "reward.saliency: Input should be 'smoothgrad', 'gradient' or 'integrated_gradients'"),
-    ("optim.lr=fast", "optim.lr: Input should be a valid number (got 'fast')"),
-    ("optim.batch_size=true", "optim.batch_size: Input should be a valid integer (got True)"),
-    ("optim.gamma=1.5", "optim.gamma: Input should be less than or equal to 1 (got 1.5)"),
-    ("reward.betas=[0.9]", "reward.betas: List should have at least 2 items"),
-    ("reward.label_smoothing=1.5", "reward.label_smoothing: Input should be less than or equal to 1 (got 1.5)"),
-    ("feedback.marks.miss_prob=-0.1", "feedback.marks.miss_prob: Input should be greater than or equal to 0 (got -0.1)"),
-    ("feedback.human.timeout=0", "feedback.human.timeout: Input should be greater than 0 (got 0)"),
-    ("resume=yes", "resume: Input should be False, True or 'auto' (got 'yes')"),
-    ("+reward.lr_decay=0.5", "reward.lr_decay: Extra inputs are not permitted (got 0.5)"),
-    ("feedback.segment_length=60", "feedback.segment_length: 60 is longer than an episode (50 steps at env.frame_skip=20)"),
-    ("collector.frames_per_batch=3", "collector.frames_per_batch: 3 must divide the episode length (50 steps)"),
-    ("optim.utd_ratio=0.5", "optim.utd_ratio: 0.5 x collector.frames_per_batch 1 makes no update per batch"),
-    ("collector.unsup_frames=250", "collector.total_frames: 300 ends before the first feedback round "
-                                   "(init_random_frames + unsup_frames = 300)"),
-    ("feedback.oracle=ig", "feedback.expert_path: feedback.oracle=ig needs an expert checkpoint"),
-    ("feedback.expert_path=nowhere/expert.pt", "feedback.expert_path: 'nowhere/expert.pt' is not a file"),
-    ("env.name=walker-run-fast", "env.name: 'walker-run-fast' is not a dm_control suite task"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("collector.total_frames=0", "collector.total_frames: Input should be greater than 0 (got 0)"),
+        ("collector.total_frames=-5", "collector.total_frames: Input should be greater than 0 (got -5)"),
+        ("env.frame_skip=0", "env.frame_skip: Input should be greater than 0 (got 0)"),
+        (
+            "feedback.selection=disagrement",
+            "feedback.selection: Input should be 'uniform', 'disagreement', 'entropy' or 'predictive_entropy' (got 'disagrement')",
+        ),
+        ("feedback.first_selection=random", "feedback.first_selection: Input should be 'uniform'"),
+        (
+            "feedback.teacher=oracel",
+            "feedback.teacher: Input should be 'oracle', 'noisy', 'mistake', 'skip', 'equal', 'myopic' or 'human'",
+        ),
+        (
+            "feedback.oracle=integrated",
+            "feedback.oracle: Input should be 'auto', 'ground_truth', 'ig', 'random' or 'none'",
+        ),
+        (
+            "reward.saliency=smoothgard",
+            "reward.saliency: Input should be 'smoothgrad', 'gradient' or 'integrated_gradients'",
+        ),
+        ("optim.lr=fast", "optim.lr: Input should be a valid number (got 'fast')"),
+        ("optim.batch_size=true", "optim.batch_size: Input should be a valid integer (got True)"),
+        ("optim.gamma=1.5", "optim.gamma: Input should be less than or equal to 1 (got 1.5)"),
+        ("reward.betas=[0.9]", "reward.betas: List should have at least 2 items"),
+        ("reward.label_smoothing=1.5", "reward.label_smoothing: Input should be less than or equal to 1 (got 1.5)"),
+        (
+            "feedback.marks.miss_prob=-0.1",
+            "feedback.marks.miss_prob: Input should be greater than or equal to 0 (got -0.1)",
+        ),
+        ("feedback.human.timeout=0", "feedback.human.timeout: Input should be greater than 0 (got 0)"),
+        ("resume=yes", "resume: Input should be False, True or 'auto' (got 'yes')"),
+        ("+reward.lr_decay=0.5", "reward.lr_decay: Extra inputs are not permitted (got 0.5)"),
+        (
+            "feedback.segment_length=60",
+            "feedback.segment_length: 60 is longer than an episode (50 steps at env.frame_skip=20)",
+        ),
+        ("collector.frames_per_batch=3", "collector.frames_per_batch: 3 must divide the episode length (50 steps)"),
+        ("optim.utd_ratio=0.5", "optim.utd_ratio: 0.5 x collector.frames_per_batch 1 makes no update per batch"),
+        (
+            "collector.unsup_frames=250",
+            "collector.total_frames: 300 ends before the first feedback round "
+            "(init_random_frames + unsup_frames = 300)",
+        ),
+        ("feedback.oracle=ig", "feedback.expert_path: feedback.oracle=ig needs an expert checkpoint"),
+        ("feedback.expert_path=nowhere/expert.pt", "feedback.expert_path: 'nowhere/expert.pt' is not a file"),
+        ("env.name=walker-run-fast", "env.name: 'walker-run-fast' is not a dm_control suite task"),
+    ],
+)
 def test_a_bad_value_is_refused_by_its_key_before_anything_is_built_or_written(tmp_path, override, message):
     run_dir = tmp_path / "run"
     with pytest.raises(ConfigError, match="invalid config") as error:
@@ -96,22 +122,34 @@ def test_the_method_groups_are_the_methods_and_an_unknown_one_is_refused_with_th
     assert all(method in str(error.value) for method in METHODS)  # hydra lists the group's options
 
 
-@pytest.mark.parametrize("overrides, expected", [
-    # (method, reward.annotation_coef, reward.structural_coef, reward.explanation, feedback.oracle)
-    ((), ("annopref", 0.25, 0.1, "saliency", "auto")),
-    (("method=pebble",), ("pebble", 0.0, 0.0, "saliency", "none")),
-    (("method=sac",), ("sac", 0.0, 0.0, "saliency", "none")),
-    (("method=annopref", "reward.annotation_coef=0.5"), ("annopref", 0.5, 0.1, "saliency", "auto")),  # the user wins
-    (("reward.structural_coef=0.3", "method=pebble", "feedback.oracle=random"), ("pebble", 0.0, 0.3, "saliency", "random")),
-    (("preset=quick",), ("annopref", 0.25, 0.0, "contribution", "auto")),
-    (("preset=quick", "method=pebble"), ("pebble", 0.0, 0.0, "contribution", "none")),
-    (("+sweeps=smoke", "method=annopref"), ("annopref", 0.25, 0.1, "saliency", "auto")),
-    (("+sweeps=smoke", "method=pebble"), ("pebble", 0.0, 0.0, "saliency", "none")),
-    (("+sweeps=paper_grid", "method=pebble"), ("pebble", 0.0, 0.0, "saliency", "none")),
-    (("+sweeps=rl_benchmark", "+rl_condition=pebble"), ("pebble", 0.0, 0.0, "contribution", "none")),
-    (("+sweeps=rl_benchmark", "+rl_condition=paper"), ("annopref", 0.25, 0.1, "saliency", "auto")),
-    (("+sweeps=rl_benchmark", "+rl_condition=contribution_random"), ("annopref", 0.25, 0.0, "contribution", "random")),
-])
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        # (method, reward.annotation_coef, reward.structural_coef, reward.explanation, feedback.oracle)
+        ((), ("annopref", 0.25, 0.1, "saliency", "auto")),
+        (("method=pebble",), ("pebble", 0.0, 0.0, "saliency", "none")),
+        (("method=sac",), ("sac", 0.0, 0.0, "saliency", "none")),
+        (
+            ("method=annopref", "reward.annotation_coef=0.5"),
+            ("annopref", 0.5, 0.1, "saliency", "auto"),
+        ),  # the user wins
+        (
+            ("reward.structural_coef=0.3", "method=pebble", "feedback.oracle=random"),
+            ("pebble", 0.0, 0.3, "saliency", "random"),
+        ),
+        (("preset=quick",), ("annopref", 0.25, 0.0, "contribution", "auto")),
+        (("preset=quick", "method=pebble"), ("pebble", 0.0, 0.0, "contribution", "none")),
+        (("+sweeps=smoke", "method=annopref"), ("annopref", 0.25, 0.1, "saliency", "auto")),
+        (("+sweeps=smoke", "method=pebble"), ("pebble", 0.0, 0.0, "saliency", "none")),
+        (("+sweeps=paper_grid", "method=pebble"), ("pebble", 0.0, 0.0, "saliency", "none")),
+        (("+sweeps=rl_benchmark", "+rl_condition=pebble"), ("pebble", 0.0, 0.0, "contribution", "none")),
+        (("+sweeps=rl_benchmark", "+rl_condition=paper"), ("annopref", 0.25, 0.1, "saliency", "auto")),
+        (
+            ("+sweeps=rl_benchmark", "+rl_condition=contribution_random"),
+            ("annopref", 0.25, 0.0, "contribution", "random"),
+        ),
+    ],
+)
 def test_the_method_group_sets_what_the_method_implies_in_the_config(overrides, expected):
     cfg = compose_recipe(*overrides)
     r = cfg.reward
@@ -122,7 +160,10 @@ def test_the_method_group_sets_what_the_method_implies_in_the_config(overrides, 
 def test_the_config_allows_the_label_smoothing_the_loss_allows(tmp_path, epsilon):
     cfg = tiny_cfg(tmp_path, f"reward.label_smoothing={epsilon}")
     validate_config(cfg)
-    assert AnnotatedPreferenceLoss(RewardModelEnsemble(2, 1, num_cells=4), label_smoothing=epsilon).label_smoothing == epsilon
+    assert (
+        AnnotatedPreferenceLoss(RewardModelEnsemble(2, 1, num_cells=4), label_smoothing=epsilon).label_smoothing
+        == epsilon
+    )
 
 
 def test_a_pebble_run_with_an_annotated_coefficient_is_refused(tmp_path):
@@ -146,17 +187,28 @@ def _make_run(run_dir: Path, *names: str):
             (run_dir / name).write_text("")
 
 
-@pytest.mark.parametrize("holds, resume, outcome", [
-    ((), "false", False), ((), "auto", False), ((), "true", "has no checkpoint.pt to continue from"),
-    (("checkpoint.pt", "preferences"), "false", "holds a run (checkpoint.pt, preferences): continue it with resume=true"),
-    (("checkpoint.pt",), "true", True), (("checkpoint.pt",), "auto", True),
-    (("metrics.csv",), "false", "holds a run (metrics.csv)"), (("metrics.csv",), "auto", False),
-    (("metrics.csv",), "true", "has no checkpoint.pt"),
-    (("preferences",), "auto", "holds labels (preferences) but no checkpoint"),
-    (("human",), "auto", "holds labels (human) but no checkpoint"),
-    (("preferences",), "false", "holds a run (preferences)"),
-    (("empty_queue",), "false", False),  # the labelling app started on the directory before the run
-])
+@pytest.mark.parametrize(
+    "holds, resume, outcome",
+    [
+        ((), "false", False),
+        ((), "auto", False),
+        ((), "true", "has no checkpoint.pt to continue from"),
+        (
+            ("checkpoint.pt", "preferences"),
+            "false",
+            "holds a run (checkpoint.pt, preferences): continue it with resume=true",
+        ),
+        (("checkpoint.pt",), "true", True),
+        (("checkpoint.pt",), "auto", True),
+        (("metrics.csv",), "false", "holds a run (metrics.csv)"),
+        (("metrics.csv",), "auto", False),
+        (("metrics.csv",), "true", "has no checkpoint.pt"),
+        (("preferences",), "auto", "holds labels (preferences) but no checkpoint"),
+        (("human",), "auto", "holds labels (human) but no checkpoint"),
+        (("preferences",), "false", "holds a run (preferences)"),
+        (("empty_queue",), "false", False),  # the labelling app started on the directory before the run
+    ],
+)
 def test_resume_against_what_the_run_dir_holds(tmp_path, holds, resume, outcome):
     run_dir = tmp_path / "run"
     if holds == ("empty_queue",):
@@ -178,8 +230,19 @@ def test_a_resumed_run_must_keep_its_config_except_what_does_not_change_the_run(
     run_dir = tmp_path / "run"
     _make_run(run_dir, "checkpoint.pt")
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(tiny_cfg(run_dir), resolve=True))
-    assert check_run_dir(tiny_cfg(run_dir, "resume=true", "threads=2", "logger.log_every=10",
-                                  "collector.total_frames=600", "stop_after.frames=10")) is True
+    assert (
+        check_run_dir(
+            tiny_cfg(
+                run_dir,
+                "resume=true",
+                "threads=2",
+                "logger.log_every=10",
+                "collector.total_frames=600",
+                "stop_after.frames=10",
+            )
+        )
+        is True
+    )
     with pytest.raises(ConfigError) as error:
         check_run_dir(tiny_cfg(run_dir, "resume=true", "feedback.teacher=noisy", "reward.lr=0.001"))
     assert str(error.value).splitlines() == [
@@ -196,7 +259,14 @@ def test_a_run_with_another_teacher_in_the_same_run_dir_adopts_nothing(tmp_path)
     metrics = (tmp_path / "metrics.csv").read_text()
     for resume in ("false", "true", "auto"):
         with pytest.raises(ConfigError, match="holds a run"):
-            run(tiny_cfg(tmp_path, "collector.total_frames=150", "feedback.max=4", "feedback.teacher=noisy",
-                         f"resume={resume}"))
+            run(
+                tiny_cfg(
+                    tmp_path,
+                    "collector.total_frames=150",
+                    "feedback.max=4",
+                    "feedback.teacher=noisy",
+                    f"resume={resume}",
+                )
+            )
     assert sorted(p.name for p in (tmp_path / "preferences").rglob("*")) == labels
     assert (tmp_path / "metrics.csv").read_text() == metrics

@@ -52,9 +52,14 @@ def _buffer(n=40, device=None, **kwargs):
 def _transitions(steps=60, obs_dim=4, act_dim=2, episode=20, seed=0):
     g = torch.Generator().manual_seed(seed)
     done = (torch.arange(steps) % episode == episode - 1).unsqueeze(-1)
-    return TensorDict({"observation": torch.randn(steps, obs_dim, generator=g),
-                       "action": torch.rand(steps, act_dim, generator=g),
-                       "next": {"reward": torch.randn(steps, 1, generator=g), "done": done}}, [steps])
+    return TensorDict(
+        {
+            "observation": torch.randn(steps, obs_dim, generator=g),
+            "action": torch.rand(steps, act_dim, generator=g),
+            "next": {"reward": torch.randn(steps, 1, generator=g), "done": done},
+        },
+        [steps],
+    )
 
 
 def _leaf_devices(td):
@@ -66,7 +71,9 @@ def test_checked_device_normalises_and_names_the_argument():
     assert checked_device("cpu") == CPU
     assert checked_device(torch.device("cpu")) == CPU
     assert checked_device(None) is None
-    with pytest.raises(TypeError, match=r"^storage_device must be a torch.device, a str or an int \(or None\), got 1.5.$"):
+    with pytest.raises(
+        TypeError, match=r"^storage_device must be a torch.device, a str or an int \(or None\), got 1.5.$"
+    ):
         checked_device(1.5, "storage_device")
     with pytest.raises(TypeError, match="device must be .* got True"):
         checked_device(True)
@@ -113,8 +120,10 @@ def test_preference_buffer_cpu_device_gives_the_same_batches():
     b = on_cpu.sample(16, generator=torch.Generator().manual_seed(3))
     assert b.device == CPU
     assert (a == b).all()
-    for x, y in zip(plain.iterate(12, generator=torch.Generator().manual_seed(1)),
-                    on_cpu.iterate(12, generator=torch.Generator().manual_seed(1))):
+    for x, y in zip(
+        plain.iterate(12, generator=torch.Generator().manual_seed(1)),
+        on_cpu.iterate(12, generator=torch.Generator().manual_seed(1)),
+    ):
         assert y.device == CPU and (x == y).all()
 
 
@@ -131,7 +140,9 @@ def test_preference_buffer_batches_on_another_device_labels_stay_on_cpu(tmp_path
     assert (buffer[:] == _buffer()[:]).all()
     buffer.save(tmp_path / "meta")
     _buffer().save(tmp_path / "plain")
-    assert (tmp_path / "meta" / "labels-00000001.pt").read_bytes() == (tmp_path / "plain" / "labels-00000001.pt").read_bytes()
+    assert (tmp_path / "meta" / "labels-00000001.pt").read_bytes() == (
+        tmp_path / "plain" / "labels-00000001.pt"
+    ).read_bytes()
     loaded = PreferenceBuffer.load(tmp_path / "plain", device="meta")
     assert loaded.device == META and _leaf_devices(loaded.sample(2)) == {META}
     assert PreferenceBuffer.load(tmp_path / "plain").device is None
@@ -239,6 +250,7 @@ def test_training_reads_the_device_once_an_epoch():
                 return fn(*args, **kwargs)
             finally:
                 inside.pop()
+
         return wrapped
 
     loss.forward = outside_only(loss.forward)
@@ -251,6 +263,7 @@ def test_training_reads_the_device_once_an_epoch():
             if not inside:
                 reads[name] += 1
             return originals[name](self, *args, **kwargs)
+
         return read
 
     try:
@@ -325,8 +338,11 @@ def test_an_ensemble_elsewhere_computes_on_its_device(method):
     obs, act = torch.randn(3, 7, 4), torch.randn(3, 7, 2)
     assert model.concat_inputs(obs, act).device == META
     assert model.member_rewards(obs, act).device == META
-    options = {"smoothgrad": {"generator": torch.Generator().manual_seed(0)}, "gradient": {},
-               "integrated_gradients": {"baseline": torch.randn(6), "steps": 3}}[method]
+    options = {
+        "smoothgrad": {"generator": torch.Generator().manual_seed(0)},
+        "gradient": {},
+        "integrated_gradients": {"baseline": torch.randn(6), "steps": 3},
+    }[method]
     xi = segment_saliency(model, obs, act, method, **options)
     assert xi.device == META and xi.shape == (3, 3, 7)
     logits = member_preference_logits(make_queries(5), model)
@@ -376,8 +392,14 @@ def test_integrated_gradients_with_a_cpu_baseline_and_a_cuda_model():
 # -- RewardModelTransform -----------------------------------------------------------------------
 def _steps(n=10, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return TensorDict({"observation": torch.randn(n, 4, generator=g), "action": torch.randn(n, 2, generator=g),
-                       "next": {"reward": torch.randn(n, 1, generator=g)}}, [n])
+    return TensorDict(
+        {
+            "observation": torch.randn(n, 4, generator=g),
+            "action": torch.randn(n, 2, generator=g),
+            "next": {"reward": torch.randn(n, 1, generator=g)},
+        },
+        [n],
+    )
 
 
 @cuda
@@ -391,8 +413,9 @@ def test_transform_cuda_ensemble_on_a_cpu_env():
     ensemble.cuda()  # moved on its own, after appending (appending moves a transform to the env's device)
     rollout = env.rollout(5)
     assert rollout["next", "reward"].device == CPU and rollout["next", "reward_std"].device == CPU
-    expected = RewardModelEnsemble(3, 1, num_cells=8, depth=1, seed=0).member_rewards(rollout["observation"],
-                                                                                      rollout["action"])
+    expected = RewardModelEnsemble(3, 1, num_cells=8, depth=1, seed=0).member_rewards(
+        rollout["observation"], rollout["action"]
+    )
     torch.testing.assert_close(rollout["next", "reward"], expected.mean(0).unsqueeze(-1), rtol=1e-4, atol=1e-6)
 
 
@@ -489,8 +512,15 @@ def test_feedback_rounds_with_a_cuda_ensemble_and_cpu_stores():
     feedback = PreferenceFeedback(
         TrajectoryBuffer(20, segment_length=10, seed=0, device="cpu"),
         AnnotatedPreferenceLoss(ensemble, explanation="contribution"),
-        PreferenceBuffer(40, device="cuda"), ScriptedTeacher.from_preset("oracle", seed=0),
-        oracle=GroundTruthOracle(seed=0), replay_buffer=replay, every=100, max_queries=40, per_round=20, seed=0)
+        PreferenceBuffer(40, device="cuda"),
+        ScriptedTeacher.from_preset("oracle", seed=0),
+        oracle=GroundTruthOracle(seed=0),
+        replay_buffer=replay,
+        every=100,
+        max_queries=40,
+        per_round=20,
+        seed=0,
+    )
     metrics = []
     for t in range(0, 300, 50):
         metrics.append(feedback(_transitions(50, obs_dim=3, act_dim=1, episode=25, seed=t).to("cuda")))

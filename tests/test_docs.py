@@ -52,11 +52,15 @@ def python_blocks(text: str) -> list[tuple[int, str]]:
         i += 1
         while i < len(lines):
             closing = _FENCE.match(lines[i])
-            if closing and closing["fence"][0] == fence[0] and len(closing["fence"]) >= len(fence) \
-                    and not closing["info"].strip():
+            if (
+                closing
+                and closing["fence"][0] == fence[0]
+                and len(closing["fence"]) >= len(fence)
+                and not closing["info"].strip()
+            ):
                 break
             line = lines[i].expandtabs()
-            body.append(line[min(indent, len(line) - len(line.lstrip(" "))):])
+            body.append(line[min(indent, len(line) - len(line.lstrip(" "))) :])
             i += 1
         i += 1  # past the closing fence
         if language in PYTHON_LANGUAGES:
@@ -105,29 +109,31 @@ def test_there_are_python_blocks():
 
 
 def test_python_blocks_parser():
-    text = "\n".join([
-        "# Title",
-        "```python",            # 2
-        "a = 1",
-        "```",
-        "```bash",
-        "exit 1",
-        "```",
-        "- item",
-        "  ```py",              # 9
-        "  b = a + 1",
-        "  ```",
-        "````python",           # 12
-        "```",
-        "c = 3",
-        "````",
-        "~~~ {.python}",        # 16
-        "d = 4",
-        "~~~",
-        "```",
-        "not python",
-        "```",
-    ])
+    text = "\n".join(
+        [
+            "# Title",
+            "```python",  # 2
+            "a = 1",
+            "```",
+            "```bash",
+            "exit 1",
+            "```",
+            "- item",
+            "  ```py",  # 9
+            "  b = a + 1",
+            "  ```",
+            "````python",  # 12
+            "```",
+            "c = 3",
+            "````",
+            "~~~ {.python}",  # 16
+            "d = 4",
+            "~~~",
+            "```",
+            "not python",
+            "```",
+        ]
+    )
     assert python_blocks(text) == [(2, "a = 1\n"), (9, "b = a + 1\n"), (12, "```\nc = 3\n"), (16, "d = 4\n")]
 
 
@@ -145,8 +151,10 @@ def _repository_files() -> list[Path]:
     except (OSError, subprocess.CalledProcessError):  # not a git checkout (e.g. an unpacked sdist)
         skip = {".git", ".venv", "build", "dist", "__pycache__", ".pytest_cache"}
         return [
-            p.relative_to(ROOT) for p in ROOT.rglob("*")
-            if p.is_file() and not skip & set(p.relative_to(ROOT).parts)
+            p.relative_to(ROOT)
+            for p in ROOT.rglob("*")
+            if p.is_file()
+            and not skip & set(p.relative_to(ROOT).parts)
             and not any(part.endswith(".egg-info") for part in p.parts)
         ]
 
@@ -169,7 +177,8 @@ def test_no_file_refers_outside_the_repository():
 
 LIBRARY_MODULES = sorted(
     ".".join(path.relative_to(ROOT).with_suffix("").parts)
-    for path in (ROOT / "torchrl_annopref").rglob("*.py") if path.name != "__main__.py"
+    for path in (ROOT / "torchrl_annopref").rglob("*.py")
+    if path.name != "__main__.py"
 )
 
 
@@ -180,5 +189,7 @@ def test_docstring_examples_run(module, one_thread):
     import doctest
     import importlib
 
-    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.NORMALIZE_WHITESPACE | doctest.ELLIPSIS)
+    result = doctest.testmod(
+        importlib.import_module(module), optionflags=doctest.NORMALIZE_WHITESPACE | doctest.ELLIPSIS
+    )
     assert result.failed == 0, f"{result.failed} of {result.attempted} docstring examples of {module} failed"

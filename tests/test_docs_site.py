@@ -32,8 +32,16 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 API = DOCS / "api"
 CHROMIUM = os.environ.get("ANNOPREF_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 _DIRECTIVE = re.compile(r"^\.\. (?P<name>[\w:-]+)::\s*(?P<arg>.*)$")
 
 
@@ -100,25 +108,29 @@ def _resolve(qualified: str):
 
 
 def test_reference_parser():
-    text = "\n".join([
-        ".. currentmodule:: torchrl_annopref.reward",
-        "",
-        ".. autosummary::",
-        "   :toctree: generated",
-        "   :template: class.rst",
-        "",
-        "   RewardModelEnsemble",
-        "   torchrl_annopref.data.PreferenceBuffer",
-        "",
-        "Prose that mentions Nothing.",
-        "",
-        ".. py:data:: DEVICE_TYPING",
-        "",
-        "   Text under it, not an entry.",
-    ])
-    assert reference_entries(text) == {"torchrl_annopref.reward.RewardModelEnsemble",
-                                       "torchrl_annopref.data.PreferenceBuffer",
-                                       "torchrl_annopref.reward.DEVICE_TYPING"}
+    text = "\n".join(
+        [
+            ".. currentmodule:: torchrl_annopref.reward",
+            "",
+            ".. autosummary::",
+            "   :toctree: generated",
+            "   :template: class.rst",
+            "",
+            "   RewardModelEnsemble",
+            "   torchrl_annopref.data.PreferenceBuffer",
+            "",
+            "Prose that mentions Nothing.",
+            "",
+            ".. py:data:: DEVICE_TYPING",
+            "",
+            "   Text under it, not an entry.",
+        ]
+    )
+    assert reference_entries(text) == {
+        "torchrl_annopref.reward.RewardModelEnsemble",
+        "torchrl_annopref.data.PreferenceBuffer",
+        "torchrl_annopref.reward.DEVICE_TYPING",
+    }
 
 
 def test_every_subpackage_has_a_reference_page():
@@ -168,6 +180,7 @@ def test_the_sac_example_page_highlights_the_tagged_lines():
 
 # -- the built site -------------------------------------------------------------------------------
 
+
 def _need_browser():
     try:
         import playwright.sync_api  # noqa: F401
@@ -184,8 +197,9 @@ def site(tmp_path_factory) -> Path:
         return Path(os.environ["ANNOPREF_DOCS_HTML"])
     sphinx = pytest.importorskip("sphinx.cmd.build", reason="sphinx is not installed (the docs extra)")
     out = tmp_path_factory.mktemp("html")
-    status = sphinx.build_main(["-W", "--keep-going", "-q", "-b", "html", "-d", str(out / ".doctrees"),
-                                str(DOCS), str(out)])
+    status = sphinx.build_main(
+        ["-W", "--keep-going", "-q", "-b", "html", "-d", str(out / ".doctrees"), str(DOCS), str(out)]
+    )
     assert status == 0, "the site did not build without warnings (run `make -C docs html`)"
     return out
 

@@ -81,8 +81,12 @@ def test_padding_does_not_change_parameters_or_state_dict():
     ens = RewardModelEnsemble(3, 1, num_cells=[5, 300], seed=0)
     # stored parameters keep their real sizes; padding exists only at compute time
     assert {k: tuple(v.shape) for k, v in ens.state_dict().items()} == {
-        "weights.0": (3, 4, 5), "weights.1": (3, 5, 300), "weights.2": (3, 300, 1),
-        "biases.0": (3, 5), "biases.1": (3, 300), "biases.2": (3, 1),
+        "weights.0": (3, 4, 5),
+        "weights.1": (3, 5, 300),
+        "weights.2": (3, 300, 1),
+        "biases.0": (3, 5),
+        "biases.1": (3, 300),
+        "biases.2": (3, 1),
     }
 
 

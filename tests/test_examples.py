@@ -15,10 +15,20 @@ EXAMPLE = ROOT / "recipes" / "examples" / "torchrl_sac_annopref.py"
 TAG = "  # annopref"  # a code comment, not the mentions of it in the docstring
 
 SHORT_RUN = [
-    "env.name=Pendulum-v1", "collector.total_frames=3000", "collector.init_random_frames=500",
-    "collector.frames_per_batch=250", "replay_buffer.size=5000", "optim.batch_size=64", "network.hidden_sizes=[32,32]",
-    "logger.eval_iter=1500", "feedback.start=1000", "feedback.every=1000", "feedback.per_round=10", "feedback.max=20",
-    "feedback.segment_length=25", "optim.utd_ratio=0.25",
+    "env.name=Pendulum-v1",
+    "collector.total_frames=3000",
+    "collector.init_random_frames=500",
+    "collector.frames_per_batch=250",
+    "replay_buffer.size=5000",
+    "optim.batch_size=64",
+    "network.hidden_sizes=[32,32]",
+    "logger.eval_iter=1500",
+    "feedback.start=1000",
+    "feedback.every=1000",
+    "feedback.per_round=10",
+    "feedback.max=20",
+    "feedback.segment_length=25",
+    "optim.utd_ratio=0.25",
 ]
 
 

@@ -142,8 +142,14 @@ def test_ground_truth_marks_the_steps_that_separate_the_pair():
 # -- restrictions ---------------------------------------------------------------------
 @pytest.mark.parametrize(
     "kwargs, T, k",
-    [({}, 50, 5), ({"fraction": 0.25}, 10, 3), ({"fraction": 0.01}, 20, 1), ({"max_marks": 4}, 100, 4),
-     ({"fraction": None, "max_marks": 7}, 5, 5), ({"fraction": 1.0}, 9, 9)],
+    [
+        ({}, 50, 5),
+        ({"fraction": 0.25}, 10, 3),
+        ({"fraction": 0.01}, 20, 1),
+        ({"max_marks": 4}, 100, 4),
+        ({"fraction": None, "max_marks": 7}, 5, 5),
+        ({"fraction": 1.0}, 9, 9),
+    ],
 )
 def test_mark_count(kwargs, T, k):
     restrictions = MarkRestrictions(**kwargs)
@@ -237,8 +243,9 @@ def test_expert_checkpoint_round_trip(tmp_path):
     config = {"num_cells": [16, 16], "activation": "tanh", "lr": 3e-4}
     actor, critic = build_expert_networks(OBS, ACT, config)
     path = tmp_path / "expert.pt"
-    save_expert_checkpoint(path, actor=actor, critic=critic, config=config, env_name="walker-walk",
-                           observation_dim=OBS, action_dim=ACT)
+    save_expert_checkpoint(
+        path, actor=actor, critic=critic, config=config, env_name="walker-walk", observation_dim=OBS, action_dim=ACT
+    )
     checkpoint = torch.load(path, weights_only=True)
     assert set(checkpoint) == {"actor", "critic", "config", "env_name", "observation_dim", "action_dim"}
     x = torch.randn(5, OBS + ACT)
@@ -252,8 +259,9 @@ def test_expert_checkpoint_round_trip(tmp_path):
 def test_expert_checkpoint_refuses_another_task(tmp_path):
     actor, critic = build_expert_networks(OBS, ACT, {})
     path = tmp_path / "expert.pt"
-    save_expert_checkpoint(path, actor=actor, critic=critic, config={}, env_name="walker-walk",
-                           observation_dim=OBS, action_dim=ACT)
+    save_expert_checkpoint(
+        path, actor=actor, critic=critic, config={}, env_name="walker-walk", observation_dim=OBS, action_dim=ACT
+    )
     for kwargs, name in [
         ({"observation_dim": OBS + 1, "action_dim": ACT, "env_name": "walker-walk"}, "observation_dim"),
         ({"observation_dim": OBS, "action_dim": ACT + 1, "env_name": "walker-walk"}, "action_dim"),
@@ -266,18 +274,30 @@ def test_expert_checkpoint_refuses_another_task(tmp_path):
     with pytest.raises(ValueError, match="lacks"):
         load_expert_checkpoint(broken, observation_dim=OBS, action_dim=ACT, env_name="walker-walk")
     mismatched = tmp_path / "mismatched.pt"
-    save_expert_checkpoint(mismatched, actor=actor, critic=critic, config={"num_cells": [8]},
-                           env_name="walker-walk", observation_dim=OBS, action_dim=ACT)
+    save_expert_checkpoint(
+        mismatched,
+        actor=actor,
+        critic=critic,
+        config={"num_cells": [8]},
+        env_name="walker-walk",
+        observation_dim=OBS,
+        action_dim=ACT,
+    )
     with pytest.raises(ValueError, match="does not match"):
         load_expert_critic(mismatched, observation_dim=OBS, action_dim=ACT, env_name="walker-walk")
 
 
 # -- errors ---------------------------------------------------------------------------
 def test_bad_inputs():
-    for kwargs, name in [({"fraction": 0.0}, "fraction"), ({"fraction": 1.5}, "fraction"),
-                         ({"max_marks": 0}, "max_marks"), ({"num_spans": 0}, "num_spans"),
-                         ({"miss_prob": 1.2}, "miss_prob"), ({"stray_prob": -0.1}, "stray_prob"),
-                         ({"fraction": None}, "fraction or max_marks")]:
+    for kwargs, name in [
+        ({"fraction": 0.0}, "fraction"),
+        ({"fraction": 1.5}, "fraction"),
+        ({"max_marks": 0}, "max_marks"),
+        ({"num_spans": 0}, "num_spans"),
+        ({"miss_prob": 1.2}, "miss_prob"),
+        ({"stray_prob": -0.1}, "stray_prob"),
+        ({"fraction": None}, "fraction or max_marks"),
+    ]:
         with pytest.raises(ValueError, match=name):
             MarkRestrictions(**kwargs)
     with pytest.raises(ValueError, match="finite"):
@@ -326,7 +346,9 @@ def test_integrated_gradients_options_reach_captum():
     flat = x.reshape(6, -1)
 
     def captum(**kwargs):
-        return IntegratedGradients(lambda z: critic(z)[:, 0]).attribute(flat, baselines=torch.zeros_like(flat), **kwargs)
+        return IntegratedGradients(lambda z: critic(z)[:, 0]).attribute(
+            flat, baselines=torch.zeros_like(flat), **kwargs
+        )
 
     # a crude two-point rule is far from the integral, so the step count and the rule both show
     two_left = integrated_gradients(critic, x, n_steps=2, method="riemann_left")
@@ -334,7 +356,9 @@ def test_integrated_gradients_options_reach_captum():
     assert not torch.allclose(two_left.reshape(6, -1), captum(n_steps=2, method="gausslegendre"), atol=1e-4)
     assert not torch.allclose(two_left.reshape(6, -1), captum(n_steps=50, method="riemann_left"), atol=1e-4)
     # defaults: 32 points of Gauss-Legendre
-    assert torch.equal(integrated_gradients(critic, x), integrated_gradients(critic, x, n_steps=32, method="gausslegendre"))
+    assert torch.equal(
+        integrated_gradients(critic, x), integrated_gradients(critic, x, n_steps=32, method="gausslegendre")
+    )
     oracle = IntegratedGradientsOracle(critic, seed=0)
     td = queries(n=2, T=3, seed=4)
     scores = oracle.step_scores(td)
@@ -342,8 +366,9 @@ def test_integrated_gradients_options_reach_captum():
     expected = integrated_gradients(critic, x, n_steps=32).abs().sum((-2, -1)).reshape(2, 2, 3)  # both segments at once
     assert torch.equal(scores, expected)
     two = IntegratedGradientsOracle(critic, n_steps=2, method="riemann_left").step_scores(td)
-    assert torch.equal(two, integrated_gradients(critic, x, n_steps=2, method="riemann_left").abs().sum((-2, -1))
-                       .reshape(2, 2, 3))
+    assert torch.equal(
+        two, integrated_gradients(critic, x, n_steps=2, method="riemann_left").abs().sum((-2, -1)).reshape(2, 2, 3)
+    )
     assert not torch.allclose(two, scores, atol=1e-4)
 
 
@@ -357,10 +382,12 @@ def test_output_indices_select_the_explained_outputs():
     td = queries(n=2, T=4)
     oracle = IntegratedGradientsOracle(actor, inputs="observation", n_steps=8, output_indices=[1])
     assert oracle.inputs == "observation"
-    expected = torch.stack([
-        integrated_gradients(actor, td[s, "observation"], n_steps=8, output_indices=[1]).abs().sum((-2, -1))
-        for s in ("segment_0", "segment_1")
-    ])
+    expected = torch.stack(
+        [
+            integrated_gradients(actor, td[s, "observation"], n_steps=8, output_indices=[1]).abs().sum((-2, -1))
+            for s in ("segment_0", "segment_1")
+        ]
+    )
     assert torch.allclose(oracle.step_scores(td), expected)
 
 
@@ -375,8 +402,9 @@ def test_a_float64_baseline_for_float32_inputs():
 
 def test_ig_oracle_passes_the_oracle_options_on():
     td = queries(n=200, T=10)
-    oracle = IntegratedGradientsOracle(small_critic(), n_steps=4, annotation_prob=0.5, seed=3,
-                                       explanation_key="marks", annotated_key="has_marks")
+    oracle = IntegratedGradientsOracle(
+        small_critic(), n_steps=4, annotation_prob=0.5, seed=3, explanation_key="marks", annotated_key="has_marks"
+    )
     out = oracle(td)
     assert ("segment_0", "marks") in out.keys(True) and "annotated" not in out.keys()
     assert torch.equal(out["has_marks"], torch.rand(200, generator=torch.Generator().manual_seed(3)) < 0.5)
@@ -386,7 +414,8 @@ def test_oracle_draws_only_what_it_needs_from_its_generator():
     # Without misses or strays the marks draw nothing; annotation_prob < 1 draws one number per query;
     # annotation_prob = 1 draws none, so misses continue the same stream call after call.
     out = GroundTruthOracle(annotation_prob=0.5, generator=torch.Generator().manual_seed(8))(
-        queries(n=50, T=10, preference=torch.ones(50)))
+        queries(n=50, T=10, preference=torch.ones(50))
+    )
     assert torch.equal(out["annotated"], torch.rand(50, generator=torch.Generator().manual_seed(8)) < 0.5)
     restrictions = MarkRestrictions(fraction=0.3, miss_prob=0.5)
     oracle = GroundTruthOracle(restrictions, seed=9)
@@ -442,8 +471,13 @@ def test_random_marks_are_seeded_by_seed_or_generator():
 
 def test_random_marks_place_each_segments_mark_uniformly_and_independently():
     n, T = 4000, 8
-    td = TensorDict({s: {"explanation": torch.zeros(n, T, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
-                     for s in ("segment_0", "segment_1")}, batch_size=[n])
+    td = TensorDict(
+        {
+            s: {"explanation": torch.zeros(n, T, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
+            for s in ("segment_0", "segment_1")
+        },
+        batch_size=[n],
+    )
     moved = RandomMarks(seed=1)(td)["segment_0", "explanation"]
     position = moved.float().argmax(-1)
     counts = torch.bincount(position, minlength=T).float() / n
@@ -455,8 +489,13 @@ def test_random_marks_place_each_segments_mark_uniformly_and_independently():
 
 def test_random_marks_of_a_single_query_move_uniformly():
     # one query at a time (N = 1): the step order is drawn per row, whatever the batch size
-    td = TensorDict({s: {"explanation": torch.zeros(1, 8, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
-                     for s in ("segment_0", "segment_1")}, batch_size=[1])
+    td = TensorDict(
+        {
+            s: {"explanation": torch.zeros(1, 8, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
+            for s in ("segment_0", "segment_1")
+        },
+        batch_size=[1],
+    )
     marks = RandomMarks(seed=2)
     position = torch.stack([marks(td.clone())["segment_1", "explanation"][0].float().argmax() for _ in range(800)])
     counts = torch.bincount(position, minlength=8).float() / 800
@@ -483,14 +522,23 @@ def test_expert_networks_follow_the_config():
 def test_expert_checkpoint_refuses_pickled_objects_and_non_dicts(tmp_path):
     actor, critic = build_expert_networks(OBS, ACT, {"num_cells": [4]})
     path = tmp_path / "expert.pt"
-    save_expert_checkpoint(path, actor=actor, critic=critic, config={"num_cells": [4], "extra": Path("x")},
-                           env_name="walker-walk", observation_dim=OBS, action_dim=ACT)
+    save_expert_checkpoint(
+        path,
+        actor=actor,
+        critic=critic,
+        config={"num_cells": [4], "extra": Path("x")},
+        env_name="walker-walk",
+        observation_dim=OBS,
+        action_dim=ACT,
+    )
     with pytest.raises(Exception, match="[Ww]eights only load failed"):  # weights_only: no arbitrary objects
         load_expert_checkpoint(path, observation_dim=OBS, action_dim=ACT, env_name="walker-walk")
     listed = tmp_path / "list.pt"
     torch.save([1, 2], listed)
-    message = (f"{listed} is not an expert checkpoint (a dict with keys ('actor', 'critic', 'config', 'env_name', "
-               "'observation_dim', 'action_dim')).")
+    message = (
+        f"{listed} is not an expert checkpoint (a dict with keys ('actor', 'critic', 'config', 'env_name', "
+        "'observation_dim', 'action_dim'))."
+    )
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
         load_expert_checkpoint(listed, observation_dim=OBS, action_dim=ACT, env_name="walker-walk")
 
@@ -553,7 +601,8 @@ def test_the_factory_builds_each_kind_with_its_own_streams():
     assert torch.equal(marks(truth), marks(GroundTruthOracle(noisy, seed=3)))
     ig = make_explanation_oracle("ig", noisy, seed=3, critic=small_critic())
     assert type(ig) is IntegratedGradientsOracle and torch.equal(
-        marks(ig), marks(IntegratedGradientsOracle(small_critic(), noisy, seed=3)))
+        marks(ig), marks(IntegratedGradientsOracle(small_critic(), noisy, seed=3))
+    )
     control = make_explanation_oracle("random", noisy, seed=3, random_marks_seed=4)
     expected = nn.Sequential(GroundTruthOracle(noisy, seed=3), RandomMarks(seed=4))
     assert torch.equal(marks(control), marks(expected))

@@ -87,6 +87,7 @@ def _kill_at(k: int) -> None:
         def wrapper(*args, **kwargs):
             hit()
             return function(*args, **kwargs)
+
         return wrapper
 
     for name in _OS_CALLS:
@@ -162,13 +163,18 @@ def sweep(tmp_path: Path, template: Path, operation, check) -> list:
 
 def report(name: str, outcomes: list, lost: int, duplicated: int) -> None:
     counts = {o: outcomes.count(o) for o in dict.fromkeys(outcomes)}
-    print(f"\n{name}: killed at each of {len(outcomes) - 1} file operations, then completed; "
-          f"reopened as {counts}; labels lost {lost}, duplicated {duplicated}")
+    print(
+        f"\n{name}: killed at each of {len(outcomes) - 1} file operations, then completed; "
+        f"reopened as {counts}; labels lost {lost}, duplicated {duplicated}"
+    )
 
 
 def same(a: TensorDict, b: TensorDict) -> bool:
-    return a.batch_size == b.batch_size and set(a.keys(True, True)) == set(b.keys(True, True)) and all(
-        torch.equal(a[k], b[k]) for k in a.keys(True, True))
+    return (
+        a.batch_size == b.batch_size
+        and set(a.keys(True, True)) == set(b.keys(True, True))
+        and all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
+    )
 
 
 def rows_of(*batches) -> TensorDict:
@@ -178,9 +184,13 @@ def rows_of(*batches) -> TensorDict:
 def counts_against(stored: TensorDict | None, expected: TensorDict) -> tuple[int, int]:
     """(rows of ``expected`` missing from ``stored``, rows stored more often than expected), rows told apart
     by their two segments' observations."""
+
     def keys(rows):
-        return collections.Counter(bytes(rows[i]["segment_0", "observation"].numpy()) +
-                                   bytes(rows[i]["segment_1", "observation"].numpy()) for i in range(len(rows)))
+        return collections.Counter(
+            bytes(rows[i]["segment_0", "observation"].numpy()) + bytes(rows[i]["segment_1", "observation"].numpy())
+            for i in range(len(rows))
+        )
+
     have, want = keys(stored) if stored is not None else collections.Counter(), keys(expected)
     return sum((want - have).values()), sum((have - want).values())
 
@@ -219,8 +229,9 @@ def _store_sweep(tmp_path, template, stored_before, name, write=lambda buffer, n
         assert len(data) == 2 and data[1] == "preference_buffer.json" and data[0].startswith("labels-"), data
         return outcome
 
-    outcomes = sweep(tmp_path, template,
-                     lambda case: write(PreferenceBuffer(CAPACITY, path=case / "labels"), new), check)
+    outcomes = sweep(
+        tmp_path, template, lambda case: write(PreferenceBuffer(CAPACITY, path=case / "labels"), new), check
+    )
     assert outcomes[-1] == "new copy" and "previous copy" in outcomes
     report(name, outcomes, **totals)
     assert totals == {"lost": 0, "duplicated": 0}
@@ -245,8 +256,13 @@ def test_loads_into_a_durable_buffer_killed_anywhere_leaves_no_store_or_the_new_
     source.extend(_new_labels())
     source.dumps(tmp_path / "source")
     (tmp_path / "template").mkdir()
-    _store_sweep(tmp_path, tmp_path / "template", None, "PreferenceBuffer.loads into a durable buffer",
-                 lambda buffer, new: buffer.loads(tmp_path / "source"))
+    _store_sweep(
+        tmp_path,
+        tmp_path / "template",
+        None,
+        "PreferenceBuffer.loads into a durable buffer",
+        lambda buffer, new: buffer.loads(tmp_path / "source"),
+    )
 
 
 def test_load_state_dict_into_a_durable_buffer_killed_anywhere_leaves_no_store_or_the_new_one(tmp_path):
@@ -254,8 +270,13 @@ def test_load_state_dict_into_a_durable_buffer_killed_anywhere_leaves_no_store_o
     source.extend(_new_labels())
     state = source.state_dict()
     (tmp_path / "template").mkdir()
-    _store_sweep(tmp_path, tmp_path / "template", None, "PreferenceBuffer.load_state_dict into a durable buffer",
-                 lambda buffer, new: buffer.load_state_dict(state))
+    _store_sweep(
+        tmp_path,
+        tmp_path / "template",
+        None,
+        "PreferenceBuffer.load_state_dict into a durable buffer",
+        lambda buffer, new: buffer.load_state_dict(state),
+    )
 
 
 def _dumps_sweep(tmp_path, template, before, name):
@@ -344,7 +365,8 @@ def test_consume_killed_anywhere_stores_each_label_exactly_once(tmp_path):
         buffer = PreferenceBuffer(CAPACITY, path=case / "preferences")
         consumed = queue.counts()["consumed"]
         outcome = {(4, 4): "before the consume", (9, 4): "stored, not committed", (9, 9): "committed"}[
-            (len(buffer), consumed)]
+            (len(buffer), consumed)
+        ]
         assert not completed or outcome == "committed"
         queue.consume(buffer=buffer)  # the resumed run's next consume
         lost, duplicated = counts_against(buffer[:] if len(buffer) else None, labelled)
@@ -355,13 +377,19 @@ def test_consume_killed_anywhere_stores_each_label_exactly_once(tmp_path):
         assert ids == every and queue.counts()["consumed"] == len(every)
         assert len(PreferenceBuffer(CAPACITY, path=case / "preferences")) == len(every)
         for row, qid in enumerate(ids):  # each label beside its own query's data
-            assert torch.equal(buffer[row:row + 1]["segment_0", "observation"][0], published[qid]["segment_0", "observation"])
+            assert torch.equal(
+                buffer[row : row + 1]["segment_0", "observation"][0], published[qid]["segment_0", "observation"]
+            )
         again = queue.consume(buffer=buffer)
         assert again.shape == (0,) and len(buffer) == len(every)
         return outcome
 
-    outcomes = sweep(tmp_path, template, lambda case: QueryQueue(case).consume(
-        buffer=PreferenceBuffer(CAPACITY, path=case / "preferences")), check)
+    outcomes = sweep(
+        tmp_path,
+        template,
+        lambda case: QueryQueue(case).consume(buffer=PreferenceBuffer(CAPACITY, path=case / "preferences")),
+        check,
+    )
     assert {"before the consume", "stored, not committed", "committed"} <= set(outcomes)
     report("QueryQueue.consume(buffer=...)", outcomes, **totals)
     assert totals == {"lost": 0, "duplicated": 0}
@@ -372,8 +400,13 @@ CFG = SimpleNamespace(replay_buffer=SimpleNamespace(size=200), optim=SimpleNames
 
 
 def transitions(n, start):
-    return TensorDict({"observation": torch.arange(start, start + n, dtype=torch.float32).unsqueeze(-1).expand(n, 3),
-                       "next": {"reward": torch.randn(n, 1)}}, [n])
+    return TensorDict(
+        {
+            "observation": torch.arange(start, start + n, dtype=torch.float32).unsqueeze(-1).expand(n, 3),
+            "next": {"reward": torch.randn(n, 1)},
+        },
+        [n],
+    )
 
 
 class Part(nn.Linear):
@@ -407,7 +440,9 @@ def test_a_checkpoint_killed_anywhere_resumes_from_the_previous_or_the_new_one(t
         state, agent = resume(case, replay)
         outcome = {40: "previous checkpoint", 60: "new checkpoint"}[state["step"]]
         assert not completed or outcome == "new checkpoint"
-        assert len(replay) == state["step"] and torch.equal(replay[:]["observation"][:, 0], torch.arange(state["step"]).float())
+        assert len(replay) == state["step"] and torch.equal(
+            replay[:]["observation"][:, 0], torch.arange(state["step"]).float()
+        )
         assert torch.all(agent.weight == (1.0 if state["step"] == 40 else 2.0))
         Checkpointer(case).save({"step": state["step"]}, agent, Part(), None, replay)  # the next save cleans up
         assert sorted(os.listdir(case)) == ["checkpoint.pt", "replay_buffer"]
@@ -428,8 +463,11 @@ def test_a_replay_buffer_changed_on_disk_is_refused_by_name_and_left_as_it_is(tm
     folder = next((tmp_path / "run" / "replay_buffer").iterdir())
     files = sorted(p for p in folder.rglob("*") if p.is_file())
     data_file = max(files, key=lambda p: p.stat().st_size)
-    damages = {"changed since it was written": lambda p: p.write_bytes(p.read_bytes()[:-1] + b"\x01"),
-               "truncated": lambda p: p.write_bytes(p.read_bytes()[:-8]), "missing": os.remove}
+    damages = {
+        "changed since it was written": lambda p: p.write_bytes(p.read_bytes()[:-1] + b"\x01"),
+        "truncated": lambda p: p.write_bytes(p.read_bytes()[:-8]),
+        "missing": os.remove,
+    }
     for damage, do in damages.items():
         case = tmp_path / damage
         shutil.copytree(tmp_path / "run", case)
@@ -437,7 +475,7 @@ def test_a_replay_buffer_changed_on_disk_is_refused_by_name_and_left_as_it_is(tm
         do(damaged)
         before = {p: p.read_bytes() for p in case.rglob("*") if p.is_file()}
         agent = Part()
-        message = ("missing" if damage == "missing" else "changed since it was written")
+        message = "missing" if damage == "missing" else "changed since it was written"
         with pytest.raises(ValueError, match=re.escape(f"{data_file.relative_to(folder).as_posix()} ({message})")):
             Checkpointer(case).load(CFG, agent, Part(), None, make_replay_buffer(CFG))
         assert torch.all(agent.weight == 0.0)  # nothing loaded into the parts either
@@ -460,17 +498,31 @@ def episode_batch(start, frames=40):
     g = torch.Generator().manual_seed(start)
     obs = torch.randn(frames, 3, generator=g)
     done = (torch.arange(start, start + frames) % 20 == 19).unsqueeze(-1)
-    return TensorDict({"observation": obs, "action": torch.rand(frames, 1, generator=g),
-                       "next": {"reward": obs[:, :1], "done": done}}, [frames])
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": torch.rand(frames, 1, generator=g),
+            "next": {"reward": obs[:, :1], "done": done},
+        },
+        [frames],
+    )
 
 
 def recipe_parts(run_dir):
     """What the recipe builds before it resumes: the durable preference buffer, the feedback component."""
     buffer = PreferenceBuffer(12, path=run_dir / "preferences")
     loss = AnnotatedPreferenceLoss(RewardModelEnsemble(3, 1, num_members=2, num_cells=8, depth=1, seed=0))
-    feedback = PreferenceFeedback(TrajectoryBuffer(10, segment_length=5, seed=0), loss, buffer,
-                                  CountingTeacher.from_preset("oracle", seed=0), every=40, max_queries=12,
-                                  per_round=4, max_epochs=1, seed=0)
+    feedback = PreferenceFeedback(
+        TrajectoryBuffer(10, segment_length=5, seed=0),
+        loss,
+        buffer,
+        CountingTeacher.from_preset("oracle", seed=0),
+        every=40,
+        max_queries=12,
+        per_round=4,
+        max_epochs=1,
+        seed=0,
+    )
     return buffer, feedback
 
 
@@ -505,8 +557,13 @@ def test_a_round_and_its_checkpoint_killed_anywhere_ask_and_store_nothing_twice(
     def check(case, completed):
         CountingTeacher.calls = 0
         state, found, buffer, feedback = resumed_round(case)
-        outcome = ("round checkpointed" if "rounds" in state else
-                   "labels stored, round not checkpointed" if found == 8 else "before the labels")
+        outcome = (
+            "round checkpointed"
+            if "rounds" in state
+            else "labels stored, round not checkpointed"
+            if found == 8
+            else "before the labels"
+        )
         assert not completed or outcome == "round checkpointed"
         # Unless the round is checkpointed, the scripted teacher is called once: to label it, or, when its labels
         # were stored, to make its draws again and drop them (PreferenceFeedback); what is stored is checked below.
@@ -532,8 +589,12 @@ def synced(monkeypatch):
     if not os.path.isdir("/proc/self/fd"):
         pytest.skip("needs /proc/self/fd to name an fsynced descriptor")
     events, fsync, replace = [], os.fsync, os.replace
-    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))), fsync(fd))[1])
-    monkeypatch.setattr(os, "replace", lambda src, dst: (events.append(("replace", str(src), str(dst))), replace(src, dst))[1])
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))), fsync(fd))[1]
+    )
+    monkeypatch.setattr(
+        os, "replace", lambda src, dst: (events.append(("replace", str(src), str(dst))), replace(src, dst))[1]
+    )
     return events
 
 
@@ -544,7 +605,9 @@ def assert_committed_durably(events, destination: Path, written: list[Path]):
     before = {e[1] for e in events[:commit] if e[0] == "fsync"}
     missing = [str(p) for p in written if str(p) not in before]
     assert not missing, f"not fsynced before {source} became {destination}: {missing}"
-    assert ("fsync", str(destination.parent)) in events[commit + 1:], f"{destination.parent} not fsynced after the rename"
+    assert ("fsync", str(destination.parent)) in events[commit + 1 :], (
+        f"{destination.parent} not fsynced after the rename"
+    )
 
 
 def test_every_save_fsyncs_its_bytes_before_the_commit_and_the_folder_after(tmp_path, synced):
@@ -555,16 +618,20 @@ def test_every_save_fsyncs_its_bytes_before_the_commit_and_the_folder_after(tmp_
     assert_committed_durably(synced, path, [tmp / "labels-00000001.pt", tmp / "preference_buffer.json", tmp])
     synced.clear()
     buffer.extend(make_queries(2, seed=1))  # in place: the next data file, then the index replaced
-    assert_committed_durably(synced, path / "preference_buffer.json",
-                             [path / "labels-00000002.pt", path / ".preference_buffer.json.tmp"])
+    assert_committed_durably(
+        synced, path / "preference_buffer.json", [path / "labels-00000002.pt", path / ".preference_buffer.json.tmp"]
+    )
 
     synced.clear()
     replay = make_replay_buffer(CFG)
     replay.extend(transitions(10, 0))
     Checkpointer(tmp_path / "run").save({"step": 10}, Part(), Part(), None, replay)
     folder = next((tmp_path / "run" / "replay_buffer").iterdir())
-    assert_committed_durably(synced, tmp_path / "run" / "checkpoint.pt", [
-        tmp_path / "run" / ".checkpoint.pt.tmp", folder.parent, *sorted(folder.rglob("*"))])
+    assert_committed_durably(
+        synced,
+        tmp_path / "run" / "checkpoint.pt",
+        [tmp_path / "run" / ".checkpoint.pt.tmp", folder.parent, *sorted(folder.rglob("*"))],
+    )
 
 
 def test_dumps_fsyncs_its_bytes_before_the_commit_and_the_folder_after(tmp_path, synced):
@@ -572,11 +639,16 @@ def test_dumps_fsyncs_its_bytes_before_the_commit_and_the_folder_after(tmp_path,
     buffer.extend(make_queries(2))
     buffer.dumps(tmp_path / "copy")  # a new folder, built beside it and renamed onto it
     tmp = Path(next(e[1] for e in synced if e[0] == "replace"))
-    assert_committed_durably(synced, tmp_path / "copy", [tmp / "labels-00000001.pt", tmp / "preference_buffer.json", tmp])
+    assert_committed_durably(
+        synced, tmp_path / "copy", [tmp / "labels-00000001.pt", tmp / "preference_buffer.json", tmp]
+    )
     synced.clear()
     buffer.dumps(tmp_path / "copy")  # over the store: the next data file, then the index replaced
-    assert_committed_durably(synced, tmp_path / "copy" / "preference_buffer.json",
-                             [tmp_path / "copy" / "labels-00000002.pt", tmp_path / "copy" / ".preference_buffer.json.tmp"])
+    assert_committed_durably(
+        synced,
+        tmp_path / "copy" / "preference_buffer.json",
+        [tmp_path / "copy" / "labels-00000002.pt", tmp_path / "copy" / ".preference_buffer.json.tmp"],
+    )
 
 
 def test_consume_marks_what_the_buffer_already_holds_without_storing_it_again(tmp_path):
@@ -597,4 +669,7 @@ def test_consume_marks_what_the_buffer_already_holds_without_storing_it_again(tm
     assert buffer.query_ids == qids and len(got) == 1  # only the third is stored now, and returned
     assert torch.equal(got["segment_0", "observation"][0], queries["segment_0", "observation"][2])
     assert queue.counts()["consumed"] == 3
-    assert queue.consume(buffer=buffer).shape == (0,) and len(PreferenceBuffer(CAPACITY, path=tmp_path / "preferences")) == 3
+    assert (
+        queue.consume(buffer=buffer).shape == (0,)
+        and len(PreferenceBuffer(CAPACITY, path=tmp_path / "preferences")) == 3
+    )

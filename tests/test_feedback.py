@@ -31,10 +31,14 @@ def collector_batch(start: int, frames: int, *, num_envs: int | None = None, see
     if num_envs is not None:
         step = step + 3 * torch.arange(num_envs).unsqueeze(-1)
     obs = torch.randn(*shape, OBS, generator=g)
-    return TensorDict({
-        "observation": obs, "action": torch.rand(*shape, ACT, generator=g) * 2 - 1,
-        "next": {"reward": obs[..., :1], "done": (step % episode == episode - 1).unsqueeze(-1)},
-    }, shape)
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": torch.rand(*shape, ACT, generator=g) * 2 - 1,
+            "next": {"reward": obs[..., :1], "done": (step % episode == episode - 1).unsqueeze(-1)},
+        },
+        shape,
+    )
 
 
 def make_feedback(tmp_path=None, *, seed=0, replay_buffer=None, teacher=None, **kwargs) -> PreferenceFeedback:
@@ -46,7 +50,10 @@ def make_feedback(tmp_path=None, *, seed=0, replay_buffer=None, teacher=None, **
         loss,
         PreferenceBuffer(options["max_queries"], path=None if tmp_path is None else tmp_path / "labels"),
         ScriptedTeacher.from_preset("oracle", seed=seed) if teacher is None else teacher,
-        oracle=GroundTruthOracle(seed=seed), replay_buffer=replay_buffer, seed=seed, **options,
+        oracle=GroundTruthOracle(seed=seed),
+        replay_buffer=replay_buffer,
+        seed=seed,
+        **options,
     )
 
 
@@ -72,11 +79,14 @@ def test_rounds_start_after_pretraining_come_every_and_stop_at_the_budget():
         feedback.run_round()
 
 
-@pytest.mark.parametrize("frames, expected", [
-    (25, [50, 100, 150]),  # a grid 40, 70, 100, 130 would run at 50, 75, 100
-    (7, [42, 77, 112]),    # a grid would run at 42, 70, 105
-    (30, [60, 90, 120]),   # a grid would run at 60, 90 (70 is passed at 90), 120 (100 at 120): the same
-])
+@pytest.mark.parametrize(
+    "frames, expected",
+    [
+        (25, [50, 100, 150]),  # a grid 40, 70, 100, 130 would run at 50, 75, 100
+        (7, [42, 77, 112]),  # a grid would run at 42, 70, 105
+        (30, [60, 90, 120]),  # a grid would run at 60, 90 (70 is passed at 90), 120 (100 at 120): the same
+    ],
+)
 def test_the_next_round_is_every_frames_after_the_last_one_whatever_the_batch_size(frames, expected):
     # Rounds are due `every` (30) frames after the frame count at which the last one ran, the first at
     # start_frames (40); each runs at the end of the first batch that reaches its due frame. Batch sizes
@@ -145,8 +155,14 @@ def test_callbacks_run_before_training_and_after_the_round():
     seen = []
 
     def labelled(fb, metrics):
-        seen.append(("labelled", fb.rounds, "reward/loss" in metrics, {k: v.clone() for k, v in
-                                                                       fb.reward_model.state_dict().items()}))
+        seen.append(
+            (
+                "labelled",
+                fb.rounds,
+                "reward/loss" in metrics,
+                {k: v.clone() for k, v in fb.reward_model.state_dict().items()},
+            )
+        )
 
     def round_end(fb, metrics):
         seen.append(("round_end", fb.rounds, "reward/loss" in metrics, None))
@@ -288,13 +304,16 @@ def test_load_state_dict_refuses_a_state_of_another_buffer():
         make_feedback().load_state_dict(feedback.state_dict())
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"every": 0}, "every must be a positive int"),
-    ({"per_round": 2.5}, "per_round must be a positive int"),
-    ({"start_frames": -1}, "start_frames must be an int >= 0"),
-    ({"selection": "disagrement"}, "selection must be one of"),
-    ({"target_accuracy": 0.0}, "target_accuracy must be in"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"every": 0}, "every must be a positive int"),
+        ({"per_round": 2.5}, "per_round must be a positive int"),
+        ({"start_frames": -1}, "start_frames must be an int >= 0"),
+        ({"selection": "disagrement"}, "selection must be one of"),
+        ({"target_accuracy": 0.0}, "target_accuracy must be in"),
+    ],
+)
 def test_bad_arguments_are_refused_by_name(kwargs, message):
     with pytest.raises(ValueError, match=message):
         make_feedback(**kwargs)
@@ -311,9 +330,17 @@ def test_registered_in_a_torchrl_trainer_it_runs_rounds_on_the_collected_batches
     obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
     ensemble = RewardModelEnsemble(obs_dim, act_dim, num_members=2, num_cells=16, depth=1, seed=0)
     feedback = PreferenceFeedback(
-        TrajectoryBuffer(10, segment_length=T, seed=0), AnnotatedPreferenceLoss(ensemble, explanation="contribution"),
-        PreferenceBuffer(30), ScriptedTeacher.from_preset("oracle", seed=0), oracle=GroundTruthOracle(seed=0),
-        start_frames=50, every=50, max_queries=30, per_round=15, max_epochs=2, seed=0,
+        TrajectoryBuffer(10, segment_length=T, seed=0),
+        AnnotatedPreferenceLoss(ensemble, explanation="contribution"),
+        PreferenceBuffer(30),
+        ScriptedTeacher.from_preset("oracle", seed=0),
+        oracle=GroundTruthOracle(seed=0),
+        start_frames=50,
+        every=50,
+        max_queries=30,
+        per_round=15,
+        max_epochs=2,
+        seed=0,
     )
     # A trainer needs a loss and an optimiser; a tiny linear "loss" keeps the test on the hook.
     probe = torch.nn.Linear(1, 1)
@@ -323,9 +350,15 @@ def test_registered_in_a_torchrl_trainer_it_runs_rounds_on_the_collected_batches
             return TensorDict({"loss_probe": probe(batch["next", "reward"]).pow(2).mean()}, [])
 
     collector = Collector(env, None, frames_per_batch=25, total_frames=150)
-    trainer = Trainer(collector=collector, total_frames=150, frame_skip=1, optim_steps_per_batch=1,
-                      loss_module=ProbeLoss(), optimizer=torch.optim.SGD(probe.parameters(), lr=0.0),
-                      progress_bar=False)
+    trainer = Trainer(
+        collector=collector,
+        total_frames=150,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=ProbeLoss(),
+        optimizer=torch.optim.SGD(probe.parameters(), lr=0.0),
+        progress_bar=False,
+    )
     replay = ReplayBuffer(storage=LazyTensorStorage(500), batch_size=8)
     ReplayBufferTrainer(replay, batch_size=8).register(trainer)
     feedback.replay_buffer = replay
@@ -345,10 +378,17 @@ def test_reset_critic_restores_q_and_targets_and_clears_their_adam_state_after_t
     from torchrl_annopref import ResetCritic
 
     net = nn.Sequential(MLP(in_features=OBS, out_features=2 * ACT, num_cells=[8]), NormalParamExtractor())
-    actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]), ["loc", "scale"],
-                               spec=Bounded(-1.0, 1.0, (ACT,)), distribution_class=TanhNormal)
-    sac = SACLoss(actor, ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[8]),
-                                       ["observation", "action"]), delay_qvalue=True)
+    actor = ProbabilisticActor(
+        TensorDictModule(net, ["observation"], ["loc", "scale"]),
+        ["loc", "scale"],
+        spec=Bounded(-1.0, 1.0, (ACT,)),
+        distribution_class=TanhNormal,
+    )
+    sac = SACLoss(
+        actor,
+        ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[8]), ["observation", "action"]),
+        delay_qvalue=True,
+    )
     optimizer = torch.optim.Adam(sac.parameters())
     reset = ResetCritic(sac, optimizer)
     initial = sac.qvalue_network_params.data.clone()
@@ -370,7 +410,9 @@ def test_reset_critic_restores_q_and_targets_and_clears_their_adam_state_after_t
     actor_before = sac.actor_network_params.data.clone()
     metrics = feedback.run_round()  # round 1: reset
     assert metrics["feedback/critic_reset"] == 1.0
-    assert (sac.qvalue_network_params.data == initial).all() and (sac.target_qvalue_network_params.data == initial).all()
+    assert (sac.qvalue_network_params.data == initial).all() and (
+        sac.target_qvalue_network_params.data == initial
+    ).all()
     assert (sac.actor_network_params.data == actor_before).all()  # the actor is kept
     critic_params = set(map(id, sac.qvalue_network_params.values(True, True)))
     assert not any(id(p) in critic_params for p in optimizer.state) and optimizer.state  # actor's Adam state kept
@@ -443,8 +485,10 @@ def test_reset_critic_waits_for_the_first_round_that_trains_the_reward():
 
     from torchrl_annopref import ResetCritic
 
-    critic = SimpleNamespace(qvalue_network_params=TensorDict({"weight": torch.zeros(3)}, []),
-                             target_qvalue_network_params=TensorDict({"weight": torch.zeros(3)}, []))
+    critic = SimpleNamespace(
+        qvalue_network_params=TensorDict({"weight": torch.zeros(3)}, []),
+        target_qvalue_network_params=TensorDict({"weight": torch.zeros(3)}, []),
+    )
     answers = iter([0, 10, 10])  # a human teacher who answers nothing in the first round
     teacher = ScriptedTeacher.from_preset("oracle", seed=0)
     feedback = make_feedback(teacher=lambda queries: teacher(queries)[: next(answers)])

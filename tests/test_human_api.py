@@ -88,7 +88,9 @@ def test_publish_label_consume_roundtrip_into_preference_buffer(run_dir):
     queue = QueryQueue(run_dir, env_name="walker-walk")
     pending = make_pending(4)
     qids = queue.publish(pending)
-    assert len(set(qids)) == 4 and queue.counts() == dict(total=4, pending=4, labelled=0, skipped=0, consumed=0, withdrawn=0)
+    assert len(set(qids)) == 4 and queue.counts() == dict(
+        total=4, pending=4, labelled=0, skipped=0, consumed=0, withdrawn=0
+    )
     queue.add_label(qids[0], "left", mask(1, 2), mask(), labeller="x")
     queue.add_label(qids[1], "right", labeller="x")
     queue.add_label(qids[2], 0.5, mask(), mask(), annotated=True, labeller="x")
@@ -113,7 +115,12 @@ def test_publish_label_consume_roundtrip_into_preference_buffer(run_dir):
     assert QueryQueue(run_dir).consume().batch_size == torch.Size([0])
     assert queue.counts() == dict(total=4, pending=0, labelled=3, skipped=1, consumed=3, withdrawn=0)
     assert queue.status_of(qids + ["0" * 32]) == {
-        qids[0]: "consumed", qids[1]: "consumed", qids[2]: "consumed", qids[3]: "skipped", "0" * 32: "unknown"}
+        qids[0]: "consumed",
+        qids[1]: "consumed",
+        qids[2]: "consumed",
+        qids[3]: "skipped",
+        "0" * 32: "unknown",
+    }
 
 
 def test_consume_into_buffer_is_all_or_nothing(published, tmp_path):
@@ -151,8 +158,19 @@ def test_queue_refuses_malformed_answers_and_second_answer(published):
     with pytest.raises(QueryConflict):
         queue.add_label(qids[0], "right")
     with pytest.raises(KeyError, match="unknown"):
-        queue.publish(TensorDict({"segment_0": {"observation": torch.zeros(1, 2, 3), "action": torch.zeros(1, 2, 1),
-                                                "secret": torch.zeros(1)}, "segment_1": {}}, [1]))
+        queue.publish(
+            TensorDict(
+                {
+                    "segment_0": {
+                        "observation": torch.zeros(1, 2, 3),
+                        "action": torch.zeros(1, 2, 1),
+                        "secret": torch.zeros(1),
+                    },
+                    "segment_1": {},
+                },
+                [1],
+            )
+        )
 
 
 def test_undo_is_per_labeller_and_only_before_consumption(published):
@@ -180,8 +198,9 @@ def test_page_and_static_files(client):
 
 def test_status_next_and_query(client, published):
     _, qids = published
-    assert client.get("/api/status").json() == dict(total=3, pending=3, labelled=0, skipped=0, consumed=0, withdrawn=0,
-                                                     finished=False)
+    assert client.get("/api/status").json() == dict(
+        total=3, pending=3, labelled=0, skipped=0, consumed=0, withdrawn=0, finished=False
+    )
     nxt = client.get("/api/next").json()
     q = nxt["query"]
     assert q["id"] == qids[0] and q["index"] == 1 and q["length"] == T and q["label"] is None
@@ -204,7 +223,7 @@ def test_next_pending_passes_by_and_wraps_round(tmp_path):
         for after in itertools.chain([None, "f" * 32], qids):
             if after in pending:
                 i = pending.index(after)
-                expected = (pending[i + 1:] + pending[:i + 1])[0]
+                expected = (pending[i + 1 :] + pending[: i + 1])[0]
             else:
                 expected = pending[0] if pending else None
             assert queue.next_pending(after) == expected, (after, pending)
@@ -229,12 +248,20 @@ def test_frames_rendered_once_and_cached_on_disk(client, published, run_dir):
     assert client.renderer.calls == 2  # once per segment, never again
 
 
-@pytest.mark.parametrize("path", [
-    "/api/queries/{bad}", "/api/queries/{bad}/frames/0/0.jpg", "/api/queries/{unknown}",
-    "/api/queries/{unknown}/frames/0/0.jpg", "/api/queries/{qid}/frames/2/0.jpg",
-    "/api/queries/{qid}/frames/0/6.jpg", "/api/queries/{qid}/frames/0/-1.jpg",
-    "/api/queries/..%2F..%2Fqueue.sqlite", "/api/queries/%2E%2E/frames/0/0.jpg",
-])
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/api/queries/{bad}",
+        "/api/queries/{bad}/frames/0/0.jpg",
+        "/api/queries/{unknown}",
+        "/api/queries/{unknown}/frames/0/0.jpg",
+        "/api/queries/{qid}/frames/2/0.jpg",
+        "/api/queries/{qid}/frames/0/6.jpg",
+        "/api/queries/{qid}/frames/0/-1.jpg",
+        "/api/queries/..%2F..%2Fqueue.sqlite",
+        "/api/queries/%2E%2E/frames/0/0.jpg",
+    ],
+)
 def test_unknown_or_out_of_range_is_404(client, published, path):
     _, qids = published
     r = client.get(path.format(bad="ZZ" + qids[0][2:], unknown="0" * 32, qid=qids[0]))
@@ -263,23 +290,29 @@ def test_label_endpoint(client, published):
     assert client.get("/api/next").json()["query"] is None
 
 
-@pytest.mark.parametrize("body,status,words", [
-    ({"preference": "up"}, 400, "preference"),
-    ({"preference": 0.3}, 400, "preference"),
-    ({"preference": 2}, 400, "preference"),
-    ({"preference": "LEFT"}, 400, "preference"),
-    ({"preference": True}, 422, "preference: Value error, must be 'left', 'right', 'equal', 'skip', 0, 0.5 or 1, "
-                                "not the JSON boolean true"),
-    ({"preference": False}, 422, "not the JSON boolean false"),
-    ({"preference": "left", "explanation_0": [True] * 5}, 422, "T=6"),
-    ({"preference": "left", "explanation_1": [False] * 7}, 422, "T=6"),
-    ({"preference": "left", "explanation_0": ["yes"] * 6}, 422, "explanation_0"),
-    ({"preference": "left", "explanation_0": [1, 0, 0, 0, 0, 0]}, 422, "explanation_0"),
-    ({"preference": "left", "annotated": False, "explanation_0": mask(1)}, 422, "contradicts"),
-    ({"preference": "left", "path": "/etc/passwd"}, 422, "path"),
-    ({}, 422, "preference"),
-    ([1, 2], 422, "body"),
-])
+@pytest.mark.parametrize(
+    "body,status,words",
+    [
+        ({"preference": "up"}, 400, "preference"),
+        ({"preference": 0.3}, 400, "preference"),
+        ({"preference": 2}, 400, "preference"),
+        ({"preference": "LEFT"}, 400, "preference"),
+        (
+            {"preference": True},
+            422,
+            "preference: Value error, must be 'left', 'right', 'equal', 'skip', 0, 0.5 or 1, not the JSON boolean true",
+        ),
+        ({"preference": False}, 422, "not the JSON boolean false"),
+        ({"preference": "left", "explanation_0": [True] * 5}, 422, "T=6"),
+        ({"preference": "left", "explanation_1": [False] * 7}, 422, "T=6"),
+        ({"preference": "left", "explanation_0": ["yes"] * 6}, 422, "explanation_0"),
+        ({"preference": "left", "explanation_0": [1, 0, 0, 0, 0, 0]}, 422, "explanation_0"),
+        ({"preference": "left", "annotated": False, "explanation_0": mask(1)}, 422, "contradicts"),
+        ({"preference": "left", "path": "/etc/passwd"}, 422, "path"),
+        ({}, 422, "preference"),
+        ([1, 2], 422, "body"),
+    ],
+)
 def test_label_bad_inputs(client, published, body, status, words):
     _, qids = published
     r = client.post(f"/api/queries/{qids[0]}/label", json=body)
@@ -294,8 +327,9 @@ def test_label_unknown_query_and_bad_json_and_body_limit(client, published):
     assert client.post("/api/queries/abc/label", json={"preference": "left"}).status_code == 404
     r = client.post(f"/api/queries/{qids[0]}/label", content=b"{not json", headers={"Content-Type": "application/json"})
     assert r.status_code == 422
-    r = client.post(f"/api/queries/{qids[0]}/label", content=b"x" * (64 * 1024 + 1),
-                    headers={"Content-Type": "application/json"})
+    r = client.post(
+        f"/api/queries/{qids[0]}/label", content=b"x" * (64 * 1024 + 1), headers={"Content-Type": "application/json"}
+    )
     assert r.status_code == 413 and "bytes" in error_of(r)
 
     def chunks():  # no Content-Length: counted while streaming
@@ -317,7 +351,7 @@ def test_undo_endpoint(client, published):
     r = client.post("/api/undo", json={})
     assert r.status_code == 200 and r.json()["undone"]["query_id"] == qids[0]
     assert r.json()["undone"]["explanation_0"] == mask(0) and r.json()["status"]["labelled"] == 1
-    assert client.post("/api/undo", json={}).status_code == 404           # tab-a has nothing left
+    assert client.post("/api/undo", json={}).status_code == 404  # tab-a has nothing left
     client.app.state.queue.consume()
     r = client.post("/api/undo", json={}, headers={"X-Labeller": "tab-b"})
     assert r.status_code == 409 and "consumed" in error_of(r)
@@ -366,13 +400,30 @@ def test_host_guard(published):
     """Only the named hosts (a port is ignored; '*.domain' matches its subdomains) reach the app;
     any other gets the app's JSON error naming the Host, before the token is even looked at."""
     queue, _ = published
-    app = create_app(queue, renderer=FakeRenderer(), prerender=0, token="t0k",
-                     allowed_hosts=["localhost", "[::1]", "*.lab.example", "Labelling.Example"])
+    app = create_app(
+        queue,
+        renderer=FakeRenderer(),
+        prerender=0,
+        token="t0k",
+        allowed_hosts=["localhost", "[::1]", "*.lab.example", "Labelling.Example"],
+    )
     with TestClient(app) as c:
-        for host, status in [("localhost", 200), ("LOCALHOST:8765", 200), ("[::1]:8765", 200), ("[::1]", 200),
-                             ("a.lab.example", 200), ("b.a.lab.example:80", 200), ("labelling.example", 200),
-                             ("lab.example", 400), ("evil.example", 400), ("localhost.evil.example", 400),
-                             ("[::2]:8765", 400), ("[::1", 400), ("", 400), ("evil-lab.example", 400)]:
+        for host, status in [
+            ("localhost", 200),
+            ("LOCALHOST:8765", 200),
+            ("[::1]:8765", 200),
+            ("[::1]", 200),
+            ("a.lab.example", 200),
+            ("b.a.lab.example:80", 200),
+            ("labelling.example", 200),
+            ("lab.example", 400),
+            ("evil.example", 400),
+            ("localhost.evil.example", 400),
+            ("[::2]:8765", 400),
+            ("[::1", 400),
+            ("", 400),
+            ("evil-lab.example", 400),
+        ]:
             r = c.get("/api/status?token=t0k", headers={"Host": host})
             assert r.status_code == status, host
             if status == 400:
@@ -494,8 +545,9 @@ os._exit(0)  # dm_control's GL cleanup at exit is noisy
 
 
 def test_dmc_renderer_real_mujoco():
-    out = subprocess.run([sys.executable, "-c", _DMC_SCRIPT], capture_output=True, text=True, timeout=120,
-                         env={**os.environ})
+    out = subprocess.run(
+        [sys.executable, "-c", _DMC_SCRIPT], capture_output=True, text=True, timeout=120, env={**os.environ}
+    )
     if out.stdout.startswith("SKIP"):
         pytest.skip(f"MuJoCo offscreen rendering with MUJOCO_GL=osmesa unavailable: {out.stdout.strip()}")
     assert out.returncode == 0 and out.stdout.strip().endswith("OK"), out.stdout + out.stderr

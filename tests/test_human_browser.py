@@ -20,8 +20,14 @@ from human_server import live_server
 
 CHROMIUM = os.environ.get("ANNOPREF_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
 ]
 
 T = 12
@@ -44,7 +50,7 @@ def stripes(render_info, segment):
     for t in range(segment["observation"].shape[0]):
         f = np.full((96, 96, 3), 235, np.uint8)
         x = int(8 + 80 * t / max(1, T - 1))
-        f[20:76, x - 4:x + 4] = (40, 90, 200) if side == 0 else (40, 160, 80)
+        f[20:76, x - 4 : x + 4] = (40, 90, 200) if side == 0 else (40, 160, 80)
         yield f
 
 
@@ -77,8 +83,12 @@ def _chromium():
     try:
         with sync_playwright() as pw:
             ctx = pw.chromium.launch_persistent_context(
-                profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
-                viewport={"width": 1000, "height": 820})
+                profile,
+                executable_path=CHROMIUM,
+                args=CHROMIUM_ARGS,
+                headless=True,
+                viewport={"width": 1000, "height": 820},
+            )
             yield ctx
             ctx.close()
     finally:
@@ -208,15 +218,17 @@ def test_a_page_on_another_origin_cannot_label_or_undo_in_chromium(tmp_path):
             page = ctx.new_page()
             page.set_default_timeout(10_000)
             answers = []
-            page.on("response", lambda r: answers.append((r.request.method, r.url, r.status))
-                    if r.url.startswith(app_url) else None)
+            page.on(
+                "response",
+                lambda r: answers.append((r.request.method, r.url, r.status)) if r.url.startswith(app_url) else None,
+            )
             page.goto(evil + "/attack.html")
             page.wait_for_function("() => document.title.startsWith('json')")
             deadline = time.time() + 10
             while len([a for a in answers if a[0] == "POST"]) < 3 and time.time() < deadline:
                 page.wait_for_timeout(100)
             title = page.title()
-    posts = sorted((url[len(app_url):], status) for method, url, status in answers if method == "POST")
+    posts = sorted((url[len(app_url) :], status) for method, url, status in answers if method == "POST")
     assert posts == sorted([("/api/undo", 403), ("/api/undo", 403), (f"/api/queries/{qids[1]}/label", 403)]), answers
     assert title == "json blocked"
     assert queue.label(qids[0]).choice == "right" and queue.label(qids[1]) is None
@@ -261,7 +273,8 @@ def test_proposed_marks_are_shown_corrected_and_counted_in_chromium(tmp_path):
     assert label.explanation_1 == [t in (7, 9) for t in range(T)]
     assert queue.get(qid)["proposals"] == [[t in (3, 4) for t in range(T)], [t == 7 for t in range(T)]]
     cost = queue.label_costs()[0]
-    assert {k: cost[k] for k in ("toggles", "proposals_shown", "proposed", "proposals_kept", "proposals_removed",
-                                 "marks_added")} == dict(toggles=2, proposals_shown=True, proposed=3,
-                                                         proposals_kept=2, proposals_removed=1, marks_added=1)
+    assert {
+        k: cost[k]
+        for k in ("toggles", "proposals_shown", "proposed", "proposals_kept", "proposals_removed", "marks_added")
+    } == dict(toggles=2, proposals_shown=True, proposed=3, proposals_kept=2, proposals_removed=1, marks_added=1)
     assert cost["seconds"] is not None and cost["seconds"] >= 0

@@ -23,16 +23,28 @@ def answered(tmp_path):
     proposed["segment_1", "proposal"] = torch.tensor([mask(3)] * 4)
     assisted = queue.publish(proposed, round_index=1)
     answers = [  # (qid, choice, marks 0, marks 1, toggles, labeller, seconds)
-        (plain[0], "left", mask(1), mask(), 1, "a", 12.0), (plain[1], "right", mask(2, 3), mask(4), 3, "a", 20.0),
-        (plain[2], "skip", None, None, 0, "b", 3.0), (plain[3], "equal", mask(), mask(0), 1, "b", 9.0),
-        (assisted[0], "left", mask(1, 2), mask(3), 0, "a", 4.0), (assisted[1], "left", mask(1), mask(3, 5), 2, "a", 6.0),
-        (assisted[2], "right", mask(), mask(), 3, "b", 5.0), (assisted[3], "right", mask(1, 2), mask(3), 0, "b", 2.0),
+        (plain[0], "left", mask(1), mask(), 1, "a", 12.0),
+        (plain[1], "right", mask(2, 3), mask(4), 3, "a", 20.0),
+        (plain[2], "skip", None, None, 0, "b", 3.0),
+        (plain[3], "equal", mask(), mask(0), 1, "b", 9.0),
+        (assisted[0], "left", mask(1, 2), mask(3), 0, "a", 4.0),
+        (assisted[1], "left", mask(1), mask(3, 5), 2, "a", 6.0),
+        (assisted[2], "right", mask(), mask(), 3, "b", 5.0),
+        (assisted[3], "right", mask(1, 2), mask(3), 0, "b", 2.0),
     ]
     for qid, choice, e0, e1, toggles, labeller, _ in answers:
         queue.mark_shown(qid, labeller)
-        queue.add_label(qid, choice, e0, e1, labeller=labeller, toggles=toggles, annotated=True if choice != "skip"
-                        and not (e0 and any(e0)) and not (e1 and any(e1)) else None)
+        queue.add_label(
+            qid,
+            choice,
+            e0,
+            e1,
+            labeller=labeller,
+            toggles=toggles,
+            annotated=True if choice != "skip" and not (e0 and any(e0)) and not (e1 and any(e1)) else None,
+        )
     import sqlite3
+
     with sqlite3.connect(queue.path) as conn:  # seconds from shown to answered, as given above
         for qid, *_, seconds in answers:
             conn.execute("UPDATE labels SET shown = created - ? WHERE qid = ?", (seconds, qid))
@@ -72,10 +84,20 @@ def test_the_report_writes_its_tables_and_figure(answered, tmp_path):
 
 def test_the_command_line_writes_beside_the_queue_and_refuses_a_folder_without_one(answered, tmp_path):
     queue, _ = answered
-    run = subprocess.run([sys.executable, "-m", "torchrl_annopref.human.report", str(queue.run_dir)],
-                         capture_output=True, text=True, timeout=120)
+    run = subprocess.run(
+        [sys.executable, "-m", "torchrl_annopref.human.report", str(queue.run_dir)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stderr
-    assert (queue.run_dir / "human" / "label_cost.md").exists() and (queue.run_dir / "human" / "label_cost.png").exists()
-    bad = subprocess.run([sys.executable, "-m", "torchrl_annopref.human.report", str(tmp_path / "nothing")],
-                         capture_output=True, text=True, timeout=120)
+    assert (queue.run_dir / "human" / "label_cost.md").exists() and (
+        queue.run_dir / "human" / "label_cost.png"
+    ).exists()
+    bad = subprocess.run(
+        [sys.executable, "-m", "torchrl_annopref.human.report", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "has no human/ folder" in bad.stderr

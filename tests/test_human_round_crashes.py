@@ -66,19 +66,33 @@ def episode_batch(start: int) -> TensorDict:
     g = torch.Generator().manual_seed(start)
     obs = torch.randn(EVERY, 3, generator=g)
     done = (torch.arange(start, start + EVERY) % 20 == 19).unsqueeze(-1)
-    return TensorDict({"observation": obs, "action": torch.rand(EVERY, 1, generator=g),
-                       "next": {"reward": obs[:, :1], "done": done}}, [EVERY])
+    return TensorDict(
+        {"observation": obs, "action": torch.rand(EVERY, 1, generator=g), "next": {"reward": obs[:, :1], "done": done}},
+        [EVERY],
+    )
 
 
 def trainer(run_dir: Path, policy: str) -> None:
     """The recipe's loop in small: rounds when due, a checkpoint before and after each, ``finish`` at the end."""
     buffer = PreferenceBuffer(BUDGET, path=run_dir / "preferences")
     teacher = HumanTeacher(run_dir, buffer=buffer, poll_interval=0.002, **POLICIES[policy])
-    loss = AnnotatedPreferenceLoss(RewardModelEnsemble(3, 1, num_members=2, num_cells=8, depth=1, seed=0),
-                                   explanation="contribution", structural_coef=0.0)
-    feedback = PreferenceFeedback(TrajectoryBuffer(10, segment_length=SEGMENT, seed=0), loss, buffer, teacher,
-                                  start_frames=EVERY, every=EVERY, max_queries=BUDGET, per_round=PER_ROUND,
-                                  max_epochs=1, seed=0)
+    loss = AnnotatedPreferenceLoss(
+        RewardModelEnsemble(3, 1, num_members=2, num_cells=8, depth=1, seed=0),
+        explanation="contribution",
+        structural_coef=0.0,
+    )
+    feedback = PreferenceFeedback(
+        TrajectoryBuffer(10, segment_length=SEGMENT, seed=0),
+        loss,
+        buffer,
+        teacher,
+        start_frames=EVERY,
+        every=EVERY,
+        max_queries=BUDGET,
+        per_round=PER_ROUND,
+        max_epochs=1,
+        seed=0,
+    )
     checkpoint = run_dir / "checkpoint.pt"
     state = {"frames": 0, "finished": False}
     if checkpoint.exists():
@@ -146,8 +160,11 @@ class Person:
         choice = ("left", "right", "equal", "skip", "right")[h[0] % 5]
         if choice == "skip":
             return {"preference": "skip"}
-        return {"preference": choice, "explanation_0": [bool(h[1 + t] % 3 == 0) for t in range(T)],
-                "explanation_1": [bool(h[1 + T + t] % 4 == 0) for t in range(T)]}
+        return {
+            "preference": choice,
+            "explanation_0": [bool(h[1 + t] % 3 == 0) for t in range(T)],
+            "explanation_1": [bool(h[1 + T + t] % 4 == 0) for t in range(T)],
+        }
 
     def post(self, qid: str, body: dict):
         r = self.client.post(f"/api/queries/{qid}/label", json=body)
@@ -184,6 +201,7 @@ def app_client():
     def make(run_dir):
         app = create_app(QueryQueue(run_dir), renderer=FakeRenderer(), prerender=0, start_renderer=False)
         return TestClient(app, headers={"X-Labeller": "person"})
+
     return make
 
 
@@ -241,8 +259,10 @@ def run_to_the_end(run_dir: Path, policy: str, person: Person, *, kill_at=None, 
 
 def report(name: str, cases: int, persons: list[Person]) -> None:
     acknowledged = sum(len(p.acknowledged) for p in persons)
-    print(f"\n{name}: {cases} runs; {acknowledged} answers acknowledged, all stored once "
-          f"(lost 0, duplicated 0); {sum(p.refused for p in persons)} refused before storing (410)")
+    print(
+        f"\n{name}: {cases} runs; {acknowledged} answers acknowledged, all stored once "
+        f"(lost 0, duplicated 0); {sum(p.refused for p in persons)} refused before storing (410)"
+    )
 
 
 # -- the sweeps ----------------------------------------------------------------------------------
@@ -261,8 +281,12 @@ def sweep_file_operations(tmp_path, app_client, policy: str, stride: int = 1) ->
             break
         k += stride
         assert k < 600, "the run never completed"
-    report(f"trainer ({policy}) killed at file operations 1 to {k - stride} (every {stride}), then completed "
-           f"before operation {k}", len(persons), persons)
+    report(
+        f"trainer ({policy}) killed at file operations 1 to {k - stride} (every {stride}), then completed "
+        f"before operation {k}",
+        len(persons),
+        persons,
+    )
 
 
 def test_a_trainer_killed_at_every_fifth_file_operation_stores_every_acknowledged_label_once(tmp_path, app_client):
@@ -278,7 +302,8 @@ def test_a_trainer_killed_at_every_file_operation_stores_every_acknowledged_labe
 
 @pytest.mark.parametrize("policy", list(POLICIES))
 def test_a_trainer_killed_after_each_answer_resumes_and_stores_every_acknowledged_label_once(
-        tmp_path, app_client, policy):
+    tmp_path, app_client, policy
+):
     """The issue's table: killed with a round waiting and 0 answered, after j answers (more given while it is
     down), right after a round's last answer, after the last; and killed four times in one run."""
     persons = []
@@ -347,8 +372,14 @@ def test_an_app_killed_before_or_after_a_labels_commit_loses_nothing_and_the_ret
             person = Person(client)
             while (query := client.get("/api/next").json()["query"]) is None:
                 time.sleep(0.002)
-            qid, body = query["id"], {"preference": "right", "explanation_0": [True] + [False] * (SEGMENT - 1),
-                                      "explanation_1": [False] * SEGMENT}
+            qid, body = (
+                query["id"],
+                {
+                    "preference": "right",
+                    "explanation_0": [True] + [False] * (SEGMENT - 1),
+                    "explanation_1": [False] * SEGMENT,
+                },
+            )
             assert _post_in_a_child(run_dir, qid, body, kill_after_commit) is None  # killed before replying
             stored = QueryQueue(run_dir).label(qid)
             assert (stored is not None) == kill_after_commit
@@ -366,8 +397,13 @@ def test_answers_beyond_the_stores_room_are_refused_before_they_are_stored(tmp_p
     run_dir = tmp_path / "run"
     buffer = PreferenceBuffer(4, path=run_dir / "preferences")
     teacher = HumanTeacher(run_dir, buffer=buffer, wait=False)
-    queries = TensorDict({f"segment_{s}": {"observation": torch.randn(6, SEGMENT, 3), "action": torch.rand(6, SEGMENT, 1)}
-                          for s in (0, 1)}, [6])
+    queries = TensorDict(
+        {
+            f"segment_{s}": {"observation": torch.randn(6, SEGMENT, 3), "action": torch.rand(6, SEGMENT, 1)}
+            for s in (0, 1)
+        },
+        [6],
+    )
     teacher.label_round(queries, 0)  # publishes 6 queries for a store with room for 4
     with app_client(run_dir) as client:
         person = Person(client)
@@ -377,8 +413,10 @@ def test_answers_beyond_the_stores_room_are_refused_before_they_are_stored(tmp_p
         assert client.get("/api/status").json()["pending"] == 2
         assert len(teacher.collect()) == 4 and len(buffer) == 4
         teacher.finish()
-        assert client.get("/api/next").json() == {"query": None, "status": {**QueryQueue(run_dir).counts(),
-                                                                             "finished": True}}
+        assert client.get("/api/next").json() == {
+            "query": None,
+            "status": {**QueryQueue(run_dir).counts(), "finished": True},
+        }
 
 
 # -- the recipe itself, killed as the issue's table did -------------------------------------------
@@ -391,17 +429,25 @@ def _recipe(run_dir: Path, *overrides: str):
 
     from test_recipe import TINY
 
-    args = [sys.executable, str(RECIPE), *TINY, f"run_dir={run_dir}", "feedback.teacher=human",
-            "feedback.human.poll_interval=0.02", *overrides]
+    args = [
+        sys.executable,
+        str(RECIPE),
+        *TINY,
+        f"run_dir={run_dir}",
+        "feedback.teacher=human",
+        "feedback.human.poll_interval=0.02",
+        *overrides,
+    ]
     return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
 @pytest.mark.slow  # each scenario runs the recipe two to five times in a subprocess: ~1 min each
-@pytest.mark.parametrize("kills", [(0,), (2,), (4,), (1, 3, 5, 7)],
-                         ids=["round waiting, 0 answered", "2 answered", "after round 1's last answer",
-                              "4 kills in one run"])
-def test_the_recipe_killed_while_a_human_round_waits_resumes_and_stores_every_answer_once(tmp_path, app_client,
-                                                                                           kills):
+@pytest.mark.parametrize(
+    "kills",
+    [(0,), (2,), (4,), (1, 3, 5, 7)],
+    ids=["round waiting, 0 answered", "2 answered", "after round 1's last answer", "4 kills in one run"],
+)
+def test_the_recipe_killed_while_a_human_round_waits_resumes_and_stores_every_answer_once(tmp_path, app_client, kills):
     """``recipes/sac_annopref.py feedback.teacher=human`` (3 rounds of 4, ``feedback.max=12``) SIGKILLed after the
     person's j-th acknowledged answer, two answers given while it is down, then ``resume=true`` until it ends."""
     run_dir = tmp_path / "run"
@@ -409,8 +455,11 @@ def test_the_recipe_killed_while_a_human_round_waits_resumes_and_stores_every_an
         person = Person(client)
         for j in kills:
             proc = _recipe(run_dir, *(["resume=true"] if person.acknowledged else []))
-            while proc.poll() is None and len(person.acknowledged) < j or (j == 0 and proc.poll() is None and
-                                                                             client.get("/api/next").json()["query"] is None):
+            while (
+                proc.poll() is None
+                and len(person.acknowledged) < j
+                or (j == 0 and proc.poll() is None and client.get("/api/next").json()["query"] is None)
+            ):
                 if j and not person.answer_one():
                     time.sleep(0.02)
             proc.kill()
@@ -443,8 +492,10 @@ def test_the_recipe_publishes_proposed_marks_from_its_second_round_and_records_e
                 continue
             marks = query["proposals"] or [[t == 0 for t in range(query["length"])]] * 2
             kept += query["proposals"] is not None
-            client.post(f"/api/queries/{query['id']}/label", json={"preference": "left", "explanation_0": marks[0],
-                                                                  "explanation_1": marks[1], "toggles": 0})
+            client.post(
+                f"/api/queries/{query['id']}/label",
+                json={"preference": "left", "explanation_0": marks[0], "explanation_1": marks[1], "toggles": 0},
+            )
         assert proc.returncode == 0, proc.stderr.read().decode()[-3000:]
     queue = QueryQueue(run_dir)
     for r, proposed in ((0, False), (1, True), (2, True)):

@@ -120,11 +120,17 @@ def test_an_old_database_is_migrated_with_nothing_lost(tmp_path):
             CREATE TABLE undone (qid TEXT NOT NULL, choice TEXT NOT NULL, explanation_0 TEXT NOT NULL,
                                  explanation_1 TEXT NOT NULL, labeller TEXT NOT NULL, created REAL NOT NULL,
                                  undone REAL NOT NULL);""")
-        dst.executemany("INSERT INTO queries VALUES (?, ?, ?, ?, ?, ?)",
-                        src.execute("SELECT seq, qid, created, length, render, data FROM queries").fetchall())
-        dst.executemany("INSERT INTO labels VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", src.execute(
-            "SELECT qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created, consumed "
-            "FROM labels"))
+        dst.executemany(
+            "INSERT INTO queries VALUES (?, ?, ?, ?, ?, ?)",
+            src.execute("SELECT seq, qid, created, length, render, data FROM queries").fetchall(),
+        )
+        dst.executemany(
+            "INSERT INTO labels VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            src.execute(
+                "SELECT qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created, consumed "
+                "FROM labels"
+            ),
+        )
     migrated = QueryQueue(run_dir)
     with sqlite3.connect(migrated.path) as conn:
         assert {"round", "withdrawn", "proposal_0"} <= {row[1] for row in conn.execute("PRAGMA table_info(queries)")}
@@ -155,14 +161,17 @@ def test_a_retried_answer_already_stored_is_saved_and_another_answer_is_a_confli
     assert queue.add_label(qid, "left", mask(0, 3), None, labeller="tab-a").repeated
 
 
-@pytest.mark.parametrize("body, reason", [
-    (b'{"preference": NaN}', "NaN is not a JSON number"),
-    (b'{"preference": Infinity}', "Infinity is not a JSON number"),
-    (b'{"preference": 1e999}', "1e999 is out of range"),
-    (b'\xff\xfe{"preference": "left"}', "not UTF-8"),
-    (b'{"preference": "left", "preference": "right"}', "['preference'] appear more than once"),
-    (b'{"preference": "left"} trailing', "Extra data"),
-])
+@pytest.mark.parametrize(
+    "body, reason",
+    [
+        (b'{"preference": NaN}', "NaN is not a JSON number"),
+        (b'{"preference": Infinity}', "Infinity is not a JSON number"),
+        (b'{"preference": 1e999}', "1e999 is out of range"),
+        (b'\xff\xfe{"preference": "left"}', "not UTF-8"),
+        (b'{"preference": "left", "preference": "right"}', "['preference'] appear more than once"),
+        (b'{"preference": "left"} trailing', "Extra data"),
+    ],
+)
 def test_a_body_that_is_not_strict_json_gets_422_and_nothing_is_stored(queue, body, reason):
     qid = queue.publish(make_pending(1, physics=False))[0]
     with client_of(queue) as c:
@@ -175,8 +184,14 @@ def test_head_is_answered_on_every_get_endpoint_like_get_without_a_body(queue):
     qid = queue.publish(make_pending(1))[0]
     with client_of(queue) as c:
         c.get(f"/api/queries/{qid}/frames/0/0.jpg")  # rendered, so that the frame exists
-        for path in ("/", "/static/app.js", "/api/status", "/api/next", f"/api/queries/{qid}",
-                     f"/api/queries/{qid}/frames/0/0.jpg"):
+        for path in (
+            "/",
+            "/static/app.js",
+            "/api/status",
+            "/api/next",
+            f"/api/queries/{qid}",
+            f"/api/queries/{qid}/frames/0/0.jpg",
+        ):
             get, head = c.get(path), c.head(path)
             assert head.status_code == get.status_code == 200, path
             assert head.content == b"" and head.headers["content-type"] == get.headers["content-type"], path
@@ -243,24 +258,44 @@ def test_proposals_are_published_shown_and_kept_beside_the_final_marks(queue):
         before = time.time()
         shown = c.get("/api/next").json()["query"]
         assert shown["id"] == qid and shown["proposals"] == [mask(1, 2), mask(4)]
-        body = {"preference": "left", "explanation_0": mask(1, 3), "explanation_1": mask(4), "toggles": 2,
-                "proposals_shown": True}
+        body = {
+            "preference": "left",
+            "explanation_0": mask(1, 3),
+            "explanation_1": mask(4),
+            "toggles": 2,
+            "proposals_shown": True,
+        }
         assert c.post(f"/api/queries/{qid}/label", json=body).status_code == 201
         assert c.get("/api/next").json()["query"]["proposals"] is None
-        assert c.post(f"/api/queries/{plain}/label", json={"preference": "right", "explanation_0": mask(0),
-                                                           "toggles": 1}).status_code == 201
+        assert (
+            c.post(
+                f"/api/queries/{plain}/label", json={"preference": "right", "explanation_0": mask(0), "toggles": 1}
+            ).status_code
+            == 201
+        )
         after = time.time()
     first, second = queue.label_costs()
     assert (first["qid"], first["labeller"], first["choice"]) == (qid, "tab-a", "left")
     assert before <= first["shown"] <= first["answered"] <= after
     assert first["seconds"] == pytest.approx(first["answered"] - first["shown"])
     # proposed {0:1, 0:2, 1:4}, final {0:1, 0:3, 1:4}: kept 2, removed 1 (step 2), added 1 (step 3)
-    assert {k: first[k] for k in ("marks", "toggles", "proposals_shown", "proposed", "proposals_kept",
-                                  "proposals_removed", "marks_added")} == dict(
-        marks=3, toggles=2, proposals_shown=True, proposed=3, proposals_kept=2, proposals_removed=1, marks_added=1)
-    assert {k: second[k] for k in ("marks", "toggles", "proposals_shown", "proposed", "proposals_kept",
-                                   "marks_added")} == dict(marks=1, toggles=1, proposals_shown=False, proposed=None,
-                                                           proposals_kept=0, marks_added=1)
+    assert {
+        k: first[k]
+        for k in (
+            "marks",
+            "toggles",
+            "proposals_shown",
+            "proposed",
+            "proposals_kept",
+            "proposals_removed",
+            "marks_added",
+        )
+    } == dict(
+        marks=3, toggles=2, proposals_shown=True, proposed=3, proposals_kept=2, proposals_removed=1, marks_added=1
+    )
+    assert {
+        k: second[k] for k in ("marks", "toggles", "proposals_shown", "proposed", "proposals_kept", "marks_added")
+    } == dict(marks=1, toggles=1, proposals_shown=False, proposed=None, proposals_kept=0, marks_added=1)
     consumed = queue.consume()
     assert "proposal" not in consumed["segment_0"].keys()  # the label store gets the person's marks only
     assert consumed["segment_0", "explanation"][0].tolist() == mask(1, 3)
@@ -270,11 +305,23 @@ def test_proposals_hidden_by_the_page_count_every_mark_as_added(queue):
     qid = queue.publish(with_proposals(1, [1], [2]))[0]
     queue.add_label(qid, "right", mask(1), mask(), labeller="x", toggles=1, proposals_shown=False)
     cost = queue.label_costs()[0]
-    assert (cost["proposals_shown"], cost["proposals_kept"], cost["marks_added"], cost["seconds"]) == (False, 0, 1, None)
+    assert (cost["proposals_shown"], cost["proposals_kept"], cost["marks_added"], cost["seconds"]) == (
+        False,
+        0,
+        1,
+        None,
+    )
 
 
-@pytest.mark.parametrize("body, field", [({"toggles": -1}, "toggles"), ({"toggles": "3"}, "toggles"),
-                                         ({"toggles": 1.5}, "toggles"), ({"proposals_shown": 1}, "proposals_shown")])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"toggles": -1}, "toggles"),
+        ({"toggles": "3"}, "toggles"),
+        ({"toggles": 1.5}, "toggles"),
+        ({"proposals_shown": 1}, "proposals_shown"),
+    ],
+)
 def test_a_bad_cost_field_gets_422_and_nothing_is_stored(queue, body, field):
     qid = queue.publish(make_pending(1))[0]
     with client_of(queue) as c:

@@ -35,15 +35,18 @@ FOREIGN = "http://evil.example"
 # What a page on another origin can make a browser send: a plain form (urlencoded, multipart or
 # text/plain, no custom header), or JSON carrying the foreign Origin (or Referer), and no body type.
 ATTACKS = {
-    "form": dict(content=b"preference=left", headers={"Content-Type": "application/x-www-form-urlencoded",
-                                                      "Origin": FOREIGN}),
-    "form, no Origin": dict(content=b"preference=left",
-                            headers={"Content-Type": "application/x-www-form-urlencoded"}),
-    "text/plain with JSON": dict(content=b'{"preference": "left"}', headers={"Content-Type": "text/plain",
-                                                                            "Origin": FOREIGN}),
+    "form": dict(
+        content=b"preference=left", headers={"Content-Type": "application/x-www-form-urlencoded", "Origin": FOREIGN}
+    ),
+    "form, no Origin": dict(content=b"preference=left", headers={"Content-Type": "application/x-www-form-urlencoded"}),
+    "text/plain with JSON": dict(
+        content=b'{"preference": "left"}', headers={"Content-Type": "text/plain", "Origin": FOREIGN}
+    ),
     "text/plain, no Origin": dict(content=b'{"preference": "left"}', headers={"Content-Type": "text/plain"}),
-    "multipart": dict(content=b'--b\r\nContent-Disposition: form-data; name="preference"\r\n\r\nleft\r\n--b--\r\n',
-                      headers={"Content-Type": "multipart/form-data; boundary=b"}),
+    "multipart": dict(
+        content=b'--b\r\nContent-Disposition: form-data; name="preference"\r\n\r\nleft\r\n--b--\r\n',
+        headers={"Content-Type": "multipart/form-data; boundary=b"},
+    ),
     "no Content-Type": dict(content=b'{"preference": "left"}', headers={}),
     "JSON, foreign Origin": dict(json={"preference": "left"}, headers={"Origin": FOREIGN}),
     "JSON, Origin null": dict(json={"preference": "left"}, headers={"Origin": "null"}),
@@ -60,8 +63,9 @@ def test_cross_site_writes_are_refused(queue, qids, endpoint, attack):
     path = f"/api/queries/{qids[1]}/label" if endpoint == "label" else "/api/undo"
     with TestClient(app) as c:
         r = c.post(path, **ATTACKS[attack])
-    assert r.status_code == (403 if "Origin" in ATTACKS[attack]["headers"] or "Referer" in ATTACKS[attack]["headers"]
-                             else 415), r.text
+    assert r.status_code == (
+        403 if "Origin" in ATTACKS[attack]["headers"] or "Referer" in ATTACKS[attack]["headers"] else 415
+    ), r.text
     message = error_of(r)
     assert ("cross-origin" in message) if r.status_code == 403 else ("application/json" in message)
     assert queue.label(qids[0]).choice == "left" and queue.label(qids[1]) is None  # nothing changed
@@ -71,20 +75,29 @@ def test_cross_site_refusal_messages(queue, qids):
     app = create_app(queue, renderer=FakeRenderer(), prerender=0)
     with TestClient(app) as c:
         r = c.post("/api/undo", content=b"x=1", headers={"Content-Type": "application/x-www-form-urlencoded"})
-        assert error_of(r) == ("state-changing requests must have Content-Type: application/json "
-                               "(got 'application/x-www-form-urlencoded').")
+        assert error_of(r) == (
+            "state-changing requests must have Content-Type: application/json "
+            "(got 'application/x-www-form-urlencoded')."
+        )
         r = c.post("/api/undo", json={}, headers={"Origin": FOREIGN})
-        assert error_of(r) == ("cross-origin request refused: Origin 'http://evil.example' is not this app "
-                               "(Host 'testserver').")
+        assert error_of(r) == (
+            "cross-origin request refused: Origin 'http://evil.example' is not this app (Host 'testserver')."
+        )
         # a right Origin is enough: the Referer is not consulted then
         r = c.post("/api/undo", json={}, headers={"Origin": "http://testserver", "Referer": FOREIGN})
         assert r.status_code == 404, r.text  # past the guard: there is simply nothing to undo
 
 
-@pytest.mark.parametrize("headers", [
-    {}, {"Origin": "http://testserver"}, {"Origin": "https://testserver"},
-    {"Referer": "http://testserver/?token=x"}, {"Origin": "http://TestServer"},
-])
+@pytest.mark.parametrize(
+    "headers",
+    [
+        {},
+        {"Origin": "http://testserver"},
+        {"Origin": "https://testserver"},
+        {"Referer": "http://testserver/?token=x"},
+        {"Origin": "http://TestServer"},
+    ],
+)
 def test_same_origin_json_writes_pass(queue, qids, headers):
     app = create_app(queue, renderer=FakeRenderer(), prerender=0)
     with TestClient(app) as c:
@@ -103,13 +116,18 @@ def test_security_headers_on_every_response(queue, qids):
     locked = create_app(queue, renderer=FakeRenderer(), prerender=0, token="s3cret")
     with TestClient(app) as c, TestClient(locked) as t:
         responses = {
-            "page": c.get("/"), "script": c.get("/static/app.js"), "status": c.get("/api/status"),
-            "frame": c.get(f"/api/queries/{qids[0]}/frames/0/0.jpg"), "404": c.get("/api/queries/" + "0" * 32),
+            "page": c.get("/"),
+            "script": c.get("/static/app.js"),
+            "status": c.get("/api/status"),
+            "frame": c.get(f"/api/queries/{qids[0]}/frames/0/0.jpg"),
+            "404": c.get("/api/queries/" + "0" * 32),
             "422": c.post(f"/api/queries/{qids[0]}/label", json={"preference": True}),
             "413": c.post(f"/api/queries/{qids[0]}/label", json={"preference": "left" * 50}),
-            "415": c.post("/api/undo"), "403": c.post("/api/undo", json={}, headers={"Origin": FOREIGN}),
+            "415": c.post("/api/undo"),
+            "403": c.post("/api/undo", json={}, headers={"Origin": FOREIGN}),
             "400 Host": c.get("/api/status", headers={"Host": "evil.example"}),
-            "401": t.get("/api/status"), "201": c.post(f"/api/queries/{qids[1]}/label", json={"preference": "left"}),
+            "401": t.get("/api/status"),
+            "201": c.post(f"/api/queries/{qids[1]}/label", json={"preference": "left"}),
         }
     for name, r in responses.items():
         got = {k: r.headers.get(k) for k in expected}
@@ -158,8 +176,12 @@ def closed_by_server(socks) -> int:
 def timed_label(port, qid) -> tuple[int, float]:
     t0 = time.perf_counter()
     c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
-    c.request("POST", f"/api/queries/{qid}/label", body=json.dumps({"preference": "left"}),
-              headers={"Content-Type": "application/json", "Host": "localhost"})
+    c.request(
+        "POST",
+        f"/api/queries/{qid}/label",
+        body=json.dumps({"preference": "left"}),
+        headers={"Content-Type": "application/json", "Host": "localhost"},
+    )
     r = c.getresponse()
     r.read()
     c.close()
@@ -167,8 +189,9 @@ def timed_label(port, qid) -> tuple[int, float]:
 
 
 PARTIAL_HEAD = b"GET /api/status HTTP/1.1\r\nHost: localhost\r\n"
-PARTIAL_BODY = (b"POST /api/undo HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
-                b"Content-Length: 100\r\n\r\n{")
+PARTIAL_BODY = (
+    b"POST /api/undo HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{"
+)
 
 
 def test_idle_and_half_open_connections_are_closed_after_the_request_timeout(queue, qids):
@@ -179,8 +202,12 @@ def test_idle_and_half_open_connections_are_closed_after_the_request_timeout(que
         for s in kept_alive:  # answered; now a partial next request on the kept-alive connection
             assert s.recv(65536).startswith(b"HTTP/1.1 200")
             s.sendall(b"GET /api/status HTTP/1.1\r\n")
-        groups = {"nothing": open_idle(port, 5), "partial head": open_idle(port, 5, PARTIAL_HEAD),
-                  "partial body": open_idle(port, 5, PARTIAL_BODY), "kept alive, partial head": kept_alive}
+        groups = {
+            "nothing": open_idle(port, 5),
+            "partial head": open_idle(port, 5, PARTIAL_HEAD),
+            "partial body": open_idle(port, 5, PARTIAL_BODY),
+            "kept alive, partial head": kept_alive,
+        }
         time.sleep(0.25)  # each is closed after a random 0.5-1.0 s: none yet
         assert {g: closed_by_server(s) for g, s in groups.items()} == dict.fromkeys(groups, 0)
         time.sleep(1.3)
@@ -205,8 +232,12 @@ def test_label_answered_while_idle_connections_flood_past_the_cap(queue, qids):
             time.sleep(0.05)
         time.sleep(0.2)
         t0 = time.perf_counter()
-        tab.request("POST", f"/api/queries/{qids[0]}/label", body=json.dumps({"preference": "left"}),
-                    headers={"Content-Type": "application/json", "Host": "localhost"})
+        tab.request(
+            "POST",
+            f"/api/queries/{qids[0]}/label",
+            body=json.dumps({"preference": "left"}),
+            headers={"Content-Type": "application/json", "Host": "localhost"},
+        )
         status, seconds = tab.getresponse().status, time.perf_counter() - t0
         assert status == 201 and seconds < 2.0, (status, seconds)  # ~30 ms on the project's 2-core box
         assert closed_by_server(idle) == 101  # 201 connections, cap 100: the oldest idle ones went
@@ -265,10 +296,15 @@ def test_server_log_config_limits_uvicorn_and_asyncio(queue):
     handler = logging.getLogger("asyncio").handlers[0]
     limiter = next(f for f in handler.filters if isinstance(f, RateLimitFilter))
     assert logging.getLogger("uvicorn").handlers[0].filters == [limiter]
-    assert [limiter.filter(logging.LogRecord("asyncio", logging.ERROR, "", 0, "socket.accept() out of system "
-                                             "resource", None, None)) for _ in range(1000)].count(True) == 5
-    logging.config.dictConfig({"version": 1, "disable_existing_loggers": False,
-                               "loggers": {"asyncio": {"handlers": [], "propagate": True}}})
+    assert [
+        limiter.filter(
+            logging.LogRecord("asyncio", logging.ERROR, "", 0, "socket.accept() out of system resource", None, None)
+        )
+        for _ in range(1000)
+    ].count(True) == 5
+    logging.config.dictConfig(
+        {"version": 1, "disable_existing_loggers": False, "loggers": {"asyncio": {"handlers": [], "propagate": True}}}
+    )
 
 
 # -- the command line --------------------------------------------------------------------------
@@ -295,21 +331,39 @@ def test_cli_port_out_of_range_is_a_usage_error(tmp_path, capsys, port):
     with pytest.raises(SystemExit) as exc:
         main([str(tmp_path), "--port", port])
     assert exc.value.code == 2
-    assert f"argument --port: must be an integer in 1-65535, or 0 for any free port (got '{port}')" in \
-        capsys.readouterr().err
+    assert (
+        f"argument --port: must be an integer in 1-65535, or 0 for any free port (got '{port}')"
+        in capsys.readouterr().err
+    )
 
 
 def test_cli_allow_no_token_warns_and_keeps_the_host_guard(tmp_path, monkeypatch, capsys):
     QueryQueue(tmp_path, env_name="walker-walk").publish(make_pending(1))
-    err, app, port = run_cli(monkeypatch, capsys, str(tmp_path), "--host", "0.0.0.0", "--allow-no-token",
-                             "--allowed-host", "labelling.example")
+    err, app, port = run_cli(
+        monkeypatch,
+        capsys,
+        str(tmp_path),
+        "--host",
+        "0.0.0.0",
+        "--allow-no-token",
+        "--allowed-host",
+        "labelling.example",
+    )
     assert "WARNING: serving 0.0.0.0 without a token" in err
     hostname = socket.gethostname()
-    assert f"at http://{hostname}:{port}/ (listening on every address; on this machine http://localhost:{port}/)" \
-        in err and "0.0.0.0" not in err.split("at http")[1] and port > 0
+    assert (
+        f"at http://{hostname}:{port}/ (listening on every address; on this machine http://localhost:{port}/)" in err
+        and "0.0.0.0" not in err.split("at http")[1]
+        and port > 0
+    )
     with TestClient(app) as c:
-        for host, status in [("evil.example", 400), (f"{hostname}:{port}", 200), (f"localhost:{port}", 200),
-                             ("labelling.example", 200), ("127.0.0.1", 200)]:
+        for host, status in [
+            ("evil.example", 400),
+            (f"{hostname}:{port}", 200),
+            (f"localhost:{port}", 200),
+            ("labelling.example", 200),
+            ("127.0.0.1", 200),
+        ]:
             assert c.get("/api/status", headers={"Host": host}).status_code == status, host
 
 

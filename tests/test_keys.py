@@ -25,8 +25,16 @@ from torchrl_annopref.teachers import RandomMarks
 
 OBS, ACT, T, EPISODE = 3, 2, 8, 20
 DEFAULT = PreferenceKeys()
-RENAMED = PreferenceKeys(segment_0="left", segment_1=("pair", "right"), observation="obs", action="act",
-                         env_reward="true_reward", explanation="marks", annotated="has_marks", preference="label")
+RENAMED = PreferenceKeys(
+    segment_0="left",
+    segment_1=("pair", "right"),
+    observation="obs",
+    action="act",
+    env_reward="true_reward",
+    explanation="marks",
+    annotated="has_marks",
+    preference="label",
+)
 
 
 def transitions(start: int, frames: int, renamed: bool) -> TensorDict:
@@ -35,8 +43,14 @@ def transitions(start: int, frames: int, renamed: bool) -> TensorDict:
     obs = torch.randn(frames, OBS, generator=g)
     done = (torch.arange(start, start + frames) % EPISODE == EPISODE - 1).unsqueeze(-1)
     names = ("obs", "act", "true_reward") if renamed else ("observation", "action", "reward")
-    return TensorDict({names[0]: obs, names[1]: torch.rand(frames, ACT, generator=g) * 2 - 1,
-                       "next": {names[2]: obs[..., :1], "done": done}}, [frames])
+    return TensorDict(
+        {
+            names[0]: obs,
+            names[1]: torch.rand(frames, ACT, generator=g) * 2 - 1,
+            "next": {names[2]: obs[..., :1], "done": done},
+        },
+        [frames],
+    )
 
 
 def pool(renamed: bool) -> TrajectoryBuffer:
@@ -76,23 +90,35 @@ def run_by_hand(keys: PreferenceKeys, path) -> tuple:
 
 
 def test_the_defaults_are_the_canonical_names_of_every_component():
-    assert vars(DEFAULT) == {"segment_0": "segment_0", "segment_1": "segment_1", "observation": "observation",
-                             "action": "action", "env_reward": "env_reward", "explanation": "explanation",
-                             "annotated": "annotated", "preference": "preference", "proposal": "proposal"}
+    assert vars(DEFAULT) == {
+        "segment_0": "segment_0",
+        "segment_1": "segment_1",
+        "observation": "observation",
+        "action": "action",
+        "env_reward": "env_reward",
+        "explanation": "explanation",
+        "annotated": "annotated",
+        "preference": "preference",
+        "proposal": "proposal",
+    }
     accepted = AnnotatedPreferenceLoss._AcceptedKeys()
     assert {name: getattr(accepted, name) for name in accepted.__dataclass_fields__} == {
-        name: getattr(DEFAULT, name) for name in accepted.__dataclass_fields__}
+        name: getattr(DEFAULT, name) for name in accepted.__dataclass_fields__
+    }
     assert PreferenceKeys(observation=("obs",)) == PreferenceKeys(observation="obs")  # keys are unravelled
     assert RENAMED.segment_entries("observation") == [("left", "obs"), ("pair", "right", "obs")]
     assert RENAMED.replace(preference="y").preference == "y"
 
 
-@pytest.mark.parametrize("fields, error", [
-    ({"segment_0": "segment_1"}, "segment_0 and segment_1"),
-    ({"preference": "segment_0"}, "segment_0 and preference"),
-    ({"segment_1": ("segment_0", "inner")}, "one is inside the other"),
-    ({"explanation": "action"}, "action and explanation"),
-])
+@pytest.mark.parametrize(
+    "fields, error",
+    [
+        ({"segment_0": "segment_1"}, "segment_0 and segment_1"),
+        ({"preference": "segment_0"}, "segment_0 and preference"),
+        ({"segment_1": ("segment_0", "inner")}, "one is inside the other"),
+        ({"explanation": "action"}, "action and explanation"),
+    ],
+)
 def test_a_schema_with_clashing_names_is_refused(fields, error):
     with pytest.raises(ValueError, match=error):
         PreferenceKeys(**fields)
@@ -101,12 +127,19 @@ def test_a_schema_with_clashing_names_is_refused(fields, error):
 
 
 def test_rename_moves_every_entry_and_back():
-    td = TensorDict({"segment_0": {"observation": torch.zeros(2, T, OBS), "physics": torch.ones(2, T, 4)},
-                     "segment_1": {"explanation": torch.zeros(2, T, dtype=torch.bool)},
-                     "preference": torch.ones(2), "extra": torch.zeros(2)}, [2])
+    td = TensorDict(
+        {
+            "segment_0": {"observation": torch.zeros(2, T, OBS), "physics": torch.ones(2, T, 4)},
+            "segment_1": {"explanation": torch.zeros(2, T, dtype=torch.bool)},
+            "preference": torch.ones(2),
+            "extra": torch.zeros(2),
+        },
+        [2],
+    )
     renamed = DEFAULT.rename(td, RENAMED)
-    assert sorted(map(str, renamed.keys(True, True))) == sorted(map(str, [
-        ("left", "obs"), ("left", "physics"), ("pair", "right", "marks"), "label", "extra"]))
+    assert sorted(map(str, renamed.keys(True, True))) == sorted(
+        map(str, [("left", "obs"), ("left", "physics"), ("pair", "right", "marks"), "label", "extra"])
+    )
     assert_same(RENAMED.rename(renamed, DEFAULT), td)
     assert DEFAULT.rename(td, PreferenceKeys()) is td  # nothing to do
 
@@ -126,10 +159,14 @@ def test_a_renamed_schema_gives_the_numbers_of_the_default_one(tmp_path):
 
 
 def make_feedback(keys: PreferenceKeys, **components) -> PreferenceFeedback:
-    parts = {"query_pool": pool(keys is RENAMED), "loss": loss_module(keys),
-             "preference_buffer": PreferenceBuffer(30, keys=keys),
-             "teacher": ScriptedTeacher.from_preset("oracle", seed=0, keys=keys),
-             "oracle": GroundTruthOracle(seed=0, keys=keys), **components}
+    parts = {
+        "query_pool": pool(keys is RENAMED),
+        "loss": loss_module(keys),
+        "preference_buffer": PreferenceBuffer(30, keys=keys),
+        "teacher": ScriptedTeacher.from_preset("oracle", seed=0, keys=keys),
+        "oracle": GroundTruthOracle(seed=0, keys=keys),
+        **components,
+    }
     return PreferenceFeedback(**parts, start_frames=40, every=30, max_queries=30, per_round=10, max_epochs=3, seed=0)
 
 
@@ -142,7 +179,9 @@ def test_feedback_rounds_over_a_renamed_schema_match_the_default_ones():
     (default, default_metrics), (renamed, metrics) = runs[False], runs[True]
     assert len(metrics) == 3 and metrics == default_metrics  # the second and third rounds select by disagreement
     assert_same(canonical(renamed.preference_buffer[:], RENAMED), default.preference_buffer[:])
-    assert all(torch.equal(v, default.reward_model.state_dict()[k]) for k, v in renamed.reward_model.state_dict().items())
+    assert all(
+        torch.equal(v, default.reward_model.state_dict()[k]) for k, v in renamed.reward_model.state_dict().items()
+    )
     # The default reward transform reads the transitions where the pool does.
     assert renamed.reward_transform.in_keys == ["obs", "act"]
 
@@ -160,14 +199,18 @@ def test_a_mismatched_schema_names_the_missing_key():
     queries = sample_queries(pool_with_episodes(), None, 4, "uniform")  # default names
     with pytest.raises(KeyError, match="queries lack the required entry " + key_pattern("left", "obs")):
         PreferenceBuffer(10, keys=RENAMED).extend(queries)
-    with pytest.raises(KeyError, match="ScriptedTeacher needs the true per-step reward at " + key_pattern("left", "true_reward")):
+    with pytest.raises(
+        KeyError, match="ScriptedTeacher needs the true per-step reward at " + key_pattern("left", "true_reward")
+    ):
         ScriptedTeacher(keys=RENAMED)(queries)
     with pytest.raises(KeyError, match="GroundTruthOracle needs " + key_pattern("left", "true_reward")):
         GroundTruthOracle(keys=RENAMED)(queries)
     with pytest.raises(KeyError, match="query selection needs " + key_pattern("left", "obs")):
         select_indices(queries, loss_module(DEFAULT).reward_model, 2, keys=RENAMED)
     labelled = GroundTruthOracle(seed=0)(ScriptedTeacher(seed=0)(queries))
-    with pytest.raises(KeyError, match="AnnotatedPreferenceLoss reads " + key_pattern("left", "obs") + ", which the batch lacks"):
+    with pytest.raises(
+        KeyError, match="AnnotatedPreferenceLoss reads " + key_pattern("left", "obs") + ", which the batch lacks"
+    ):
         loss_module(RENAMED)(labelled)
 
 
@@ -208,9 +251,13 @@ def test_bad_fields_and_schemas_are_refused_with_their_messages():
 def test_overlapping_names_are_refused_with_the_group_and_the_fix():
     with pytest.raises(ValueError) as error:
         PreferenceKeys(annotated="preference")
-    assert str(error.value) == ("PreferenceKeys: the roots and per-query entries annotated and preference are both "
-                                "'preference' (or one is inside the other); give them distinct names.")
+    assert str(error.value) == (
+        "PreferenceKeys: the roots and per-query entries annotated and preference are both "
+        "'preference' (or one is inside the other); give them distinct names."
+    )
     with pytest.raises(ValueError) as error:
         PreferenceKeys(action="observation")
-    assert str(error.value) == ("PreferenceKeys: the per-step entries observation and action are both "
-                                "'observation' (or one is inside the other); give them distinct names.")
+    assert str(error.value) == (
+        "PreferenceKeys: the per-step entries observation and action are both "
+        "'observation' (or one is inside the other); give them distinct names."
+    )

@@ -55,8 +55,12 @@ def test_explanations_need_fewer_labels_for_the_same_accuracy():
 def test_contribution_marks_beat_twice_the_plain_labels():
     """explanation="contribution": marks act on the per-step reward the Bradley-Terry sum compares."""
     test = make_pairs(1000, torch.Generator().manual_seed(999))
-    contribution_16 = sum(
-        held_out_accuracy(16, True, seed, test, explanation="contribution", structural_coef=0.0) for seed in range(3)
-    ) / 3
+    contribution_16 = (
+        sum(
+            held_out_accuracy(16, True, seed, test, explanation="contribution", structural_coef=0.0)
+            for seed in range(3)
+        )
+        / 3
+    )
     plain_32 = sum(held_out_accuracy(32, False, seed, test) for seed in range(3)) / 3
     assert contribution_16 >= 0.75 > plain_32, (contribution_16, plain_32)

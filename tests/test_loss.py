@@ -83,7 +83,11 @@ def test_annotation_and_structural_terms_equal_the_equations(ens, logits, eps):
     l_ann = l_struct = 0.0
     for xi in _member_saliency(ens, batch):
         xi = xi[ann]
-        z = xi if logits == "raw" else (xi - xi.mean(-1, keepdim=True)) / (xi.std(-1, keepdim=True, unbiased=False) + 1e-6)
+        z = (
+            xi
+            if logits == "raw"
+            else (xi - xi.mean(-1, keepdim=True)) / (xi.std(-1, keepdim=True, unbiased=False) + 1e-6)
+        )
         bce = -(target * torch.log(torch.sigmoid(z)) + (1 - target) * torch.log(1 - torch.sigmoid(z)))
         l_ann += bce.sum() / (2 * n_ann) / 3
         l_struct += xi.abs().sum() / (2 * n_ann) / 3
@@ -275,7 +279,9 @@ def test_saliency_settings_and_generator_reach_the_saliency_map(ens):
 
 def test_accuracy_counts_members_that_order_the_decisive_pairs_like_the_label():
     # A one-member ensemble whose reward is the first observation feature: it orders pairs by that sum.
-    ens = RewardModelEnsemble(OBS, ACT, num_members=1, num_cells=[1], activation="identity", output_activation="identity")
+    ens = RewardModelEnsemble(
+        OBS, ACT, num_members=1, num_cells=[1], activation="identity", output_activation="identity"
+    )
     with torch.no_grad():
         for p in ens.parameters():
             p.zero_()
@@ -349,9 +355,14 @@ def test_contribution_signs_follow_soft_labels(ens):
 def test_in_keys_follow_set_keys_and_refuse_a_direct_assignment(ens):
     loss = AnnotatedPreferenceLoss(ens)
     assert loss.in_keys == [
-        ("segment_0", "observation"), ("segment_0", "action"), ("segment_0", "explanation"),
-        ("segment_1", "observation"), ("segment_1", "action"), ("segment_1", "explanation"),
-        "annotated", "preference",
+        ("segment_0", "observation"),
+        ("segment_0", "action"),
+        ("segment_0", "explanation"),
+        ("segment_1", "observation"),
+        ("segment_1", "action"),
+        ("segment_1", "explanation"),
+        "annotated",
+        "preference",
     ]
     loss.set_keys(segment_1=("pair", "right"), explanation="marks")
     assert ("pair", "right", "marks") in loss.in_keys and ("segment_0", "marks") in loss.in_keys
@@ -417,8 +428,11 @@ def test_a_batch_of_any_shape_gives_the_loss_of_its_flattening(ens, kwargs):
 def test_a_per_query_entry_of_the_wrong_shape_is_refused_by_name(ens, key):
     batch = make_queries(4, T, OBS, ACT, seed=19)
     batch = batch.set(key, batch[key][:, None]) if key == "annotated" else batch.set(key, batch[key].expand(2, 4).T)
-    with pytest.raises(ValueError, match=rf"^'{key}' must hold one value per query, shape \[\*B\] = \[4\] "
-                                         rf"\(the batch size\), got \[4, (1|2)\]"):
+    with pytest.raises(
+        ValueError,
+        match=rf"^'{key}' must hold one value per query, shape \[\*B\] = \[4\] "
+        rf"\(the batch size\), got \[4, (1|2)\]",
+    ):
         AnnotatedPreferenceLoss(ens)(batch)
 
 

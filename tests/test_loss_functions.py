@@ -211,7 +211,11 @@ def _contribution_loss_by_torch_loops(rewards, marks, preference, eps):
             y = float(preference[n])
             for i in range(2):
                 centred = [rewards[m, n, i, t] - mean for t in range(T)]
-                c = [c.abs() for c in centred] if y == 0.5 else [((2 * y - 1) if i == 1 else (1 - 2 * y)) * c for c in centred]
+                c = (
+                    [c.abs() for c in centred]
+                    if y == 0.5
+                    else [((2 * y - 1) if i == 1 else (1 - 2 * y)) * c for c in centred]
+                )
                 mu = sum(c) / T
                 sd = torch.sqrt(sum((v - mu) ** 2 for v in c) / T)
                 for t in range(T):
@@ -221,7 +225,9 @@ def _contribution_loss_by_torch_loops(rewards, marks, preference, eps):
     return total / (2 * N) / E
 
 
-@pytest.mark.parametrize("preference", [torch.full((N,), 0.5, dtype=torch.float64), PREFERENCE], ids=["all-ties", "mixed"])
+@pytest.mark.parametrize(
+    "preference", [torch.full((N,), 0.5, dtype=torch.float64), PREFERENCE], ids=["all-ties", "mixed"]
+)
 def test_contribution_annotation_loss_gradient_equals_autograd_of_its_equation(preference):
     # A tie's contribution |r_t - r̄| depends on the pair's mean r̄ through every step of both segments:
     # detaching r̄ (or the segment's mean and std in the standardisation) changes this gradient.
@@ -237,8 +243,11 @@ def test_contribution_annotation_loss_gradient_equals_autograd_of_its_equation(p
     # the pair's mean carries gradient: every step of a tie pair moves with every other
     detached = rewards.detach().clone().requires_grad_()
     centred = detached - detached.mean((-2, -1), keepdim=True).detach()
-    c = torch.where((preference == 0.5)[..., None, None], centred.abs(),
-                    centred * torch.stack([1 - 2 * preference, 2 * preference - 1], -1)[..., None])
+    c = torch.where(
+        (preference == 0.5)[..., None, None],
+        centred.abs(),
+        centred * torch.stack([1 - 2 * preference, 2 * preference - 1], -1)[..., None],
+    )
     wrong = mark_cross_entropy(standardize_steps(c), marks, 0.1)
     (wrong_grad,) = torch.autograd.grad(wrong, detached)
     assert not torch.allclose(wrong_grad, grad, rtol=1e-3, atol=1e-6)
@@ -249,7 +258,13 @@ def test_documented_defaults_are_beta_one_and_raw_saliency_logits():
     torch.testing.assert_close(bradley_terry_probability(r0, r1), torch.sigmoid(r1 - r0), rtol=0, atol=0)
     torch.testing.assert_close(bradley_terry_logits(r0, r1), r1 - r0, rtol=0, atol=0)
     xi, marks = _randn(E, N, 2, T, seed=32), _marks(33)
-    torch.testing.assert_close(saliency_annotation_loss(xi, marks, label_smoothing=0.1),
-                               saliency_annotation_loss(xi, marks, label_smoothing=0.1, standardize=False), rtol=0, atol=0)
-    assert not torch.allclose(saliency_annotation_loss(xi, marks, label_smoothing=0.1),
-                              saliency_annotation_loss(xi, marks, label_smoothing=0.1, standardize=True))
+    torch.testing.assert_close(
+        saliency_annotation_loss(xi, marks, label_smoothing=0.1),
+        saliency_annotation_loss(xi, marks, label_smoothing=0.1, standardize=False),
+        rtol=0,
+        atol=0,
+    )
+    assert not torch.allclose(
+        saliency_annotation_loss(xi, marks, label_smoothing=0.1),
+        saliency_annotation_loss(xi, marks, label_smoothing=0.1, standardize=True),
+    )

@@ -24,15 +24,21 @@ def write_format_1(path: Path, queries, capacity: int) -> None:
     path.mkdir(parents=True)
     replay_buffer.dumps(path / "replay_buffer")
     T, obs_dim = queries["segment_0", "observation"].shape[1:]
-    schema = {"segment_length": T, "observation_dim": obs_dim, "action_dim": queries["segment_0", "action"].shape[-1],
-              "env_reward": ("segment_0", "env_reward") in queries.keys(True)}
+    schema = {
+        "segment_length": T,
+        "observation_dim": obs_dim,
+        "action_dim": queries["segment_0", "action"].shape[-1],
+        "env_reward": ("segment_0", "env_reward") in queries.keys(True),
+    }
     meta = {"format": 1, "capacity": capacity, "schema": schema, "length": len(queries)}
     (path / "preference_buffer.json").write_text(json.dumps(meta, indent=1))
 
 
 def _equal(a, b):
-    return a.batch_size == b.batch_size and set(a.keys(True, True)) == set(b.keys(True, True)) and all(
-        torch.equal(a[k], b[k]) for k in a.keys(True, True)
+    return (
+        a.batch_size == b.batch_size
+        and set(a.keys(True, True)) == set(b.keys(True, True))
+        and all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
     )
 
 
@@ -97,13 +103,33 @@ def _bad(mutate):
 
 
 BAD_INPUTS = [
-    (lambda q: q.set(("segment_0", "explanation"), torch.zeros(3, 5, dtype=torch.bool)), ValueError, r"explanation.*\[N, T\] = \[3, 6\]"),
+    (
+        lambda q: q.set(("segment_0", "explanation"), torch.zeros(3, 5, dtype=torch.bool)),
+        ValueError,
+        r"explanation.*\[N, T\] = \[3, 6\]",
+    ),
     (lambda q: q.set(("segment_1", "explanation"), torch.zeros(3, 6)), TypeError, "bool mask"),
-    (lambda q: q.set("preference", torch.tensor([0.0, 0.3, 1.0])), ValueError, r"'preference' must be 0, 0.5 or 1.*0.3"),
+    (
+        lambda q: q.set("preference", torch.tensor([0.0, 0.3, 1.0])),
+        ValueError,
+        r"'preference' must be 0, 0.5 or 1.*0.3",
+    ),
     (lambda q: q.set("preference", torch.tensor([0, 1, 1])), TypeError, "'preference' must be a floating-point"),
-    (lambda q: q["segment_0", "observation"].__setitem__((0, 0, 0), float("nan")), ValueError, r"'segment_0', 'observation'.*NaN or inf"),
-    (lambda q: q["segment_1", "action"].__setitem__((1, 2, 0), float("inf")), ValueError, r"'segment_1', 'action'.*NaN or inf"),
-    (lambda q: q.set(("segment_0", "observation"), torch.zeros(3, 6, 4, dtype=torch.int64)), TypeError, "floating-point"),
+    (
+        lambda q: q["segment_0", "observation"].__setitem__((0, 0, 0), float("nan")),
+        ValueError,
+        r"'segment_0', 'observation'.*NaN or inf",
+    ),
+    (
+        lambda q: q["segment_1", "action"].__setitem__((1, 2, 0), float("inf")),
+        ValueError,
+        r"'segment_1', 'action'.*NaN or inf",
+    ),
+    (
+        lambda q: q.set(("segment_0", "observation"), torch.zeros(3, 6, 4, dtype=torch.int64)),
+        TypeError,
+        "floating-point",
+    ),
     (lambda q: q.set(("segment_1", "observation"), torch.zeros(3, 6, 5)), ValueError, "same \\(T, obs_dim, act_dim\\)"),
     (lambda q: q.set(("segment_0", "action"), torch.zeros(3, 5, 2)), ValueError, "6 steps but action has 5"),
     (lambda q: q.del_(("segment_1", "action")), KeyError, "segment_1', 'action"),
@@ -158,8 +184,10 @@ def test_sample_draws_every_row_uniformly():
     queries = make_queries(10)
     buffer.extend(queries)
     draws = buffer.sample(5000, generator=torch.Generator().manual_seed(0))
-    rows = [int(torch.nonzero((queries["segment_0", "observation"] == obs).all(-1).all(-1))[0])
-            for obs in draws["segment_0", "observation"][:5000]]
+    rows = [
+        int(torch.nonzero((queries["segment_0", "observation"] == obs).all(-1).all(-1))[0])
+        for obs in draws["segment_0", "observation"][:5000]
+    ]
     counts = torch.bincount(torch.tensor(rows), minlength=10)
     assert counts.min() > 400 and counts.max() < 600  # 500 expected per row; 4+ sigma away otherwise
 
@@ -240,7 +268,10 @@ def test_save_refuses_a_folder_that_holds_something_else(tmp_path):
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     buf = PreferenceBuffer(5)
     buf.extend(make_queries(1))
-    with pytest.raises(ValueError, match=r"mine exists and holds no PreferenceBuffer \(preference_buffer.json is missing\): refusing to write over it; give another path\.$"):
+    with pytest.raises(
+        ValueError,
+        match=r"mine exists and holds no PreferenceBuffer \(preference_buffer.json is missing\): refusing to write over it; give another path\.$",
+    ):
         buf.save(tmp_path / "mine")
     assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
     (tmp_path / "empty").mkdir()
@@ -258,7 +289,10 @@ def _index(path: Path) -> dict:
 def _rewrite_index(path: Path, meta: dict) -> None:
     """Writes ``meta`` with its own checksum recomputed as docs/label_store.md defines it."""
     content = {k: v for k, v in meta.items() if k != "meta_sha256"}
-    meta = {**content, "meta_sha256": hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()}
+    meta = {
+        **content,
+        "meta_sha256": hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest(),
+    }
     (path / "preference_buffer.json").write_text(json.dumps(meta))
 
 
@@ -272,7 +306,9 @@ def _rewrite_data(path: Path, mutate) -> None:
     data = io.BytesIO()
     torch.save(content, data)
     file.write_bytes(data.getvalue())
-    _rewrite_index(path, {**meta, "data_bytes": len(data.getvalue()), "data_sha256": hashlib.sha256(data.getvalue()).hexdigest()})
+    _rewrite_index(
+        path, {**meta, "data_bytes": len(data.getvalue()), "data_sha256": hashlib.sha256(data.getvalue()).hexdigest()}
+    )
 
 
 def _data(path: Path) -> Path:
@@ -284,60 +320,177 @@ def _set_tensor(key, value):
 
 
 DAMAGED = [  # (what is damaged, how, the error's file, its message)
-    ("index missing", lambda p: (p / "preference_buffer.json").unlink(), "preference_buffer.json",
-     r"is missing, but .* holds \['labels-00000001.pt'\]: the store's index is gone"),
-    ("index not JSON", lambda p: (p / "preference_buffer.json").write_bytes(b'{"format": 2, "capac'),
-     "preference_buffer.json", r"is not valid JSON \(Unterminated string"),
-    ("index random bytes", lambda p: (p / "preference_buffer.json").write_bytes(bytes(range(200, 256))),
-     "preference_buffer.json", "is not valid JSON"),
-    ("index a list", lambda p: (p / "preference_buffer.json").write_text("[2]"), "preference_buffer.json",
-     "holds a JSON list, not an object"),
-    ("index edited", lambda p: (p / "preference_buffer.json").write_text(
-        json.dumps({**_index(p), "length": 2})), "preference_buffer.json",
-     r"does not match its own sha256 \(meta_sha256\): it was changed after it was written\. The PreferenceBuffer"),
-    ("index of a newer format", lambda p: _rewrite_index(p, {**_index(p), "format": 3}), "preference_buffer.json",
-     "has format 3; this version of torchrl-annopref reads formats 1 and 2"),
-    ("index lacks a key", lambda p: _rewrite_index(p, {k: v for k, v in _index(p).items() if k != "capacity"}),
-     "preference_buffer.json", "lacks 'capacity'"),
-    ("index length over capacity", lambda p: _rewrite_index(p, {**_index(p), "length": 11}), "preference_buffer.json",
-     "records length 11 and capacity 10"),
-    ("index names another file", lambda p: _rewrite_index(p, {**_index(p), "data": "../elsewhere.pt"}),
-     "preference_buffer.json", r"names the data file '../elsewhere.pt' for 3 rows"),
-    ("data missing", lambda p: _data(p).unlink(), "labels-00000001.pt", r"is missing \(preference_buffer.json names it\)"),
-    ("data truncated to 0 bytes", lambda p: _data(p).write_bytes(b""), "labels-00000001.pt",
-     r"is 0 bytes, preference_buffer.json records \d+ \(truncated or overwritten\)"),
-    ("data truncated to half", lambda p: _data(p).write_bytes(_data(p).read_bytes()[: _data(p).stat().st_size // 2]),
-     "labels-00000001.pt", r"is \d+ bytes, preference_buffer.json records"),
-    ("data random bytes", lambda p: _data(p).write_bytes(torch.randint(256, (_data(p).stat().st_size,),
-     generator=torch.Generator().manual_seed(0), dtype=torch.uint8).numpy().tobytes()),
-     "labels-00000001.pt", "does not match the sha256 in preference_buffer.json"),
-    ("data one bit flipped", lambda p: _data(p).write_bytes(bytes([b ^ (i == 700) for i, b in enumerate(_data(p).read_bytes())])),
-     "labels-00000001.pt", "does not match the sha256"),
-    ("data not a torch file", lambda p: (_data(p).write_bytes(b"x" * 64), _rewrite_index(p, {
-        **_index(p), "data_bytes": 64, "data_sha256": hashlib.sha256(b"x" * 64).hexdigest()})),
-     "labels-00000001.pt", r"cannot be read by torch.load"),
-    ("preference 1e25", lambda p: _rewrite_data(p, _set_tensor("preference", torch.tensor([0.0, 1e25, 1.0]))),
-     "labels-00000001.pt", r"holds values a PreferenceBuffer refuses: 'preference' must be 0, 0.5 or 1.*e\+24"),
-    ("observation inf", lambda p: _rewrite_data(p, lambda c: c["tensors"]["segment_1/observation"].__setitem__((2, 1, 0), float("inf"))),
-     "labels-00000001.pt", r"'segment_1', 'observation'.*NaN or inf"),
-    ("observation NaN", lambda p: _rewrite_data(p, lambda c: c["tensors"]["segment_0/observation"].__setitem__((0, 0, 0), float("nan"))),
-     "labels-00000001.pt", r"'segment_0', 'observation'.*NaN or inf"),
-    ("mask not bool", lambda p: _rewrite_data(p, _set_tensor("segment_0/explanation", torch.zeros(3, 6, dtype=torch.uint8))),
-     "labels-00000001.pt", r"holds 'segment_0/explanation' as torch.uint8, expected torch.bool"),
-    ("preference float64", lambda p: _rewrite_data(p, _set_tensor("preference", torch.zeros(3, dtype=torch.float64))),
-     "labels-00000001.pt", r"holds 'preference' as torch.float64, expected torch.float32"),
-    ("rows fewer than the index", lambda p: _rewrite_data(p, lambda c: c["tensors"].update(
-        {k: v[:2] for k, v in c["tensors"].items()})), "labels-00000001.pt", r"with shape \(2,.*records 3 rows"),
-    ("a segment's steps changed", lambda p: _rewrite_data(p, lambda c: c["tensors"].update(
-        {k: v[:, :5] for k, v in c["tensors"].items() if v.ndim > 1})), "labels-00000001.pt",
-     r"do not match the buffer's schema.*'segment_length': \(6, 5\)"),
-    ("an entry missing", lambda p: _rewrite_data(p, lambda c: c["tensors"].pop("annotated")), "labels-00000001.pt",
-     r"holds the entries \[.*\], expected \[.*'annotated'"),
-    ("a query id twice", lambda p: _rewrite_data(p, lambda c: c.__setitem__("query_ids", ["a", "a", None])),
-     "labels-00000001.pt", "holds a query id twice"),
-    ("query ids not strings", lambda p: _rewrite_data(p, lambda c: c.__setitem__("query_ids", [1, 2, 3])),
-     "labels-00000001.pt", "holds query ids that are not 3 strings or None"),
-    ("store is a file", lambda p: (shutil.rmtree(p), p.write_bytes(b"labels")), "b", "is a file, not a PreferenceBuffer folder"),
+    (
+        "index missing",
+        lambda p: (p / "preference_buffer.json").unlink(),
+        "preference_buffer.json",
+        r"is missing, but .* holds \['labels-00000001.pt'\]: the store's index is gone",
+    ),
+    (
+        "index not JSON",
+        lambda p: (p / "preference_buffer.json").write_bytes(b'{"format": 2, "capac'),
+        "preference_buffer.json",
+        r"is not valid JSON \(Unterminated string",
+    ),
+    (
+        "index random bytes",
+        lambda p: (p / "preference_buffer.json").write_bytes(bytes(range(200, 256))),
+        "preference_buffer.json",
+        "is not valid JSON",
+    ),
+    (
+        "index a list",
+        lambda p: (p / "preference_buffer.json").write_text("[2]"),
+        "preference_buffer.json",
+        "holds a JSON list, not an object",
+    ),
+    (
+        "index edited",
+        lambda p: (p / "preference_buffer.json").write_text(json.dumps({**_index(p), "length": 2})),
+        "preference_buffer.json",
+        r"does not match its own sha256 \(meta_sha256\): it was changed after it was written\. The PreferenceBuffer",
+    ),
+    (
+        "index of a newer format",
+        lambda p: _rewrite_index(p, {**_index(p), "format": 3}),
+        "preference_buffer.json",
+        "has format 3; this version of torchrl-annopref reads formats 1 and 2",
+    ),
+    (
+        "index lacks a key",
+        lambda p: _rewrite_index(p, {k: v for k, v in _index(p).items() if k != "capacity"}),
+        "preference_buffer.json",
+        "lacks 'capacity'",
+    ),
+    (
+        "index length over capacity",
+        lambda p: _rewrite_index(p, {**_index(p), "length": 11}),
+        "preference_buffer.json",
+        "records length 11 and capacity 10",
+    ),
+    (
+        "index names another file",
+        lambda p: _rewrite_index(p, {**_index(p), "data": "../elsewhere.pt"}),
+        "preference_buffer.json",
+        r"names the data file '../elsewhere.pt' for 3 rows",
+    ),
+    (
+        "data missing",
+        lambda p: _data(p).unlink(),
+        "labels-00000001.pt",
+        r"is missing \(preference_buffer.json names it\)",
+    ),
+    (
+        "data truncated to 0 bytes",
+        lambda p: _data(p).write_bytes(b""),
+        "labels-00000001.pt",
+        r"is 0 bytes, preference_buffer.json records \d+ \(truncated or overwritten\)",
+    ),
+    (
+        "data truncated to half",
+        lambda p: _data(p).write_bytes(_data(p).read_bytes()[: _data(p).stat().st_size // 2]),
+        "labels-00000001.pt",
+        r"is \d+ bytes, preference_buffer.json records",
+    ),
+    (
+        "data random bytes",
+        lambda p: _data(p).write_bytes(
+            torch.randint(
+                256, (_data(p).stat().st_size,), generator=torch.Generator().manual_seed(0), dtype=torch.uint8
+            )
+            .numpy()
+            .tobytes()
+        ),
+        "labels-00000001.pt",
+        "does not match the sha256 in preference_buffer.json",
+    ),
+    (
+        "data one bit flipped",
+        lambda p: _data(p).write_bytes(bytes([b ^ (i == 700) for i, b in enumerate(_data(p).read_bytes())])),
+        "labels-00000001.pt",
+        "does not match the sha256",
+    ),
+    (
+        "data not a torch file",
+        lambda p: (
+            _data(p).write_bytes(b"x" * 64),
+            _rewrite_index(p, {**_index(p), "data_bytes": 64, "data_sha256": hashlib.sha256(b"x" * 64).hexdigest()}),
+        ),
+        "labels-00000001.pt",
+        r"cannot be read by torch.load",
+    ),
+    (
+        "preference 1e25",
+        lambda p: _rewrite_data(p, _set_tensor("preference", torch.tensor([0.0, 1e25, 1.0]))),
+        "labels-00000001.pt",
+        r"holds values a PreferenceBuffer refuses: 'preference' must be 0, 0.5 or 1.*e\+24",
+    ),
+    (
+        "observation inf",
+        lambda p: _rewrite_data(
+            p, lambda c: c["tensors"]["segment_1/observation"].__setitem__((2, 1, 0), float("inf"))
+        ),
+        "labels-00000001.pt",
+        r"'segment_1', 'observation'.*NaN or inf",
+    ),
+    (
+        "observation NaN",
+        lambda p: _rewrite_data(
+            p, lambda c: c["tensors"]["segment_0/observation"].__setitem__((0, 0, 0), float("nan"))
+        ),
+        "labels-00000001.pt",
+        r"'segment_0', 'observation'.*NaN or inf",
+    ),
+    (
+        "mask not bool",
+        lambda p: _rewrite_data(p, _set_tensor("segment_0/explanation", torch.zeros(3, 6, dtype=torch.uint8))),
+        "labels-00000001.pt",
+        r"holds 'segment_0/explanation' as torch.uint8, expected torch.bool",
+    ),
+    (
+        "preference float64",
+        lambda p: _rewrite_data(p, _set_tensor("preference", torch.zeros(3, dtype=torch.float64))),
+        "labels-00000001.pt",
+        r"holds 'preference' as torch.float64, expected torch.float32",
+    ),
+    (
+        "rows fewer than the index",
+        lambda p: _rewrite_data(p, lambda c: c["tensors"].update({k: v[:2] for k, v in c["tensors"].items()})),
+        "labels-00000001.pt",
+        r"with shape \(2,.*records 3 rows",
+    ),
+    (
+        "a segment's steps changed",
+        lambda p: _rewrite_data(
+            p, lambda c: c["tensors"].update({k: v[:, :5] for k, v in c["tensors"].items() if v.ndim > 1})
+        ),
+        "labels-00000001.pt",
+        r"do not match the buffer's schema.*'segment_length': \(6, 5\)",
+    ),
+    (
+        "an entry missing",
+        lambda p: _rewrite_data(p, lambda c: c["tensors"].pop("annotated")),
+        "labels-00000001.pt",
+        r"holds the entries \[.*\], expected \[.*'annotated'",
+    ),
+    (
+        "a query id twice",
+        lambda p: _rewrite_data(p, lambda c: c.__setitem__("query_ids", ["a", "a", None])),
+        "labels-00000001.pt",
+        "holds a query id twice",
+    ),
+    (
+        "query ids not strings",
+        lambda p: _rewrite_data(p, lambda c: c.__setitem__("query_ids", [1, 2, 3])),
+        "labels-00000001.pt",
+        "holds query ids that are not 3 strings or None",
+    ),
+    (
+        "store is a file",
+        lambda p: (shutil.rmtree(p), p.write_bytes(b"labels")),
+        "b",
+        "is a file, not a PreferenceBuffer folder",
+    ),
 ]
 
 
@@ -353,31 +506,65 @@ def test_a_damaged_store_is_a_clear_error_and_is_left_as_it_is(tmp_path, damage,
         with pytest.raises(PreferenceStoreError, match=message) as raised:
             opening()
         assert str(raised.value).startswith(str(path / file if file != "b" else path))
-        assert str(raised.value).endswith("nothing was changed: restore the file, or move the folder away to start a new store.")
+        assert str(raised.value).endswith(
+            "nothing was changed: restore the file, or move the folder away to start a new store."
+        )
     assert snapshot(path) == before
 
 
 DAMAGED_FORMAT_1 = [
-    ("preferences truncated to 0 bytes", lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(b""),
-     "replay_buffer/storage/preference.memmap", r"is 0 bytes, expected 40 \(torch.float32 \[10\]\): truncated"),
-    ("observations missing", lambda p: (p / "replay_buffer/storage/segment_1/observation.memmap").unlink(),
-     "replay_buffer/storage/segment_1/observation.memmap", r"observation\.memmap is missing\. The PreferenceBuffer"),
-    ("preferences random bytes", lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(
-        torch.tensor([0.5, 1e25, 3.0] + [0.0] * 7).numpy().tobytes()),
-     "replay_buffer/storage", r"'preference' must be 0, 0.5 or 1.*e\+24"),
-    ("observations NaN", lambda p: (p / "replay_buffer/storage/segment_0/observation.memmap").write_bytes(
-        torch.full((10 * 6 * 4,), float("nan")).numpy().tobytes()),
-     "replay_buffer/storage", r"'segment_0', 'observation'.*NaN or inf"),
-    ("index not JSON", lambda p: (p / "preference_buffer.json").write_text('{"format": 1,'),
-     "preference_buffer.json", "is not valid JSON"),
-    ("index missing", lambda p: (p / "preference_buffer.json").unlink(), "preference_buffer.json",
-     r"is missing, but .* holds \['replay_buffer'\]"),
-    ("storage index not JSON", lambda p: (p / "replay_buffer/storage/meta.json").write_text("{"),
-     "replay_buffer/storage/meta.json", "is not valid JSON"),
+    (
+        "preferences truncated to 0 bytes",
+        lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(b""),
+        "replay_buffer/storage/preference.memmap",
+        r"is 0 bytes, expected 40 \(torch.float32 \[10\]\): truncated",
+    ),
+    (
+        "observations missing",
+        lambda p: (p / "replay_buffer/storage/segment_1/observation.memmap").unlink(),
+        "replay_buffer/storage/segment_1/observation.memmap",
+        r"observation\.memmap is missing\. The PreferenceBuffer",
+    ),
+    (
+        "preferences random bytes",
+        lambda p: (p / "replay_buffer/storage/preference.memmap").write_bytes(
+            torch.tensor([0.5, 1e25, 3.0] + [0.0] * 7).numpy().tobytes()
+        ),
+        "replay_buffer/storage",
+        r"'preference' must be 0, 0.5 or 1.*e\+24",
+    ),
+    (
+        "observations NaN",
+        lambda p: (p / "replay_buffer/storage/segment_0/observation.memmap").write_bytes(
+            torch.full((10 * 6 * 4,), float("nan")).numpy().tobytes()
+        ),
+        "replay_buffer/storage",
+        r"'segment_0', 'observation'.*NaN or inf",
+    ),
+    (
+        "index not JSON",
+        lambda p: (p / "preference_buffer.json").write_text('{"format": 1,'),
+        "preference_buffer.json",
+        "is not valid JSON",
+    ),
+    (
+        "index missing",
+        lambda p: (p / "preference_buffer.json").unlink(),
+        "preference_buffer.json",
+        r"is missing, but .* holds \['replay_buffer'\]",
+    ),
+    (
+        "storage index not JSON",
+        lambda p: (p / "replay_buffer/storage/meta.json").write_text("{"),
+        "replay_buffer/storage/meta.json",
+        "is not valid JSON",
+    ),
 ]
 
 
-@pytest.mark.parametrize("damage, file, message", [c[1:] for c in DAMAGED_FORMAT_1], ids=[c[0] for c in DAMAGED_FORMAT_1])
+@pytest.mark.parametrize(
+    "damage, file, message", [c[1:] for c in DAMAGED_FORMAT_1], ids=[c[0] for c in DAMAGED_FORMAT_1]
+)
 def test_a_damaged_format_1_store_is_a_clear_error_and_is_left_as_it_is(tmp_path, damage, file, message):
     from torchrl_annopref.data import PreferenceStoreError
 
@@ -401,11 +588,14 @@ def _stored_files() -> tuple[dict, dict]:
         return {p.name: p.read_bytes() for p in (Path(folder) / "b").iterdir()}, {"rows": buf[:], "ids": buf.query_ids}
 
 
-corruption = st.tuples(st.sampled_from(["preference_buffer.json", "labels-00000001.pt"]), st.one_of(
-    st.tuples(st.just("truncate"), st.floats(0, 1, exclude_max=True)),
-    st.tuples(st.just("flip"), st.floats(0, 1, exclude_max=True), st.integers(1, 255)),
-    st.tuples(st.just("append"), st.binary(min_size=1, max_size=8)),
-))
+corruption = st.tuples(
+    st.sampled_from(["preference_buffer.json", "labels-00000001.pt"]),
+    st.one_of(
+        st.tuples(st.just("truncate"), st.floats(0, 1, exclude_max=True)),
+        st.tuples(st.just("flip"), st.floats(0, 1, exclude_max=True), st.integers(1, 255)),
+        st.tuples(st.just("append"), st.binary(min_size=1, max_size=8)),
+    ),
+)
 
 
 @settings(max_examples=60, deadline=None)
@@ -420,7 +610,7 @@ def test_any_corruption_of_a_stored_file_is_refused_by_name_or_changes_nothing(d
         damaged = data[: int(how[0] * len(data))]
     elif kind == "flip":
         at = int(how[0] * len(data))
-        damaged = data[:at] + bytes([data[at] ^ how[1]]) + data[at + 1:]
+        damaged = data[:at] + bytes([data[at] ^ how[1]]) + data[at + 1 :]
     else:
         damaged = data + how[0]
     with tempfile.TemporaryDirectory() as folder:
@@ -454,12 +644,20 @@ def test_extend_stores_exactly_the_preferences_0_half_and_1(preferences):
         assert len(buf) == 0
 
 
-FLOAT_ENTRIES = [("segment_0", "observation"), ("segment_1", "observation"), ("segment_0", "action"),
-                 ("segment_1", "action"), ("segment_0", "env_reward"), ("segment_1", "env_reward")]
+FLOAT_ENTRIES = [
+    ("segment_0", "observation"),
+    ("segment_1", "observation"),
+    ("segment_0", "action"),
+    ("segment_1", "action"),
+    ("segment_0", "env_reward"),
+    ("segment_1", "env_reward"),
+]
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.sampled_from(FLOAT_ENTRIES), st.integers(0, 10_000), st.sampled_from([float("nan"), float("inf"), -float("inf")]))
+@given(
+    st.sampled_from(FLOAT_ENTRIES), st.integers(0, 10_000), st.sampled_from([float("nan"), float("inf"), -float("inf")])
+)
 def test_extend_refuses_any_non_finite_value_by_name(key, position, value):
     q = make_queries(2, env_reward=True)
     flat = q[key].view(-1)
@@ -488,8 +686,10 @@ def test_query_ids_are_stored_only_when_distinct_new_strings(ids):
 # -- the index's values, the data file's layout and the boundaries, with their exact messages -------------
 def _problem(path: Path, file: str, problem: str) -> str:
     """The whole message a damaged store raises: the file, the problem, what was (not) done."""
-    return (f"{path / file} {problem}. The PreferenceBuffer was not loaded and nothing was changed: "
-            "restore the file, or move the folder away to start a new store.")
+    return (
+        f"{path / file} {problem}. The PreferenceBuffer was not loaded and nothing was changed: "
+        "restore the file, or move the folder away to start a new store."
+    )
 
 
 SCHEMA = {"segment_length": 6, "observation_dim": 4, "action_dim": 2, "env_reward": False}
@@ -497,15 +697,24 @@ BAD_INDEX = [  # (what the index records, the exact problem)
     ({"length": True}, "has length=True, expected int"),
     ({"capacity": 2.5}, "has capacity=2.5, expected int"),
     ({"data_sha256": 7}, "has data_sha256=7, expected str or NoneType"),
-    ({"format": True}, "has format True; this version of torchrl-annopref reads formats 1 and 2 (was it written by a newer one?)"),
+    (
+        {"format": True},
+        "has format True; this version of torchrl-annopref reads formats 1 and 2 (was it written by a newer one?)",
+    ),
     ({"length": -1}, "records length -1 and capacity 10"),
     ({"capacity": 0, "length": 0, "schema": None, "data": None}, "records length 0 and capacity 0"),
     ({"schema": None}, "records 3 rows but no schema"),
     ({"length": 0, "data": None}, "records 0 rows but a schema"),
-    ({"schema": {**SCHEMA, "segment_length": 0}}, "has the schema {'segment_length': 0, 'observation_dim': 4, 'action_dim': 2, "
-     "'env_reward': False}, expected positive ints"),
-    ({"schema": {**SCHEMA, "env_reward": 0}}, "has the schema {'segment_length': 6, 'observation_dim': 4, 'action_dim': 2, "
-     "'env_reward': 0}, expected positive ints"),
+    (
+        {"schema": {**SCHEMA, "segment_length": 0}},
+        "has the schema {'segment_length': 0, 'observation_dim': 4, 'action_dim': 2, "
+        "'env_reward': False}, expected positive ints",
+    ),
+    (
+        {"schema": {**SCHEMA, "env_reward": 0}},
+        "has the schema {'segment_length': 6, 'observation_dim': 4, 'action_dim': 2, "
+        "'env_reward': 0}, expected positive ints",
+    ),
     ({"data": None}, "names the data file None for 3 rows"),
 ]
 
@@ -532,16 +741,30 @@ class _NotATensor:  # anything torch.load(weights_only=True) must refuse to unpi
 
 
 BAD_DATA = [  # (how the data file's content is changed, checksums made to match; the exact problem)
-    (lambda c: c.__setitem__("extra", 1), "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')"),
-    (lambda c: c.__setitem__("tensors", [1]), "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')"),
+    (
+        lambda c: c.__setitem__("extra", 1),
+        "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')",
+    ),
+    (
+        lambda c: c.__setitem__("tensors", [1]),
+        "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')",
+    ),
     (lambda c: c.__setitem__("query_ids", ("a", "b", "c")), "holds query ids that are not 3 strings or None"),
     (lambda c: c.__setitem__("query_ids", ["a", "", None]), "holds query ids that are not 3 strings or None"),
     (lambda c: c.__setitem__("query_ids", ["a", "b", "a"]), "holds a query id twice"),
-    (lambda c: c.__setitem__("query_ids", ["a", _NotATensor(), None]), "cannot be read by torch.load (UnpicklingError)"),
+    (
+        lambda c: c.__setitem__("query_ids", ["a", _NotATensor(), None]),
+        "cannot be read by torch.load (UnpicklingError)",
+    ),
     (_set_tensor("preference", [0.0, 1.0, 1.0]), "holds 'preference' as list, expected torch.float32"),
-    (_set_tensor("annotated", torch.tensor(True)), "holds 'annotated' with shape (), but preference_buffer.json records 3 rows"),
-    (_set_tensor("preference", torch.tensor([0.0, 0.7, 1.0])),
-     "holds values a PreferenceBuffer refuses: 'preference' must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got [0.699999988079071]"),
+    (
+        _set_tensor("annotated", torch.tensor(True)),
+        "holds 'annotated' with shape (), but preference_buffer.json records 3 rows",
+    ),
+    (
+        _set_tensor("preference", torch.tensor([0.0, 0.7, 1.0])),
+        "holds values a PreferenceBuffer refuses: 'preference' must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got [0.699999988079071]",
+    ),
 ]
 
 
@@ -557,7 +780,9 @@ def test_a_data_file_with_a_wrong_layout_is_refused_with_the_whole_message(tmp_p
     data = io.BytesIO()
     torch.save(content, data)
     (path / meta["data"]).write_bytes(data.getvalue())
-    _rewrite_index(path, {**meta, "data_bytes": len(data.getvalue()), "data_sha256": hashlib.sha256(data.getvalue()).hexdigest()})
+    _rewrite_index(
+        path, {**meta, "data_bytes": len(data.getvalue()), "data_sha256": hashlib.sha256(data.getvalue()).hexdigest()}
+    )
     before = snapshot(path)
     with pytest.raises(PreferenceStoreError) as raised:
         PreferenceBuffer(10, path=path)
@@ -570,7 +795,14 @@ def test_the_smallest_and_fullest_stores_load_exactly(tmp_path):
     empty.save(tmp_path / "empty")  # an empty store: no data file, length 0, no schema
     assert sorted(p.name for p in (tmp_path / "empty").iterdir()) == ["preference_buffer.json"]
     assert {k: v for k, v in _index(tmp_path / "empty").items() if k != "meta_sha256"} == {
-        "format": 2, "capacity": 3, "length": 0, "schema": None, "data": None, "data_bytes": 0, "data_sha256": None}
+        "format": 2,
+        "capacity": 3,
+        "length": 0,
+        "schema": None,
+        "data": None,
+        "data_bytes": 0,
+        "data_sha256": None,
+    }
     loaded = PreferenceBuffer.load(tmp_path / "empty")
     assert len(loaded) == 0 and loaded.segment_length is None and loaded.num_annotated == 0 and loaded.query_ids == []
     one = PreferenceBuffer(1, path=tmp_path / "one")  # capacity 1, filled, one step per segment
@@ -578,7 +810,10 @@ def test_the_smallest_and_fullest_stores_load_exactly(tmp_path):
     one.extend(q, query_ids=["only"])
     again = PreferenceBuffer(1, path=tmp_path / "one")
     assert _equal(again[:], q) and again.query_ids == ["only"] and again.segment_length == 1
-    with pytest.raises(ValueError, match=r"^PreferenceBuffer is full: 1 of 1 queries stored, cannot add 1 more\. Create a larger buffer\.$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^PreferenceBuffer is full: 1 of 1 queries stored, cannot add 1 more\. Create a larger buffer\.$",
+    ):
         again.extend(make_queries(1, T=1, seed=1))
     full = PreferenceBuffer(4, path=tmp_path / "full")
     full.extend(make_queries(4))  # exactly to capacity: allowed
@@ -596,9 +831,19 @@ def test_each_save_writes_the_next_data_file_its_checksums_and_removes_the_previ
     assert sorted(p.name for p in path.iterdir()) == ["labels-00000003.pt", "preference_buffer.json"]
     meta, blob = _index(path), (path / "labels-00000003.pt").read_bytes()
     content = {k: v for k, v in meta.items() if k != "meta_sha256"}
-    assert content == {"format": 2, "capacity": 10, "length": 3, "schema": SCHEMA, "data": "labels-00000003.pt",
-                       "data_bytes": len(blob), "data_sha256": hashlib.sha256(blob).hexdigest()}
-    assert meta["meta_sha256"] == hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    assert content == {
+        "format": 2,
+        "capacity": 10,
+        "length": 3,
+        "schema": SCHEMA,
+        "data": "labels-00000003.pt",
+        "data_bytes": len(blob),
+        "data_sha256": hashlib.sha256(blob).hexdigest(),
+    }
+    assert (
+        meta["meta_sha256"]
+        == hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    )
     stored = torch.load(io.BytesIO(blob), weights_only=True)
     assert stored["query_ids"] == ["q0", "q1", "q2"]
     assert torch.equal(stored["tensors"]["segment_1/action"], buf[:]["segment_1", "action"])
@@ -648,7 +893,9 @@ def test_fsync_tree_fsyncs_every_file_then_its_folder(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "fsync", recording_fsync)
     fsync_tree(tmp_path / "tree")
     tree = tmp_path / "tree"
-    assert sorted(synced) == sorted(str(p) for p in [tree, tree / "a.bin", tree / "inner", tree / "inner/b.bin", tree / "inner/c.bin"])
+    assert sorted(synced) == sorted(
+        str(p) for p in [tree, tree / "a.bin", tree / "inner", tree / "inner/b.bin", tree / "inner/c.bin"]
+    )
     assert synced.index(str(tree / "inner")) > max(synced.index(str(tree / "inner" / n)) for n in ("b.bin", "c.bin"))
     assert synced[-1] == str(tree)  # the top folder last, once everything in it is durable
 
@@ -675,8 +922,10 @@ def test_repr_names_the_size_capacity_and_schema():
     buf = PreferenceBuffer(5)
     assert repr(buf) == "PreferenceBuffer(len=0, capacity=5, schema=None)"
     buf.extend(make_queries(2, T=3))
-    assert repr(buf) == ("PreferenceBuffer(len=2, capacity=5, schema={'segment_length': 3, 'observation_dim': 4, "
-                         "'action_dim': 2, 'env_reward': False})")
+    assert repr(buf) == (
+        "PreferenceBuffer(len=2, capacity=5, schema={'segment_length': 3, 'observation_dim': 4, "
+        "'action_dim': 2, 'env_reward': False})"
+    )
 
 
 def test_format_1_rows_and_dtypes_are_checked_against_the_index(tmp_path):
@@ -690,13 +939,17 @@ def test_format_1_rows_and_dtypes_are_checked_against_the_index(tmp_path):
     (tmp_path / "short" / "preference_buffer.json").write_text(json.dumps({**meta, "capacity": 10, "length": 5}))
     with pytest.raises(PreferenceStoreError) as raised:
         PreferenceBuffer(10, path=tmp_path / "short")
-    assert str(raised.value) == _problem(tmp_path / "short", "replay_buffer/storage", "holds (3,) rows, preference_buffer.json records 5")
+    assert str(raised.value) == _problem(
+        tmp_path / "short", "replay_buffer/storage", "holds (3,) rows, preference_buffer.json records 5"
+    )
     storage_meta = tmp_path / "full" / "replay_buffer" / "storage" / "meta.json"
     entries = json.loads(storage_meta.read_text())
     storage_meta.write_text(json.dumps({**entries, "preference": {**entries["preference"], "dtype": "torch.float99"}}))
     with pytest.raises(PreferenceStoreError) as raised:
         PreferenceBuffer(4, path=tmp_path / "full")
-    assert str(raised.value) == _problem(tmp_path / "full", "replay_buffer/storage/meta.json", "gives 'preference' the dtype 'torch.float99'")
+    assert str(raised.value) == _problem(
+        tmp_path / "full", "replay_buffer/storage/meta.json", "gives 'preference' the dtype 'torch.float99'"
+    )
 
 
 def test_a_first_save_into_new_folders_and_after_a_failed_one(tmp_path, monkeypatch):
@@ -728,14 +981,36 @@ def test_refused_input_gets_its_whole_message_and_the_buffer_keeps_float32():
         ({"preference": torch.zeros(2)}, None, TypeError, "queries must be a TensorDict, got dict."),
         (make_queries(0), None, ValueError, "queries is empty."),
         (make_queries(2), "cd", TypeError, "query_ids must be a sequence of strings, got one string."),
-        (make_queries(9), ["a0", "c0", "c0", "d0", "d0", "e0", "e0", "f0", "f0"], ValueError, "query_ids repeat ['c0', 'd0', 'e0']."),
-        (make_queries(4), ["d", "c", "b", "a"], ValueError, "queries ['a', 'b', 'c'] are already stored: a label is stored once."),
-        (_bad(lambda q: q.set(("segment_0", "observation"), torch.zeros(3, 6, 4, dtype=torch.int64))), None, TypeError,
-         "('segment_0', 'observation') must be a floating-point tensor, got dtype torch.int64."),
-        (_bad(lambda q: q.set(("segment_1", "explanation"), torch.zeros(3, 6))), None, TypeError,
-         "('segment_1', 'explanation') must be a bool mask, got dtype torch.float32."),
-        (_bad(lambda q: q.set(("segment_0", "explanation"), torch.zeros(3, 5, dtype=torch.bool))), None, ValueError,
-         "('segment_0', 'explanation') must be [N, T] = [3, 6] (one mark per segment step), got shape (3, 5)."),
+        (
+            make_queries(9),
+            ["a0", "c0", "c0", "d0", "d0", "e0", "e0", "f0", "f0"],
+            ValueError,
+            "query_ids repeat ['c0', 'd0', 'e0'].",
+        ),
+        (
+            make_queries(4),
+            ["d", "c", "b", "a"],
+            ValueError,
+            "queries ['a', 'b', 'c'] are already stored: a label is stored once.",
+        ),
+        (
+            _bad(lambda q: q.set(("segment_0", "observation"), torch.zeros(3, 6, 4, dtype=torch.int64))),
+            None,
+            TypeError,
+            "('segment_0', 'observation') must be a floating-point tensor, got dtype torch.int64.",
+        ),
+        (
+            _bad(lambda q: q.set(("segment_1", "explanation"), torch.zeros(3, 6))),
+            None,
+            TypeError,
+            "('segment_1', 'explanation') must be a bool mask, got dtype torch.float32.",
+        ),
+        (
+            _bad(lambda q: q.set(("segment_0", "explanation"), torch.zeros(3, 5, dtype=torch.bool))),
+            None,
+            ValueError,
+            "('segment_0', 'explanation') must be [N, T] = [3, 6] (one mark per segment step), got shape (3, 5).",
+        ),
     ]
     for queries, ids, error, message in cases:
         with pytest.raises(error) as raised:
@@ -776,8 +1051,10 @@ def test_state_dict_round_trip_is_exact_and_loads_only_into_an_empty_buffer(tmp_
     before = snapshot(tmp_path / "b")
     with pytest.raises(RuntimeError) as raised:
         reopened.load_state_dict(state)
-    assert str(raised.value) == ("load_state_dict would replace the 5 labels this PreferenceBuffer holds, and labels "
-                                 "are never overwritten: load_state_dict into an empty buffer.")
+    assert str(raised.value) == (
+        "load_state_dict would replace the 5 labels this PreferenceBuffer holds, and labels "
+        "are never overwritten: load_state_dict into an empty buffer."
+    )
     assert snapshot(tmp_path / "b") == before and len(reopened) == 5
     labels = state["labels"]
     for bad, error, message in [
@@ -786,8 +1063,11 @@ def test_state_dict_round_trip_is_exact_and_loads_only_into_an_empty_buffer(tmp_
         ({**state, "query_ids": ["a", "a", None, None, None]}, ValueError, r"query_ids repeat \['a'\]"),
         ({**state, "query_ids": ["a", 3, None, None, None]}, TypeError, "non-empty strings, got 3"),
         ({**state, "query_ids": []}, ValueError, "one id .* per row"),
-        ({**state, "labels": {**labels, "preference": torch.tensor([0.0, 0.3, 1.0, 1.0, 1.0])}}, ValueError,
-         r"'preference' must be 0, 0.5 or 1"),
+        (
+            {**state, "labels": {**labels, "preference": torch.tensor([0.0, 0.3, 1.0, 1.0, 1.0])}},
+            ValueError,
+            r"'preference' must be 0, 0.5 or 1",
+        ),
     ]:
         target = PreferenceBuffer(10, path=tmp_path / "refused")
         with pytest.raises(error, match=message):
@@ -801,7 +1081,10 @@ def test_dumps_and_loads_round_trip_through_the_store_format(tmp_path):
     buf.dumps(tmp_path / "dumped")
     buf.save(tmp_path / "saved")  # the alias writes the same bytes
     files = {name: {p.name: p.read_bytes() for p in (tmp_path / name).iterdir()} for name in ("dumped", "saved")}
-    assert files["dumped"] == files["saved"] and sorted(files["dumped"]) == ["labels-00000001.pt", "preference_buffer.json"]
+    assert files["dumped"] == files["saved"] and sorted(files["dumped"]) == [
+        "labels-00000001.pt",
+        "preference_buffer.json",
+    ]
     again = PreferenceBuffer(10)
     again.loads(tmp_path / "dumped")
     assert _equal(again[:], buf[:]) and again.query_ids == buf.query_ids and repr(again) == repr(buf)
@@ -848,8 +1131,10 @@ def test_a_default_batch_size_serves_sample_iterate_and_iteration():
     assert [len(b) for b in buf] == [4, 3]
     none = PreferenceBuffer(10)
     none.extend(make_queries(2))
-    message = ("this PreferenceBuffer has no batch_size: pass one to sample() or iterate(), or build "
-               "it with PreferenceBuffer(..., batch_size=...) (which iterating the buffer needs).")
+    message = (
+        "this PreferenceBuffer has no batch_size: pass one to sample() or iterate(), or build "
+        "it with PreferenceBuffer(..., batch_size=...) (which iterating the buffer needs)."
+    )
     for read in (none.sample, none.iterate, lambda: iter(none), lambda: list(none)):
         with pytest.raises(RuntimeError) as raised:
             read()
@@ -904,12 +1189,16 @@ def test_another_torchrl_storage_holds_the_labels(tmp_path):
     q = make_queries(6, env_reward=True)
     plain = PreferenceBuffer(10)
     plain.extend(q)
-    memmap = PreferenceBuffer(storage=LazyMemmapStorage(10, scratch_dir=tmp_path / "scratch"))  # capacity from the storage
+    memmap = PreferenceBuffer(
+        storage=LazyMemmapStorage(10, scratch_dir=tmp_path / "scratch")
+    )  # capacity from the storage
     assert memmap.capacity == 10 and isinstance(memmap.storage, LazyMemmapStorage)
     memmap.extend(q, query_ids=[f"q{i}" for i in range(6)])
     assert _equal(memmap[:], plain[:]) and memmap.num_annotated == plain.num_annotated
-    assert _equal(memmap.sample(5, generator=torch.Generator().manual_seed(1)),
-                  plain.sample(5, generator=torch.Generator().manual_seed(1)))
+    assert _equal(
+        memmap.sample(5, generator=torch.Generator().manual_seed(1)),
+        plain.sample(5, generator=torch.Generator().manual_seed(1)),
+    )
     assert any((tmp_path / "scratch").rglob("*.memmap"))  # the rows are in its files
     durable = PreferenceBuffer(10, storage=LazyMemmapStorage(10), path=tmp_path / "b")  # memmap rows, durable store
     durable.extend(q)
@@ -932,24 +1221,61 @@ def test_a_storage_a_preference_buffer_cannot_use_is_refused_by_name(tmp_path):
     ReplayBuffer(storage=used).extend(make_queries(2))
     cases = [  # (capacity, storage, path, error, the whole message)
         (None, None, None, TypeError, "PreferenceBuffer needs a capacity or a storage."),
-        (10, ListStorage(10), None, TypeError, "storage must be a TorchRL TensorStorage (such as LazyTensorStorage or "
-         "LazyMemmapStorage), got ListStorage: the labels are stored as one TensorDict of fixed shapes."),
-        (None, used, None, ValueError, "storage must be empty and not initialised (a lazy storage), got a LazyTensorStorage "
-         "holding 2 rows: a PreferenceBuffer holds only the labels it checked."),
-        (None, TensorStorage(TensorDict({"x": torch.zeros(10)}, [10])), None, ValueError,
-         "storage must be empty and not initialised (a lazy storage), got a TensorStorage holding 10 rows: "
-         "a PreferenceBuffer holds only the labels it checked."),
-        (None, LazyTensorStorage(10, ndim=2), None, ValueError,
-         "storage must have ndim=1 (queries are [N]), got a LazyTensorStorage with ndim=2."),
-        (None, LazyTensorStorage(10, device="meta"), None, ValueError,
-         "storage must keep its rows on the CPU, got a LazyTensorStorage on meta: labels are stored on the CPU; "
-         "device= puts the batches of sample() and iterate() on another device."),
-        (12, LazyTensorStorage(10), None, ValueError,
-         "capacity 12 and the LazyTensorStorage's max_size 10 differ: give one of them."),
+        (
+            10,
+            ListStorage(10),
+            None,
+            TypeError,
+            "storage must be a TorchRL TensorStorage (such as LazyTensorStorage or "
+            "LazyMemmapStorage), got ListStorage: the labels are stored as one TensorDict of fixed shapes.",
+        ),
+        (
+            None,
+            used,
+            None,
+            ValueError,
+            "storage must be empty and not initialised (a lazy storage), got a LazyTensorStorage "
+            "holding 2 rows: a PreferenceBuffer holds only the labels it checked.",
+        ),
+        (
+            None,
+            TensorStorage(TensorDict({"x": torch.zeros(10)}, [10])),
+            None,
+            ValueError,
+            "storage must be empty and not initialised (a lazy storage), got a TensorStorage holding 10 rows: "
+            "a PreferenceBuffer holds only the labels it checked.",
+        ),
+        (
+            None,
+            LazyTensorStorage(10, ndim=2),
+            None,
+            ValueError,
+            "storage must have ndim=1 (queries are [N]), got a LazyTensorStorage with ndim=2.",
+        ),
+        (
+            None,
+            LazyTensorStorage(10, device="meta"),
+            None,
+            ValueError,
+            "storage must keep its rows on the CPU, got a LazyTensorStorage on meta: labels are stored on the CPU; "
+            "device= puts the batches of sample() and iterate() on another device.",
+        ),
+        (
+            12,
+            LazyTensorStorage(10),
+            None,
+            ValueError,
+            "capacity 12 and the LazyTensorStorage's max_size 10 differ: give one of them.",
+        ),
         (0, LazyTensorStorage(10), None, ValueError, "capacity must be a positive int, got 0."),
-        (None, LazyMemmapStorage(10, scratch_dir=tmp_path / "b" / "rows"), tmp_path / "b", ValueError,
-         f"the LazyMemmapStorage's scratch_dir {tmp_path / 'b' / 'rows'} is inside path {tmp_path / 'b'}: its files, "
-         "written in place, are not part of the store's commit; give a scratch_dir outside path."),
+        (
+            None,
+            LazyMemmapStorage(10, scratch_dir=tmp_path / "b" / "rows"),
+            tmp_path / "b",
+            ValueError,
+            f"the LazyMemmapStorage's scratch_dir {tmp_path / 'b' / 'rows'} is inside path {tmp_path / 'b'}: its files, "
+            "written in place, are not part of the store's commit; give a scratch_dir outside path.",
+        ),
     ]
     for capacity, storage, path, error, message in cases:
         with pytest.raises(error) as raised:

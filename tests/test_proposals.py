@@ -33,11 +33,17 @@ def queries_with_rewards(r0, r1, preference=None, act_dim=1):
     """Queries [N] whose steps' first observation feature is the given per-step reward [N, T]."""
     r0, r1 = torch.as_tensor(r0, dtype=torch.float32), torch.as_tensor(r1, dtype=torch.float32)
     g = torch.Generator().manual_seed(0)
-    td = TensorDict({
-        seg: {"observation": torch.cat([r[..., None], torch.randn(*r.shape, 2, generator=g)], -1),
-              "action": torch.randn(*r.shape, act_dim, generator=g), "env_reward": r.clone()}
-        for seg, r in (("segment_0", r0), ("segment_1", r1))
-    }, batch_size=[r0.shape[0]])
+    td = TensorDict(
+        {
+            seg: {
+                "observation": torch.cat([r[..., None], torch.randn(*r.shape, 2, generator=g)], -1),
+                "action": torch.randn(*r.shape, act_dim, generator=g),
+                "env_reward": r.clone(),
+            }
+            for seg, r in (("segment_0", r0), ("segment_1", r1))
+        },
+        batch_size=[r0.shape[0]],
+    )
     if preference is not None:
         td["preference"] = torch.as_tensor(preference, dtype=torch.float32)
     return td
@@ -55,17 +61,20 @@ R1 = [[1.0, -3.0, 6.0, 0.0, 2.0, -4.0, 7.0, 1.0, 0.0, 3.0]]  # return 13: the mo
 FIFTH = MarkRestrictions(fraction=0.2)
 
 
-@pytest.mark.parametrize("preference, mode, expected", [
-    # σ1 preferred: σ0's two lowest rewards (-2 at 3, -1 at 6), σ1's two highest (7 at 6, 6 at 2).
-    (1.0, "given", [[[3, 6], [2, 6]]]),
-    # σ0 preferred: σ0's highest (5 at 1, 4 at 7), σ1's lowest (-4 at 5, -3 at 1).
-    (0.0, "given", [[[1, 7], [1, 5]]]),
-    # A tie: the steps farthest from the pair's mean 1.275: σ0 5 (3.725 at 1) and -2 (3.275 at 3);
-    # σ1 7 (5.725 at 6) and -4 (5.275 at 5).
-    (0.5, "given", [[[1, 3], [5, 6]]]),
-    # The model's own preference is σ1 (13 > 12.5), whatever the label says.
-    (0.0, "predicted", [[[3, 6], [2, 6]]]),
-])
+@pytest.mark.parametrize(
+    "preference, mode, expected",
+    [
+        # σ1 preferred: σ0's two lowest rewards (-2 at 3, -1 at 6), σ1's two highest (7 at 6, 6 at 2).
+        (1.0, "given", [[[3, 6], [2, 6]]]),
+        # σ0 preferred: σ0's highest (5 at 1, 4 at 7), σ1's lowest (-4 at 5, -3 at 1).
+        (0.0, "given", [[[1, 7], [1, 5]]]),
+        # A tie: the steps farthest from the pair's mean 1.275: σ0 5 (3.725 at 1) and -2 (3.275 at 3);
+        # σ1 7 (5.725 at 6) and -4 (5.275 at 5).
+        (0.5, "given", [[[1, 3], [5, 6]]]),
+        # The model's own preference is σ1 (13 > 12.5), whatever the label says.
+        (0.0, "predicted", [[[3, 6], [2, 6]]]),
+    ],
+)
 def test_the_rule_against_hand_computed_steps(preference, mode, expected):
     queries = queries_with_rewards(R0, R1, [preference])
     proposals = propose_marks(FirstFeatureReward(), queries, FIFTH, preference=mode)
@@ -75,8 +84,9 @@ def test_the_rule_against_hand_computed_steps(preference, mode, expected):
 
 def test_a_real_ensemble_whose_mean_reward_is_set_by_hand():
     # Two linear members (identity activations): r_0 = 3 x_0 + 1 and r_1 = -x_0 - 1, mean x_0.
-    ensemble = RewardModelEnsemble(3, 1, num_members=2, num_cells=[1], activation="identity",
-                                   output_activation="identity")
+    ensemble = RewardModelEnsemble(
+        3, 1, num_members=2, num_cells=[1], activation="identity", output_activation="identity"
+    )
     with torch.no_grad():
         for p in [*ensemble.weights, *ensemble.biases]:
             p.zero_()
@@ -90,12 +100,17 @@ def test_a_real_ensemble_whose_mean_reward_is_set_by_hand():
 def test_with_the_true_reward_as_the_model_the_proposals_are_the_ground_truth_oracles_marks():
     g = torch.Generator().manual_seed(1)
     n, T = 64, 50
-    queries = queries_with_rewards(torch.randn(n, T, generator=g), torch.randn(n, T, generator=g),
-                                   torch.tensor([0.0, 1.0, 0.5])[torch.randint(3, (n,), generator=g)])
+    queries = queries_with_rewards(
+        torch.randn(n, T, generator=g),
+        torch.randn(n, T, generator=g),
+        torch.tensor([0.0, 1.0, 0.5])[torch.randint(3, (n,), generator=g)],
+    )
     restrictions = MarkRestrictions(fraction=0.1)
     proposals = propose_marks(FirstFeatureReward(), queries, restrictions, preference="given")
     marks = GroundTruthOracle(restrictions)(queries.clone())
-    assert torch.equal(proposals, torch.stack([marks["segment_0", "explanation"], marks["segment_1", "explanation"]], 1))
+    assert torch.equal(
+        proposals, torch.stack([marks["segment_0", "explanation"], marks["segment_1", "explanation"]], 1)
+    )
 
 
 def test_ties_go_to_the_lower_step_index_and_calls_are_deterministic():
@@ -116,19 +131,24 @@ def test_the_predicted_preference_is_the_ensemble_means():
     g = torch.Generator().manual_seed(3)
     queries = queries_with_rewards(torch.randn(40, 20, generator=g), torch.randn(40, 20, generator=g))
     with torch.no_grad():
-        returns = [ensemble.member_rewards(queries[s, "observation"], queries[s, "action"]).mean(0).sum(-1)
-                   for s in ("segment_0", "segment_1")]
+        returns = [
+            ensemble.member_rewards(queries[s, "observation"], queries[s, "action"]).mean(0).sum(-1)
+            for s in ("segment_0", "segment_1")
+        ]
     queries["preference"] = (returns[1] > returns[0]).float()
     assert 0 < queries["preference"].sum() < 40  # both directions occur
     assert torch.equal(propose_marks(ensemble, queries), propose_marks(ensemble, queries, preference="given"))
 
 
-@pytest.mark.parametrize("restrictions, count", [
-    (None, 5),  # 10 % of 50
-    (MarkRestrictions(fraction=0.25), 13),  # round half up of 12.5
-    (MarkRestrictions(fraction=0.5, max_marks=3), 3),
-    (MarkRestrictions(fraction=None, max_marks=7), 7),
-])
+@pytest.mark.parametrize(
+    "restrictions, count",
+    [
+        (None, 5),  # 10 % of 50
+        (MarkRestrictions(fraction=0.25), 13),  # round half up of 12.5
+        (MarkRestrictions(fraction=0.5, max_marks=3), 3),
+        (MarkRestrictions(fraction=None, max_marks=7), 7),
+    ],
+)
 def test_each_segment_gets_the_count_of_the_restrictions(restrictions, count):
     g = torch.Generator().manual_seed(4)
     queries = queries_with_rewards(torch.randn(6, 50, generator=g), torch.randn(6, 50, generator=g))
@@ -176,7 +196,9 @@ def test_refusals_name_what_is_wrong():
         propose_marks(model, queries, preference="label")
     with pytest.raises(ValueError, match="preference must be one of"):
         MarkProposer(model, preference="label")
-    with pytest.raises(KeyError, match=r"propose_marks needs .+preference.+without a label, use preference=.+predicted"):
+    with pytest.raises(
+        KeyError, match=r"propose_marks needs .+preference.+without a label, use preference=.+predicted"
+    ):
         propose_marks(model, queries, preference="given")
     with pytest.raises(ValueError, match="proposals are not drawn at random.*miss_prob=0 and stray_prob=0"):
         propose_marks(model, queries, MarkRestrictions(miss_prob=0.1))
@@ -186,10 +208,18 @@ def test_refusals_name_what_is_wrong():
         propose_marks(model, queries.unsqueeze(0))
     with pytest.raises(KeyError, match=r"propose_marks needs .+segment_1.+action"):
         propose_marks(model, queries.exclude(("segment_1", "action")))
-    mismatched = TensorDict({"segment_0": queries["segment_0"].to_dict(),
-                             "segment_1": {k: v[:, :8] for k, v in queries["segment_1"].items()}}, [1])
-    with pytest.raises(ValueError, match=r"\('segment_1', 'observation'\) must have shape \[N=1, T, features\] "
-                                         r"with the T of \('segment_0', 'observation'\) \(10\), got \(1, 8, 3\)"):
+    mismatched = TensorDict(
+        {
+            "segment_0": queries["segment_0"].to_dict(),
+            "segment_1": {k: v[:, :8] for k, v in queries["segment_1"].items()},
+        },
+        [1],
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"\('segment_1', 'observation'\) must have shape \[N=1, T, features\] "
+        r"with the T of \('segment_0', 'observation'\) \(10\), got \(1, 8, 3\)",
+    ):
         propose_marks(model, mismatched)
 
 
@@ -200,8 +230,11 @@ class WrongShapeReward(nn.Module):
 
 def test_a_model_that_returns_the_wrong_shape_and_a_label_of_the_wrong_shape_are_refused():
     queries = queries_with_rewards(R0, R1)
-    with pytest.raises(ValueError, match=r"member_rewards must return \[E, N, T\] = \[E, 1, 10\] for 'segment_0', "
-                                         r"got \(1, 10\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"member_rewards must return \[E, N, T\] = \[E, 1, 10\] for 'segment_0', "
+        r"got \(1, 10\)",
+    ):
         propose_marks(WrongShapeReward(), queries)
     labelled = queries_with_rewards(R0 * 2, R1 * 2)  # two queries
     labelled.set("preference", torch.ones(2, 3))  # three labels a query

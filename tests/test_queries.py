@@ -33,8 +33,10 @@ def candidates():
     g = torch.Generator().manual_seed(0)
     n = 60
     return TensorDict(
-        {s: {"observation": torch.randn(n, T, OBS, generator=g) * 2, "action": torch.randn(n, T, ACT, generator=g)}
-         for s in ("segment_0", "segment_1")},
+        {
+            s: {"observation": torch.randn(n, T, OBS, generator=g) * 2, "action": torch.randn(n, T, ACT, generator=g)}
+            for s in ("segment_0", "segment_1")
+        },
         batch_size=[n],
     )
 
@@ -126,11 +128,15 @@ def test_bad_inputs(candidates, ensemble):
 def test_defaults_are_disagreement_over_ten_times_the_queries(candidates, ensemble):
     top = disagreement_scores(candidates, ensemble).topk(4).indices
     assert torch.equal(select_indices(candidates, ensemble, 4), top)
-    assert torch.equal(select_queries(candidates, ensemble, 4)["segment_0", "action"], candidates["segment_0", "action"][top])
+    assert torch.equal(
+        select_queries(candidates, ensemble, 4)["segment_0", "action"], candidates["segment_0", "action"][top]
+    )
     buffer = RecordingBuffer(candidates)
     out = sample_queries(buffer, ensemble, 6)
     assert buffer.requests == [(60, None)]  # B-Pref's large batch: 10 x num_queries
-    assert torch.equal(out["segment_1", "observation"], select_queries(candidates, ensemble, 6)["segment_1", "observation"])
+    assert torch.equal(
+        out["segment_1", "observation"], select_queries(candidates, ensemble, 6)["segment_1", "observation"]
+    )
 
 
 def test_sample_queries_forwards_method_and_segment_length(candidates, ensemble):
@@ -162,8 +168,12 @@ def test_predictive_entropy_of_saturated_predictions_is_finite_and_lowest():
         ens.weights[-1].mul_(500.0)
     g = torch.Generator().manual_seed(1)
     pairs = TensorDict(
-        {s: {"observation": torch.randn(20, T, OBS, generator=g), "action": torch.randn(20, T, ACT, generator=g)}
-         for s in ("segment_0", "segment_1")}, batch_size=[20])
+        {
+            s: {"observation": torch.randn(20, T, OBS, generator=g), "action": torch.randn(20, T, ACT, generator=g)}
+            for s in ("segment_0", "segment_1")
+        },
+        batch_size=[20],
+    )
     pairs["segment_1"][1] = pairs["segment_0"][1].clone()  # equal segments: P = 1/2, the most uncertain pair
     p = torch.sigmoid(member_preference_logits(pairs, ens)).mean(0)
     assert (p == 1).any() and (p == 0).any()
@@ -173,12 +183,15 @@ def test_predictive_entropy_of_saturated_predictions_is_finite_and_lowest():
     assert scores[(p == 0) | (p == 1)].max() < 1e-5
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"num_queries": True}, "num_queries must be a positive int, got True."),
-    ({"num_queries": 2.0}, "num_queries must be a positive int, got 2.0."),
-    ({"large_batch": True}, "large_batch must be a positive int, got True."),
-    ({"large_batch": 0}, "large_batch must be a positive int, got 0."),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_queries": True}, "num_queries must be a positive int, got True."),
+        ({"num_queries": 2.0}, "num_queries must be a positive int, got 2.0."),
+        ({"large_batch": True}, "large_batch must be a positive int, got True."),
+        ({"large_batch": 0}, "large_batch must be a positive int, got 0."),
+    ],
+)
 def test_sample_queries_refuses_non_int_counts_by_name(candidates, ensemble, kwargs, message):
     kwargs = {"num_queries": 3, **kwargs}
     with pytest.raises(ValueError, match=re.escape(message)):
@@ -193,8 +206,15 @@ def test_member_preference_logits_are_signed_towards_segment_1(candidates, ensem
     with torch.no_grad():
         for m in range(ensemble.num_members):
             net = ensemble.member_module(m)
-            returns = [net(torch.cat([candidates[s, "observation"], candidates[s, "action"]], -1)).squeeze(-1).sum(-1)
-                       for s in ("segment_0", "segment_1")]
+            returns = [
+                net(torch.cat([candidates[s, "observation"], candidates[s, "action"]], -1)).squeeze(-1).sum(-1)
+                for s in ("segment_0", "segment_1")
+            ]
             torch.testing.assert_close(logits[m], returns[1] - returns[0], rtol=1e-5, atol=1e-5)
-    swapped = candidates.clone().rename_key_("segment_0", "tmp").rename_key_("segment_1", "segment_0").rename_key_("tmp", "segment_1")
+    swapped = (
+        candidates.clone()
+        .rename_key_("segment_0", "tmp")
+        .rename_key_("segment_1", "segment_0")
+        .rename_key_("tmp", "segment_1")
+    )
     torch.testing.assert_close(member_preference_logits(swapped, ensemble), -logits)

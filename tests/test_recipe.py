@@ -113,13 +113,22 @@ def test_tiny_run(tmp_path, method):
     assert summary["step"] == 300
     assert torch.isfinite(torch.tensor(summary["eval/return"]))
     cfg = tiny_cfg(tmp_path)
-    assert summary["random/return"] == random_policy_return(cfg.env, cfg.eval.episodes, max_episode_steps(cfg.env),
-                                                            seed=spawn_seeds(cfg.seed, "random_policy")["random_policy"])
+    assert summary["random/return"] == random_policy_return(
+        cfg.env,
+        cfg.eval.episodes,
+        max_episode_steps(cfg.env),
+        seed=spawn_seeds(cfg.seed, "random_policy")["random_policy"],
+    )
     header, *rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert "eval/return" in header and len(rows) >= 3
     # The stored config is what ran: method=pebble's group zeroed the coefficients and the oracle.
     stored = analyze.read_config(tmp_path / "config.yaml")
-    ran = (stored["method"], stored["reward.annotation_coef"], stored["reward.structural_coef"], stored["feedback.oracle"])
+    ran = (
+        stored["method"],
+        stored["reward.annotation_coef"],
+        stored["reward.structural_coef"],
+        stored["feedback.oracle"],
+    )
     assert ran == ((method, 0.25, 0.1, "auto") if method == "annopref" else (method, 0.0, 0.0, "none"))
     assert analyze.method_label(stored) == method
     if method == "sac":
@@ -142,8 +151,9 @@ def test_with_reward_standardize_sac_sees_the_final_reward_standardised_by_the_b
         raw = ensemble.member_rewards(stored["observation"], stored["action"]).mean(0).unsqueeze(-1)
     assert float(stats["reward_scale"]) != 1.0
     # Every transition, stored before the last reward update (relabelled) or after it (written by the env):
-    torch.testing.assert_close(stored["next", "reward"], (raw - stats["reward_loc"]) / stats["reward_scale"],
-                               rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(
+        stored["next", "reward"], (raw - stats["reward_loc"]) / stats["reward_scale"], rtol=1e-4, atol=1e-5
+    )
 
 
 def test_the_reward_learning_parts_draw_from_independent_streams(tmp_path):
@@ -151,17 +161,34 @@ def test_the_reward_learning_parts_draw_from_independent_streams(tmp_path):
 
     cfg = tiny_cfg(tmp_path)
     ensemble, loss, optimizer = make_reward_learning(*env_dims(cfg.env), cfg, cfg.seed)
-    feedback = make_feedback(cfg, tmp_path, loss, optimizer, None, RewardModelTransform(ensemble), 50, *env_dims(cfg.env))
-    generators = {"loss": loss.generator, "pool": feedback.query_pool.generator, "teacher": feedback.teacher.generator,
-                  "oracle": feedback.oracle.generator, "feedback": feedback.generator}
-    draws = {name: torch.rand(4, generator=torch.Generator().set_state(g.get_state())) for name, g in generators.items()}
+    feedback = make_feedback(
+        cfg, tmp_path, loss, optimizer, None, RewardModelTransform(ensemble), 50, *env_dims(cfg.env)
+    )
+    generators = {
+        "loss": loss.generator,
+        "pool": feedback.query_pool.generator,
+        "teacher": feedback.teacher.generator,
+        "oracle": feedback.oracle.generator,
+        "feedback": feedback.generator,
+    }
+    draws = {
+        name: torch.rand(4, generator=torch.Generator().set_state(g.get_state())) for name, g in generators.items()
+    }
     firsts = [tuple(d.tolist()) for d in draws.values()]
     assert len(set(firsts)) == len(firsts)  # no two parts draw the same numbers
     seeds = spawn_seeds(cfg.seed, "query_pool", "teacher", "explanations", "feedback")
     assert feedback.generator.initial_seed() == seeds["feedback"]
     # the same root seed gives the same streams
-    again = make_feedback(tiny_cfg(tmp_path / "again"), tmp_path / "again", loss, optimizer, None,
-                          RewardModelTransform(ensemble), 50, *env_dims(cfg.env))
+    again = make_feedback(
+        tiny_cfg(tmp_path / "again"),
+        tmp_path / "again",
+        loss,
+        optimizer,
+        None,
+        RewardModelTransform(ensemble),
+        50,
+        *env_dims(cfg.env),
+    )
     assert torch.equal(again.teacher.generator.get_state(), feedback.teacher.generator.get_state())
 
 
@@ -176,8 +203,9 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     assert len(PreferenceBuffer(12, path=tmp_path / "preferences")) == 8
     save = recipe_checkpoint.save_replay_buffer
     saved_sizes = []
-    monkeypatch.setattr(recipe_checkpoint, "save_replay_buffer",
-                        lambda rb, run_dir: saved_sizes.append(len(rb)) or save(rb, run_dir))
+    monkeypatch.setattr(
+        recipe_checkpoint, "save_replay_buffer", lambda rb, run_dir: saved_sizes.append(len(rb)) or save(rb, run_dir)
+    )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         summary = run(tiny_cfg(tmp_path, "resume=true"))
@@ -252,17 +280,36 @@ def test_cfg_job_prints_the_paper_config():
 
     out = subprocess.run(
         [sys.executable, str(RECIPES / "sac_annopref.py"), "--cfg", "job"],
-        capture_output=True, text=True, check=True,
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout
     cfg = OmegaConf.create(out)  # compared by key: "lr: 0.0003" must not be satisfied by alpha_lr
     expected = {
-        "optim.lr": 3e-4, "optim.batch_size": 512, "optim.tau": 0.005, "optim.gamma": 0.99,
-        "replay_buffer.size": 1_000_000, "reward.num_members": 3, "reward.num_cells": 300, "reward.depth": 3,
-        "reward.lr": 5e-4, "reward.batch_size": 32, "reward.betas": [0.9, 0.9], "reward.weight_decay": 0.05,
-        "reward.annotation_coef": 0.25, "reward.structural_coef": 0.1, "reward.smoothgrad_samples": 16,
-        "reward.smoothgrad_noise": 0.01, "feedback.every": 20000, "feedback.per_round": 70, "feedback.max": 700,
-        "feedback.segment_length": 50, "feedback.selection": "disagreement", "collector.total_frames": 2_000_000,
-        "eval.every": 10000, "eval.episodes": 5,
+        "optim.lr": 3e-4,
+        "optim.batch_size": 512,
+        "optim.tau": 0.005,
+        "optim.gamma": 0.99,
+        "replay_buffer.size": 1_000_000,
+        "reward.num_members": 3,
+        "reward.num_cells": 300,
+        "reward.depth": 3,
+        "reward.lr": 5e-4,
+        "reward.batch_size": 32,
+        "reward.betas": [0.9, 0.9],
+        "reward.weight_decay": 0.05,
+        "reward.annotation_coef": 0.25,
+        "reward.structural_coef": 0.1,
+        "reward.smoothgrad_samples": 16,
+        "reward.smoothgrad_noise": 0.01,
+        "feedback.every": 20000,
+        "feedback.per_round": 70,
+        "feedback.max": 700,
+        "feedback.segment_length": 50,
+        "feedback.selection": "disagreement",
+        "collector.total_frames": 2_000_000,
+        "eval.every": 10000,
+        "eval.episodes": 5,
     }
     for key, value in expected.items():
         assert OmegaConf.select(cfg, key) == value, key
@@ -289,9 +336,15 @@ def test_explanation_controls(tmp_path, oracle):
 def test_expert_then_ig_oracle(tmp_path):
     expert = tmp_path / "expert.pt"
     subprocess.run(
-        [sys.executable, str(RECIPES / "train_expert.py"), *TINY, f"run_dir={tmp_path / 'expert'}",
-         f"expert_out={expert}"],
-        check=True, capture_output=True,
+        [
+            sys.executable,
+            str(RECIPES / "train_expert.py"),
+            *TINY,
+            f"run_dir={tmp_path / 'expert'}",
+            f"expert_out={expert}",
+        ],
+        check=True,
+        capture_output=True,
     )
     summary = run(tiny_cfg(tmp_path / "ig", f"feedback.expert_path={expert}"))
     assert summary["labels"] == 12
@@ -340,7 +393,7 @@ def test_fast_update_is_the_sacloss_update(tmp_path, compile):
         outs = []
         for agent in agents:
             torch.manual_seed(10 + i)
-            outs.append(agent.update(data[i * 20: i * 20 + 32]))
+            outs.append(agent.update(data[i * 20 : i * 20 + 32]))
         for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
             torch.testing.assert_close(outs[0][key], outs[1][key], rtol=1e-4, atol=1e-5)
     for key, value in reference.loss.state_dict().items():
@@ -389,8 +442,10 @@ def test_reset_critic_restarts_the_critic_and_its_adam_only(tmp_path):
     reset_critic = ResetCritic(agent.loss, agent.optimizer)  # what the recipe registers after the first round
     initial = agent.loss.qvalue_network_params.data.clone()
     for i in range(3):
-        agent.update(data[i * 10: i * 10 + 32])
-    assert not torch.equal(agent.loss.qvalue_network_params.data["module", "0", "weight"], initial["module", "0", "weight"])
+        agent.update(data[i * 10 : i * 10 + 32])
+    assert not torch.equal(
+        agent.loss.qvalue_network_params.data["module", "0", "weight"], initial["module", "0", "weight"]
+    )
     reset_critic.reset()
     assert (agent.loss.qvalue_network_params.data == initial).all()
     assert (agent.loss.target_qvalue_network_params.data == initial).all()
@@ -455,8 +510,9 @@ def test_sac_agent_uses_public_apis_only():
                     assert alias.name in getattr(module, "__all__", ()), f"{alias.name} is not in {node.module}.__all__"
         elif isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
             owner = node.value
-            assert isinstance(owner, ast.Name) and owner.id == "self", \
+            assert isinstance(owner, ast.Name) and owner.id == "self", (
                 f"line {node.lineno}: private attribute {node.attr!r} read on {ast.unparse(owner)}"
+            )
 
 
 def test_human_teacher_labels_arrive_through_the_queue(tmp_path):
@@ -480,8 +536,11 @@ def test_human_teacher_labels_arrive_through_the_queue(tmp_path):
     thread = threading.Thread(target=person, daemon=True)
     thread.start()
     try:
-        summary = run(tiny_cfg(tmp_path, "feedback.teacher=human", "feedback.human.timeout=60",
-                               "feedback.human.poll_interval=0.05"))
+        summary = run(
+            tiny_cfg(
+                tmp_path, "feedback.teacher=human", "feedback.human.timeout=60", "feedback.human.poll_interval=0.05"
+            )
+        )
     finally:
         stop.set()
         thread.join()

@@ -32,16 +32,21 @@ def test_auto_is_cuda_where_there_is_one_else_the_cpu():
         assert resolve_device("cuda") == torch.device("cuda", 0)  # with its index, as modules report theirs
 
 
-@pytest.mark.parametrize("overrides, message", [
-    (["device=gpu"], "device: String should match pattern"),
-    (["device=cuda:x"], "device: String should match pattern"),
-    (["env.num_envs=0"], "env.num_envs: Input should be greater than 0"),
-    (["env.batched=threads"], "env.batched: Input should be 'parallel' or 'serial'"),
-    (["env.num_envs=2"], "collector.frames_per_batch: 1 must be a multiple of env.num_envs (2)"),
-    (["optim.compile_mode=reduce-overhead"], "optim.compile_mode: reduce-overhead needs optim.compile=true"),
-    (["env.num_envs=2", "collector.frames_per_batch=6"],
-     "collector.frames_per_batch: 6 / env.num_envs 2 steps per env must divide the episode length (50 steps)"),
-])
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["device=gpu"], "device: String should match pattern"),
+        (["device=cuda:x"], "device: String should match pattern"),
+        (["env.num_envs=0"], "env.num_envs: Input should be greater than 0"),
+        (["env.batched=threads"], "env.batched: Input should be 'parallel' or 'serial'"),
+        (["env.num_envs=2"], "collector.frames_per_batch: 1 must be a multiple of env.num_envs (2)"),
+        (["optim.compile_mode=reduce-overhead"], "optim.compile_mode: reduce-overhead needs optim.compile=true"),
+        (
+            ["env.num_envs=2", "collector.frames_per_batch=6"],
+            "collector.frames_per_batch: 6 / env.num_envs 2 steps per env must divide the episode length (50 steps)",
+        ),
+    ],
+)
 def test_bad_device_and_batched_env_settings_are_refused_by_key(tmp_path, overrides, message):
     with pytest.raises(ConfigError) as error:
         validate_config(tiny_cfg(tmp_path / "run", *overrides))
@@ -79,8 +84,9 @@ def test_a_batched_env_with_the_learned_reward_passes_check_env_specs(tmp_path, 
 
 def test_a_run_on_two_envs_collects_labels_and_trains_on_every_step(tmp_path):
     # compiled: the update's shapes are traced, so an action spec of the batched env ([2, act]) would not pass
-    summary = run(tiny_cfg(tmp_path, "env.num_envs=2", "env.batched=serial", "collector.frames_per_batch=2",
-                           "optim.compile=true"))
+    summary = run(
+        tiny_cfg(tmp_path, "env.num_envs=2", "env.batched=serial", "collector.frames_per_batch=2", "optim.compile=true")
+    )
     assert summary["step"] == 300
     buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
     assert summary["labels"] == len(buffer) == 12 and buffer.num_annotated == 12
@@ -103,14 +109,18 @@ def test_episode_returns_are_the_means_of_the_episodes_finished_since_the_last_r
     episodes = EpisodeReturns(("next", "env_reward"))
     episodes.add(batch[:, :4])  # episodes cut across batches
     episodes.add(batch[:, 4:])
-    expected = [(true[0, :3].sum(), learned[0, :3].sum()), (true[0, 3:].sum(), learned[0, 3:].sum()),
-                (true[1, :5].sum(), learned[1, :5].sum())]
+    expected = [
+        (true[0, :3].sum(), learned[0, :3].sum()),
+        (true[0, 3:].sum(), learned[0, 3:].sum()),
+        (true[1, :5].sum(), learned[1, :5].sum()),
+    ]
     out = episodes.read()
     assert out["train/return"] == pytest.approx(float(sum(t for t, _ in expected)) / 3, rel=1e-6)
     assert out["train/learned_return"] == pytest.approx(float(sum(r for _, r in expected)) / 3, rel=1e-6)
     assert episodes.read() == {}  # nothing finished since
-    one_env = TensorDict({"next": {"env_reward": true[1, 5:], "reward": learned[1, 5:],
-                                   "done": torch.ones(2, 1, dtype=torch.bool)}}, [2])
+    one_env = TensorDict(
+        {"next": {"env_reward": true[1, 5:], "reward": learned[1, 5:], "done": torch.ones(2, 1, dtype=torch.bool)}}, [2]
+    )
     episodes = EpisodeReturns(("next", "env_reward"))
     episodes.add(one_env)
     assert episodes.read()["train/return"] == pytest.approx(float(true[1, 5:].sum()) / 2, rel=1e-6)
@@ -135,9 +145,21 @@ def test_dm_control_episode_ends_come_from_the_step_count_and_are_checked(tmp_pa
 def test_a_cuda_run_finishes_and_resumes_on_the_cpu_and_on_the_gpu(tmp_path):
     summary = run(tiny_cfg(tmp_path, "device=cuda", "env.num_envs=2", "collector.frames_per_batch=2"))
     assert summary["step"] == 300 and summary["labels"] == 12
-    resumed = tiny_cfg(tmp_path, "device=cpu", "resume=true", "collector.total_frames=400",
-                       "env.num_envs=2", "collector.frames_per_batch=2")
+    resumed = tiny_cfg(
+        tmp_path,
+        "device=cpu",
+        "resume=true",
+        "collector.total_frames=400",
+        "env.num_envs=2",
+        "collector.frames_per_batch=2",
+    )
     assert run(resumed)["step"] == 400  # a GPU run resumes on the CPU
-    again = tiny_cfg(tmp_path, "device=cuda", "resume=true", "collector.total_frames=500",
-                     "env.num_envs=2", "collector.frames_per_batch=2")
+    again = tiny_cfg(
+        tmp_path,
+        "device=cuda",
+        "resume=true",
+        "collector.total_frames=500",
+        "env.num_envs=2",
+        "collector.frames_per_batch=2",
+    )
     assert run(again)["step"] == 500  # and a CPU checkpoint on the GPU: the pool, the reward model, the agent

@@ -30,10 +30,19 @@ def toy_transitions(seed=0) -> TensorDict:
     n = EPISODES * LENGTH
     obs = torch.randn(n, OBS, generator=g)
     done = (torch.arange(n) % LENGTH == LENGTH - 1).unsqueeze(-1)
-    return TensorDict({
-        "observation": obs, "action": torch.randn(n, ACT, generator=g),
-        "next": {"reward": obs[:, :1].clone(), "done": done, "terminated": torch.zeros_like(done), "truncated": done},
-    }, batch_size=[n])
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": torch.randn(n, ACT, generator=g),
+            "next": {
+                "reward": obs[:, :1].clone(),
+                "done": done,
+                "terminated": torch.zeros_like(done),
+                "truncated": done,
+            },
+        },
+        batch_size=[n],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +58,7 @@ def test_split_alternates_episodes_and_test_pairs_lie_in_held_out_episodes(task)
     # Even episodes train, odd ones test: episode 0 starts the training half, episode 1 the held-out one.
     full = toy_transitions()
     assert torch.equal(task.train["observation"][:LENGTH], full["observation"][:LENGTH])
-    assert torch.equal(task.test_steps["observation"][:LENGTH], full["observation"][LENGTH:2 * LENGTH])
+    assert torch.equal(task.test_steps["observation"][:LENGTH], full["observation"][LENGTH : 2 * LENGTH])
     index = task.test_pairs["segment_0", "step_index"]
     assert torch.equal(task.test_pairs["segment_0", "observation"], task.test_steps["observation"][index])
     assert task.mean_episode_return == pytest.approx(float(task.train["next", "reward"].sum()) / (EPISODES // 2))
@@ -86,8 +95,15 @@ def test_a_round_trains_a_fixed_number_of_updates_or_until_the_accuracy_target(t
         return histories[-1]
 
     monkeypatch.setattr(rb, "train_reward_model", spy)
-    grid = rb.Grid(tasks=["toy"], seeds=1, budgets=[40, 80], conditions=["pebble"], hidden=8, steps_per_round=7,
-                   fixed_updates=fixed)
+    grid = rb.Grid(
+        tasks=["toy"],
+        seeds=1,
+        budgets=[40, 80],
+        conditions=["pebble"],
+        hidden=8,
+        steps_per_round=7,
+        fixed_updates=fixed,
+    )
     rb.run_job(rb.Job("toy", "oracle", "pebble", 0, (40, 80)), grid, task)
     updates = [h[-1]["updates"] for h in histories]
     if fixed:
@@ -128,9 +144,18 @@ def test_conditions_of_one_seed_see_the_same_labels(task, monkeypatch):
 
 
 def test_grid_jobs_cover_conditions_teachers_and_ablations():
-    grid = rb.Grid(tasks=["a", "b"], seeds=2, budgets=[5], conditions=["pebble", "paper"], teachers=["noisy"],
-                   teacher_conditions=["pebble"], teacher_seeds=1, ablations=["paper a1=1"], ablation_task="a",
-                   ablation_budgets=[3])
+    grid = rb.Grid(
+        tasks=["a", "b"],
+        seeds=2,
+        budgets=[5],
+        conditions=["pebble", "paper"],
+        teachers=["noisy"],
+        teacher_conditions=["pebble"],
+        teacher_seeds=1,
+        ablations=["paper a1=1"],
+        ablation_task="a",
+        ablation_budgets=[3],
+    )
     jobs = rb.jobs(grid)
     assert len(jobs) == 2 * 2 * 2 + 2 * 1 * 1 * 1 + 1 * 2
     assert len(set(jobs)) == len(jobs)
@@ -139,20 +164,33 @@ def test_grid_jobs_cover_conditions_teachers_and_ablations():
 
 def rows_for(values: dict[str, list[float]], labels=(25, 100)) -> list[dict]:
     return [
-        {"task": "walker-walk", "teacher": "oracle", "condition": c, "seed": s, "labels": b,
-         "accuracy": v + 0.01 * b, "correlation": v, "reward_scale": 2 * v, "seconds": 1.0}
-        for c, per_seed in values.items() for s, v in enumerate(per_seed) for b in labels
+        {
+            "task": "walker-walk",
+            "teacher": "oracle",
+            "condition": c,
+            "seed": s,
+            "labels": b,
+            "accuracy": v + 0.01 * b,
+            "correlation": v,
+            "reward_scale": 2 * v,
+            "seconds": 1.0,
+        }
+        for c, per_seed in values.items()
+        for s, v in enumerate(per_seed)
+        for b in labels
     ]
 
 
 def test_report_pairs_by_seed_and_says_the_verdict(tmp_path):
-    rows = rows_for({
-        "pebble": [0.5, 0.6, 0.7, 0.8],
-        "structural_only": [0.6, 0.7, 0.8, 0.9],  # +0.1 for every seed
-        "paper": [0.6, 0.7, 0.8, 0.9],
-        "paper+random": [0.6, 0.7, 0.8, 0.9],
-        "contribution": [0.4, 0.5, 0.6, 0.7],  # -0.1 for every seed
-    })
+    rows = rows_for(
+        {
+            "pebble": [0.5, 0.6, 0.7, 0.8],
+            "structural_only": [0.6, 0.7, 0.8, 0.9],  # +0.1 for every seed
+            "paper": [0.6, 0.7, 0.8, 0.9],
+            "paper+random": [0.6, 0.7, 0.8, 0.9],
+            "contribution": [0.4, 0.5, 0.6, 0.7],  # -0.1 for every seed
+        }
+    )
     rb.write_report(rows, tmp_path, "python recipes/reward_benchmark.py --test")
     text = (tmp_path / "results.md").read_text()
     assert "| walker-walk | correlation | structural_only − pebble | 0.100 [0.100, 0.100] | better |" in text
@@ -174,8 +212,14 @@ def test_dataset_round_trip_and_refusals(tmp_path):
     run_dir.mkdir()
     name, digests = save_replay_buffer(replay, run_dir)
     torch.save({"replay_buffer": name, "replay_digests": digests}, run_dir / "checkpoint.pt")
-    cfg = {"method": "sac", "seed": 0, "env": ENV, "replay_buffer": {"size": 1000}, "optim": {"batch_size": 4},
-           "collector": {"total_frames": len(transitions)}}
+    cfg = {
+        "method": "sac",
+        "seed": 0,
+        "env": ENV,
+        "replay_buffer": {"size": 1000},
+        "optim": {"batch_size": 4},
+        "collector": {"total_frames": len(transitions)},
+    }
     OmegaConf.save(cfg, run_dir / "config.yaml")
     save_trajectories(run_dir, tmp_path / "toy.pt")
     loaded, env = load_trajectories(tmp_path / "toy.pt")
@@ -213,13 +257,19 @@ def test_a_resumed_grid_keeps_its_rows_and_runs_only_the_missing_jobs(tmp_path):
     after = (tmp_path / "results.csv").read_text()
     assert after.startswith(before)  # appended, nothing rewritten
     stored = rb.read_rows(tmp_path / "results.csv")
-    assert sorted((r["condition"], r["seed"]) for r in stored) == [("contribution", 0), ("contribution", 1),
-                                                                    ("pebble", 0), ("pebble", 1)]
+    assert sorted((r["condition"], r["seed"]) for r in stored) == [
+        ("contribution", 0),
+        ("contribution", 1),
+        ("pebble", 0),
+        ("pebble", 1),
+    ]
     assert len(rows) == 4 and rows[0]["accuracy"] == pytest.approx(first[0]["accuracy"])
 
 
 def test_resume_refuses_another_grid_but_not_another_worker_count():
-    assert rb._results_of("python recipes/reward_benchmark.py --grid protocol --workers 1 --out x") == \
-        rb._results_of("python recipes/reward_benchmark.py --grid protocol --workers=2 --out x")
-    assert rb._results_of("python recipes/reward_benchmark.py --grid protocol --out x") != \
-        rb._results_of("python recipes/reward_benchmark.py --grid protocol --paper-model --out x")
+    assert rb._results_of("python recipes/reward_benchmark.py --grid protocol --workers 1 --out x") == rb._results_of(
+        "python recipes/reward_benchmark.py --grid protocol --workers=2 --out x"
+    )
+    assert rb._results_of("python recipes/reward_benchmark.py --grid protocol --out x") != rb._results_of(
+        "python recipes/reward_benchmark.py --grid protocol --paper-model --out x"
+    )

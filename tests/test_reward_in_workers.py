@@ -55,8 +55,9 @@ def test_a_run_with_the_reward_in_the_workers_keeps_their_copies_current(tmp_pat
     # relabelled in this process, those after it as the workers computed them, with the statistics
     # the last round refit (stale copies would write them with the identity standardisation).
     # 3 rounds of 4 labels 100 frames apart, then 100 frames more with the last round's reward.
-    summary = run(tiny_cfg(tmp_path, *WORKERS, f"env.batched={batched}", "reward.standardize=true",
-                           "collector.total_frames=400"))
+    summary = run(
+        tiny_cfg(tmp_path, *WORKERS, f"env.batched={batched}", "reward.standardize=true", "collector.total_frames=400")
+    )
     assert summary["step"] == 400 and summary["labels"] == 12
     cfg = tiny_cfg(tmp_path)
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)

@@ -45,16 +45,25 @@ def filled_pool(episodes=4, length=12, segment_length=4, seed=0) -> TrajectoryBu
     obs = torch.randn(steps, 3)
     obs[:, 0] = torch.arange(steps, dtype=torch.float32)
     pool = TrajectoryBuffer(10, segment_length=segment_length, seed=seed)
-    pool.extend(TensorDict({"observation": obs, "action": torch.rand(steps, 1),
-                            "next": {"reward": torch.randn(steps), "done": torch.arange(steps) % length == length - 1}},
-                           [steps]))
+    pool.extend(
+        TensorDict(
+            {
+                "observation": obs,
+                "action": torch.rand(steps, 1),
+                "next": {"reward": torch.randn(steps), "done": torch.arange(steps) % length == length - 1},
+            },
+            [steps],
+        )
+    )
     return pool
 
 
 def test_held_out_pairs_share_no_step_with_a_labelled_query_and_cover_every_other_window():
     pool = filled_pool()
     labelled = pool.sample(3)
-    labelled_steps = {int(v) for root in ("segment_0", "segment_1") for v in labelled[root, "observation"][..., 0].flatten()}
+    labelled_steps = {
+        int(v) for root in ("segment_0", "segment_1") for v in labelled[root, "observation"][..., 0].flatten()
+    }
     state = pool.generator.get_state()
     held_out = held_out_pairs(pool, 4000, labelled=labelled, seed=1)
     assert torch.equal(pool.generator.get_state(), state)  # the queries' stream is not touched
@@ -66,12 +75,18 @@ def test_held_out_pairs_share_no_step_with_a_labelled_query_and_cover_every_othe
         assert not set(index.flatten().tolist()) & labelled_steps  # no labelled step
         starts |= set(index[:, 0].tolist())
     # brute force: every window of 4 steps inside an episode of 12 with no labelled step is drawn (uniform draws)
-    eligible = {e * 12 + s for e in range(4) for s in range(9) if not set(range(e * 12 + s, e * 12 + s + 4)) & labelled_steps}
+    eligible = {
+        e * 12 + s for e in range(4) for s in range(9) if not set(range(e * 12 + s, e * 12 + s + 4)) & labelled_steps
+    }
     assert starts == eligible
     again = held_out_pairs(pool, 4000, labelled=labelled, seed=1)
-    assert torch.equal(again["segment_0", "observation"], held_out["segment_0", "observation"])  # the same pool, the same pairs
-    assert not torch.equal(held_out_pairs(pool, 4000, labelled=labelled, seed=2)["segment_0", "observation"],
-                           held_out["segment_0", "observation"])
+    assert torch.equal(
+        again["segment_0", "observation"], held_out["segment_0", "observation"]
+    )  # the same pool, the same pairs
+    assert not torch.equal(
+        held_out_pairs(pool, 4000, labelled=labelled, seed=2)["segment_0", "observation"],
+        held_out["segment_0", "observation"],
+    )
     rewards = held_out["segment_1", "env_reward"]
     assert rewards.shape == (4000, 4)
 
@@ -100,8 +115,15 @@ def test_reward_quality_is_brute_force_accuracy_and_scipy_correlations_and_ignor
     assert quality["spearman"] == pytest.approx(stats.spearmanr(learned, true.numpy()).statistic, abs=1e-6)
     correct = []
     for i in range(200) if torch.no_grad() else ():  # one pair at a time
-        r = [float(ensemble.member_rewards(queries[f"segment_{j}", "observation"][i], queries[f"segment_{j}", "action"][i])
-                   .mean(0).sum().detach()) for j in (0, 1)]
+        r = [
+            float(
+                ensemble.member_rewards(queries[f"segment_{j}", "observation"][i], queries[f"segment_{j}", "action"][i])
+                .mean(0)
+                .sum()
+                .detach()
+            )
+            for j in (0, 1)
+        ]
         t = [float(queries[f"segment_{j}", "env_reward"][i].sum()) for j in (0, 1)]
         if t[0] != t[1]:
             correct.append(0.5 if r[0] == r[1] else float((r[1] > r[0]) == (t[1] > t[0])))
@@ -114,6 +136,9 @@ def test_reward_quality_is_brute_force_accuracy_and_scipy_correlations_and_ignor
 
     scaled = reward_quality(Scaled(), transitions, queries)
     assert {k: v for k, v in scaled.items() if k != "spearman"} == pytest.approx(
-        {k: v for k, v in quality.items() if k != "spearman"}, abs=1e-6)
-    assert scaled["spearman"] == pytest.approx(quality["spearman"], abs=1e-3)  # float32 rounding may reorder close rewards
+        {k: v for k, v in quality.items() if k != "spearman"}, abs=1e-6
+    )
+    assert scaled["spearman"] == pytest.approx(
+        quality["spearman"], abs=1e-3
+    )  # float32 rounding may reorder close rewards
     assert set(reward_quality(ensemble, transitions)) == {"pearson", "spearman"}  # no queries, no accuracy

@@ -67,8 +67,10 @@ def test_the_statistics_are_in_the_state_dict_and_shared_with_clones():
     assert float(clone.reward_scale) == float(transform.reward_scale) != 1.0
     restored = RewardModelTransform(ens, standardize=True)
     restored.load_state_dict(transform.state_dict())
-    assert (float(restored.reward_loc), float(restored.reward_scale)) == (float(transform.reward_loc),
-                                                                          float(transform.reward_scale))
+    assert (float(restored.reward_loc), float(restored.reward_scale)) == (
+        float(transform.reward_loc),
+        float(transform.reward_scale),
+    )
 
 
 def test_a_constant_learned_reward_is_only_centred():

@@ -60,7 +60,9 @@ def test_smoothgrad_equals_independent_computation(ens, segments):
 
 def test_smoothgrad_without_noise_is_the_gradient(ens, segments):
     obs, act = segments
-    torch.testing.assert_close(smoothgrad_saliency(ens, obs, act, samples=3, noise=0.0), gradient_saliency(ens, obs, act))
+    torch.testing.assert_close(
+        smoothgrad_saliency(ens, obs, act, samples=3, noise=0.0), gradient_saliency(ens, obs, act)
+    )
 
 
 def test_integrated_gradients_match_captum_and_completeness(ens, segments):
@@ -117,7 +119,9 @@ def test_defaults_and_dispatch_by_name(ens, segments):
         segment_saliency(ens, obs, act, "integrated_gradients", steps=3),
         integrated_gradients_saliency(ens, obs, act, steps=3),
     )
-    assert torch.equal(integrated_gradients_saliency(ens, obs, act), integrated_gradients_saliency(ens, obs, act, steps=32))
+    assert torch.equal(
+        integrated_gradients_saliency(ens, obs, act), integrated_gradients_saliency(ens, obs, act, steps=32)
+    )
     assert not torch.allclose(
         integrated_gradients_saliency(ens, obs, act, steps=3), integrated_gradients_saliency(ens, obs, act, steps=32)
     )

@@ -27,12 +27,15 @@ def test_child_streams_are_not_copies_of_each_other_or_of_the_root():
     assert np.abs(correlation).max() < 0.2  # 1000 uniform draws: |r| of independent streams is ~0.03
 
 
-@pytest.mark.parametrize("seed, names, message", [
-    (-1, ("a",), "seed must be a non-negative int, got -1"),
-    (True, ("a",), "seed must be a non-negative int, got True"),
-    (1.5, ("a",), "seed must be a non-negative int, got 1.5"),
-    (0, ("a", "a"), "names must be distinct"),
-])
+@pytest.mark.parametrize(
+    "seed, names, message",
+    [
+        (-1, ("a",), "seed must be a non-negative int, got -1"),
+        (True, ("a",), "seed must be a non-negative int, got True"),
+        (1.5, ("a",), "seed must be a non-negative int, got 1.5"),
+        (0, ("a", "a"), "names must be distinct"),
+    ],
+)
 def test_bad_arguments_are_refused(seed, names, message):
     with pytest.raises(ValueError, match=message):
         spawn_seeds(seed, *names)

@@ -225,13 +225,27 @@ def test_dropping_the_running_episodes_keeps_the_finished_ones_and_starts_new_on
     steps = torch.arange(10.0)
     done = torch.zeros(10, dtype=torch.bool)
     done[3] = True  # one finished episode of 4 steps, one running of 6
-    buffer.extend(TensorDict({"observation": steps.unsqueeze(-1), "action": steps.unsqueeze(-1),
-                              "next": {"reward": steps.unsqueeze(-1), "done": done.unsqueeze(-1)}}, [10]))
+    buffer.extend(
+        TensorDict(
+            {
+                "observation": steps.unsqueeze(-1),
+                "action": steps.unsqueeze(-1),
+                "next": {"reward": steps.unsqueeze(-1), "done": done.unsqueeze(-1)},
+            },
+            [10],
+        )
+    )
     assert [len(ep) for ep in buffer.episodes()] == [4, 6]
     buffer.drop_running_episodes()
     assert [len(ep) for ep in buffer.episodes()] == [4] and len(buffer) == 1
-    more = TensorDict({"observation": -steps[:3].unsqueeze(-1), "action": steps[:3].unsqueeze(-1),
-                       "next": {"reward": steps[:3].unsqueeze(-1), "done": torch.zeros(3, 1, dtype=torch.bool)}}, [3])
+    more = TensorDict(
+        {
+            "observation": -steps[:3].unsqueeze(-1),
+            "action": steps[:3].unsqueeze(-1),
+            "next": {"reward": steps[:3].unsqueeze(-1), "done": torch.zeros(3, 1, dtype=torch.bool)},
+        },
+        [3],
+    )
     buffer.extend(more)
     running = buffer.episodes()[-1]
     assert torch.equal(running["observation"].squeeze(-1), -steps[:3])  # a new episode, not the old one's tail

@@ -54,8 +54,10 @@ COMPONENTS = {  # name: (make(seed), draw(component, batch))
     "ground-truth oracle": (lambda s: GroundTruthOracle(NOISY, annotation_prob=0.7, seed=s), marks),
     "ig oracle": (lambda s: IntegratedGradientsOracle(critic(), NOISY, n_steps=4, seed=s), marks),
     "random marks": (lambda s: RandomMarks(seed=s), lambda m, q: marks(m, GroundTruthOracle(seed=0)(q))),
-    "oracle then random marks": (lambda s: nn.Sequential(GroundTruthOracle(NOISY, seed=s), RandomMarks(seed=s + 1)),
-                                 marks),
+    "oracle then random marks": (
+        lambda s: nn.Sequential(GroundTruthOracle(NOISY, seed=s), RandomMarks(seed=s + 1)),
+        marks,
+    ),
 }
 
 
@@ -90,8 +92,14 @@ def test_a_state_dict_without_the_generator_or_of_another_teacher_is_refused():
 
 def test_the_trajectory_buffer_resumes_from_disk():
     done = (torch.arange(60) % 20 == 19).unsqueeze(-1)
-    batch = TensorDict({"observation": torch.randn(60, 3), "action": torch.randn(60, 2),
-                        "next": {"reward": torch.randn(60, 1), "done": done}}, [60])
+    batch = TensorDict(
+        {
+            "observation": torch.randn(60, 3),
+            "action": torch.randn(60, 2),
+            "next": {"reward": torch.randn(60, 1), "done": done},
+        },
+        [60],
+    )
     original = TrajectoryBuffer(10, 5, seed=0)
     original.extend(batch[:50])  # one episode still running
     original.sample(4)

@@ -58,6 +58,8 @@ def test_refuses_too_few_references_and_an_empty_buffer():
     with pytest.raises(ValueError, match="more than k=5 reference states, got 4"):
         StateEntropyReward(lambda: torch.zeros(4, 2))(TensorDict({"observation": torch.zeros(1, 2)}, [1]))
     with pytest.raises(RuntimeError, match="replay buffer is empty"):
-        StateEntropyReward(ReplayBuffer(storage=LazyTensorStorage(10)))(TensorDict({"observation": torch.zeros(1, 2)}, [1]))
+        StateEntropyReward(ReplayBuffer(storage=LazyTensorStorage(10)))(
+            TensorDict({"observation": torch.zeros(1, 2)}, [1])
+        )
     with pytest.raises(ValueError, match="k must be a positive int"):
         StateEntropyReward(lambda: torch.zeros(4, 2), k=0)

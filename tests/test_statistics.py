@@ -32,9 +32,7 @@ def test_point_estimates_against_closed_forms():
 def test_probability_of_improvement_equals_brute_force_and_mann_whitney():
     rng = np.random.default_rng(1)
     x, y = rng.integers(0, 5, size=(6, 3)).astype(float), rng.integers(0, 5, size=(4, 3)).astype(float)
-    brute = np.mean(
-        [np.mean([(a > b) + 0.5 * (a == b) for a in x[:, t] for b in y[:, t]]) for t in range(3)]
-    )
+    brute = np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in x[:, t] for b in y[:, t]]) for t in range(3)])
     assert probability_of_improvement(x, y) == pytest.approx(brute)
     u = [stats.mannwhitneyu(x[:, t], y[:, t]).statistic / (6 * 4) for t in range(3)]
     assert probability_of_improvement(x, y) == pytest.approx(np.mean(u))
@@ -140,7 +138,9 @@ def test_missing_or_empty_scores_are_refused_by_name():
     with pytest.raises(ValueError, match=r"^scores contain NaN or inf\.$"):
         mean([[0.1, None]])  # a run that recorded nothing
     for shape in [(0, 3), (3, 0)]:
-        with pytest.raises(ValueError, match=re.escape(f"scores must be [runs, tasks] (or [runs]), got shape {shape}.")):
+        with pytest.raises(
+            ValueError, match=re.escape(f"scores must be [runs, tasks] (or [runs]), got shape {shape}.")
+        ):
             iqm(np.zeros(shape))
 
 
@@ -160,11 +160,14 @@ def test_bootstrap_defaults_and_arguments_reach_every_aggregate():
     assert low == high
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"confidence": 0.0}, "confidence must be in (0, 1), got 0.0."),
-    ({"confidence": 1.0}, "confidence must be in (0, 1), got 1.0."),
-    ({"reps": 0}, "reps must be a positive int, got 0."),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"confidence": 0.0}, "confidence must be in (0, 1), got 0.0."),
+        ({"confidence": 1.0}, "confidence must be in (0, 1), got 1.0."),
+        ({"reps": 0}, "reps must be a positive int, got 0."),
+    ],
+)
 def test_bootstrap_refuses_bad_settings_by_name(kwargs, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         bootstrap_ci(mean, np.zeros((3, 2)), **kwargs)
@@ -201,8 +204,9 @@ def test_paired_t_interval_is_scipys_for_one_task_and_the_stratified_regression_
 
 def test_paired_t_interval_covers_the_truth_at_the_stated_rate_with_five_seeds():
     rng = np.random.default_rng(8)
-    covered = sum(low <= 0.2 <= high for low, high in
-                  (paired_t_interval(rng.normal(0.2, 0.1, 5))[1:] for _ in range(2000)))
+    covered = sum(
+        low <= 0.2 <= high for low, high in (paired_t_interval(rng.normal(0.2, 0.1, 5))[1:] for _ in range(2000))
+    )
     assert 0.935 <= covered / 2000 <= 0.965  # 95 %: the t-interval is exact for normal differences
 
 
@@ -232,11 +236,11 @@ def test_paired_win_rate_counts_each_seed_against_its_own_pair():
 
 def test_exchange_rate_interpolates_in_log_labels_and_is_nan_without_a_rise():
     kw = {"marked_labels": 50, "low_labels": 100, "high_labels": 200}
-    assert exchange_rate([[0.55]], [[0.5]], [[0.6]], **kw) == pytest.approx(100 * 2 ** 0.5 / 50)
+    assert exchange_rate([[0.55]], [[0.5]], [[0.6]], **kw) == pytest.approx(100 * 2**0.5 / 50)
     assert exchange_rate([[0.5]], [[0.5]], [[0.6]], **kw) == pytest.approx(2.0)  # as good as 100 plain labels
     assert exchange_rate([[0.4]], [[0.5]], [[0.6]], **kw) == pytest.approx(1.0)  # extrapolated below: 50 plain labels
     marked = np.array([[0.5, 0.7], [0.6, 0.8]])  # [runs, tasks]: the means over everything are read
-    assert exchange_rate(marked, [[0.5]], [[0.7]], **kw) == pytest.approx(100 * 2 ** 0.75 / 50)
+    assert exchange_rate(marked, [[0.5]], [[0.7]], **kw) == pytest.approx(100 * 2**0.75 / 50)
     assert np.isnan(exchange_rate([[0.5]], [[0.6]], [[0.6]], **kw))
     with pytest.raises(ValueError, match="high_labels must exceed low_labels"):
         exchange_rate([[0.5]], [[0.6]], [[0.6]], marked_labels=50, low_labels=100, high_labels=100)

@@ -225,16 +225,23 @@ def test_bad_inputs():
     with pytest.raises(KeyError, match="env_reward"):
         teacher(queries)
     with pytest.raises(ValueError, match="same length"):
-        teacher(TensorDict({"segment_0": {"env_reward": torch.zeros(3, 4)},
-                            "segment_1": {"env_reward": torch.zeros(3, 5)}}, batch_size=[3]))
+        teacher(
+            TensorDict(
+                {"segment_0": {"env_reward": torch.zeros(3, 4)}, "segment_1": {"env_reward": torch.zeros(3, 5)}},
+                batch_size=[3],
+            )
+        )
     nan = torch.zeros(3, 4)
     nan[1, 2] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         teacher(make_queries(nan, torch.zeros(3, 4)))
     with pytest.raises(RuntimeError, match="update_thresholds"):
         ScriptedTeacher.from_preset("equal")(make_queries(torch.zeros(3, 4), torch.zeros(3, 4)))
-    for args, name in [((float("nan"), 50, 1000), "mean_episode_return"), ((1.0, 0, 1000), "segment_length"),
-                       ((1.0, 50, 0), "max_episode_steps")]:
+    for args, name in [
+        ((float("nan"), 50, 1000), "mean_episode_return"),
+        ((1.0, 0, 1000), "segment_length"),
+        ((1.0, 50, 0), "max_episode_steps"),
+    ]:
         with pytest.raises(ValueError, match=name):
             teacher.update_thresholds(*args)
 
@@ -251,8 +258,9 @@ def test_accepts_trailing_singleton_rewards():
 def test_a_stochastic_teacher_prefers_with_probability_sigmoid_of_beta_times_the_return_gap(beta):
     """The label frequency against sigmoid(beta (G1 - G0)), for a beta other than 1 (beta ignored would fail)."""
     n, gap = 20_000, 0.5
-    queries = TensorDict({"segment_0": {"env_reward": torch.zeros(n, 5)},
-                          "segment_1": {"env_reward": torch.full((n, 5), gap / 5)}}, [n])
+    queries = TensorDict(
+        {"segment_0": {"env_reward": torch.zeros(n, 5)}, "segment_1": {"env_reward": torch.full((n, 5), gap / 5)}}, [n]
+    )
     labels = ScriptedTeacher(beta=beta, seed=0)(queries)["preference"]
     expected = 1 / (1 + math.exp(-beta * gap))
     assert abs(labels.mean().item() - expected) < 4 * math.sqrt(expected * (1 - expected) / n)
@@ -261,8 +269,9 @@ def test_a_stochastic_teacher_prefers_with_probability_sigmoid_of_beta_times_the
 def test_myopic_returns_on_batched_double_rewards():
     # [*B, T] with two batch dims, in float64: the weights are exact powers of gamma
     r = torch.rand(2, 3, 7, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
-    loop = torch.tensor([[sum(0.9 ** (6 - t) * row[t].item() for t in range(7)) for row in b] for b in r],
-                        dtype=torch.float64)
+    loop = torch.tensor(
+        [[sum(0.9 ** (6 - t) * row[t].item() for t in range(7)) for row in b] for b in r], dtype=torch.float64
+    )
     torch.testing.assert_close(myopic_returns(r, 0.9), loop, rtol=1e-14, atol=1e-14)
 
 
@@ -343,25 +352,35 @@ def test_bad_inputs_are_named_exactly():
             teacher.update_thresholds(*args)
     queries = make_queries(torch.zeros(3, 4), torch.zeros(3, 4))
     del queries["segment_1", "env_reward"]
-    message = ("ScriptedTeacher needs the true per-step reward at ('segment_1', 'env_reward') (shape [N, T]); the "
-               "queries have [\"('segment_0', 'env_reward')\", \"('segment_0', 'observation')\", "
-               "\"('segment_1', 'observation')\"].")
+    message = (
+        "ScriptedTeacher needs the true per-step reward at ('segment_1', 'env_reward') (shape [N, T]); the "
+        "queries have [\"('segment_0', 'env_reward')\", \"('segment_0', 'observation')\", "
+        "\"('segment_1', 'observation')\"]."
+    )
     with pytest.raises(KeyError) as missing:
         teacher(queries)
     assert missing.value.args == (message,)
-    wide = TensorDict({"segment_0": {"env_reward": torch.zeros(3, 4, 2)},
-                       "segment_1": {"env_reward": torch.zeros(3, 4, 2)}}, batch_size=[3])
-    with pytest.raises(ValueError, match=re.escape("('segment_0', 'env_reward') must have shape [N, T] with N = 3, "
-                                                   "got (3, 4, 2).")):
+    wide = TensorDict(
+        {"segment_0": {"env_reward": torch.zeros(3, 4, 2)}, "segment_1": {"env_reward": torch.zeros(3, 4, 2)}},
+        batch_size=[3],
+    )
+    with pytest.raises(
+        ValueError, match=re.escape("('segment_0', 'env_reward') must have shape [N, T] with N = 3, got (3, 4, 2).")
+    ):
         teacher(wide)
-    uneven = TensorDict({"segment_0": {"env_reward": torch.zeros(3, 4)},
-                         "segment_1": {"env_reward": torch.zeros(3, 5)}}, batch_size=[3])
+    uneven = TensorDict(
+        {"segment_0": {"env_reward": torch.zeros(3, 4)}, "segment_1": {"env_reward": torch.zeros(3, 5)}}, batch_size=[3]
+    )
     with pytest.raises(ValueError, match=re.escape("both segments must have the same length; got (3, 4) and (3, 5).")):
         teacher(uneven)
-    with pytest.raises(ValueError, match=re.escape("queries must have one batch dimension [N], got batch_size (3, 4).")):
+    with pytest.raises(
+        ValueError, match=re.escape("queries must have one batch dimension [N], got batch_size (3, 4).")
+    ):
         teacher(TensorDict({"segment_0": {"env_reward": torch.zeros(3, 4)}}, batch_size=[3, 4]))
-    message = ("this teacher skips or answers 'equal' relative to a margin: call "
-               "update_thresholds(mean_episode_return, segment_length, max_episode_steps) before labelling.")
+    message = (
+        "this teacher skips or answers 'equal' relative to a margin: call "
+        "update_thresholds(mean_episode_return, segment_length, max_episode_steps) before labelling."
+    )
     for preset in ("skip", "equal"):
         with pytest.raises(RuntimeError, match=f"^{re.escape(message)}$"):
             ScriptedTeacher.from_preset(preset)(make_queries(torch.zeros(3, 4), torch.zeros(3, 4)))

@@ -93,24 +93,38 @@ def flat_kwargs(loss, queries) -> dict:
     return {"_".join(key) if isinstance(key, tuple) else key: queries.get(key) for key in loss.in_keys}
 
 
-@pytest.mark.parametrize("kwargs", [{"saliency": "gradient"}, {"explanation": "contribution", "structural_coef": 0.0},
-                                    {"annotation_coef": 0.0, "structural_coef": 0.0}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"saliency": "gradient"},
+        {"explanation": "contribution", "structural_coef": 0.0},
+        {"annotation_coef": 0.0, "structural_coef": 0.0},
+    ],
+)
 def test_keyword_call_equals_the_tensordict_call(kwargs):
     queries = make_queries(6, obs_dim=OBS, act_dim=ACT)
     loss = AnnotatedPreferenceLoss(ensemble(), **kwargs)
     by_td = loss(queries)
     names = flat_kwargs(loss, queries)
-    assert sorted(names) == sorted(["segment_0_observation", "segment_0_action", "segment_0_explanation",
-                                    "segment_1_observation", "segment_1_action", "segment_1_explanation",
-                                    "annotated", "preference"])
+    assert sorted(names) == sorted(
+        [
+            "segment_0_observation",
+            "segment_0_action",
+            "segment_0_explanation",
+            "segment_1_observation",
+            "segment_1_action",
+            "segment_1_explanation",
+            "annotated",
+            "preference",
+        ]
+    )
     by_kwargs = loss(**names)
     assert isinstance(by_kwargs, tuple) and len(by_kwargs) == len(loss.out_keys)
     for key, value in zip(loss.out_keys, by_kwargs):
         torch.testing.assert_close(value, by_td[key], equal_nan=True, rtol=0, atol=0)
     # and the gradients are the same
     grads = []
-    for out in (loss(queries)["loss_preference"] + loss(queries)["loss_annotation"],
-                by_kwargs[0] + by_kwargs[1]):
+    for out in (loss(queries)["loss_preference"] + loss(queries)["loss_annotation"], by_kwargs[0] + by_kwargs[1]):
         grads.append(torch.autograd.grad(out, list(loss.parameters()), allow_unused=True))
     for a, b in zip(*grads):
         assert (a is None and b is None) or torch.allclose(a, b, rtol=1e-5, atol=1e-7)

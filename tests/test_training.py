@@ -22,16 +22,19 @@ class CountingAdamW(torch.optim.AdamW):
 def setup(n=40, seed=0):
     buffer = PreferenceBuffer(64)
     buffer.extend(make_queries(n, T=5, obs_dim=3, act_dim=2, seed=seed))
-    loss = AnnotatedPreferenceLoss(RewardModelEnsemble(3, 2, num_members=2, num_cells=8, depth=1, seed=seed),
-                                   generator=torch.Generator().manual_seed(seed))
+    loss = AnnotatedPreferenceLoss(
+        RewardModelEnsemble(3, 2, num_members=2, num_cells=8, depth=1, seed=seed),
+        generator=torch.Generator().manual_seed(seed),
+    )
     return buffer, loss, CountingAdamW(loss.parameters())
 
 
 @pytest.mark.parametrize("max_updates", [1, 3, 4, 7, 12])
 def test_max_updates_makes_exactly_that_many_updates(max_updates):
     buffer, loss, optimizer = setup()  # 40 queries, batches of 16: 3 updates an epoch
-    history = train_reward_model(loss, buffer, optimizer, batch_size=16, max_epochs=100, target_accuracy=None,
-                                 max_updates=max_updates)
+    history = train_reward_model(
+        loss, buffer, optimizer, batch_size=16, max_epochs=100, target_accuracy=None, max_updates=max_updates
+    )
     assert optimizer.steps == max_updates == history[-1]["updates"]
     assert len(history) == -(-max_updates // 3)  # the last epoch may be cut short
     assert [h["updates"] for h in history[:-1]] == [3 * (i + 1) for i in range(len(history) - 1)]
@@ -59,8 +62,9 @@ def test_epoch_metrics_are_minibatch_averages_weighted_by_size_and_by_decisive_l
     reference_loss.load_state_dict(loss.state_dict())
     optimizer = torch.optim.SGD(loss.parameters(), lr=0.1)
     reference_optimizer = torch.optim.SGD(reference_loss.parameters(), lr=0.1)
-    [metrics] = train_reward_model(loss, buffer, optimizer, batch_size=16, max_epochs=1, target_accuracy=None,
-                                   generator=generator)
+    [metrics] = train_reward_model(
+        loss, buffer, optimizer, batch_size=16, max_epochs=1, target_accuracy=None, generator=generator
+    )
     totals, sizes, correct, decisive = [], [], 0.0, 0.0
     for batch in reference.iterate(16, generator=torch.Generator().manual_seed(3)):
         out = reference_loss(batch)
@@ -76,12 +80,15 @@ def test_epoch_metrics_are_minibatch_averages_weighted_by_size_and_by_decisive_l
     assert metrics["preference_accuracy"] == pytest.approx(correct / decisive, rel=1e-6)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"max_updates": 0}, "max_updates must be a positive int"),
-    ({"max_epochs": 0}, "max_epochs must be a positive int"),
-    ({"target_accuracy": 0.0}, r"target_accuracy must be in \(0, 1\], got 0.0"),
-    ({"target_accuracy": 1.5}, r"target_accuracy must be in \(0, 1\], got 1.5"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"max_updates": 0}, "max_updates must be a positive int"),
+        ({"max_epochs": 0}, "max_epochs must be a positive int"),
+        ({"target_accuracy": 0.0}, r"target_accuracy must be in \(0, 1\], got 0.0"),
+        ({"target_accuracy": 1.5}, r"target_accuracy must be in \(0, 1\], got 1.5"),
+    ],
+)
 def test_bad_arguments_are_refused_by_name(kwargs, message):
     buffer, loss, optimizer = setup()
     with pytest.raises(ValueError, match=message):

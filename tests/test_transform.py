@@ -55,7 +55,12 @@ def test_env_specs_and_rewards(make_env):
 def test_transform_shares_the_ensemble():
     ens = RewardModelEnsemble(3, 1, num_cells=8, seed=0)
     transform = RewardModelTransform(ens)
-    td = TensorDict(observation=torch.randn(4, 3), action=torch.randn(4, 1), next=TensorDict(reward=torch.zeros(4, 1), batch_size=[4]), batch_size=[4])
+    td = TensorDict(
+        observation=torch.randn(4, 3),
+        action=torch.randn(4, 1),
+        next=TensorDict(reward=torch.zeros(4, 1), batch_size=[4]),
+        batch_size=[4],
+    )
     before = transform(td.clone())["next", "reward"]
     with torch.no_grad():
         ens.biases[-1].add_(0.5)  # a reward update, in place
@@ -93,6 +98,8 @@ def test_relabel_replay_buffer_in_place_keeps_true_reward():
 
 def test_missing_reward_is_an_error():
     transform = RewardModelTransform(RewardModelEnsemble(3, 1, num_cells=8))
-    td = TensorDict(observation=torch.randn(2, 3), action=torch.randn(2, 1), next=TensorDict(batch_size=[2]), batch_size=[2])
+    td = TensorDict(
+        observation=torch.randn(2, 3), action=torch.randn(2, 1), next=TensorDict(batch_size=[2]), batch_size=[2]
+    )
     with pytest.raises(KeyError, match="true reward"):
         transform(td)

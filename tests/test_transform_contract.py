@@ -34,8 +34,10 @@ pytest.importorskip("gymnasium")
 def transitions(n: int = 6, seed: int = 0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     return TensorDict(
-        observation=torch.randn(n, OBS_DIM, generator=g), action=torch.randn(n, ACT_DIM, generator=g),
-        next=TensorDict(reward=torch.randn(n, 1, generator=g), batch_size=[n]), batch_size=[n],
+        observation=torch.randn(n, OBS_DIM, generator=g),
+        action=torch.randn(n, ACT_DIM, generator=g),
+        next=TensorDict(reward=torch.randn(n, 1, generator=g), batch_size=[n]),
+        batch_size=[n],
     )
 
 
@@ -179,8 +181,11 @@ class TestRewardModelTransformContract:
 
 
 # -- pickling ------------------------------------------------------------------------------------
-@pytest.mark.parametrize("dumps, loads", [(pickle.dumps, pickle.loads), (cloudpickle.dumps, cloudpickle.loads)],
-                         ids=["pickle", "cloudpickle"])
+@pytest.mark.parametrize(
+    "dumps, loads",
+    [(pickle.dumps, pickle.loads), (cloudpickle.dumps, cloudpickle.loads)],
+    ids=["pickle", "cloudpickle"],
+)
 @pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
 def test_ensemble_and_transform_round_trip_through_pickle(dumps, loads, activation):
     ensemble = make_ensemble(activation=activation, output_activation=activation)
@@ -190,7 +195,9 @@ def test_ensemble_and_transform_round_trip_through_pickle(dumps, loads, activati
     td = transitions()
     copy = loads(dumps(transform))
     assert copy.reward_model is not ensemble and copy.reward_model.activation == activation
-    torch.testing.assert_close(copy(td.clone())["next", "reward"], transform(td.clone())["next", "reward"], rtol=0, atol=0)
+    torch.testing.assert_close(
+        copy(td.clone())["next", "reward"], transform(td.clone())["next", "reward"], rtol=0, atol=0
+    )
     x = torch.randn(5, OBS_DIM + ACT_DIM)
     r, g = ensemble.reward_and_input_gradient(x)
     r_copy, g_copy = loads(dumps(ensemble)).reward_and_input_gradient(x)
@@ -239,8 +246,11 @@ def test_unpicklable_attribute_named_with_the_fix(owner):
     target.scale_fn = lambda z: torch.ops.aten.tanh(z)  # cloudpickle cannot store it: it reaches torch.ops
     name = type(target).__name__
     for dumps in (pickle.dumps, cloudpickle.dumps):
-        with pytest.raises(TypeError, match=rf"{name} cannot be pickled: its attribute 'scale_fn' holds .*lambda.*"
-                                            r"module-level function"):
+        with pytest.raises(
+            TypeError,
+            match=rf"{name} cannot be pickled: its attribute 'scale_fn' holds .*lambda.*"
+            r"module-level function",
+        ):
             dumps(transform)
 
 

@@ -71,6 +71,8 @@ STORAGES = {
     "list": (lambda: ListStorage(CAPACITY), 1),
     "lazy-stack": (lambda: LazyStackStorage(CAPACITY), 1),
 }
+
+
 def _prioritized(storage):
     try:
         return TensorDictPrioritizedReplayBuffer(alpha=0.7, beta=0.5, storage=storage)

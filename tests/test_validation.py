@@ -11,13 +11,16 @@ import pytest
 from torchrl_annopref._utils import check_int, check_number
 
 
-@pytest.mark.parametrize("value, low, message", [
-    (0, 1, "n must be a positive int, got 0."),
-    (True, 1, "n must be a positive int, got True."),
-    (2.0, 1, "n must be a positive int, got 2.0."),
-    (-1, 0, "n must be an int >= 0, got -1."),
-    ("3", 0, "n must be an int >= 0, got '3'."),
-])
+@pytest.mark.parametrize(
+    "value, low, message",
+    [
+        (0, 1, "n must be a positive int, got 0."),
+        (True, 1, "n must be a positive int, got True."),
+        (2.0, 1, "n must be a positive int, got 2.0."),
+        (-1, 0, "n must be an int >= 0, got -1."),
+        ("3", 0, "n must be an int >= 0, got '3'."),
+    ],
+)
 def test_check_int_refuses_by_name(value, low, message):
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
         check_int("n", value, low)
@@ -31,19 +34,22 @@ def test_check_int_returns_what_it_accepts():
         check_int("n", np.bool_(True))  # numpy's bool is not an integer either
 
 
-@pytest.mark.parametrize("value, bounds, message", [
-    (0, dict(low=0, high=1, low_open=True), "x must be in (0, 1], got 0."),
-    (1, dict(low=0, high=1, high_open=True), "x must be in [0, 1), got 1."),
-    (1.5, dict(low=0, high=1), "x must be in [0, 1], got 1.5."),
-    (-0.1, dict(low=0), "x must be >= 0, got -0.1."),
-    (0.0, dict(low=0, low_open=True), "x must be > 0, got 0.0."),
-    (3, dict(high=2), "x must be <= 2, got 3."),
-    (2, dict(high=2, high_open=True), "x must be < 2, got 2."),
-    (math.nan, {}, "x must be a finite number, got nan."),
-    (math.inf, dict(low=0), "x must be a finite number, got inf."),
-    (False, dict(low=0, high=1), "x must be a finite number, got False."),
-    ("0.5", {}, "x must be a finite number, got '0.5'."),
-])
+@pytest.mark.parametrize(
+    "value, bounds, message",
+    [
+        (0, dict(low=0, high=1, low_open=True), "x must be in (0, 1], got 0."),
+        (1, dict(low=0, high=1, high_open=True), "x must be in [0, 1), got 1."),
+        (1.5, dict(low=0, high=1), "x must be in [0, 1], got 1.5."),
+        (-0.1, dict(low=0), "x must be >= 0, got -0.1."),
+        (0.0, dict(low=0, low_open=True), "x must be > 0, got 0.0."),
+        (3, dict(high=2), "x must be <= 2, got 3."),
+        (2, dict(high=2, high_open=True), "x must be < 2, got 2."),
+        (math.nan, {}, "x must be a finite number, got nan."),
+        (math.inf, dict(low=0), "x must be a finite number, got inf."),
+        (False, dict(low=0, high=1), "x must be a finite number, got False."),
+        ("0.5", {}, "x must be a finite number, got '0.5'."),
+    ],
+)
 def test_check_number_refuses_by_name_with_the_interval(value, bounds, message):
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
         check_number("x", value, **bounds)

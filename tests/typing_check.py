@@ -42,7 +42,9 @@ def correct_calls(episodes: TrajectoryBuffer, segments: tuple[torch.Tensor, torc
     queries: TensorDictBase = sample_queries(episodes, ensemble, 16, "disagreement")
     teacher = ScriptedTeacher.from_preset("oracle", seed=0)
     buffer.extend(GroundTruthOracle(seed=0)(teacher(queries)))
-    history: list[dict[str, float]] = train_reward_model(loss, buffer, make_reward_optimizer(loss, lr=3e-4), max_epochs=2)
+    history: list[dict[str, float]] = train_reward_model(
+        loss, buffer, make_reward_optimizer(loss, lr=3e-4), max_epochs=2
+    )
     feedback = PreferenceFeedback(episodes, loss, buffer, teacher, reward_transform=transform, every=400, seed=0)
     metrics: dict[str, float] = feedback.run_round()
     xi: torch.Tensor = smoothgrad_saliency(ensemble, *segments, samples=4)

@@ -32,8 +32,15 @@ def check_int(name: str, value, low: int = 1) -> int:
     return int(value)
 
 
-def check_number(name: str, value, low: float | None = None, high: float | None = None, *,
-                 low_open: bool = False, high_open: bool = False) -> float:
+def check_number(
+    name: str,
+    value,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
     """``value`` as a float if it is a finite real number (Python's or numpy's; a bool is not) within the bounds given
     (``low_open`` / ``high_open``: the bound itself excluded); else a ValueError naming the argument.
 

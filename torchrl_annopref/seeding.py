@@ -32,5 +32,7 @@ def spawn_seeds(seed: int, *names: str) -> dict[str, int]:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}.")
     if len(set(names)) != len(names):
         raise ValueError(f"names must be distinct, got {names}.")
-    return {name: int(np.random.SeedSequence(int(seed), spawn_key=(zlib.crc32(name.encode()),)).generate_state(1)[0])
-            for name in names}
+    return {
+        name: int(np.random.SeedSequence(int(seed), spawn_key=(zlib.crc32(name.encode()),)).generate_state(1)[0])
+        for name in names
+    }

@@ -23,8 +23,16 @@ from torchrl_annopref.human import DMCRenderer, QueryQueue, create_app
 from torchrl_annopref.human.demo import publish_demo
 
 OUT = Path(__file__).resolve().parents[1] / "img" / "labelling_app.png"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 def main():
@@ -39,8 +47,13 @@ def main():
     while not srv.started:
         time.sleep(0.05)
     with sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path="/usr/bin/chromium",
-                                                    args=ARGS, headless=True, viewport={"width": 1000, "height": 760})
+        ctx = pw.chromium.launch_persistent_context(
+            tempfile.mkdtemp(),
+            executable_path="/usr/bin/chromium",
+            args=ARGS,
+            headless=True,
+            viewport={"width": 1000, "height": 760},
+        )
         page = ctx.new_page()
         page.goto(f"http://127.0.0.1:{port}/")
         expect(page.locator("#timeline-1 .cell:not(.missing)")).to_have_count(50, timeout=60_000)

@@ -42,8 +42,10 @@ def main(out: Path) -> None:
     variants = [
         ("top 10% of steps (k = 5)", MarkRestrictions(fraction=0.1)),
         ("k = 5 in one contiguous span", MarkRestrictions(fraction=0.1, num_spans=1)),
-        ("one span, then misses (0.2) and strays (0.03)",
-         MarkRestrictions(fraction=0.1, num_spans=1, miss_prob=0.2, stray_prob=0.03)),
+        (
+            "one span, then misses (0.2) and strays (0.03)",
+            MarkRestrictions(fraction=0.1, num_spans=1, miss_prob=0.2, stray_prob=0.03),
+        ),
     ]
 
     fig, axes = plt.subplots(
@@ -67,8 +69,15 @@ def main(out: Path) -> None:
     axes[1].set_title("step scores: preferred segment $r_t - m$, other $m - r_t$", fontsize=9, loc="left")
     for ax, (title, restrictions) in zip(axes[2:], variants):
         marks = restrictions(scores, torch.Generator().manual_seed(3))
-        ax.imshow(marks.float(), aspect="auto", cmap="Greys", vmin=0, vmax=1, interpolation="nearest",
-                  extent=(-0.5, T - 0.5, 1.5, -0.5))
+        ax.imshow(
+            marks.float(),
+            aspect="auto",
+            cmap="Greys",
+            vmin=0,
+            vmax=1,
+            interpolation="nearest",
+            extent=(-0.5, T - 0.5, 1.5, -0.5),
+        )
         ax.set_yticks([0, 1], ["σ0", "σ1"], fontsize=8)
         ax.set_xticks(torch.arange(T + 1) - 0.5, minor=True)
         ax.grid(which="minor", axis="x", color="lightgrey", lw=0.3)

@@ -41,7 +41,9 @@ actor = TensorDictSequential(
     TanhModule(["param"], ["action"], spec=env.action_spec),
 )
 exploration = TensorDictSequential(actor, AdditiveGaussianModule(env.action_spec, sigma_init=0.3, sigma_end=0.3))
-qvalue = ValueOperator(MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=[64, 64]), ["observation", "action"])
+qvalue = ValueOperator(
+    MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=[64, 64]), ["observation", "action"]
+)
 loss = TD3Loss(actor, qvalue, action_spec=env.action_spec)
 updater = SoftUpdate(loss, tau=0.005)
 optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
@@ -51,9 +53,17 @@ replay = ReplayBuffer(storage=LazyTensorStorage(20_000), batch_size=128)
 feedback = PreferenceFeedback(
     TrajectoryBuffer(50, segment_length=25, reward_key=("next", "env_reward"), seed=0),
     AnnotatedPreferenceLoss(ensemble, explanation="contribution", structural_coef=0.0),
-    PreferenceBuffer(200), ScriptedTeacher.from_preset("oracle", seed=0), oracle=GroundTruthOracle(seed=0),
-    replay_buffer=replay, start_frames=1_000, every=2_000, max_queries=200, per_round=40, max_epochs=30,
-    max_episode_steps=200, seed=0,
+    PreferenceBuffer(200),
+    ScriptedTeacher.from_preset("oracle", seed=0),
+    oracle=GroundTruthOracle(seed=0),
+    replay_buffer=replay,
+    start_frames=1_000,
+    every=2_000,
+    max_queries=200,
+    per_round=40,
+    max_epochs=30,
+    max_episode_steps=200,
+    seed=0,
 )
 
 for batch in collector:
@@ -61,8 +71,10 @@ for batch in collector:
     feedback.extend(batch)
     if feedback.round_due:
         metrics = feedback.run_round()
-        print(f"frames {feedback.frames}: {metrics['feedback/labels']} labels, "
-              f"reward accuracy {metrics['reward/preference_accuracy']:.2f}")
+        print(
+            f"frames {feedback.frames}: {metrics['feedback/labels']} labels, "
+            f"reward accuracy {metrics['reward/preference_accuracy']:.2f}"
+        )
     if feedback.frames > 1_000:
         for _ in range(batch.numel()):
             out = loss(replay.sample())

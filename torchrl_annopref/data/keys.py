@@ -80,17 +80,22 @@ class PreferenceKeys:
             except Exception:  # noqa: BLE001 - tensordict's error does not name the field
                 key = None
             if not key:
-                raise TypeError(f"PreferenceKeys.{field.name} must be a NestedKey (a string or tuple of strings), "
-                                f"got {value!r}.")
+                raise TypeError(
+                    f"PreferenceKeys.{field.name} must be a NestedKey (a string or tuple of strings), got {value!r}."
+                )
             object.__setattr__(self, field.name, key)
-        for group, fields in (("roots and per-query entries", _SEGMENT_FIELDS + _QUERY_FIELDS),
-                              ("per-step entries", _STEP_FIELDS)):
+        for group, fields in (
+            ("roots and per-query entries", _SEGMENT_FIELDS + _QUERY_FIELDS),
+            ("per-step entries", _STEP_FIELDS),
+        ):
             for i, a in enumerate(fields):
-                for b in fields[i + 1:]:
+                for b in fields[i + 1 :]:
                     ka, kb = _as_tuple(getattr(self, a)), _as_tuple(getattr(self, b))
                     if ka[: len(kb)] == kb or kb[: len(ka)] == ka:
-                        raise ValueError(f"PreferenceKeys: the {group} {a} and {b} are both {getattr(self, a)!r} "
-                                         "(or one is inside the other); give them distinct names.")
+                        raise ValueError(
+                            f"PreferenceKeys: the {group} {a} and {b} are both {getattr(self, a)!r} "
+                            "(or one is inside the other); give them distinct names."
+                        )
 
     @property
     def segments(self) -> tuple[NestedKey, NestedKey]:
@@ -133,15 +138,15 @@ class PreferenceKeys:
         for field in _QUERY_FIELDS:
             own = _as_tuple(getattr(self, field))
             if key[: len(own)] == own:
-                return unravel_key(_as_tuple(getattr(to, field)) + key[len(own):])
+                return unravel_key(_as_tuple(getattr(to, field)) + key[len(own) :])
         for field in _SEGMENT_FIELDS:
             root = _as_tuple(getattr(self, field))
             if key[: len(root)] == root:
-                rest = key[len(root):]
+                rest = key[len(root) :]
                 for step in _STEP_FIELDS:
                     own = _as_tuple(getattr(self, step))
                     if rest[: len(own)] == own:
-                        rest = _as_tuple(getattr(to, step)) + rest[len(own):]
+                        rest = _as_tuple(getattr(to, step)) + rest[len(own) :]
                         break
                 return unravel_key(_as_tuple(getattr(to, field)) + rest)
         return unravel_key(key)

@@ -32,8 +32,14 @@ _META_FILE = "preference_buffer.json"
 _DATA_RE = re.compile(r"^labels-(\d{8})\.pt$")
 _V1_DIR = "replay_buffer"  # format 1 kept TorchRL's ReplayBuffer.dumps() layout here
 _META_KEYS = {  # format 2's index: key -> allowed types
-    "format": (int,), "capacity": (int,), "length": (int,), "schema": (dict, type(None)),
-    "data": (str, type(None)), "data_bytes": (int,), "data_sha256": (str, type(None)), "meta_sha256": (str,),
+    "format": (int,),
+    "capacity": (int,),
+    "length": (int,),
+    "schema": (dict, type(None)),
+    "data": (str, type(None)),
+    "data_bytes": (int,),
+    "data_sha256": (str, type(None)),
+    "meta_sha256": (str,),
 }
 _SCHEMA_KEYS = {"segment_length": int, "observation_dim": int, "action_dim": int, "env_reward": bool}
 
@@ -385,22 +391,31 @@ class PreferenceBuffer:
     def state_dict(self) -> dict:
         """The stored labels: ``{"capacity": int, "labels": nested dict of CPU tensors [N, ...] (None while
         empty), "query_ids": [N] str or None}``; plain types, so ``torch.load(weights_only=True)`` reads it."""
-        return {"capacity": self._capacity, "labels": self._rows(slice(None)).to_dict() if len(self) else None,
-                "query_ids": list(self._query_ids)}
+        return {
+            "capacity": self._capacity,
+            "labels": self._rows(slice(None)).to_dict() if len(self) else None,
+            "query_ids": list(self._query_ids),
+        }
 
     def load_state_dict(self, state_dict: dict) -> None:
         """Fills this empty buffer with a :meth:`state_dict`'s labels, validated as :meth:`extend` validates
         queries (and stored at ``path`` first, if set). The capacities must agree."""
         self._check_empty("load_state_dict")
         if not isinstance(state_dict, dict) or set(state_dict) != {"capacity", "labels", "query_ids"}:
-            raise ValueError("state_dict must be a PreferenceBuffer.state_dict(): a dict of 'capacity', 'labels' "
-                             f"and 'query_ids', got {sorted(state_dict) if isinstance(state_dict, dict) else state_dict!r}.")
+            raise ValueError(
+                "state_dict must be a PreferenceBuffer.state_dict(): a dict of 'capacity', 'labels' "
+                f"and 'query_ids', got {sorted(state_dict) if isinstance(state_dict, dict) else state_dict!r}."
+            )
         if state_dict["capacity"] != self._capacity:
-            raise ValueError(f"the state_dict is of a PreferenceBuffer of capacity {state_dict['capacity']!r}, "
-                             f"not {self._capacity}; load it into a buffer of that capacity.")
+            raise ValueError(
+                f"the state_dict is of a PreferenceBuffer of capacity {state_dict['capacity']!r}, "
+                f"not {self._capacity}; load it into a buffer of that capacity."
+            )
         labels, ids = state_dict["labels"], state_dict["query_ids"]
         if not isinstance(ids, list) or (labels is None) != (len(ids) == 0):
-            raise ValueError("the state_dict's query_ids must be a list of one id (a string or None) per row of its labels.")
+            raise ValueError(
+                "the state_dict's query_ids must be a list of one id (a string or None) per row of its labels."
+            )
         if labels is None:
             return
         rows, schema = _validated(TensorDict(labels, batch_size=[len(ids)]), None, _CANONICAL)
@@ -414,8 +429,13 @@ class PreferenceBuffer:
 
         A store already at ``path`` is replaced; an existing folder that holds something else is refused.
         """
-        _write_store(Path(path), self._capacity, self._schema, self._rows(slice(None)) if len(self) else None,
-                     list(self._query_ids))
+        _write_store(
+            Path(path),
+            self._capacity,
+            self._schema,
+            self._rows(slice(None)) if len(self) else None,
+            list(self._query_ids),
+        )
 
     def save(self, path: str | os.PathLike) -> None:
         """Alias of :meth:`dumps`."""
@@ -451,8 +471,9 @@ class PreferenceBuffer:
         checked_device(device, "device")  # refused before anything is read
         resolve_keys(keys)
         capacity, schema, rows, ids = _stored(path)
-        buffer = cls(capacity if storage is None else None, storage=storage, batch_size=batch_size, device=device,
-                     keys=keys)
+        buffer = cls(
+            capacity if storage is None else None, storage=storage, batch_size=batch_size, device=device, keys=keys
+        )
         buffer._check_capacity(path, capacity)
         buffer._hold(schema, rows, ids)
         return buffer
@@ -471,16 +492,22 @@ def _checked_storage(capacity: int | None, storage: TensorStorage | None, path: 
         return LazyTensorStorage(capacity)
     name = type(storage).__name__
     if not isinstance(storage, TensorStorage):
-        raise TypeError(f"storage must be a TorchRL TensorStorage (such as LazyTensorStorage or LazyMemmapStorage), "
-                        f"got {name}: the labels are stored as one TensorDict of fixed shapes.")
+        raise TypeError(
+            f"storage must be a TorchRL TensorStorage (such as LazyTensorStorage or LazyMemmapStorage), "
+            f"got {name}: the labels are stored as one TensorDict of fixed shapes."
+        )
     if storage.initialized or len(storage):
-        raise ValueError(f"storage must be empty and not initialised (a lazy storage), got a {name} holding "
-                         f"{len(storage)} rows: a PreferenceBuffer holds only the labels it checked.")
+        raise ValueError(
+            f"storage must be empty and not initialised (a lazy storage), got a {name} holding "
+            f"{len(storage)} rows: a PreferenceBuffer holds only the labels it checked."
+        )
     if storage.ndim != 1:
         raise ValueError(f"storage must have ndim=1 (queries are [N]), got a {name} with ndim={storage.ndim}.")
     if str(storage.device) not in ("cpu", "auto"):
-        raise ValueError(f"storage must keep its rows on the CPU, got a {name} on {storage.device}: labels are "
-                         "stored on the CPU; device= puts the batches of sample() and iterate() on another device.")
+        raise ValueError(
+            f"storage must keep its rows on the CPU, got a {name} on {storage.device}: labels are "
+            "stored on the CPU; device= puts the batches of sample() and iterate() on another device."
+        )
     check_int("the storage's max_size", storage.max_size)
     if capacity is not None and capacity != storage.max_size:
         raise ValueError(f"capacity {capacity} and the {name}'s max_size {storage.max_size} differ: give one of them.")
@@ -488,8 +515,10 @@ def _checked_storage(capacity: int | None, storage: TensorStorage | None, path: 
     if path is not None and scratch is not None:
         folder, scratch = Path(os.path.realpath(path)), Path(os.path.realpath(scratch))
         if scratch == folder or folder in scratch.parents:
-            raise ValueError(f"the {name}'s scratch_dir {scratch} is inside path {folder}: its files, written in place, "
-                             "are not part of the store's commit; give a scratch_dir outside path.")
+            raise ValueError(
+                f"the {name}'s scratch_dir {scratch} is inside path {folder}: its files, written in place, "
+                "are not part of the store's commit; give a scratch_dir outside path."
+            )
     return storage
 
 
@@ -510,8 +539,10 @@ def _write_store(path: Path, capacity: int, schema: dict | None, rows: TensorDic
     path = Path(os.path.abspath(path))
     in_place = (path / _META_FILE).exists()
     if not in_place and path.exists() and (not path.is_dir() or any(path.iterdir())):
-        raise ValueError(f"{path} exists and holds no PreferenceBuffer ({_META_FILE} is missing): "
-                         "refusing to write over it; give another path.")
+        raise ValueError(
+            f"{path} exists and holds no PreferenceBuffer ({_META_FILE} is missing): "
+            "refusing to write over it; give another path."
+        )
     blob, name = b"", None
     if rows is not None:
         buffer = io.BytesIO()
@@ -520,8 +551,15 @@ def _write_store(path: Path, capacity: int, schema: dict | None, rows: TensorDic
         blob = buffer.getvalue()
         generations = [int(m[1]) for m in map(_DATA_RE.match, os.listdir(path) if in_place else []) if m]
         name = f"labels-{max(generations, default=0) + 1:08d}.pt"
-    meta = {"format": _FORMAT_VERSION, "capacity": capacity, "length": len(query_ids), "schema": schema,
-            "data": name, "data_bytes": len(blob), "data_sha256": hashlib.sha256(blob).hexdigest() if name else None}
+    meta = {
+        "format": _FORMAT_VERSION,
+        "capacity": capacity,
+        "length": len(query_ids),
+        "schema": schema,
+        "data": name,
+        "data_bytes": len(blob),
+        "data_sha256": hashlib.sha256(blob).hexdigest() if name else None,
+    }
     meta["meta_sha256"] = _meta_digest(meta)
     meta_bytes = json.dumps(meta, indent=1).encode()
     if in_place:
@@ -567,8 +605,10 @@ def _read_store(path: Path) -> tuple[int, dict | None, TensorDictBase | None, li
         elif not path.is_dir():
             raise _damaged(path, "is a file, not a PreferenceBuffer folder")
         elif any(path.iterdir()):
-            raise _damaged(path / _META_FILE, f"is missing, but {path} holds {sorted(os.listdir(path))[:5]}: "
-                           "the store's index is gone")
+            raise _damaged(
+                path / _META_FILE,
+                f"is missing, but {path} holds {sorted(os.listdir(path))[:5]}: the store's index is gone",
+            )
         else:
             return None  # an empty folder: nothing stored yet
     meta = _read_meta(folder / _META_FILE)
@@ -585,8 +625,11 @@ def _read_meta(file: Path) -> dict:
         raise _damaged(file, f"holds a JSON {type(meta).__name__}, not an object")
     version = meta.get("format")
     if version not in (1, 2) or isinstance(version, bool):
-        raise _damaged(file, f"has format {version!r}; this version of torchrl-annopref reads formats 1 and 2 "
-                       "(was it written by a newer one?)")
+        raise _damaged(
+            file,
+            f"has format {version!r}; this version of torchrl-annopref reads formats 1 and 2 "
+            "(was it written by a newer one?)",
+        )
     if version == 2:
         if meta.get("meta_sha256") != _meta_digest(meta):
             raise _damaged(file, "does not match its own sha256 (meta_sha256): it was changed after it was written")
@@ -603,10 +646,15 @@ def _read_meta(file: Path) -> dict:
         raise _damaged(file, f"records length {length} and capacity {capacity}")
     if (schema is None) != (length == 0):
         raise _damaged(file, f"records {length} rows but {'no' if schema is None else 'a'} schema")
-    if schema is not None and (set(schema) != set(_SCHEMA_KEYS) or not all(
-            type(schema[k]) is t and (t is bool or schema[k] > 0) for k, t in _SCHEMA_KEYS.items())):
-        raise _damaged(file, f"has the schema {schema}, expected positive ints "
-                       f"{sorted(k for k, t in _SCHEMA_KEYS.items() if t is int)} and a bool env_reward")
+    if schema is not None and (
+        set(schema) != set(_SCHEMA_KEYS)
+        or not all(type(schema[k]) is t and (t is bool or schema[k] > 0) for k, t in _SCHEMA_KEYS.items())
+    ):
+        raise _damaged(
+            file,
+            f"has the schema {schema}, expected positive ints "
+            f"{sorted(k for k, t in _SCHEMA_KEYS.items() if t is int)} and a bool env_reward",
+        )
     data = meta.get("data")
     if version == 2 and ((data is None) != (length == 0) or (data is not None and not _DATA_RE.match(data))):
         raise _damaged(file, f"names the data file {data!r} for {length} rows")
@@ -622,18 +670,27 @@ def _read_v2(folder: Path, meta: dict) -> tuple[TensorDictBase | None, list]:
     except FileNotFoundError:
         raise _damaged(file, f"is missing ({_META_FILE} names it)") from None
     if len(blob) != meta["data_bytes"]:
-        raise _damaged(file, f"is {len(blob)} bytes, {_META_FILE} records {meta['data_bytes']} (truncated or overwritten)")
+        raise _damaged(
+            file, f"is {len(blob)} bytes, {_META_FILE} records {meta['data_bytes']} (truncated or overwritten)"
+        )
     if hashlib.sha256(blob).hexdigest() != meta["data_sha256"]:
         raise _damaged(file, f"does not match the sha256 in {_META_FILE}: its bytes changed after it was written")
     try:
         content = torch.load(io.BytesIO(blob), weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same damage
         raise _damaged(file, f"cannot be read by torch.load ({type(e).__name__})") from None
-    if not isinstance(content, dict) or set(content) != {"tensors", "query_ids"} or not isinstance(content["tensors"], dict):
+    if (
+        not isinstance(content, dict)
+        or set(content) != {"tensors", "query_ids"}
+        or not isinstance(content["tensors"], dict)
+    ):
         raise _damaged(file, "is not a PreferenceBuffer data file (expected a dict of 'tensors' and 'query_ids')")
     query_ids = content["query_ids"]
-    if not isinstance(query_ids, list) or len(query_ids) != meta["length"] or not all(
-            i is None or (isinstance(i, str) and i) for i in query_ids):
+    if (
+        not isinstance(query_ids, list)
+        or len(query_ids) != meta["length"]
+        or not all(i is None or (isinstance(i, str) and i) for i in query_ids)
+    ):
         raise _damaged(file, f"holds query ids that are not {meta['length']} strings or None")
     named = [i for i in query_ids if i is not None]
     if len(set(named)) != len(named):
@@ -660,8 +717,12 @@ def _read_v1(folder: Path, meta: dict) -> tuple[TensorDictBase | None, list]:
                 expected = math.prod(spec["shape"]) * dtype.itemsize
                 size = file.stat().st_size if file.exists() else None
                 if size != expected:
-                    raise _damaged(file, "is missing" if size is None else
-                                   f"is {size} bytes, expected {expected} ({dtype} {spec['shape']}): truncated")
+                    raise _damaged(
+                        file,
+                        "is missing"
+                        if size is None
+                        else f"is {size} bytes, expected {expected} ({dtype} {spec['shape']}): truncated",
+                    )
     try:
         stored = TensorDict.load_memmap(storage)
     except Exception as e:  # noqa: BLE001
@@ -677,8 +738,9 @@ def _checked_rows(file: Path, tensors: dict, meta: dict) -> TensorDictBase:
     schema, n = meta["schema"], meta["length"]
     expected = {"preference": torch.float32, "annotated": torch.bool}
     for seg in _CANONICAL.segments:
-        expected.update({f"{seg}/observation": torch.float32, f"{seg}/action": torch.float32,
-                         f"{seg}/explanation": torch.bool})
+        expected.update(
+            {f"{seg}/observation": torch.float32, f"{seg}/action": torch.float32, f"{seg}/explanation": torch.bool}
+        )
         if schema["env_reward"]:
             expected[f"{seg}/env_reward"] = torch.float32
     if set(tensors) != set(expected):
@@ -699,8 +761,10 @@ def _checked_rows(file: Path, tensors: dict, meta: dict) -> TensorDictBase:
 
 
 def _damaged(file: Path, problem: str) -> PreferenceStoreError:
-    return PreferenceStoreError(f"{file} {problem.rstrip('.')}. The PreferenceBuffer was not loaded and nothing was changed: "
-                                "restore the file, or move the folder away to start a new store.")
+    return PreferenceStoreError(
+        f"{file} {problem.rstrip('.')}. The PreferenceBuffer was not loaded and nothing was changed: "
+        "restore the file, or move the folder away to start a new store."
+    )
 
 
 def _meta_digest(meta: dict) -> str:
@@ -720,9 +784,7 @@ def _validated(
     if not isinstance(queries, TensorDictBase):
         raise TypeError(f"queries must be a TensorDict, got {type(queries).__name__}.")
     if queries.batch_dims != 1:
-        raise ValueError(
-            f"queries must have one batch dimension [N], got batch_size {tuple(queries.batch_size)}."
-        )
+        raise ValueError(f"queries must have one batch dimension [N], got batch_size {tuple(queries.batch_size)}.")
     n = queries.shape[0]
     if n == 0:
         raise ValueError("queries is empty.")
@@ -732,8 +794,10 @@ def _validated(
     with_reward = []
     with_explanation = []
     for seg, root in zip(_CANONICAL.segments, keys.segments):
-        given = {field: unravel_key((root, getattr(keys, field)))
-                 for field in ("observation", "action", "explanation", "env_reward")}
+        given = {
+            field: unravel_key((root, getattr(keys, field)))
+            for field in ("observation", "action", "explanation", "env_reward")
+        }
         obs = _get(queries, given["observation"], keys)
         act = _get(queries, given["action"], keys)
         for name, value in (("observation", obs), ("action", act)):
@@ -744,9 +808,7 @@ def _validated(
             _check_finite(key, value)
             out[seg, name] = value.to(torch.float32)
         if obs.shape[1] != act.shape[1]:
-            raise ValueError(
-                f"{root}: observation has {obs.shape[1]} steps but action has {act.shape[1]}."
-            )
+            raise ValueError(f"{root}: observation has {obs.shape[1]} steps but action has {act.shape[1]}.")
         dims.append((obs.shape[1], obs.shape[2], act.shape[2]))
         key = given["explanation"]
         explanation = queries.get(key, None)
@@ -754,9 +816,7 @@ def _validated(
         if explanation is None:
             explanation = torch.zeros(n, obs.shape[1], dtype=torch.bool)
         elif explanation.dtype != torch.bool:
-            raise TypeError(
-                f"{key} must be a bool mask, got dtype {explanation.dtype}."
-            )
+            raise TypeError(f"{key} must be a bool mask, got dtype {explanation.dtype}.")
         elif tuple(explanation.shape) != (n, obs.shape[1]):
             raise ValueError(
                 f"{key} must be [N, T] = [{n}, {obs.shape[1]}] "
@@ -769,9 +829,7 @@ def _validated(
         if reward is not None:
             _check_float(key, reward)
             if tuple(reward.shape) != (n, obs.shape[1]):
-                raise ValueError(
-                    f"{key} must be [N, T] = [{n}, {obs.shape[1]}], got shape {tuple(reward.shape)}."
-                )
+                raise ValueError(f"{key} must be [N, T] = [{n}, {obs.shape[1]}], got shape {tuple(reward.shape)}.")
             _check_finite(key, reward)
             out[seg, "env_reward"] = reward.to(torch.float32)
     if dims[0] != dims[1]:
@@ -813,9 +871,7 @@ def _validated(
     }
     if stored_schema is not None and schema != stored_schema:
         diff = {k: (stored_schema[k], schema[k]) for k in schema if schema[k] != stored_schema[k]}
-        raise ValueError(
-            f"queries do not match the buffer's schema; (stored, given): {diff}."
-        )
+        raise ValueError(f"queries do not match the buffer's schema; (stored, given): {diff}.")
     return out, schema
 
 

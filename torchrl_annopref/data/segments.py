@@ -177,8 +177,7 @@ class TrajectoryBuffer:
                 )
         if values["env_reward"].ndim != transitions.batch_dims:
             raise ValueError(
-                f"the reward at {self.reward_key!r} must have shape [*batch] or [*batch, 1], "
-                f"got {tuple(reward.shape)}."
+                f"the reward at {self.reward_key!r} must have shape [*batch] or [*batch, 1], got {tuple(reward.shape)}."
             )
         steps = TensorDict({}, batch_size=transitions.batch_size)
         for name, value in values.items():

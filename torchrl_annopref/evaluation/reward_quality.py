@@ -78,13 +78,16 @@ def step_correlations(learned: torch.Tensor, true: torch.Tensor) -> torch.Tensor
     """
     learned, true = learned.reshape(-1).to(torch.float64), true.reshape(-1).to(torch.float64)
     if learned.shape != true.shape or learned.numel() < 2:
-        raise ValueError(f"learned and true rewards must be two sequences of the same length >= 2, got "
-                         f"{learned.numel()} and {true.numel()} values.")
+        raise ValueError(
+            f"learned and true rewards must be two sequences of the same length >= 2, got "
+            f"{learned.numel()} and {true.numel()} values."
+        )
     return torch.stack([_pearson(learned, true), _pearson(_ranks(learned), _ranks(true))])
 
 
-def held_out_pairs(query_pool: TrajectoryBuffer, num_pairs: int, *, labelled: TensorDictBase | None = None,
-                   seed: int = 0) -> TensorDict:
+def held_out_pairs(
+    query_pool: TrajectoryBuffer, num_pairs: int, *, labelled: TensorDictBase | None = None, seed: int = 0
+) -> TensorDict:
     """``num_pairs`` segment pairs from the query pool's episodes that share no step with a labelled query.
 
     Windows are those :meth:`TrajectoryBuffer.sample` draws from (``query_pool.segment_length``
@@ -117,19 +120,25 @@ def held_out_pairs(query_pool: TrajectoryBuffer, num_pairs: int, *, labelled: Te
     steps = cast(TensorDictBase, torch.cat(episodes))  # TensorDicts concatenate into one
     lengths = torch.tensor([ep.batch_size[0] for ep in episodes])
     offsets = torch.cumsum(lengths, 0) - lengths
-    starts = torch.cat([offset + torch.arange(length - T + 1) for offset, length in zip(offsets.tolist(), lengths.tolist())])
+    starts = torch.cat(
+        [offset + torch.arange(length - T + 1) for offset, length in zip(offsets.tolist(), lengths.tolist())]
+    )
     if labelled is not None and len(labelled):
         rows = torch.cat([steps.get(keys.observation), steps.get(keys.action)], -1).to(torch.float32)
-        marked = [torch.cat([labelled.get(o), labelled.get(a)], -1).reshape(-1, rows.shape[-1])
-                  for o, a in zip(keys.segment_entries("observation"), keys.segment_entries("action"))]
+        marked = [
+            torch.cat([labelled.get(o), labelled.get(a)], -1).reshape(-1, rows.shape[-1])
+            for o, a in zip(keys.segment_entries("observation"), keys.segment_entries("action"))
+        ]
         both = torch.cat([rows, *(m.to(rows.device, torch.float32) for m in marked)])
         ids = torch.unique(both, dim=0, return_inverse=True)[1]
-        taken = torch.isin(ids[: len(rows)], ids[len(rows):]).cpu()
+        taken = torch.isin(ids[: len(rows)], ids[len(rows) :]).cpu()
         covered = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(taken.long(), 0)])
         starts = starts[covered[starts + T] == covered[starts]]  # no labelled step inside
     if not len(starts):
-        raise ValueError(f"every window of the query pool's {len(episodes)} episodes holds a labelled step: "
-                         "no held-out pair can be drawn.")
+        raise ValueError(
+            f"every window of the query pool's {len(episodes)} episodes holds a labelled step: "
+            "no held-out pair can be drawn."
+        )
     generator = torch.Generator().manual_seed(seed)
     chosen = starts[torch.randint(len(starts), (2, num_pairs), generator=generator)]
     segments = steps[(chosen.unsqueeze(-1) + torch.arange(T)).to(steps.device)]  # [2, N, T]
@@ -140,9 +149,16 @@ def held_out_pairs(query_pool: TrajectoryBuffer, num_pairs: int, *, labelled: Te
 
 
 @torch.no_grad()
-def reward_quality(reward_model, transitions: TensorDictBase, queries: TensorDictBase | None = None, *,
-                   observation_key: NestedKey = "observation", action_key: NestedKey = "action",
-                   reward_key: NestedKey = ("next", "env_reward"), keys: PreferenceKeys | None = None) -> dict[str, float]:
+def reward_quality(
+    reward_model,
+    transitions: TensorDictBase,
+    queries: TensorDictBase | None = None,
+    *,
+    observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+    reward_key: NestedKey = ("next", "env_reward"),
+    keys: PreferenceKeys | None = None,
+) -> dict[str, float]:
     """The learned reward against the true one: per-step correlations and held-out preference accuracy.
 
     Args:
@@ -185,8 +201,9 @@ def reward_quality(reward_model, transitions: TensorDictBase, queries: TensorDic
     values = [step_correlations(learned, true)]
     if queries is not None:
         returns = []  # [2, P] each: learned and true returns of segment 0 and 1
-        for obs, act, reward in zip(keys.segment_entries("observation"), keys.segment_entries("action"),
-                                    keys.segment_entries("env_reward")):
+        for obs, act, reward in zip(
+            keys.segment_entries("observation"), keys.segment_entries("action"), keys.segment_entries("env_reward")
+        ):
             segment_learned = reward_model.member_rewards(queries.get(obs), queries.get(act)).mean(0).sum(-1)
             returns.append((segment_learned, queries.get(reward).to(segment_learned.device).sum(-1)))
         learned_diff = (returns[1][0] - returns[0][0]).to(torch.float64)

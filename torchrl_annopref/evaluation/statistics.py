@@ -101,9 +101,7 @@ def bootstrap_ci(
         draws = [stratified_bootstrap_indices(arrays[0].shape[0], arrays[0].shape[1], reps, rng)] * len(arrays)
     else:
         draws = [stratified_bootstrap_indices(a.shape[0], a.shape[1], reps, rng) for a in arrays]
-    values = np.array(
-        [statistic(*(a[d[r], t] for a, d, t in zip(arrays, draws, task_index))) for r in range(reps)]
-    )
+    values = np.array([statistic(*(a[d[r], t] for a, d, t in zip(arrays, draws, task_index))) for r in range(reps)])
     alpha = (1 - confidence) / 2
     low, high = np.quantile(values, [alpha, 1 - alpha])
     return float(statistic(*arrays)), float(low), float(high)
@@ -112,8 +110,7 @@ def bootstrap_ci(
 def aggregate_with_ci(scores, *, reps: int = 2000, confidence: float = 0.95, seed: int | None = 0) -> dict:
     """``{name: (estimate, low, high)}`` for mean, median, IQM and optimality gap."""
     return {
-        name: bootstrap_ci(fn, scores, reps=reps, confidence=confidence, seed=seed)
-        for name, fn in AGGREGATES.items()
+        name: bootstrap_ci(fn, scores, reps=reps, confidence=confidence, seed=seed) for name, fn in AGGREGATES.items()
     }
 
 
@@ -180,8 +177,9 @@ def pooled_sd(differences) -> float:
     return float(np.sqrt(d.var(0, ddof=1).mean()))
 
 
-def minimal_detectable_difference(sd: float, runs: int, tasks: int = 1, *, power: float = 0.8,
-                                  alpha: float = 0.05) -> float:
+def minimal_detectable_difference(
+    sd: float, runs: int, tasks: int = 1, *, power: float = 0.8, alpha: float = 0.05
+) -> float:
     """The smallest true mean difference a two-sided paired t-test of level ``alpha`` detects with
     probability ``power``, given paired differences of standard deviation ``sd``, ``runs`` seeds per task
     and ``tasks`` tasks (:func:`paired_t_interval`'s test: ``tasks · (runs − 1)`` degrees of freedom).

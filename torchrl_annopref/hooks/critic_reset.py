@@ -52,13 +52,20 @@ class ResetCritic:
         True
     """
 
-    def __init__(self, loss_module: LossModule, optimizer: torch.optim.Optimizer | None = None, *,
-                 params_key: str = "qvalue_network_params",
-                 target_params_key: str | None = "target_qvalue_network_params"):
+    def __init__(
+        self,
+        loss_module: LossModule,
+        optimizer: torch.optim.Optimizer | None = None,
+        *,
+        params_key: str = "qvalue_network_params",
+        target_params_key: str | None = "target_qvalue_network_params",
+    ):
         for key in (params_key, target_params_key):
             if key is not None and not hasattr(loss_module, key):
-                raise AttributeError(f"{type(loss_module).__name__} has no {key!r}: name its critic parameters "
-                                     "with params_key / target_params_key.")
+                raise AttributeError(
+                    f"{type(loss_module).__name__} has no {key!r}: name its critic parameters "
+                    "with params_key / target_params_key."
+                )
         self.params = getattr(loss_module, params_key)
         self.target_params = None if target_params_key is None else getattr(loss_module, target_params_key)
         self.optimizer = optimizer

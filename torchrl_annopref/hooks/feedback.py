@@ -164,8 +164,14 @@ class PreferenceFeedback(TrainerHookBase):
         generator: torch.Generator | None = None,
         seed: int | None = None,
     ):
-        for name, value in (("every", every), ("max_queries", max_queries), ("per_round", per_round),
-                            ("large_batch", large_batch), ("batch_size", batch_size), ("max_epochs", max_epochs)):
+        for name, value in (
+            ("every", every),
+            ("max_queries", max_queries),
+            ("per_round", per_round),
+            ("large_batch", large_batch),
+            ("batch_size", batch_size),
+            ("max_epochs", max_epochs),
+        ):
             check_int(name, value)
         check_int("start_frames", start_frames, low=0)
         if max_episode_steps is not None:
@@ -183,13 +189,18 @@ class PreferenceFeedback(TrainerHookBase):
         self.optimizer = make_reward_optimizer(loss) if optimizer is None else optimizer
         self.replay_buffer = replay_buffer
         if reward_transform is None:
-            reward_transform = RewardModelTransform(loss.reward_model, observation_key=query_pool.observation_key,
-                                                    action_key=query_pool.action_key)
+            reward_transform = RewardModelTransform(
+                loss.reward_model, observation_key=query_pool.observation_key, action_key=query_pool.action_key
+            )
         self.reward_transform = reward_transform
         self.every, self.max_queries, self.per_round = every, max_queries, per_round
         self.selection, self.first_selection, self.large_batch = selection, first_selection, large_batch
         self.max_episode_steps = max_episode_steps
-        self.train_options: dict[str, Any] = {"batch_size": batch_size, "max_epochs": max_epochs, "target_accuracy": target_accuracy}
+        self.train_options: dict[str, Any] = {
+            "batch_size": batch_size,
+            "max_epochs": max_epochs,
+            "target_accuracy": target_accuracy,
+        }
         self.generator = make_generator(generator, seed)
         self.callbacks: dict[str, list[Callable]] = {event: [] for event in EVENTS}
         # Counters, all in state_dict.
@@ -230,12 +241,16 @@ class PreferenceFeedback(TrainerHookBase):
     def extend(self, batch: TensorDictBase) -> None:
         """Adds a collector batch (``[T]`` or ``[num_envs, T]``) to the query pool and counts its frames."""
         if self._pending and batch is self._pending[-1]:
-            raise ValueError("PreferenceFeedback.extend got the same TensorDict twice (a collector with "
-                             "return_same_td=True?): pass batch.clone().")
+            raise ValueError(
+                "PreferenceFeedback.extend got the same TensorDict twice (a collector with "
+                "return_same_td=True?): pass batch.clone()."
+            )
         mask = batch.get(("collector", "mask"), None)
         if mask is not None and not bool(mask.all()):
-            raise ValueError("PreferenceFeedback takes unpadded batches: this one has a ('collector', 'mask') with "
-                             "padding (split_trajs or trajs_per_batch); build the collector without them.")
+            raise ValueError(
+                "PreferenceFeedback takes unpadded batches: this one has a ('collector', 'mask') with "
+                "padding (split_trajs or trajs_per_batch); build the collector without them."
+            )
         if not len(self._query_pool) or (self._pending and batch.batch_size[:-1] != self._pending[-1].batch_size[:-1]):
             # The first batch, or another number of envs: straight into the pool, which refuses a bad one by name.
             self._move_pending()
@@ -272,7 +287,9 @@ class PreferenceFeedback(TrainerHookBase):
     def run_round(self) -> dict[str, float]:
         """One feedback round now, due or not; returns its metrics (``feedback/*``, ``reward/*``)."""
         if self.done:
-            raise RuntimeError(f"the feedback budget is spent: {self.queries_asked} of {self.max_queries} queries asked.")
+            raise RuntimeError(
+                f"the feedback budget is spent: {self.queries_asked} of {self.max_queries} queries asked."
+            )
         asked = min(self.per_round, self.max_queries - self.queries_asked)
         stores_itself = getattr(self.teacher, "buffer", None) is self.preference_buffer
         if stores_itself:
@@ -293,12 +310,17 @@ class PreferenceFeedback(TrainerHookBase):
         self.labels_counted = len(self.preference_buffer)
         self.rounds += 1
         self.next_round = self.frames + self.every
-        metrics: dict[str, float] = {"feedback/labels": self.labels_counted, "feedback/queries": self.queries_asked,
-                   "feedback/annotated": self.preference_buffer.num_annotated, "feedback/rounds": self.rounds}
+        metrics: dict[str, float] = {
+            "feedback/labels": self.labels_counted,
+            "feedback/queries": self.queries_asked,
+            "feedback/annotated": self.preference_buffer.num_annotated,
+            "feedback/rounds": self.rounds,
+        }
         self._run_callbacks("labelled", metrics)
         if len(self.preference_buffer):  # a human teacher may not have answered yet
-            history = train_reward_model(self.loss, self.preference_buffer, self.optimizer,
-                                         generator=self.generator, **self.train_options)
+            history = train_reward_model(
+                self.loss, self.preference_buffer, self.optimizer, generator=self.generator, **self.train_options
+            )
             metrics.update({f"reward/{k}": v for k, v in history[-1].items()})
             self.reward_updates += 1
             if self.replay_buffer is not None:
@@ -349,8 +371,11 @@ class PreferenceFeedback(TrainerHookBase):
         labels themselves live in the durable preference buffer."""
         return {
             "version": _STATE_VERSION,
-            "frames": self.frames, "next_round": self.next_round, "rounds": self.rounds,
-            "queries_asked": self.queries_asked, "labels_counted": self.labels_counted,
+            "frames": self.frames,
+            "next_round": self.next_round,
+            "rounds": self.rounds,
+            "queries_asked": self.queries_asked,
+            "labels_counted": self.labels_counted,
             "reward_updates": self.reward_updates,
             "generator": self.generator.get_state(),
             "query_pool": self.query_pool.state_dict(),
@@ -370,8 +395,10 @@ class PreferenceFeedback(TrainerHookBase):
         """
         version = state_dict.get("version", 1)
         if version not in (1, _STATE_VERSION):
-            raise ValueError(f"this PreferenceFeedback state has version {version}; this version of "
-                             f"torchrl-annopref reads versions 1 and {_STATE_VERSION}.")
+            raise ValueError(
+                f"this PreferenceFeedback state has version {version}; this version of "
+                f"torchrl-annopref reads versions 1 and {_STATE_VERSION}."
+            )
         if state_dict["labels_counted"] > len(self.preference_buffer):
             raise ValueError(
                 f"this state counted {state_dict['labels_counted']} stored labels but the preference buffer holds "
@@ -397,8 +424,10 @@ class PreferenceFeedback(TrainerHookBase):
             self.oracle.load_state_dict(state_dict["oracle"])
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(frames={self.frames}, rounds={self.rounds}, queries_asked={self.queries_asked}"
-                f"/{self.max_queries}, labels={self.labels_counted}, next_round={self.next_round})")
+        return (
+            f"{type(self).__name__}(frames={self.frames}, rounds={self.rounds}, queries_asked={self.queries_asked}"
+            f"/{self.max_queries}, labels={self.labels_counted}, next_round={self.next_round})"
+        )
 
 
 def _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle) -> None:
@@ -409,11 +438,16 @@ def _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle) -> No
     parts += [("the oracle", m) for m in (oracle.modules() if isinstance(oracle, nn.Module) else [oracle])]
     named += [(who, vars(part.keys)) for who, part in parts if isinstance(getattr(part, "keys", None), PreferenceKeys)]
     for who, fields in named:
-        differ = {name: (value, getattr(keys, name)) for name, value in fields.items()
-                  if unravel_key(value) != getattr(keys, name)}
+        differ = {
+            name: (value, getattr(keys, name))
+            for name, value in fields.items()
+            if unravel_key(value) != getattr(keys, name)
+        }
         if differ:
-            raise ValueError(f"{who} names the query entries differently from the query pool (theirs, the pool's): "
-                             f"{differ}; build every component with the same keys=PreferenceKeys(...).")
+            raise ValueError(
+                f"{who} names the query entries differently from the query pool (theirs, the pool's): "
+                f"{differ}; build every component with the same keys=PreferenceKeys(...)."
+            )
 
 
 def _own_buffers(module: nn.Module) -> dict[str, torch.Tensor]:

@@ -10,8 +10,16 @@ from torchrl_annopref.human.queue import QueryClosed, QueryConflict, QueryQueue
 from torchrl_annopref.human.render import DMCRenderer, FrameCache
 from torchrl_annopref.human.teacher import HumanTeacher
 
-__all__ = ["DMCPhysicsState", "DMCRenderer", "FrameCache", "HumanTeacher", "QueryClosed", "QueryConflict", "QueryQueue",
-           "create_app"]
+__all__ = [
+    "DMCPhysicsState",
+    "DMCRenderer",
+    "FrameCache",
+    "HumanTeacher",
+    "QueryClosed",
+    "QueryConflict",
+    "QueryQueue",
+    "create_app",
+]
 
 
 def create_app(*args, **kwargs):

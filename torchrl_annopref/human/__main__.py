@@ -63,22 +63,42 @@ def _raise_fd_limit() -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m torchrl_annopref.human", description=__doc__)
     p.add_argument("run_dir", help="the training run's directory (queries are in RUN_DIR/human/)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 or :: for every address)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 or :: for every address)",
+    )
     p.add_argument("--port", type=_port, default=8765, help="1-65535, or 0 for any free port (default 8765)")
-    p.add_argument("--token", default=os.environ.get("ANNOPREF_TOKEN"),
-                   help="access token every request must carry (env ANNOPREF_TOKEN); "
-                        "'auto' makes a random one. Required when --host is not a loopback address.")
-    p.add_argument("--allow-no-token", action="store_true",
-                   help="serve a non-loopback address without a token (not recommended)")
-    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
-                   help="also accept this Host name (repeatable; '*' accepts any, which turns the guard "
-                        "against DNS rebinding off). Default: localhost names, the bound address, and for "
-                        "0.0.0.0/:: this machine's names and addresses.")
-    p.add_argument("--request-timeout", type=float, default=10.0,
-                   help="seconds a connection has to send a complete request (default 10)")
-    p.add_argument("--max-connections", type=int, default=None,
-                   help="open connections at most (default 2048, fewer under a low file-descriptor limit)")
+    p.add_argument(
+        "--token",
+        default=os.environ.get("ANNOPREF_TOKEN"),
+        help="access token every request must carry (env ANNOPREF_TOKEN); "
+        "'auto' makes a random one. Required when --host is not a loopback address.",
+    )
+    p.add_argument(
+        "--allow-no-token", action="store_true", help="serve a non-loopback address without a token (not recommended)"
+    )
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also accept this Host name (repeatable; '*' accepts any, which turns the guard "
+        "against DNS rebinding off). Default: localhost names, the bound address, and for "
+        "0.0.0.0/:: this machine's names and addresses.",
+    )
+    p.add_argument(
+        "--request-timeout",
+        type=float,
+        default=10.0,
+        help="seconds a connection has to send a complete request (default 10)",
+    )
+    p.add_argument(
+        "--max-connections",
+        type=int,
+        default=None,
+        help="open connections at most (default 2048, fewer under a low file-descriptor limit)",
+    )
     p.add_argument("--width", type=int, default=240)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--camera", default="0", help="MuJoCo camera id or name (default 0)")
@@ -99,11 +119,18 @@ def main(argv=None) -> int:
     if not _is_loopback(args.host) and not args.token:
         if not args.allow_no_token:
             p.error("binding a non-loopback address needs --token (or --allow-no-token)")
-        print(f"WARNING: serving {args.host or 'every address'} without a token (--allow-no-token): anyone who "
-              f"can reach it can see the queries and answer or undo labels.", file=sys.stderr, flush=True)
+        print(
+            f"WARNING: serving {args.host or 'every address'} without a token (--allow-no-token): anyone who "
+            f"can reach it can see the queries and answer or undo labels.",
+            file=sys.stderr,
+            flush=True,
+        )
     if "*" in args.allowed_host:
-        print("WARNING: --allowed-host '*': any Host header is accepted (no guard against DNS rebinding).",
-              file=sys.stderr, flush=True)
+        print(
+            "WARNING: --allowed-host '*': any Host header is accepted (no guard against DNS rebinding).",
+            file=sys.stderr,
+            flush=True,
+        )
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     if os.environ["MUJOCO_GL"] == "osmesa":
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -123,19 +150,27 @@ def main(argv=None) -> int:
     allowed += _machine_names() if wildcard else [_host_name(args.host)]
     allowed += args.allowed_host
     try:
-        app = create_app(args.run_dir, renderer=renderer, token=args.token, prerender=args.prerender,
-                         allowed_hosts=sorted(set(allowed)))
+        app = create_app(
+            args.run_dir,
+            renderer=renderer,
+            token=args.token,
+            prerender=args.prerender,
+            allowed_hosts=sorted(set(allowed)),
+        )
     except ValueError as err:  # a malformed --allowed-host
         p.error(str(err).replace("allowed_hosts:", "--allowed-host"))
     _raise_fd_limit()
-    config = server_config(app, host=args.host, port=args.port, request_timeout=args.request_timeout,
-                           max_connections=args.max_connections)
+    config = server_config(
+        app, host=args.host, port=args.port, request_timeout=args.request_timeout, max_connections=args.max_connections
+    )
     sock = config.bind_socket()  # bound here, so a --port 0 URL names the real port
     port = sock.getsockname()[1]
     query = f"?token={args.token}" if args.token else ""
     if wildcard:
-        where = (f"http://{_host_name(socket.gethostname())}:{port}/{query} (listening on every address; "
-                 f"on this machine http://localhost:{port}/{query})")
+        where = (
+            f"http://{_host_name(socket.gethostname())}:{port}/{query} (listening on every address; "
+            f"on this machine http://localhost:{port}/{query})"
+        )
     else:
         where = f"http://{'localhost' if _is_loopback(args.host) else _host_name(args.host)}:{port}/{query}"
     print(f"labelling {args.run_dir} at {where}", file=sys.stderr, flush=True)

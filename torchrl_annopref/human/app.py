@@ -65,8 +65,11 @@ _SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 # On every response. The page is plain files from static/ (no inline script or style), its
 # frames and API calls are same-origin: nothing else may load, frame it or read its frames.
 SECURITY_HEADERS = [
-    (b"content-security-policy", b"default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; "
-                                 b"connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"),
+    (
+        b"content-security-policy",
+        b"default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; "
+        b"connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'",
+    ),
     (b"x-frame-options", b"DENY"),
     (b"x-content-type-options", b"nosniff"),
     (b"referrer-policy", b"same-origin"),
@@ -90,8 +93,9 @@ class LabelIn(BaseModel):
     @classmethod
     def _not_a_boolean(cls, value):
         if isinstance(value, bool):
-            raise ValueError(f"must be 'left', 'right', 'equal', 'skip', 0, 0.5 or 1, not the JSON boolean "
-                             f"{str(value).lower()}")
+            raise ValueError(
+                f"must be 'left', 'right', 'equal', 'skip', 0, 0.5 or 1, not the JSON boolean {str(value).lower()}"
+            )
         return value
 
 
@@ -108,15 +112,19 @@ def _host_of(header: str) -> str:
     """The host name of a ``Host`` header, lower-case, without its port (IPv6 keeps its brackets)."""
     header = header.strip().lower()
     if header.startswith("["):
-        return header[:header.find("]") + 1] if "]" in header else ""
+        return header[: header.find("]") + 1] if "]" in header else ""
     return header.split(":")[0]
 
 
 def _check_host_patterns(patterns: list[str]) -> list[str]:
     """``patterns`` lower-cased, or ValueError naming the first that is not a name, ``*.domain`` or ``*``."""
     for pattern in patterns:
-        if not isinstance(pattern, str) or not pattern or "*" in pattern[1:] or (
-                pattern.startswith("*") and pattern != "*" and not pattern.startswith("*.")):
+        if (
+            not isinstance(pattern, str)
+            or not pattern
+            or "*" in pattern[1:]
+            or (pattern.startswith("*") and pattern != "*" and not pattern.startswith("*."))
+        ):
             raise ValueError(f"allowed_hosts: {pattern!r} is not a host name, '*.domain' or '*'.")
     return [p.lower() for p in patterns]
 
@@ -150,15 +158,20 @@ class _Guard:
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         host = _host_of(headers.get("host", ""))
         if not _host_allowed(host, self.allowed_hosts):
-            return await _error(400, f"Host {headers.get('host', '')!r} is not served here (accepted: "
-                                     f"{', '.join(self.allowed_hosts)}); start the app with --allowed-host "
-                                     f"NAME to accept another name.")(scope, receive, send)
+            return await _error(
+                400,
+                f"Host {headers.get('host', '')!r} is not served here (accepted: "
+                f"{', '.join(self.allowed_hosts)}); start the app with --allowed-host "
+                f"NAME to accept another name.",
+            )(scope, receive, send)
         # The page shell and its script/style are the same for everyone and hold no data;
         # everything under /api/ (queries, frames, labels) needs the token.
         public = scope["path"] == "/" or scope["path"].startswith("/static/")
         if self.token is not None and not public and not self._authorised(scope, headers):
-            return await _error(401, "missing or wrong access token (header 'Authorization: Bearer TOKEN' "
-                                     "or query parameter ?token=TOKEN).")(scope, receive, send)
+            return await _error(
+                401,
+                "missing or wrong access token (header 'Authorization: Bearer TOKEN' or query parameter ?token=TOKEN).",
+            )(scope, receive, send)
         declared = headers.get("content-length")
         if declared is not None:
             if not declared.isdigit():
@@ -229,8 +242,12 @@ def _json_refusal(body: bytes) -> str | None:
     if not body:
         return None
     try:
-        json.loads(body.decode("utf-8-sig"), parse_constant=_refuse_constant, parse_float=_finite,
-                   object_pairs_hook=_no_duplicates)
+        json.loads(
+            body.decode("utf-8-sig"),
+            parse_constant=_refuse_constant,
+            parse_float=_finite,
+            object_pairs_hook=_no_duplicates,
+        )
     except UnicodeDecodeError:
         return "the body is not UTF-8 text."
     except ValueError as err:  # json.JSONDecodeError is one
@@ -253,13 +270,13 @@ def _cross_site_refusal(headers: dict) -> tuple[int, str] | None:
             continue
         parts = urlsplit(value)
         if parts.scheme not in ("http", "https") or parts.netloc.lower() != host:
-            return 403, (f"cross-origin request refused: {name.capitalize()} {value!r} is not this app "
-                         f"(Host {host!r}).")
+            return 403, (
+                f"cross-origin request refused: {name.capitalize()} {value!r} is not this app (Host {host!r})."
+            )
         break  # Origin present and right: Referer is not consulted
     ctype = headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype != "application/json":
-        return 415, (f"state-changing requests must have Content-Type: application/json "
-                     f"(got {ctype or 'none'!r}).")
+        return 415, (f"state-changing requests must have Content-Type: application/json (got {ctype or 'none'!r}).")
     return None
 
 
@@ -305,8 +322,9 @@ def create_app(
         finally:
             frames.stop()
 
-    app = FastAPI(title="torchrl-annopref labelling", docs_url=None, redoc_url=None, openapi_url=None,
-                  lifespan=lifespan)
+    app = FastAPI(
+        title="torchrl-annopref labelling", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan
+    )
     app.state.queue, app.state.frames = queue, frames
 
     allowed_hosts = _check_host_patterns(LOCAL_HOSTS if allowed_hosts is None else list(allowed_hosts))
@@ -416,9 +434,16 @@ def create_app(
             raise ApiError(400, str(err)) from None
         # add_label checks the id and the mask lengths itself: no need to load the query's tensors here
         try:
-            stored = queue.add_label(qid, choice, body.explanation_0, body.explanation_1,
-                                     annotated=body.annotated, labeller=labeller, toggles=body.toggles,
-                                     proposals_shown=body.proposals_shown)
+            stored = queue.add_label(
+                qid,
+                choice,
+                body.explanation_0,
+                body.explanation_1,
+                annotated=body.annotated,
+                labeller=labeller,
+                toggles=body.toggles,
+                proposals_shown=body.proposals_shown,
+            )
         except QueryClosed as err:  # the run wants no more answers: refused before anything was stored
             raise ApiError(410, str(err)) from None
         except QueryConflict as err:
@@ -553,8 +578,9 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int, max_head
                     transport.abort()
                     _log.warning("connection limit (%d) reached, all busy: refused a connection", max_connections)
                     return
-                _log.warning("connection limit (%d) reached: closed a connection waiting for a request",
-                             max_connections)
+                _log.warning(
+                    "connection limit (%d) reached: closed a connection waiting for a request", max_connections
+                )
                 victim._close()
             self._arm()
 
@@ -582,8 +608,10 @@ def _limited_h11_protocol(request_timeout: float, max_connections: int, max_head
                 _log.info("refused a request head over %d bytes", max_header_bytes)
                 message = f"request head over {max_header_bytes} bytes.".encode()
                 body = b'{"error": {"status": 400, "message": "' + message + b'"}}'
-                self.transport.write(b"HTTP/1.1 400 Bad Request\r\ncontent-type: application/json\r\n"
-                                     b"connection: close\r\ncontent-length: %d\r\n\r\n" % len(body) + body)
+                self.transport.write(
+                    b"HTTP/1.1 400 Bad Request\r\ncontent-type: application/json\r\n"
+                    b"connection: close\r\ncontent-length: %d\r\n\r\n" % len(body) + body
+                )
                 self._close()
                 return
             super().data_received(data)
@@ -665,15 +693,22 @@ def server_config(
         max_connections = 2048 if soft == resource.RLIM_INFINITY else max(16, min(2048, soft - 2 * backlog - 256))
     check_int("max_connections", max_connections)
     log_config = copy.deepcopy(LOGGING_CONFIG)
-    log_config["filters"] = {"rate_limit": {"()": RateLimitFilter, "max_records": log_records[0],
-                                            "interval": log_records[1]}}
+    log_config["filters"] = {
+        "rate_limit": {"()": RateLimitFilter, "max_records": log_records[0], "interval": log_records[1]}
+    }
     for handler in log_config["handlers"].values():
         handler["filters"] = ["rate_limit"]
     # asyncio reports accept() failures (out of file descriptors) once per try: thousands a second.
     log_config["loggers"]["asyncio"] = {"handlers": ["default"], "level": "WARNING", "propagate": False}
     return uvicorn.Config(
-        app, host=host, port=port, http=_limited_h11_protocol(request_timeout, max_connections, max_header_bytes),
+        app,
+        host=host,
+        port=port,
+        http=_limited_h11_protocol(request_timeout, max_connections, max_header_bytes),
         ws="none",
-        timeout_keep_alive=timeout_keep_alive, h11_max_incomplete_event_size=max_header_bytes, backlog=backlog,
-        log_config=log_config, log_level=log_level,
+        timeout_keep_alive=timeout_keep_alive,
+        h11_max_incomplete_event_size=max_header_bytes,
+        backlog=backlog,
+        log_config=log_config,
+        log_level=log_level,
     )

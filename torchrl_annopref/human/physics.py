@@ -46,5 +46,6 @@ class DMCPhysicsState(Transform):
     def transform_observation_spec(self, observation_spec):
         size = self._physics().get_state().shape[0]
         observation_spec[self.out_key] = Unbounded(
-            shape=(*observation_spec.shape, size), dtype=torch.float64, device=observation_spec.device)
+            shape=(*observation_spec.shape, size), dtype=torch.float64, device=observation_spec.device
+        )
         return observation_spec

@@ -89,8 +89,14 @@ CREATE TABLE IF NOT EXISTS undone (
 _ADDED_COLUMNS = {
     "queries": {"round": "INTEGER", "withdrawn": "REAL", "proposal_0": "TEXT", "proposal_1": "TEXT"},
     # The cost of an answer (label_costs); NULL in labels given before they were recorded.
-    "labels": {"shown": "REAL", "toggles": "INTEGER", "proposals_shown": "INTEGER", "proposals_kept": "INTEGER",
-               "proposals_removed": "INTEGER", "marks_added": "INTEGER"},
+    "labels": {
+        "shown": "REAL",
+        "toggles": "INTEGER",
+        "proposals_shown": "INTEGER",
+        "proposals_kept": "INTEGER",
+        "proposals_removed": "INTEGER",
+        "marks_added": "INTEGER",
+    },
 }
 
 
@@ -208,10 +214,14 @@ class QueryQueue:
 
     def _migrate(self) -> None:
         """Adds the columns an older database lacks (NULL in its rows: no round, not withdrawn); nothing is lost."""
+
         def missing(conn):
-            return [(table, name, kind) for table, columns in _ADDED_COLUMNS.items()
-                    for name, kind in columns.items()
-                    if name not in {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}]
+            return [
+                (table, name, kind)
+                for table, columns in _ADDED_COLUMNS.items()
+                for name, kind in columns.items()
+                if name not in {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
+            ]
 
         with self._connect() as conn:
             if not missing(conn):
@@ -241,8 +251,14 @@ class QueryQueue:
             conn.close()
 
     # -- trainer side ----------------------------------------------------------------
-    def publish(self, queries: TensorDictBase, *, env_name: str | None = None, fps: float | None = None,
-                round_index: int | None = None) -> list[str]:
+    def publish(
+        self,
+        queries: TensorDictBase,
+        *,
+        env_name: str | None = None,
+        fps: float | None = None,
+        round_index: int | None = None,
+    ) -> list[str]:
         """Stores ``queries`` (batch ``[N]``, PreferenceBuffer layout without labels) as pending.
 
         Per segment ``i``: ``("segment_i","observation")`` ``[N,T,obs]`` and
@@ -266,8 +282,11 @@ class QueryQueue:
         if not isinstance(queries, TensorDictBase) or queries.batch_dims != 1 or queries.shape[0] == 0:
             raise ValueError("queries must be a non-empty TensorDict with batch [N].")
         if self.keys != _CANONICAL:  # named as given here: the checks below name the canonical entries
-            self.keys.check(queries, [k for f in ("observation", "action") for k in self.keys.segment_entries(f)],
-                            "QueryQueue.publish")
+            self.keys.check(
+                queries,
+                [k for f in ("observation", "action") for k in self.keys.segment_entries(f)],
+                "QueryQueue.publish",
+            )
             queries = self.keys.rename(queries, _CANONICAL)
         n = queries.shape[0]
         T = None
@@ -276,8 +295,9 @@ class QueryQueue:
                 raise KeyError(f"queries lack {seg!r}.")
             extra = set(queries[seg].keys()) - _SEGMENT_KEYS - _DROPPED - {PROPOSAL}
             if extra:
-                raise KeyError(f"unknown entries under {seg!r}: {sorted(extra)}; "
-                               f"allowed: {sorted(_SEGMENT_KEYS | {PROPOSAL})}.")
+                raise KeyError(
+                    f"unknown entries under {seg!r}: {sorted(extra)}; allowed: {sorted(_SEGMENT_KEYS | {PROPOSAL})}."
+                )
             for key in ("observation", "action"):
                 value = queries.get((seg, key), None)
                 if value is None:
@@ -294,14 +314,18 @@ class QueryQueue:
                     raise ValueError(f"{(seg, key)} must have {ndim} dims with T={T} steps, got {tuple(value.shape)}.")
         proposals = [queries.get((seg, PROPOSAL), None) for seg in SEGMENTS]
         if (proposals[0] is None) != (proposals[1] is None):
-            raise KeyError(f"queries have {(SEGMENTS[proposals[0] is None], PROPOSAL)!r} but not "
-                           f"{(SEGMENTS[proposals[0] is not None], PROPOSAL)!r}: propose for both segments or neither.")
+            raise KeyError(
+                f"queries have {(SEGMENTS[proposals[0] is None], PROPOSAL)!r} but not "
+                f"{(SEGMENTS[proposals[0] is not None], PROPOSAL)!r}: propose for both segments or neither."
+            )
         for seg, value in zip(SEGMENTS, proposals):
             if value is not None and (value.dtype != torch.bool or tuple(value.shape) != (n, T)):
-                raise ValueError(f"{(seg, PROPOSAL)} must be bool [N, T] = [{n}, {T}], got {value.dtype} "
-                                 f"{tuple(value.shape)}.")
-        proposal_strs = [[None, None] if proposals[0] is None else [_mask_str(p[i]) for p in proposals]
-                         for i in range(n)]
+                raise ValueError(
+                    f"{(seg, PROPOSAL)} must be bool [N, T] = [{n}, {T}], got {value.dtype} {tuple(value.shape)}."
+                )
+        proposal_strs = [
+            [None, None] if proposals[0] is None else [_mask_str(p[i]) for p in proposals] for i in range(n)
+        ]
         top_extra = set(queries.keys()) - set(SEGMENTS) - _DROPPED
         if top_extra:
             raise KeyError(f"unknown top-level entries {sorted(top_extra)}.")
@@ -314,18 +338,23 @@ class QueryQueue:
         blobs = [_to_blob(keep[i]) for i in range(n)]  # outside the transaction: it holds the write lock
         with self._connect(write=True) as conn:
             if round_index is not None:
-                published = [r[0] for r in conn.execute("SELECT qid FROM queries WHERE round = ? ORDER BY seq",
-                                                        (round_index,))]
+                published = [
+                    r[0] for r in conn.execute("SELECT qid FROM queries WHERE round = ? ORDER BY seq", (round_index,))
+                ]
                 if published:
                     if len(published) != n:
-                        raise ValueError(f"round {round_index} was published with {len(published)} queries, "
-                                         f"now with {n}: is this the run that published it?")
+                        raise ValueError(
+                            f"round {round_index} was published with {len(published)} queries, "
+                            f"now with {n}: is this the run that published it?"
+                        )
                     return published
             conn.executemany(
                 "INSERT INTO queries (qid, created, length, render, data, round, proposal_0, proposal_1)"
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                [(qid, now, T, render, blob, round_index, *props)
-                 for qid, blob, props in zip(qids, blobs, proposal_strs)],
+                [
+                    (qid, now, T, render, blob, round_index, *props)
+                    for qid, blob, props in zip(qids, blobs, proposal_strs)
+                ],
             )
             conn.execute("DELETE FROM run WHERE key = 'finished'")
         return qids
@@ -333,8 +362,7 @@ class QueryQueue:
     def round_ids(self, round_index: int) -> list[str]:
         """The ids of the queries published as round ``round_index`` (oldest first; empty if none)."""
         with self._connect() as conn:
-            return [r[0] for r in conn.execute("SELECT qid FROM queries WHERE round = ? ORDER BY seq",
-                                               (round_index,))]
+            return [r[0] for r in conn.execute("SELECT qid FROM queries WHERE round = ? ORDER BY seq", (round_index,))]
 
     def set_room(self, room: int | None) -> None:
         """How many more labels the trainer can store (``None``: no limit). The app refuses an answer
@@ -363,8 +391,10 @@ class QueryQueue:
         with self._connect(write=True) as conn:
             out = self._consume_in(conn, None, buffer, None)
             now = time.time()
-            conn.execute("UPDATE queries SET withdrawn = ? WHERE withdrawn IS NULL AND "
-                         "qid NOT IN (SELECT qid FROM labels)", (now,))
+            conn.execute(
+                "UPDATE queries SET withdrawn = ? WHERE withdrawn IS NULL AND qid NOT IN (SELECT qid FROM labels)",
+                (now,),
+            )
             conn.execute("INSERT OR REPLACE INTO run (key, value) VALUES ('finished', ?)", (now,))
         return out
 
@@ -438,7 +468,9 @@ class QueryQueue:
         queries; ``withdrawn``: unanswered when the run finished (:meth:`finish`), not pending."""
         with self._connect() as conn:
             total = conn.execute("SELECT COUNT(*) FROM queries").fetchone()[0]
-            rows = dict(conn.execute("SELECT choice = 'skip', COUNT(*) FROM labels GROUP BY choice = 'skip'").fetchall())
+            rows = dict(
+                conn.execute("SELECT choice = 'skip', COUNT(*) FROM labels GROUP BY choice = 'skip'").fetchall()
+            )
             consumed = conn.execute("SELECT COUNT(*) FROM labels WHERE consumed IS NOT NULL").fetchone()[0]
             withdrawn = conn.execute(f"SELECT COUNT(*) {self._UNANSWERED} AND q.withdrawn IS NOT NULL").fetchone()[0]
         labelled, skipped = rows.get(0, 0), rows.get(1, 0)
@@ -471,8 +503,9 @@ class QueryQueue:
     def pending_ids(self, limit: int | None = None) -> list[str]:
         """Unanswered queries the run still wants, oldest first (the ``limit`` oldest when given)."""
         with self._connect() as conn:
-            rows = conn.execute(f"SELECT q.qid {self._PENDING} ORDER BY q.seq LIMIT ?",
-                                (-1 if limit is None else limit,)).fetchall()  # LIMIT -1: no limit
+            rows = conn.execute(
+                f"SELECT q.qid {self._PENDING} ORDER BY q.seq LIMIT ?", (-1 if limit is None else limit,)
+            ).fetchall()  # LIMIT -1: no limit
         return [r[0] for r in rows]
 
     def next_pending(self, after: str | None = None) -> str | None:
@@ -494,12 +527,14 @@ class QueryQueue:
             (True, True)
         """
         with self._connect() as conn:
-            seq = conn.execute(f"SELECT q.seq {self._PENDING} AND q.qid = ?", (after,)).fetchone() \
-                if after is not None else None
+            seq = (
+                conn.execute(f"SELECT q.seq {self._PENDING} AND q.qid = ?", (after,)).fetchone()
+                if after is not None
+                else None
+            )
             row = None
             if seq is not None:
-                row = conn.execute(f"SELECT q.qid {self._PENDING} AND q.seq > ? ORDER BY q.seq LIMIT 1",
-                                   seq).fetchone()
+                row = conn.execute(f"SELECT q.qid {self._PENDING} AND q.seq > ? ORDER BY q.seq LIMIT 1", seq).fetchone()
             if row is None:
                 row = conn.execute(f"SELECT q.qid {self._PENDING} ORDER BY q.seq LIMIT 1").fetchone()
         return None if row is None else row[0]
@@ -509,8 +544,9 @@ class QueryQueue:
         if not isinstance(qid, str) or not QUERY_ID_RE.match(qid):
             return None
         with self._connect() as conn:
-            row = conn.execute("SELECT seq, length, render, data, proposal_0, proposal_1 FROM queries WHERE qid = ?",
-                               (qid,)).fetchone()
+            row = conn.execute(
+                "SELECT seq, length, render, data, proposal_0, proposal_1 FROM queries WHERE qid = ?", (qid,)
+            ).fetchone()
             if row is None:
                 return None
             index = conn.execute("SELECT COUNT(*) FROM queries WHERE seq <= ?", (row[0],)).fetchone()[0]
@@ -528,8 +564,9 @@ class QueryQueue:
         """Records when ``qid`` was first shown to ``labeller`` (later calls change nothing): the start
         of the answer's time in :meth:`label_costs`."""
         with self._connect(write=True) as conn:
-            conn.execute("INSERT OR IGNORE INTO shown (qid, labeller, first) VALUES (?, ?, ?)",
-                         (qid, labeller, time.time()))
+            conn.execute(
+                "INSERT OR IGNORE INTO shown (qid, labeller, first) VALUES (?, ?, ?)", (qid, labeller, time.time())
+            )
 
     def label_costs(self) -> list[dict]:
         """What each answer cost its labeller, oldest answer first: one dict per stored answer with
@@ -538,22 +575,33 @@ class QueryQueue:
         ``toggles`` (mark flips the page counted), ``proposals_shown`` and, against the model's
         proposals, ``proposed, proposals_kept, proposals_removed, marks_added`` (None for answers
         recorded before costs were)."""
-        sql = ("SELECT l.qid, q.round, l.labeller, l.choice, l.shown, l.created, l.explanation_0, l.explanation_1, "
-               "l.toggles, l.proposals_shown, q.proposal_0, q.proposal_1, l.proposals_kept, l.proposals_removed, "
-               "l.marks_added FROM labels l JOIN queries q ON q.qid = l.qid ORDER BY l.created, l.rowid")
+        sql = (
+            "SELECT l.qid, q.round, l.labeller, l.choice, l.shown, l.created, l.explanation_0, l.explanation_1, "
+            "l.toggles, l.proposals_shown, q.proposal_0, q.proposal_1, l.proposals_kept, l.proposals_removed, "
+            "l.marks_added FROM labels l JOIN queries q ON q.qid = l.qid ORDER BY l.created, l.rowid"
+        )
         with self._connect() as conn:
             rows = conn.execute(sql).fetchall()
         out = []
-        for (qid, rnd, labeller, choice, shown, answered, e0, e1, toggles, p_shown, p0, p1,
-             kept, removed, added) in rows:
-            out.append({
-                "qid": qid, "round": rnd, "labeller": labeller, "choice": choice, "shown": shown,
-                "answered": answered, "seconds": None if shown is None else answered - shown,
-                "marks": (e0 + e1).count("1"), "toggles": toggles,
-                "proposals_shown": None if p_shown is None else bool(p_shown),
-                "proposed": None if p0 is None else (p0 + p1).count("1"),
-                "proposals_kept": kept, "proposals_removed": removed, "marks_added": added,
-            })
+        for qid, rnd, labeller, choice, shown, answered, e0, e1, toggles, p_shown, p0, p1, kept, removed, added in rows:
+            out.append(
+                {
+                    "qid": qid,
+                    "round": rnd,
+                    "labeller": labeller,
+                    "choice": choice,
+                    "shown": shown,
+                    "answered": answered,
+                    "seconds": None if shown is None else answered - shown,
+                    "marks": (e0 + e1).count("1"),
+                    "toggles": toggles,
+                    "proposals_shown": None if p_shown is None else bool(p_shown),
+                    "proposed": None if p0 is None else (p0 + p1).count("1"),
+                    "proposals_kept": kept,
+                    "proposals_removed": removed,
+                    "marks_added": added,
+                }
+            )
         return out
 
     def label(self, qid: str) -> Label | None:
@@ -598,8 +646,9 @@ class QueryQueue:
         if not isinstance(qid, str) or not QUERY_ID_RE.match(qid):
             raise KeyError(f"unknown query id {qid!r}.")
         with self._connect(write=True) as conn:
-            row = conn.execute("SELECT length, withdrawn, proposal_0, proposal_1 FROM queries WHERE qid = ?",
-                               (qid,)).fetchone()
+            row = conn.execute(
+                "SELECT length, withdrawn, proposal_0, proposal_1 FROM queries WHERE qid = ?", (qid,)
+            ).fetchone()
             if row is None:
                 raise KeyError(f"unknown query id {qid!r}.")
             T = row[0]
@@ -619,7 +668,12 @@ class QueryQueue:
             if existing is not None:
                 stored = _label(existing)
                 if (stored.choice, stored.explanation_0, stored.explanation_1, stored.annotated, stored.labeller) == (
-                        choice, masks[0], masks[1], is_annotated, labeller):
+                    choice,
+                    masks[0],
+                    masks[1],
+                    is_annotated,
+                    labeller,
+                ):
                     # The same answer again: a retry of one committed before its reply was lost.
                     return dataclasses.replace(stored, repeated=True)
                 raise QueryConflict(f"query {qid} is already answered ({existing[1]}); undo it first to change it.")
@@ -627,24 +681,42 @@ class QueryQueue:
                 raise QueryClosed(f"query {qid} is withdrawn: the run needs no more labels for it; nothing was stored.")
             if choice != "skip":
                 room = conn.execute("SELECT value FROM run WHERE key = 'room'").fetchone()
-                waiting = conn.execute("SELECT COUNT(*) FROM labels WHERE consumed IS NULL AND choice != 'skip'"
-                                       ).fetchone()[0]
+                waiting = conn.execute(
+                    "SELECT COUNT(*) FROM labels WHERE consumed IS NULL AND choice != 'skip'"
+                ).fetchone()[0]
                 if room is not None and waiting >= room[0]:
-                    raise QueryClosed(f"the run can store no more labels: {waiting} answers already wait for the "
-                                      f"trainer, as many as its store has room for; nothing was stored.")
+                    raise QueryClosed(
+                        f"the run can store no more labels: {waiting} answers already wait for the "
+                        f"trainer, as many as its store has room for; nothing was stored."
+                    )
             now = time.time()
             shown = conn.execute("SELECT first FROM shown WHERE qid = ? AND labeller = ?", (qid, labeller)).fetchone()
             proposed = None if row[2] is None else _mask_list(row[2]) + _mask_list(row[3])
             p_shown = proposed is not None and proposals_shown is not False  # none to show: none shown
             final = masks[0] + masks[1]
-            kept, removed, added = _proposal_counts(proposed if proposed is not None and p_shown else [False] * 2 * T,
-                                                    final)
+            kept, removed, added = _proposal_counts(
+                proposed if proposed is not None and p_shown else [False] * 2 * T, final
+            )
             conn.execute(
                 "INSERT INTO labels (qid, choice, preference, explanation_0, explanation_1, annotated, labeller, created,"
                 " shown, toggles, proposals_shown, proposals_kept, proposals_removed, marks_added)"
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (qid, choice, CHOICES[choice], _mask_str(masks[0]), _mask_str(masks[1]), int(is_annotated), labeller, now,
-                 None if shown is None else shown[0], toggles, int(p_shown), kept, removed, added),
+                (
+                    qid,
+                    choice,
+                    CHOICES[choice],
+                    _mask_str(masks[0]),
+                    _mask_str(masks[1]),
+                    int(is_annotated),
+                    labeller,
+                    now,
+                    None if shown is None else shown[0],
+                    toggles,
+                    int(p_shown),
+                    kept,
+                    removed,
+                    added,
+                ),
             )
         return Label(qid, choice, CHOICES[choice], masks[0], masks[1], is_annotated, labeller, now, None)
 

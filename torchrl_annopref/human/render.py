@@ -135,8 +135,15 @@ class FrameCache:
         poll_interval: seconds between looks for newly published queries.
     """
 
-    def __init__(self, queue: QueryQueue, renderer: Renderer, *, prerender: int = 4, quality: int = 85,
-                 poll_interval: float = 1.0):
+    def __init__(
+        self,
+        queue: QueryQueue,
+        renderer: Renderer,
+        *,
+        prerender: int = 4,
+        quality: int = 85,
+        poll_interval: float = 1.0,
+    ):
         self.queue = queue
         self.renderer = renderer
         self.prerender = int(prerender)
@@ -145,8 +152,8 @@ class FrameCache:
         self.root = queue.dir / "frames"
         self.root.mkdir(parents=True, exist_ok=True)
         self._cv = threading.Condition()
-        self._wanted: list[str] = []          # requested first, most recent first
-        self._progress: dict[str, int] = {}   # frames written per query (both segments)
+        self._wanted: list[str] = []  # requested first, most recent first
+        self._progress: dict[str, int] = {}  # frames written per query (both segments)
         self._errors: dict[str, str] = {}
         self._stop = False
         self._thread: threading.Thread | None = None

@@ -79,9 +79,16 @@ def _cell(value) -> str:
     return str(value)
 
 
-_COLUMNS = [("labels", "labels"), ("seconds_median", "s / label (median)"), ("seconds_p90", "s / label (p90)"),
-            ("seconds_per_mark", "s / mark"), ("toggles_per_label", "toggles / label"),
-            ("with_proposals", "with proposals"), ("precision", "proposal precision"), ("recall", "proposal recall")]
+_COLUMNS = [
+    ("labels", "labels"),
+    ("seconds_median", "s / label (median)"),
+    ("seconds_p90", "s / label (p90)"),
+    ("seconds_per_mark", "s / mark"),
+    ("toggles_per_label", "toggles / label"),
+    ("with_proposals", "with proposals"),
+    ("precision", "proposal precision"),
+    ("recall", "proposal recall"),
+]
 
 
 def write_label_cost_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> Path:
@@ -95,17 +102,25 @@ def write_label_cost_report(run_dir: str | os.PathLike, out: str | os.PathLike |
     out.mkdir(parents=True, exist_ok=True)
     rows = [("all", summarize_label_costs(costs))]
     rounds = sorted({c["round"] for c in costs}, key=lambda r: (r is None, r if r is not None else 0))
-    rows += [(f"round {'-' if r is None else r + 1}", summarize_label_costs([c for c in costs if c["round"] == r]))
-             for r in rounds]
-    rows += [(f"labeller {name}", summarize_label_costs([c for c in costs if c["labeller"] == name]))
-             for name in sorted({c["labeller"] for c in costs})]
-    lines = [f"# Label cost: {Path(run_dir).name}", "",
-             f"{len(costs)} answers ({sum(c['choice'] == 'skip' for c in costs)} skips, left out below). "
-             "Seconds run from when the app first showed the query to that labeller to the answer; toggles are the "
-             "mark flips the page counted; precision and recall compare the model's proposals with the final marks "
-             f"of the answers shown them. Made by `python -m torchrl_annopref.human.report {Path(run_dir).name}`.", "",
-             "| | " + " | ".join(title for _, title in _COLUMNS) + " |",
-             "|---|" + "---|" * len(_COLUMNS)]
+    rows += [
+        (f"round {'-' if r is None else r + 1}", summarize_label_costs([c for c in costs if c["round"] == r]))
+        for r in rounds
+    ]
+    rows += [
+        (f"labeller {name}", summarize_label_costs([c for c in costs if c["labeller"] == name]))
+        for name in sorted({c["labeller"] for c in costs})
+    ]
+    lines = [
+        f"# Label cost: {Path(run_dir).name}",
+        "",
+        f"{len(costs)} answers ({sum(c['choice'] == 'skip' for c in costs)} skips, left out below). "
+        "Seconds run from when the app first showed the query to that labeller to the answer; toggles are the "
+        "mark flips the page counted; precision and recall compare the model's proposals with the final marks "
+        f"of the answers shown them. Made by `python -m torchrl_annopref.human.report {Path(run_dir).name}`.",
+        "",
+        "| | " + " | ".join(title for _, title in _COLUMNS) + " |",
+        "|---|" + "---|" * len(_COLUMNS),
+    ]
     lines += [f"| {name} | " + " | ".join(_cell(s[key]) for key, _ in _COLUMNS) + " |" for name, s in rows]
     lines += ["", "![label cost](label_cost.png)", ""]
     _plot(costs, rounds, out / "label_cost.png")
@@ -141,8 +156,10 @@ def _plot(costs: list[dict], rounds: list, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_annopref.human.report",
-                                     description="What labelling cost the people of a run: tables and a figure.")
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_annopref.human.report",
+        description="What labelling cost the people of a run: tables and a figure.",
+    )
     parser.add_argument("run_dir", help="the run directory the labelling app served")
     parser.add_argument("--out", default=None, help="where to write label_cost.md and .png (default RUN_DIR/human)")
     args = parser.parse_args(argv)

@@ -124,8 +124,11 @@ class HumanTeacher:
                     break
                 if deadline is not None and time.monotonic() >= deadline:
                     break
-                time.sleep(self.poll_interval if deadline is None else
-                           max(0.0, min(self.poll_interval, deadline - time.monotonic())))
+                time.sleep(
+                    self.poll_interval
+                    if deadline is None
+                    else max(0.0, min(self.poll_interval, deadline - time.monotonic()))
+                )
         return self.collect()
 
     @property

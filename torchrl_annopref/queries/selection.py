@@ -77,17 +77,23 @@ def _bernoulli_entropy(logit: torch.Tensor) -> torch.Tensor:
     return -(p * torch.nn.functional.logsigmoid(logit) + (1 - p) * torch.nn.functional.logsigmoid(-logit))
 
 
-def disagreement_scores(candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
+def disagreement_scores(
+    candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None
+) -> torch.Tensor:
     """Std across members of P_m(σ1 ≻ σ0), ``[N]``."""
     return torch.sigmoid(member_preference_logits(candidates, ensemble, keys=keys)).std(0, correction=0)
 
 
-def entropy_scores(candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
+def entropy_scores(
+    candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None
+) -> torch.Tensor:
     """B-Pref's entropy: mean over members of H(P_m(σ1 ≻ σ0)), ``[N]``."""
     return _bernoulli_entropy(member_preference_logits(candidates, ensemble, keys=keys)).mean(0)
 
 
-def predictive_entropy_scores(candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None) -> torch.Tensor:
+def predictive_entropy_scores(
+    candidates: TensorDictBase, ensemble: RewardModelEnsemble, *, keys: PreferenceKeys | None = None
+) -> torch.Tensor:
     """Entropy of the ensemble's mean prediction, H(mean_m P_m), ``[N]``."""
     p = torch.sigmoid(member_preference_logits(candidates, ensemble, keys=keys)).mean(0)
     # p is an average of sigmoids, so it is never exactly 0 or 1 unless it saturates.

@@ -92,9 +92,7 @@ _PAD_MIN_ROWS = 1024
 
 def _check_activation(name: str, what: str) -> None:
     if name not in ACTIVATIONS:
-        raise ValueError(
-            f"{what}={name!r} is not supported; choose one of {sorted(ACTIVATIONS)}."
-        )
+        raise ValueError(f"{what}={name!r} is not supported; choose one of {sorted(ACTIVATIONS)}.")
 
 
 # What pickling a module's ``__dict__`` stores by other routes: its tensors and submodules (checked by
@@ -351,15 +349,18 @@ class RewardModelEnsemble(TensorDictModuleBase):
         return self.rewards_from_input(self.concat_inputs(observation, action))
 
     @overload
-    def mean_reward(self, observation: torch.Tensor, action: torch.Tensor, *,
-                    with_std: Literal[False] = False) -> torch.Tensor: ...
+    def mean_reward(
+        self, observation: torch.Tensor, action: torch.Tensor, *, with_std: Literal[False] = False
+    ) -> torch.Tensor: ...
 
     @overload
-    def mean_reward(self, observation: torch.Tensor, action: torch.Tensor, *,
-                    with_std: Literal[True]) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def mean_reward(
+        self, observation: torch.Tensor, action: torch.Tensor, *, with_std: Literal[True]
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
 
-    def mean_reward(self, observation: torch.Tensor, action: torch.Tensor, *,
-                    with_std: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    def mean_reward(
+        self, observation: torch.Tensor, action: torch.Tensor, *, with_std: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """The learned reward r̂(s, a) = (1/E) Σ_m r_m(s, a), ``[*B]``, on the ensemble's device.
 
         What SAC sees (:class:`~torchrl_annopref.RewardModelTransform`) and what a learned

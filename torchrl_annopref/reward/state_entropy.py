@@ -92,13 +92,18 @@ class StateEntropyReward(TensorDictModuleBase):
     def knn_distance(self, states: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
         """``d_k`` ``[B]`` of ``states`` ``[B, D]`` against ``reference`` ``[M, D]`` (M > k)."""
         if reference.shape[0] <= self.k:
-            raise ValueError(f"StateEntropyReward needs more than k={self.k} reference states, got {reference.shape[0]}.")
+            raise ValueError(
+                f"StateEntropyReward needs more than k={self.k} reference states, got {reference.shape[0]}."
+            )
         k = self.k + 1  # the state itself is among the references, at distance 0
         # Moved a chunk at a time: a CPU replay buffer's states never sit on the GPU all at once.
         nearest = torch.cat(
-            [torch.cdist(states, part.to(states.device, states.dtype)).topk(min(k, part.shape[0]), dim=1,
-                                                                           largest=False).values
-             for part in reference.split(self.chunk)],
+            [
+                torch.cdist(states, part.to(states.device, states.dtype))
+                .topk(min(k, part.shape[0]), dim=1, largest=False)
+                .values
+                for part in reference.split(self.chunk)
+            ],
             dim=1,
         )
         return nearest.topk(k, dim=1, largest=False).values[:, -1]

@@ -455,9 +455,12 @@ def _prefixes_holding(state: dict, own: dict) -> list[str]:
     first = next(iter(own))
     prefixes = [key[: -len(first)] for key in state if key == first or key.endswith("." + first)]
     return [
-        p for p in prefixes
-        if all(p + key in state and state[p + key].shape == value.shape and state[p + key].dtype == value.dtype
-               for key, value in own.items())
+        p
+        for p in prefixes
+        if all(
+            p + key in state and state[p + key].shape == value.shape and state[p + key].dtype == value.dtype
+            for key, value in own.items()
+        )
     ]
 
 

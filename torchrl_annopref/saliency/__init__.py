@@ -28,9 +28,7 @@ def _step_magnitude(grad: torch.Tensor) -> torch.Tensor:
     return grad.abs().sum(-1)
 
 
-def gradient_saliency(
-    model: RewardModelEnsemble, observation: torch.Tensor, action: torch.Tensor
-) -> torch.Tensor:
+def gradient_saliency(model: RewardModelEnsemble, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     """Plain input-gradient saliency ``ξ_t = Σ_f |∂r/∂x_{t,f}|``, ``[E, *B, T]``."""
     x = model.concat_inputs(observation, action)
     _, grad = model.reward_and_input_gradient(x)

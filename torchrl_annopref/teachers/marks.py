@@ -135,9 +135,7 @@ def _best_spans(scores: torch.Tensor, k: int, num_spans: int) -> torch.Tensor:
     for t in range(T - 1, -1, -1):
         marked = m == 1
         marks[:, t] = marked
-        prev_marked = torch.where(
-            marked, from_marked[t][rows, j, c], from_unmarked[t][rows, j, c]
-        ).long()
+        prev_marked = torch.where(marked, from_marked[t][rows, j, c], from_unmarked[t][rows, j, c]).long()
         c = torch.where(marked & (prev_marked == 0), c - 1, c)
         j = torch.where(marked, j - 1, j)
         m = prev_marked

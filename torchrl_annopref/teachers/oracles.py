@@ -145,8 +145,9 @@ class GroundTruthOracle(ExplanationOracle):
         preference_key: NestedKey | None = None,
         **kwargs,
     ):
-        super().__init__(restrictions, keys=resolve_keys(keys, env_reward=reward_key, preference=preference_key),
-                         **kwargs)
+        super().__init__(
+            restrictions, keys=resolve_keys(keys, env_reward=reward_key, preference=preference_key), **kwargs
+        )
         self.reward_keys = self.keys.segment_entries("env_reward")
         self.preference_key = self.keys.preference
         self.in_keys = [*self.reward_keys, self.preference_key]
@@ -201,8 +202,9 @@ class IntegratedGradientsOracle(ExplanationOracle):
         action_key: NestedKey | None = None,
         **kwargs,
     ):
-        super().__init__(restrictions, keys=resolve_keys(keys, observation=observation_key, action=action_key),
-                         **kwargs)
+        super().__init__(
+            restrictions, keys=resolve_keys(keys, observation=observation_key, action=action_key), **kwargs
+        )
         if inputs not in ("observation_action", "observation"):
             raise ValueError(f"inputs must be 'observation_action' or 'observation', got {inputs!r}.")
         if isinstance(baseline, str) and baseline not in ("zeros", "mean"):

@@ -121,8 +121,10 @@ def propose_marks(
     steps = observations[0].shape[1] if observations[0].ndim == 3 else -1  # -1: refused just below
     for key, x in zip(needed[:4], observations + actions):
         if x.ndim != 3 or x.shape[:2] != (n, steps):
-            raise ValueError(f"{key!r} must have shape [N={n}, T, features] with the T of "
-                             f"{needed[0]!r} ({steps}), got {tuple(x.shape)}.")
+            raise ValueError(
+                f"{key!r} must have shape [N={n}, T, features] with the T of "
+                f"{needed[0]!r} ({steps}), got {tuple(x.shape)}."
+            )
     out_device = observations[0].device
     device = module_device(reward_model)
     with torch.no_grad():
@@ -130,8 +132,10 @@ def propose_marks(
         for key, o, a in zip(keys.segments, observations, actions):
             r = reward_model.member_rewards(to_device(o, device), to_device(a, device))
             if r.ndim != 3 or r.shape[1:] != (n, steps):
-                raise ValueError(f"reward_model.member_rewards must return [E, N, T] = [E, {n}, {steps}] for "
-                                 f"{key!r}, got {tuple(r.shape)}.")
+                raise ValueError(
+                    f"reward_model.member_rewards must return [E, N, T] = [E, {n}, {steps}] for "
+                    f"{key!r}, got {tuple(r.shape)}."
+                )
             rewards.append(r)
         reward = torch.stack(rewards, -2).mean(0)  # [N, 2, T]
         if preference == "given":
@@ -141,7 +145,9 @@ def propose_marks(
             y = to_device(y, reward.device).to(reward.dtype)
         else:
             returns = reward.sum(-1)  # [N, 2]
-            y = (returns[:, 1] > returns[:, 0]).to(reward.dtype) + 0.5 * (returns[:, 1] == returns[:, 0]).to(reward.dtype)
+            y = (returns[:, 1] > returns[:, 0]).to(reward.dtype) + 0.5 * (returns[:, 1] == returns[:, 0]).to(
+                reward.dtype
+            )
         scores = step_contributions(reward, y)  # [N, 2, T]
         k = restrictions.num_marks(steps)
         if restrictions.num_spans is not None and restrictions.num_spans < k:
@@ -203,8 +209,9 @@ class MarkProposer(TensorDictModuleBase):
         self.out_keys = self.keys.segment_entries("proposal")
 
     def forward(self, queries: TensorDictBase) -> TensorDictBase:
-        proposals = propose_marks(self.reward_model, queries, self.restrictions, preference=self.preference,
-                                  keys=self.keys)
+        proposals = propose_marks(
+            self.reward_model, queries, self.restrictions, preference=self.preference, keys=self.keys
+        )
         for key, mask in zip(self.out_keys, proposals.unbind(1)):
             queries.set(key, mask)
         return queries

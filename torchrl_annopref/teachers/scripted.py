@@ -196,7 +196,9 @@ class ScriptedTeacher(TensorDictModuleBase):
             if r.ndim == 3 and r.shape[-1] == 1:
                 r = r.squeeze(-1)
             if r.ndim != 2 or r.shape[0] != queries.batch_size[0]:
-                raise ValueError(f"{key!r} must have shape [N, T] with N = {queries.batch_size[0]}, got {tuple(r.shape)}.")
+                raise ValueError(
+                    f"{key!r} must have shape [N, T] with N = {queries.batch_size[0]}, got {tuple(r.shape)}."
+                )
             if not torch.isfinite(r).all():
                 raise ValueError(f"{key!r} holds NaN or infinite rewards.")
             rewards.append(r)
@@ -267,9 +269,7 @@ class ScriptedTeacher(TensorDictModuleBase):
     def set_extra_state(self, state: dict) -> None:
         """Restores :meth:`get_extra_state`; refuses a state saved by a teacher with other parameters."""
         if state["config"] != self.config:
-            raise ValueError(
-                f"the saved teacher had parameters {state['config']}, this one has {self.config}."
-            )
+            raise ValueError(f"the saved teacher had parameters {state['config']}, this one has {self.config}.")
         self.margin = state["margin"]
         self.thres_skip = float(state["thres_skip"])
         self.thres_equal = float(state["thres_equal"])
