@@ -23,6 +23,7 @@ each sweep's figures (docs/human.md quotes them).
 from __future__ import annotations
 
 import hashlib
+import json
 import multiprocessing
 import os
 import signal
@@ -327,39 +328,56 @@ def test_a_trainer_killed_after_each_answer_resumes_and_stores_every_acknowledge
     report(f"trainer ({policy}) killed after each answer, and 4 times in one run", len(persons), persons)
 
 
+_APP_CHILD = """
+import json, os, signal, sqlite3, sys
+from fastapi.testclient import TestClient
+from test_human_api import FakeRenderer
+from torchrl_annopref.human import QueryQueue, create_app
+run_dir, qid, body, after = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4] == "after"
+
+class Connection(sqlite3.Connection):
+    def execute(self, sql, *args):
+        commit = sql.strip().upper() == "COMMIT"
+        if commit and not after:
+            os.kill(os.getpid(), signal.SIGKILL)
+        result = super().execute(sql, *args)
+        if commit:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return result
+
+app = create_app(QueryQueue(run_dir), renderer=FakeRenderer(), prerender=0, start_renderer=False)
+connect = sqlite3.connect
+sqlite3.connect = lambda *a, **kw: connect(*a, factory=Connection, **kw)
+with TestClient(app, headers={"X-Labeller": "person"}) as client:
+    print(client.post(f"/api/queries/{qid}/label", json=body).status_code)
+"""
+
+
 def _post_in_a_child(run_dir: Path, qid: str, body: dict, kill_after_commit: bool) -> int | None:
-    """POSTs one label through the app in a forked child SIGKILLed at its first SQLite COMMIT, before or after it
-    runs; returns the status code the client got, or None (no reply: not acknowledged)."""
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        os.close(read)
-        try:
-            multiprocessing.set_start_method("fork", force=True)
+    """POSTs one label through the app in a child process SIGKILLed at its first SQLite COMMIT, before or after it
+    runs; returns the status code the client got, or None (no reply: not acknowledged). A fresh interpreter, not a
+    fork: a fork of this test process inherits its threads' locks."""
+    import subprocess
+    import sys
 
-            class Connection(sqlite3.Connection):
-                def execute(self, sql, *args):
-                    commit = sql.strip().upper() == "COMMIT"
-                    if commit and not kill_after_commit:
-                        os.kill(os.getpid(), signal.SIGKILL)
-                    result = super().execute(sql, *args)
-                    if commit:
-                        os.kill(os.getpid(), signal.SIGKILL)
-                    return result
-
-            app = create_app(QueryQueue(run_dir), renderer=FakeRenderer(), prerender=0, start_renderer=False)
-            connect = sqlite3.connect
-            sqlite3.connect = lambda *a, **kw: connect(*a, factory=Connection, **kw)
-            with TestClient(app, headers={"X-Labeller": "person"}) as client:
-                status = client.post(f"/api/queries/{qid}/label", json=body).status_code
-            os.write(write, str(status).encode())
-        finally:
-            os._exit(0)
-    os.close(write)
-    os.waitpid(pid, 0)
-    reply = os.read(read, 16)
-    os.close(read)
-    return int(reply) if reply else None
+    child = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            _APP_CHILD,
+            str(run_dir),
+            qid,
+            json.dumps(body),
+            "after" if kill_after_commit else "before",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=Path(__file__).parent,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), str(Path(__file__).parent)])},
+    )
+    assert child.returncode in (0, -signal.SIGKILL), f"the app's child failed:\n{child.stderr[-3000:]}"
+    return int(child.stdout.split()[-1]) if child.returncode == 0 else None
 
 
 def test_an_app_killed_before_or_after_a_labels_commit_loses_nothing_and_the_retry_says_saved(tmp_path, app_client):
