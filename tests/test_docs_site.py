@@ -27,21 +27,11 @@ from pathlib import Path
 import pytest
 
 import torchrl_annopref
+from test_human_browser import CHROMIUM, CHROMIUM_ARGS  # the browser test's Chromium, one set of flags
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 API = DOCS / "api"
-CHROMIUM = os.environ.get("ANNOPREF_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 _DIRECTIVE = re.compile(r"^\.\. (?P<name>[\w:-]+)::\s*(?P<arg>.*)$")
 
 
