@@ -401,6 +401,15 @@ RULERS = {
 CEILING = "sac"
 
 
+def _comparisons(rows: list[dict], conditions):
+    """``(condition, baseline, metric, ruler name)`` of each comparison whose two sides the rows hold the metric for."""
+    for condition, baseline in COMPARISONS:
+        if condition in conditions and baseline in conditions:
+            for metric, name in RULERS.items():
+                if _has(rows, metric, condition) and _has(rows, metric, baseline):
+                    yield condition, baseline, metric, name
+
+
 def _has(rows: list[dict], metric: str, condition: str) -> bool:
     return any(r["condition"] == condition and np.isfinite(r.get(metric, np.nan)) for r in rows)
 
@@ -493,34 +502,29 @@ def paired_comparisons(rows, conditions, tasks) -> list[str]:
         "| comparison | ruler | tasks | seeds | mean | bootstrap | t | SD | detectable | wins |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for condition, baseline in COMPARISONS:
-        if condition not in conditions or baseline not in conditions:
-            continue
-        for metric, name in RULERS.items():
-            if not (_has(rows, metric, condition) and _has(rows, metric, baseline)):
+    for condition, baseline, metric, name in _comparisons(rows, conditions):
+        columns = paired(rows, metric, condition, baseline, tasks)
+        for scope, cols in [*((t, [c]) for t, c in zip(tasks, columns)), ("both", columns)]:
+            n = min(len(c) for c in cols)
+            if n == 0 or (scope == "both" and len(tasks) < 2):
                 continue
-            columns = paired(rows, metric, condition, baseline, tasks)
-            for scope, cols in [*((t, [c]) for t, c in zip(tasks, columns)), ("both", columns)]:
-                n = min(len(c) for c in cols)
-                if n == 0 or (scope == "both" and len(tasks) < 2):
-                    continue
-                d = np.array([c[:n] for c in cols]).T  # [seeds, tasks]
-                if n == 1:  # a value, nothing to resolve it with
-                    lines.append(
-                        f"| {condition} − {baseline} | {name} | {scope} | 1 | {d.mean():+.3f} | | | | | "
-                        f"{paired_win_rate(d):.2f} |"
-                    )
-                    continue
-                _, blow, bhigh = bootstrap_ci(lambda x: float(x.mean()), d)
-                est, tlow, thigh = paired_t_interval(d)
-                sd = pooled_sd(d)
-                mdd = minimal_detectable_difference(sd, n, d.shape[1]) if sd > 0 else 0.0
-                bold = "**" if blow > 0 or bhigh < 0 else ""
+            d = np.array([c[:n] for c in cols]).T  # [seeds, tasks]
+            if n == 1:  # a value, nothing to resolve it with
                 lines.append(
-                    f"| {condition} − {baseline} | {name} | {scope} | {n} | {bold}{est:+.3f}{bold} | "
-                    f"[{blow:+.3f}, {bhigh:+.3f}] | [{tlow:+.3f}, {thigh:+.3f}] | {sd:.3f} | {mdd:.3f} | "
+                    f"| {condition} − {baseline} | {name} | {scope} | 1 | {d.mean():+.3f} | | | | | "
                     f"{paired_win_rate(d):.2f} |"
                 )
+                continue
+            _, blow, bhigh = bootstrap_ci(lambda x: float(x.mean()), d)
+            est, tlow, thigh = paired_t_interval(d)
+            sd = pooled_sd(d)
+            mdd = minimal_detectable_difference(sd, n, d.shape[1]) if sd > 0 else 0.0
+            bold = "**" if blow > 0 or bhigh < 0 else ""
+            lines.append(
+                f"| {condition} − {baseline} | {name} | {scope} | {n} | {bold}{est:+.3f}{bold} | "
+                f"[{blow:+.3f}, {bhigh:+.3f}] | [{tlow:+.3f}, {thigh:+.3f}] | {sd:.3f} | {mdd:.3f} | "
+                f"{paired_win_rate(d):.2f} |"
+            )
     return lines + ["", "Bold: the bootstrap interval excludes 0.", ""]
 
 
@@ -537,23 +541,18 @@ def improvement_probabilities(rows, conditions, tasks) -> list[str]:
         "| comparison | ruler | " + " | ".join(tasks) + " | both tasks |",
         "|---|---|" + "---|" * (len(tasks) + 1),
     ]
-    for condition, baseline in COMPARISONS:
-        if condition not in conditions or baseline not in conditions:
-            continue
-        for metric, name in RULERS.items():
-            if not (_has(rows, metric, condition) and _has(rows, metric, baseline)):
-                continue
-            a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
-            cells = [
-                probability_of_improvement(list(a[t].values()), list(b[t].values())) if a[t] and b[t] else None
-                for t in tasks
-            ]
-            both = "" if None in cells else f"{np.mean(cells):.2f}"
-            lines.append(
-                f"| {condition} − {baseline} | {name} | "
-                + " | ".join("" if c is None else f"{c:.2f}" for c in cells)
-                + f" | {both} |"
-            )
+    for condition, baseline, metric, name in _comparisons(rows, conditions):
+        a, b = _scores(rows, metric, condition, tasks), _scores(rows, metric, baseline, tasks)
+        cells = [
+            probability_of_improvement(list(a[t].values()), list(b[t].values())) if a[t] and b[t] else None
+            for t in tasks
+        ]
+        both = "" if None in cells else f"{np.mean(cells):.2f}"
+        lines.append(
+            f"| {condition} − {baseline} | {name} | "
+            + " | ".join("" if c is None else f"{c:.2f}" for c in cells)
+            + f" | {both} |"
+        )
     return lines + [""]
 
 
