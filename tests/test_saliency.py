@@ -4,11 +4,14 @@ from captum.attr import IntegratedGradients
 
 from torchrl_annopref import RewardModelEnsemble
 from torchrl_annopref.saliency import (
+    attribute_along_path,
     gradient_saliency,
     integrated_gradients_saliency,
+    path_quadrature,
     segment_saliency,
     smoothgrad_saliency,
 )
+from torchrl_annopref.teachers import integrated_gradients
 
 OBS, ACT, T = 4, 2, 5
 
@@ -194,3 +197,82 @@ def test_double_precision_inputs_are_integrated_in_double(segments):
 def test_negative_noise_is_refused_by_name(ens, segments):
     with pytest.raises(ValueError, match=r"^noise must be >= 0, got -0\.1\.$"):
         smoothgrad_saliency(ens, *segments, noise=-0.1)
+
+
+# --- the one Integrated Gradients: quadrature, path, and both callers agreeing -----------------
+
+
+@pytest.mark.parametrize("method", ["riemann_left", "riemann_right", "riemann_middle", "riemann_trapezoid"])
+def test_path_quadrature_riemann_rules(method):
+    alphas, weights = path_quadrature(4, method, dtype=torch.float64)
+    expected = {
+        "riemann_left": [0, 1 / 4, 2 / 4, 3 / 4],
+        "riemann_right": [1 / 4, 2 / 4, 3 / 4, 1],
+        "riemann_middle": [1 / 8, 3 / 8, 5 / 8, 7 / 8],
+        "riemann_trapezoid": [0, 1 / 3, 2 / 3, 1],
+    }[method]
+    assert alphas.tolist() == pytest.approx(expected)
+    assert float(weights.sum()) == pytest.approx(1.0)  # every rule integrates a constant exactly
+    # ... and a linear function exactly where the rule is symmetric (trapezoid, midpoint).
+    if method in ("riemann_middle", "riemann_trapezoid"):
+        assert float((weights * alphas).sum()) == pytest.approx(0.5)
+
+
+def test_path_quadrature_gauss_legendre_is_exact_to_degree_2n_minus_1():
+    alphas, weights = path_quadrature(4, dtype=torch.float64)
+    for degree in range(8):  # ∫₀¹ α^k dα = 1/(k+1)
+        assert float((weights * alphas**degree).sum()) == pytest.approx(1 / (degree + 1), abs=1e-12)
+    assert float((weights * alphas**8).sum()) != pytest.approx(1 / 9, abs=1e-9)
+    assert alphas.dtype == torch.float64 and bool(((alphas > 0) & (alphas < 1)).all())
+
+
+def test_path_quadrature_refuses_bad_arguments():
+    with pytest.raises(ValueError, match="method must be one of"):
+        path_quadrature(4, "simpson")
+    with pytest.raises(ValueError, match="riemann_trapezoid needs n_steps >= 2"):
+        path_quadrature(1, "riemann_trapezoid")
+    with pytest.raises(ValueError, match="n_steps"):
+        path_quadrature(0)
+
+
+def test_trapezoid_differs_from_captum_by_its_weights_only(ens, segments):
+    # captum weights its trapezoid's n points 1/n (ends halved) on a grid of spacing 1/(n-1),
+    # so its integral is ours times (n-1)/n: the one rule whose numbers we do not share.
+    obs, act = segments
+    member = ens.member_module(0)
+    x = ens.concat_inputs(obs, act).reshape(-1, T, OBS + ACT)
+    ours = integrated_gradients(member, x, n_steps=5, method="riemann_trapezoid")
+    theirs = IntegratedGradients(_squeezed(member)).attribute(
+        x.reshape(-1, OBS + ACT), n_steps=5, method="riemann_trapezoid"
+    )
+    assert torch.allclose(ours.reshape(-1, OBS + ACT) * 4 / 5, theirs, atol=1e-6)
+
+
+def test_chunked_path_equals_the_whole_path_in_value_and_gradient(ens, segments):
+    obs, act = segments
+    x = ens.concat_inputs(obs, act)
+
+    def gradient(points):
+        return ens.reward_and_input_gradient(points)[1]
+
+    whole = attribute_along_path(gradient, x, torch.zeros_like(x), n_steps=7)
+    chunked = attribute_along_path(gradient, x, torch.zeros_like(x), n_steps=7, chunk_size=3)
+    assert whole.shape == (ens.num_members, *x.shape)
+    assert torch.allclose(whole, chunked, atol=1e-6)
+    g_whole = torch.autograd.grad(whole.square().sum(), ens.weights[0])[0]
+    g_chunked = torch.autograd.grad(chunked.square().sum(), ens.weights[0])[0]
+    assert g_whole.abs().sum() > 0 and torch.allclose(g_whole, g_chunked, atol=1e-5)
+    with pytest.raises(ValueError, match="chunk_size"):
+        attribute_along_path(gradient, x, torch.zeros_like(x), n_steps=7, chunk_size=0)
+
+
+@pytest.mark.parametrize("method", ["riemann_middle", "gausslegendre"])
+def test_loss_saliency_and_oracle_attributions_are_one_integrated_gradients(ens, segments, method):
+    # The loss's IG (analytic gradient of the ensemble) and the oracle's (autograd of any network)
+    # give the same numbers for a member taken out as a plain nn.Sequential.
+    obs, act = segments
+    xi = integrated_gradients_saliency(ens, obs, act, steps=6, method=method)  # [E, 3, 2, T]
+    x = ens.concat_inputs(obs, act).reshape(-1, T, OBS + ACT)
+    for m in range(ens.num_members):
+        oracle = integrated_gradients(ens.member_module(m), x, n_steps=6, method=method, internal_batch_size=4)
+        assert torch.allclose(oracle.abs().sum((-2, -1)).reshape(3, 2, T), xi[m], atol=1e-5)

@@ -19,6 +19,7 @@ import torch
 
 from torchrl_annopref._utils import check_int, check_number
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble
+from torchrl_annopref.saliency.paths import INTEGRATION_METHODS, attribute_along_path, path_quadrature
 
 #: The names :func:`segment_saliency` dispatches on.
 SALIENCY_METHODS = ("smoothgrad", "gradient", "integrated_gradients")
@@ -85,24 +86,27 @@ def integrated_gradients_saliency(
     *,
     steps: int = 32,
     baseline: torch.Tensor | None = None,
+    method: str = "riemann_middle",
 ) -> torch.Tensor:
     """Integrated-Gradients saliency ``ξ_t = Σ_f |IG_{t,f}|``, ``[E, *B, T]``.
 
-    IG_{t,f} = (x − x0)_{t,f} · (1/S) Σ_{s} ∂r/∂x_{t,f}(x0 + α_s (x − x0)),
-    with the midpoint rule α_s = (s + 1/2)/S (captum's ``riemann_middle``).
+    IG_{t,f} = (x − x0)_{t,f} · Σ_s w_s ∂r/∂x_{t,f}(x0 + α_s (x − x0))
+    (:func:`attribute_along_path`), by default with the midpoint rule
+    α_s = (s + 1/2)/S, w_s = 1/S.
 
     Args:
         steps: S, the number of points on the path.
         baseline: x0, broadcastable to ``[*B, T, D]``, on any device (moved to the
             ensemble's); zeros by default.
+        method: the quadrature rule, one of :data:`INTEGRATION_METHODS`.
     """
     check_int("steps", steps)
     x = model.concat_inputs(observation, action)
     x0 = torch.zeros_like(x) if baseline is None else baseline.to(x.device).expand_as(x)
-    alphas = (torch.arange(steps, dtype=x.dtype, device=x.device) + 0.5) / steps
-    alphas = alphas.view(steps, *([1] * x.ndim))
-    _, grad = model.reward_and_input_gradient(x0 + alphas * (x - x0))  # [E, S, *B, T, D]
-    return _step_magnitude((x - x0) * grad.mean(1))
+    ig = attribute_along_path(
+        lambda points: model.reward_and_input_gradient(points)[1], x, x0, n_steps=steps, method=method
+    )  # [E, *B, T, D]
+    return _step_magnitude(ig)
 
 
 def segment_saliency(
@@ -124,9 +128,12 @@ def segment_saliency(
 
 
 __all__ = [
+    "INTEGRATION_METHODS",
     "SALIENCY_METHODS",
+    "attribute_along_path",
     "gradient_saliency",
     "integrated_gradients_saliency",
+    "path_quadrature",
     "segment_saliency",
     "smoothgrad_saliency",
 ]

@@ -1,11 +1,12 @@
-"""Integrated Gradients (captum) of a network at every step of a batch of segments."""
+"""Integrated Gradients of a network at every step of a batch of segments."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
 import torch
-from captum.attr import IntegratedGradients
+
+from torchrl_annopref.saliency.paths import attribute_along_path
 
 __all__ = ["integrated_gradients"]
 
@@ -20,7 +21,7 @@ def integrated_gradients(
     internal_batch_size: int | None = 8,
     output_indices: Sequence[int] | None = None,
 ) -> torch.Tensor:
-    """Integrated Gradients (captum) of ``model`` at every step of ``inputs``.
+    """Integrated Gradients of ``model`` at every step of ``inputs``.
 
     Every step is explained separately: its attribution integrates the
     gradient of ``model`` at that step along the straight path from the
@@ -34,7 +35,10 @@ def integrated_gradients(
     Keyword Args:
         baseline: ``"zeros"``, ``"mean"`` (each segment's mean over its steps) or
             a tensor broadcastable to ``inputs``.
-        n_steps, method: as :meth:`captum.attr.IntegratedGradients.attribute`.
+        n_steps, method: the path's points and quadrature rule, one of
+            :data:`~torchrl_annopref.saliency.INTEGRATION_METHODS`
+            (:func:`~torchrl_annopref.saliency.path_quadrature`; captum's names and, but for
+            ``riemann_trapezoid``, its numbers).
         internal_batch_size: points of the path evaluated at once, each covering
             all N·T steps; bounds memory. Default 8; ``None`` evaluates all
             ``n_steps`` at once.
@@ -69,27 +73,25 @@ def integrated_gradients(
             raise ValueError(f"baseline must be 'zeros', 'mean' or a tensor, got {baseline!r}.")
     else:
         base = torch.as_tensor(baseline, dtype=inputs.dtype, device=inputs.device).expand_as(inputs)
-    N, T, D = inputs.shape
-    # All N*T steps form one captum example, explaining the sum of their outputs.
-    # Each step's output depends on that step's input only, so the gradient of
-    # the sum at a step is that step's own gradient and the attributions are
-    # exactly the per-step ones; captum then differentiates n_steps scalars
-    # rather than n_steps * N * T (it unbinds outputs into scalars).
-    x = inputs.detach().reshape(1, N * T, D)
-    base = base.detach().reshape(1, N * T, D)
+    x, base = inputs.detach(), base.detach()
+    D = x.shape[-1]
 
-    def outputs(z):
-        out = model(z.reshape(-1, D))
-        return out.reshape(z.shape[0], z.shape[1], -1)
+    def outputs(points: torch.Tensor) -> torch.Tensor:  # [S, N, T, D] -> [S, N, T, K]
+        return model(points.reshape(-1, D)).reshape(*points.shape[:-1], -1)
 
     with torch.no_grad():
-        num_outputs = outputs(x[:, :1]).shape[-1]
+        num_outputs = outputs(x[None, :, :1]).shape[-1]
     targets = range(num_outputs) if output_indices is None else list(output_indices)
-    attributions = []
-    with torch.enable_grad():
-        for j in targets:
-            ig = IntegratedGradients(lambda z, j=j: outputs(z)[..., j].sum(1))
-            attributions.append(
-                ig.attribute(x, baselines=base, n_steps=n_steps, method=method, internal_batch_size=internal_batch_size)
-            )
-    return torch.stack(attributions, -2).reshape(N, T, len(attributions), D).detach()
+
+    def gradient(points: torch.Tensor) -> torch.Tensor:  # [S, N, T, D] -> [K', S, N, T, D]
+        # Each step's output depends on that step's input only, so the gradient of the sum
+        # over all points and steps is every step's own gradient: one backward per output.
+        points = points.detach().requires_grad_(True)
+        with torch.enable_grad():
+            out = outputs(points)
+            return torch.stack([torch.autograd.grad(out[..., j].sum(), points, retain_graph=True)[0] for j in targets])
+
+    attributions = attribute_along_path(
+        gradient, x, base, n_steps=n_steps, method=method, chunk_size=internal_batch_size
+    )  # [K', N, T, D]
+    return attributions.movedim(0, -2).detach()
