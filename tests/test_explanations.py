@@ -610,3 +610,22 @@ def test_the_factory_builds_each_kind_with_its_own_streams():
         make_explanation_oracle("ig")
     with pytest.raises(ValueError, match=re.escape(f"kind must be one of {ORACLES}, got 'oracle'.")):
         make_explanation_oracle("oracle")
+
+
+@pytest.mark.parametrize("internal_batch_size, expected_calls", [(3, [3, 3, 1]), (None, [7]), (8, [7])])
+def test_integrated_gradients_evaluate_at_most_internal_batch_size_path_points_at_once(
+    internal_batch_size, expected_calls
+):
+    # internal_batch_size bounds memory: the model sees at most that many path points (each of all
+    # N·T steps) per call, beside the one probe of its output width; the attributions are the same.
+    critic = small_critic(1)
+    seen = []
+
+    def recording(z):
+        seen.append(z.shape[0])
+        return critic(z)
+
+    x = torch.randn(2, 5, OBS + ACT, generator=torch.Generator().manual_seed(0))
+    out = integrated_gradients(recording, x, n_steps=7, internal_batch_size=internal_batch_size)
+    assert seen[0] == 2 and [rows // 10 for rows in seen[1:]] == expected_calls  # probe: one step per segment
+    assert torch.allclose(out, integrated_gradients(critic, x, n_steps=7, internal_batch_size=None), atol=1e-6)
