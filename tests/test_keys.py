@@ -261,3 +261,41 @@ def test_overlapping_names_are_refused_with_the_group_and_the_fix():
         "PreferenceKeys: the per-step entries observation and action are both "
         "'observation' (or one is inside the other); give them distinct names."
     )
+
+
+def _critic() -> torch.nn.Module:
+    torch.manual_seed(0)
+    return torch.nn.Sequential(torch.nn.Linear(OBS + ACT, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+
+
+def _labelled(keys: PreferenceKeys) -> TensorDict:
+    queries_pool = pool(keys is RENAMED)
+    for start in range(0, 100, 25):
+        queries_pool.extend(transitions(start, 25, keys is RENAMED))
+    return ScriptedTeacher.from_preset("oracle", seed=0, keys=keys)(sample_queries(queries_pool, None, 6, "uniform"))
+
+
+@pytest.mark.parametrize("kind", ["ig", "ground_truth", "random"])
+def test_the_oracle_factory_passes_the_schema_on(kind):
+    from torchrl_annopref.teachers import make_explanation_oracle
+
+    def marks(keys):
+        oracle = make_explanation_oracle(kind, seed=1, random_marks_seed=2, critic=_critic(), keys=keys)
+        return canonical(oracle(_labelled(keys)), keys)
+
+    renamed, default = marks(RENAMED), marks(DEFAULT)
+    assert_same(renamed, default)
+    assert renamed.get(("segment_0", "explanation")).any()
+
+
+def test_the_ig_oracle_reads_a_renamed_schema_and_its_single_key_shorthands():
+    from torchrl_annopref.teachers import IntegratedGradientsOracle
+
+    default = IntegratedGradientsOracle(_critic(), seed=1)(_labelled(DEFAULT))
+    renamed = IntegratedGradientsOracle(_critic(), seed=1, keys=RENAMED)(_labelled(RENAMED))
+    assert_same(canonical(renamed, RENAMED), default)
+    # observation_key / action_key rename only those entries of the schema they are given with.
+    half = RENAMED.replace(observation="observation", action="action")
+    shorthand = IntegratedGradientsOracle(_critic(), seed=1, keys=half, observation_key="obs", action_key="act")
+    assert shorthand.keys == RENAMED
+    assert_same(canonical(shorthand(_labelled(RENAMED)), RENAMED), default)

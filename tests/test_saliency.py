@@ -231,8 +231,10 @@ def test_path_quadrature_refuses_bad_arguments():
         path_quadrature(4, "simpson")
     with pytest.raises(ValueError, match="riemann_trapezoid needs n_steps >= 2"):
         path_quadrature(1, "riemann_trapezoid")
-    with pytest.raises(ValueError, match="n_steps"):
+    with pytest.raises(ValueError, match="^n_steps must be a positive int, got 0"):
         path_quadrature(0)
+    alphas, weights = path_quadrature(2, "riemann_trapezoid", dtype=torch.float64)  # the fewest it takes
+    assert alphas.tolist() == [0.0, 1.0] and weights.tolist() == [0.5, 0.5]
 
 
 def test_trapezoid_differs_from_captum_by_its_weights_only(ens, segments):
@@ -262,7 +264,7 @@ def test_chunked_path_equals_the_whole_path_in_value_and_gradient(ens, segments)
     g_whole = torch.autograd.grad(whole.square().sum(), ens.weights[0])[0]
     g_chunked = torch.autograd.grad(chunked.square().sum(), ens.weights[0])[0]
     assert g_whole.abs().sum() > 0 and torch.allclose(g_whole, g_chunked, atol=1e-5)
-    with pytest.raises(ValueError, match="chunk_size"):
+    with pytest.raises(ValueError, match="^chunk_size must be a positive int, got 0"):
         attribute_along_path(gradient, x, torch.zeros_like(x), n_steps=7, chunk_size=0)
 
 
