@@ -299,3 +299,20 @@ def test_the_ig_oracle_reads_a_renamed_schema_and_its_single_key_shorthands():
     shorthand = IntegratedGradientsOracle(_critic(), seed=1, keys=half, observation_key="obs", action_key="act")
     assert shorthand.keys == RENAMED
     assert_same(canonical(shorthand(_labelled(RENAMED)), RENAMED), default)
+
+
+def test_single_key_shorthands_rename_only_their_entry():
+    # reward_key / preference_key / explanation_key on top of a schema that still has the default
+    # names for those entries give the components of the fully renamed schema, and their numbers.
+    half = RENAMED.replace(env_reward="env_reward", preference="preference")
+    teacher = ScriptedTeacher.from_preset("noisy", seed=0, keys=half, reward_key="true_reward", preference_key="label")
+    oracle = GroundTruthOracle(seed=1, keys=half, reward_key="true_reward", preference_key="label")
+    marks = RandomMarks(seed=2, keys=RENAMED.replace(explanation="explanation"), explanation_key="marks")
+    assert teacher.keys == oracle.keys == marks.keys == RENAMED
+    queries = _labelled(RENAMED).exclude("label")
+    by_shorthand = marks(oracle(teacher(queries)))
+    full = RandomMarks(seed=2, keys=RENAMED)(
+        GroundTruthOracle(seed=1, keys=RENAMED)(ScriptedTeacher.from_preset("noisy", seed=0, keys=RENAMED)(queries))
+    )
+    assert_same(by_shorthand, full)
+    assert full.get(("left", "marks")).any()
