@@ -295,6 +295,7 @@ def test_bad_inputs():
         ({"max_marks": 0}, "max_marks"),
         ({"num_spans": 0}, "num_spans"),
         ({"miss_prob": 1.2}, "miss_prob"),
+        ({"miss_prob": -0.1}, "miss_prob"),
         ({"stray_prob": -0.1}, "stray_prob"),
         ({"fraction": None}, "fraction or max_marks"),
     ]:
@@ -606,7 +607,9 @@ def test_the_factory_builds_each_kind_with_its_own_streams():
     control = make_explanation_oracle("random", noisy, seed=3, random_marks_seed=4)
     expected = nn.Sequential(GroundTruthOracle(noisy, seed=3), RandomMarks(seed=4))
     assert torch.equal(marks(control), marks(expected))
-    with pytest.raises(ValueError, match=re.escape("kind='ig' needs the expert's critic (load_expert_critic).")):
+    with pytest.raises(
+        ValueError, match="^" + re.escape("kind='ig' needs the expert's critic (load_expert_critic).") + "$"
+    ):
         make_explanation_oracle("ig")
     with pytest.raises(ValueError, match=re.escape(f"kind must be one of {ORACLES}, got 'oracle'.")):
         make_explanation_oracle("oracle")
@@ -629,3 +632,21 @@ def test_integrated_gradients_evaluate_at_most_internal_batch_size_path_points_a
     out = integrated_gradients(recording, x, n_steps=7, internal_batch_size=internal_batch_size)
     assert seen[0] == 2 and [rows // 10 for rows in seen[1:]] == expected_calls  # probe: one step per segment
     assert torch.allclose(out, integrated_gradients(critic, x, n_steps=7, internal_batch_size=None), atol=1e-6)
+
+
+def test_the_ig_oracle_passes_its_internal_batch_size_on():
+    rows = []
+
+    class Recording(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.critic = small_critic(2)
+
+        def forward(self, z):
+            rows.append(z.shape[0])
+            return self.critic(z)
+
+    queries_ = queries(n=2, T=5)
+    IntegratedGradientsOracle(Recording(), n_steps=5, internal_batch_size=2, seed=0)(queries_)
+    steps = 2 * 2 * 5  # both segments of both queries
+    assert [r // steps for r in rows[1:]] == [2, 2, 1]  # after the probe of the output width
