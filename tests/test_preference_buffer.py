@@ -245,7 +245,7 @@ def test_a_format_1_save_killed_between_its_renames_is_recovered(tmp_path):
 
 
 def test_a_failed_write_changes_nothing_on_disk_or_in_memory(tmp_path, monkeypatch):
-    import torchrl_annopref.data.preference_buffer as module
+    import torchrl_annopref.data._store as module  # the store format writes the files
 
     buf = PreferenceBuffer(10, path=tmp_path / "b")
     buf.extend(make_queries(2), query_ids=["a", "b"])
