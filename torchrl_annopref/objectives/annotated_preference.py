@@ -10,6 +10,7 @@ from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key, unrav
 from tensordict.nn import dispatch
 from torchrl.objectives import LossModule
 
+from torchrl_annopref._compat import accepted_key_names
 from torchrl_annopref._utils import check_number
 from torchrl_annopref.data.keys import PreferenceKeys, resolve_keys
 from torchrl_annopref.device import module_device, to_device
@@ -201,7 +202,7 @@ class AnnotatedPreferenceLoss(LossModule):
         super().__init__()
         if keys is not None:
             keys = resolve_keys(keys)
-            self.set_keys(**{name: getattr(keys, name) for name in self._AcceptedKeys.__dataclass_fields__})
+            self.set_keys(**{name: getattr(keys, name) for name in accepted_key_names(self)})
         if saliency not in SALIENCY_METHODS:
             raise ValueError(f"saliency={saliency!r} is not one of {SALIENCY_METHODS}.")
         if logits not in LOGIT_MODES:
@@ -256,7 +257,7 @@ class AnnotatedPreferenceLoss(LossModule):
 
     @in_keys.setter
     def in_keys(self, value):
-        fields = ", ".join(f"{name}=..." for name in self._AcceptedKeys.__dataclass_fields__)
+        fields = ", ".join(f"{name}=..." for name in accepted_key_names(self))
         raise AttributeError(
             f"{type(self).__name__}.in_keys is derived from its tensor keys and cannot be assigned; "
             f"rename the entries it reads with set_keys({fields})."

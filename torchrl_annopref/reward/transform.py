@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase, ParallelEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.transforms import Transform, TransformedEnv
 
+from torchrl_annopref._compat import clear_prefetch_queue, futures_lock
 from torchrl_annopref.device import to_device
 from torchrl_annopref.reward.ensemble import RewardModelEnsemble, checked_pickle_state
 
@@ -478,6 +479,6 @@ def _prefetch_dropped(replay_buffer: ReplayBuffer) -> Iterator[None]:
     lock. Holding the lock while relabelling keeps ``sample()`` from prefetching rows that
     are half relabelled; the next ``sample()`` draws fresh batches and prefetches again.
     """
-    with replay_buffer._futures_lock:
-        replay_buffer._clear_prefetch_queue_locked()
+    with futures_lock(replay_buffer):
+        clear_prefetch_queue(replay_buffer)
         yield
