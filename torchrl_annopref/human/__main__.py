@@ -60,7 +60,7 @@ def _raise_fd_limit() -> int:
     return soft
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m torchrl_annopref.human", description=__doc__)
     p.add_argument("run_dir", help="the training run's directory (queries are in RUN_DIR/human/)")
     p.add_argument(
@@ -105,8 +105,11 @@ def main(argv=None) -> int:
     p.add_argument("--full-quality", action="store_true", help="render shadows and reflections (about 5x slower)")
     p.add_argument("--prerender", type=int, default=4, help="pending queries rendered ahead")
     p.add_argument("--renderer", default="dmc", help="'dmc' or 'module:callable' returning a renderer")
-    args = p.parse_args(argv)
+    return p
 
+
+def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuses (``p.error``) what cannot be served and warns of what is served unguarded; makes an 'auto' token."""
     if not os.path.isdir(args.run_dir):
         p.error(f"{args.run_dir} is not a directory")
     if args.token == "auto":
@@ -115,7 +118,6 @@ def main(argv=None) -> int:
         p.error(f"--request-timeout must be > 0 seconds (got {args.request_timeout})")
     if args.max_connections is not None and args.max_connections < 1:
         p.error(f"--max-connections must be >= 1 (got {args.max_connections})")
-    wildcard = args.host in _WILDCARDS
     if not _is_loopback(args.host) and not args.token:
         if not args.allow_no_token:
             p.error("binding a non-loopback address needs --token (or --allow-no-token)")
@@ -131,11 +133,10 @@ def main(argv=None) -> int:
             file=sys.stderr,
             flush=True,
         )
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    if os.environ["MUJOCO_GL"] == "osmesa":
-        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-    from torchrl_annopref.human.app import LOCAL_HOSTS, create_app, run_server, server_config
+
+def _renderer(args: argparse.Namespace):
+    """The renderer ``--renderer`` names: DMC's (with ``--width``, ``--height``, ``--camera``) or ``module:callable``'s."""
     from torchrl_annopref.human.render import DMCRenderer
 
     if args.renderer == "dmc":
@@ -146,8 +147,33 @@ def main(argv=None) -> int:
 
         module, _, name = args.renderer.partition(":")
         renderer = getattr(importlib.import_module(module), name)()
+    return renderer
+
+
+def _url(args: argparse.Namespace, port: int) -> str:
+    """Where the app is reached, token included."""
+    query = f"?token={args.token}" if args.token else ""
+    if args.host in _WILDCARDS:
+        return (
+            f"http://{_host_name(socket.gethostname())}:{port}/{query} (listening on every address; "
+            f"on this machine http://localhost:{port}/{query})"
+        )
+    return f"http://{'localhost' if _is_loopback(args.host) else _host_name(args.host)}:{port}/{query}"
+
+
+def main(argv=None) -> int:
+    p = _parser()
+    args = p.parse_args(argv)
+    _check(p, args)
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    if os.environ["MUJOCO_GL"] == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+    from torchrl_annopref.human.app import LOCAL_HOSTS, create_app, run_server, server_config
+
+    renderer = _renderer(args)
     allowed = list(LOCAL_HOSTS)
-    allowed += _machine_names() if wildcard else [_host_name(args.host)]
+    allowed += _machine_names() if args.host in _WILDCARDS else [_host_name(args.host)]
     allowed += args.allowed_host
     try:
         app = create_app(
@@ -164,16 +190,7 @@ def main(argv=None) -> int:
         app, host=args.host, port=args.port, request_timeout=args.request_timeout, max_connections=args.max_connections
     )
     sock = config.bind_socket()  # bound here, so a --port 0 URL names the real port
-    port = sock.getsockname()[1]
-    query = f"?token={args.token}" if args.token else ""
-    if wildcard:
-        where = (
-            f"http://{_host_name(socket.gethostname())}:{port}/{query} (listening on every address; "
-            f"on this machine http://localhost:{port}/{query})"
-        )
-    else:
-        where = f"http://{'localhost' if _is_loopback(args.host) else _host_name(args.host)}:{port}/{query}"
-    print(f"labelling {args.run_dir} at {where}", file=sys.stderr, flush=True)
+    print(f"labelling {args.run_dir} at {_url(args, sock.getsockname()[1])}", file=sys.stderr, flush=True)
     run_server(config, sockets=[sock])
     return 0
 

@@ -95,36 +95,10 @@ def propose_marks(
     """
     if preference not in PROPOSAL_PREFERENCES:
         raise ValueError(f"preference must be one of {PROPOSAL_PREFERENCES}, got {preference!r}.")
-    restrictions = MarkRestrictions() if restrictions is None else restrictions
-    if not isinstance(restrictions, MarkRestrictions):
-        raise TypeError(f"restrictions must be a MarkRestrictions, got {type(restrictions).__name__}.")
-    if restrictions.miss_prob > 0 or restrictions.stray_prob > 0:
-        raise ValueError(
-            f"proposals are not drawn at random, but {restrictions} misses or strays; "
-            "give restrictions with miss_prob=0 and stray_prob=0."
-        )
-    if not isinstance(queries, TensorDictBase) or queries.batch_dims != 1:
-        got = tuple(queries.batch_size) if isinstance(queries, TensorDictBase) else type(queries).__name__
-        raise ValueError(f"queries must be a TensorDict of batch [N] (one query per row), got {got}.")
+    restrictions = _checked_restrictions(restrictions)
     keys = resolve_keys(keys)
-    needed = keys.segment_entries("observation") + keys.segment_entries("action")
-    if preference == "given":
-        needed.append(keys.preference)
-    try:
-        keys.check(queries, needed, "propose_marks")
-    except KeyError as e:
-        hint = " (without a label, use preference='predicted')" if preference == "given" else ""
-        raise KeyError(f"{e.args[0]}{hint}") from None
-    observations = [queries.get(key) for key in keys.segment_entries("observation")]
-    actions = [queries.get(key) for key in keys.segment_entries("action")]
-    n = queries.batch_size[0]
-    steps = observations[0].shape[1] if observations[0].ndim == 3 else -1  # -1: refused just below
-    for key, x in zip(needed[:4], observations + actions):
-        if x.ndim != 3 or x.shape[:2] != (n, steps):
-            raise ValueError(
-                f"{key!r} must have shape [N={n}, T, features] with the T of "
-                f"{needed[0]!r} ({steps}), got {tuple(x.shape)}."
-            )
+    observations, actions = _segments(queries, keys, preference)
+    n, steps = observations[0].shape[:2]
     out_device = observations[0].device
     device = module_device(reward_model)
     with torch.no_grad():
@@ -148,15 +122,57 @@ def propose_marks(
             y = (returns[:, 1] > returns[:, 0]).to(reward.dtype) + 0.5 * (returns[:, 1] == returns[:, 0]).to(
                 reward.dtype
             )
-        scores = step_contributions(reward, y)  # [N, 2, T]
-        k = restrictions.num_marks(steps)
-        if restrictions.num_spans is not None and restrictions.num_spans < k:
-            proposals = restrictions(scores)  # the exact span placement: deterministic, nothing drawn
-        else:
-            # A stable sort: among equal scores the lower step index comes first.
-            order = scores.sort(dim=-1, descending=True, stable=True).indices[..., :k]
-            proposals = torch.zeros_like(scores, dtype=torch.bool).scatter_(-1, order, True)
+        proposals = _highest(step_contributions(reward, y), restrictions)  # scores [N, 2, T]
     return to_device(proposals, out_device)
+
+
+def _checked_restrictions(restrictions: MarkRestrictions | None) -> MarkRestrictions:
+    """``restrictions`` (default ``MarkRestrictions()``), refused if it would draw marks at random."""
+    restrictions = MarkRestrictions() if restrictions is None else restrictions
+    if not isinstance(restrictions, MarkRestrictions):
+        raise TypeError(f"restrictions must be a MarkRestrictions, got {type(restrictions).__name__}.")
+    if restrictions.miss_prob > 0 or restrictions.stray_prob > 0:
+        raise ValueError(
+            f"proposals are not drawn at random, but {restrictions} misses or strays; "
+            "give restrictions with miss_prob=0 and stray_prob=0."
+        )
+    return restrictions
+
+
+def _segments(queries: TensorDictBase, keys: PreferenceKeys, preference: str) -> tuple[list, list]:
+    """The two segments' observations and actions ``[N, T, features]`` (one ``T``), checked, as read by ``keys``."""
+    if not isinstance(queries, TensorDictBase) or queries.batch_dims != 1:
+        got = tuple(queries.batch_size) if isinstance(queries, TensorDictBase) else type(queries).__name__
+        raise ValueError(f"queries must be a TensorDict of batch [N] (one query per row), got {got}.")
+    needed = keys.segment_entries("observation") + keys.segment_entries("action")
+    if preference == "given":
+        needed.append(keys.preference)
+    try:
+        keys.check(queries, needed, "propose_marks")
+    except KeyError as e:
+        hint = " (without a label, use preference='predicted')" if preference == "given" else ""
+        raise KeyError(f"{e.args[0]}{hint}") from None
+    observations = [queries.get(key) for key in keys.segment_entries("observation")]
+    actions = [queries.get(key) for key in keys.segment_entries("action")]
+    n = queries.batch_size[0]
+    steps = observations[0].shape[1] if observations[0].ndim == 3 else -1  # -1: refused just below
+    for key, x in zip(needed[:4], observations + actions):
+        if x.ndim != 3 or x.shape[:2] != (n, steps):
+            raise ValueError(
+                f"{key!r} must have shape [N={n}, T, features] with the T of "
+                f"{needed[0]!r} ({steps}), got {tuple(x.shape)}."
+            )
+    return observations, actions
+
+
+def _highest(scores: torch.Tensor, restrictions: MarkRestrictions) -> torch.Tensor:
+    """Each segment's ``restrictions.num_marks(T)`` highest ``scores`` ``[N, 2, T]``, ties to the lower index."""
+    k = restrictions.num_marks(scores.shape[-1])
+    if restrictions.num_spans is not None and restrictions.num_spans < k:
+        return restrictions(scores)  # the exact span placement: deterministic, nothing drawn
+    # A stable sort: among equal scores the lower step index comes first.
+    order = scores.sort(dim=-1, descending=True, stable=True).indices[..., :k]
+    return torch.zeros_like(scores, dtype=torch.bool).scatter_(-1, order, True)
 
 
 class MarkProposer(TensorDictModuleBase):
