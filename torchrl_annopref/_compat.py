@@ -97,7 +97,7 @@ def _missing(distribution: str, version: str, owner: str, missing: list[str], us
 
 
 # -- TorchRL ---------------------------------------------------------------------------------------
-_PREFETCH = "to drop a prefetching replay buffer's queue of batches"
+_PREFETCH = "dropping a prefetching replay buffer's queue of batches"
 
 
 def _prefetch_members(replay_buffer) -> None:
@@ -135,7 +135,7 @@ def accepted_key_names(loss) -> tuple[str, ...]:
             version,
             type(loss).__name__,
             ["an _AcceptedKeys dataclass"],
-            "the tensordict keys its set_keys accepts",
+            "reading the tensordict keys its set_keys accepts",
         )
     return tuple(field.name for field in dataclasses.fields(accepted))
 
