@@ -169,3 +169,15 @@ def test_an_h11_protocol_without_its_members_is_refused(monkeypatch):
         server_config(object(), port=0)  # the server refuses it before serving
     assert "the labelling app's bounds on connections" in str(error.value)
     assert "pip install 'uvicorn>=0.30,<1'" in str(error.value)
+
+
+def test_a_dm_control_envs_wrapped_env():
+    pytest.importorskip("dm_control")
+    from torchrl.envs import DMControlEnv
+
+    env = DMControlEnv("cartpole", "balance")
+    assert _compat.wrapped_env(env) is env._env and hasattr(_compat.wrapped_env(env), "physics")
+    assert _compat.wrapped_env(object()) is None
+    del env._env
+    with pytest.raises(CompatibilityError, match=r"DMControlEnv lacks _env, which torchrl-annopref uses for reading"):
+        _compat.wrapped_env(env)

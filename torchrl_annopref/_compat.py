@@ -5,6 +5,8 @@ torchrl-annopref reaches past three libraries' public APIs, each for a job they 
 - TorchRL's :class:`~torchrl.data.ReplayBuffer`: ``_futures_lock`` and ``_clear_prefetch_queue_locked()``,
   to drop the batches a ``prefetch=k`` buffer sampled before its rows were relabelled
   (:func:`futures_lock`, :func:`clear_prefetch_queue`; TorchRL's own ``load_state_dict`` does the same);
+- TorchRL's :class:`~torchrl.envs.DMControlEnv`: ``_env``, the dm_control environment it wraps, whose physics
+  the labelling app replays (:func:`wrapped_env`);
 - TorchRL's loss convention: the names a :class:`~torchrl.objectives.LossModule` accepts in
   ``set_keys`` are the fields of its ``_AcceptedKeys`` dataclass (:func:`accepted_key_names`);
 - uvicorn's h11 protocol, ``uvicorn.protocols.http.h11_impl.H11Protocol``, which the labelling
@@ -21,6 +23,7 @@ naming the library, the version found, what is missing and the fix.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.metadata
 import re
 from typing import Any
@@ -36,6 +39,7 @@ __all__ = [
     "open_connections",
     "request_received",
     "uvicorn_h11_protocol",
+    "wrapped_env",
 ]
 
 #: The versions each library's private members were tested with: pyproject.toml's pins
@@ -52,8 +56,9 @@ class CompatibilityError(RuntimeError):
     """An installed library lacks a private member torchrl-annopref uses, or is of an untested version."""
 
 
+@functools.lru_cache
 def _installed_version(distribution: str) -> str:
-    return importlib.metadata.version(distribution)
+    return importlib.metadata.version(distribution)  # read once: some helpers are called at every env step
 
 
 def _release(version: str) -> tuple[int, ...]:
@@ -138,6 +143,18 @@ def accepted_key_names(loss) -> tuple[str, ...]:
             "reading the tensordict keys its set_keys accepts",
         )
     return tuple(field.name for field in dataclasses.fields(accepted))
+
+
+def wrapped_env(env) -> Any:
+    """The environment a TorchRL env wrapper wraps (its ``_env``: dm_control's for a
+    :class:`~torchrl.envs.DMControlEnv`), None for an env that wraps none."""
+    from torchrl.envs import DMControlWrapper
+
+    if isinstance(env, DMControlWrapper):
+        version = check_version("torchrl", "DMControlEnv._env")
+        if not hasattr(env, "_env"):
+            raise _missing("torchrl", version, type(env).__name__, ["_env"], "reading its dm_control physics")
+    return getattr(env, "_env", None)
 
 
 # -- uvicorn ---------------------------------------------------------------------------------------

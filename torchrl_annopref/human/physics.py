@@ -6,6 +6,8 @@ import torch
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import Transform
 
+from torchrl_annopref._compat import wrapped_env
+
 __all__ = ["DMCPhysicsState"]
 
 
@@ -25,7 +27,7 @@ class DMCPhysicsState(Transform):
 
     def _physics(self):
         env = self.parent.base_env if self.parent is not None else None
-        dm_env = getattr(env, "_env", None)
+        dm_env = wrapped_env(env)
         physics = getattr(dm_env, "physics", None)
         if physics is None:
             raise RuntimeError("DMCPhysicsState needs a TorchRL DMControlEnv as its base env.")
