@@ -37,6 +37,7 @@ from fastapi import FastAPI
 
 from torchrl_annopref.human._guard import LOCAL_HOSTS, Guard, check_host_patterns
 from torchrl_annopref.human._guard import SECURITY_HEADERS as SECURITY_HEADERS  # the headers on every response
+from torchrl_annopref.human._routes import ApiError as ApiError  # a route's JSON error
 from torchrl_annopref.human._routes import LabelIn, Routes, install_error_handlers
 from torchrl_annopref.human._server import RateLimitFilter, run_server, server_config
 from torchrl_annopref.human.queue import QueryQueue
