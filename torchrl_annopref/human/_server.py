@@ -143,7 +143,7 @@ class _LimitedConnections:
     limits: _ConnectionLimits
 
     def connection_made(self, transport):
-        super().connection_made(transport)  # type: ignore[misc]
+        super().connection_made(transport)
         self._own_transport, self._answered = transport, False
         limits = self.limits
         if len(_compat.open_connections(self)) > limits.max_connections:
@@ -181,7 +181,7 @@ class _LimitedConnections:
             )
             self._close()
             return
-        super().data_received(data)  # type: ignore[misc]
+        super().data_received(data)
         if _compat.request_received(self):  # the whole request is in: the app has it now
             self.limits.disarm(self)
 
@@ -196,14 +196,14 @@ class _LimitedConnections:
         return len(seen) > self.limits.max_header_bytes
 
     def on_response_complete(self):
-        super().on_response_complete()  # type: ignore[misc]
+        super().on_response_complete()
         self._answered = True
         if not self._own_transport.is_closing() and not _compat.request_received(self):
             self.limits.arm(self, self._answered)  # waiting for the next request on a kept-alive connection
 
     def connection_lost(self, exc):
         self.limits.disarm(self)
-        super().connection_lost(exc)  # type: ignore[misc]
+        super().connection_lost(exc)
 
 
 def server_config(
