@@ -17,7 +17,9 @@ torchrl-annopref reaches past three libraries' public APIs, each for a job they 
 
 Each helper first checks the installed version against the range tested (pyproject.toml's pins,
 :data:`TESTED`) and that the members are there, and otherwise raises :class:`CompatibilityError`
-naming the library, the version found, what is missing and the fix.
+naming the library, the version found, what is missing and the fix. The three readers of a
+connection's members, called for every request, rely on :func:`uvicorn_h11_protocol`'s check, made
+once when the server is configured.
 """
 
 from __future__ import annotations
