@@ -110,11 +110,9 @@ class _ConnectionLimits:
     """The bounds of one server, and its connections owing a request with their deadline timers, oldest first."""
 
     def __init__(self, request_timeout: float, max_connections: int, max_header_bytes: int):
-        self.request_timeout, self.max_connections, self.max_header_bytes = (
-            request_timeout,
-            max_connections,
-            max_header_bytes,
-        )
+        self.request_timeout = request_timeout
+        self.max_connections = max_connections
+        self.max_header_bytes = max_header_bytes
         self.fresh: dict = {}  # new connections, owing their first request -> deadline timer
         self.kept: dict = {}  # kept-alive connections, owing their next one -> deadline timer
 
