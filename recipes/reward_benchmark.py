@@ -50,10 +50,9 @@ from torchrl_annopref import (
     RewardModelEnsemble,
     ScriptedTeacher,
     TrajectoryBuffer,
-    make_reward_optimizer,
-    train_reward_model,
 )
 from torchrl_annopref.evaluation import bootstrap_ci
+from torchrl_annopref.hooks import LabellingStep, RewardTrainer
 from torchrl_annopref.teachers import PRESETS, MarkRestrictions
 
 DATA = Path(__file__).resolve().parent / "data" / "reward_benchmark"
@@ -291,62 +290,33 @@ def scores(ensemble: RewardModelEnsemble, task: TaskData) -> tuple[float, float,
 def run_job(job: Job, grid: Grid, task: TaskData, labeller=None) -> list[dict]:
     """Trains one reward model through the job's budgets; one row of scores per budget.
 
+    A budget is one feedback round of the library's parts, as the recipe's
+    :class:`~torchrl_annopref.PreferenceFeedback` runs them: a
+    :class:`~torchrl_annopref.hooks.LabellingStep` asked again until the buffer holds the budget
+    (the skip teacher drops some pairs), then a :class:`~torchrl_annopref.hooks.RewardTrainer`
+    round by :func:`training_rule`.
+
     ``labeller(labelled, ensemble) -> labelled``, if given, stands for the person who gives the final
     marks: it is called on every batch of marked labels, with the reward model as trained so far,
     before they are stored (``benchmarks/bench_assisted_marking.py``). Without one nothing changes.
     """
     condition = ALL_CONDITIONS[job.condition]
     obs_dim, act_dim = task.train["observation"].shape[-1], task.train["action"].shape[-1]
-    queries = TrajectoryBuffer(1000, SEGMENT_LENGTH, seed=job.seed)
-    queries.extend(task.train)
-    teacher = ScriptedTeacher.from_preset(job.teacher, seed=job.seed)
-    env_cfg = OmegaConf.create({"backend": "dm_control", **task.env})  # the benchmark's tasks are DMC's
-    teacher.update_thresholds(task.mean_episode_return, SEGMENT_LENGTH, max_episode_steps(env_cfg))
-    kind, restrictions = MARKS[condition.marks]
-    oracle = build_oracle(
-        kind,
-        restrictions,
-        seed=job.seed,
-        random_marks_seed=job.seed + 1,
-        expert_path=DATA / f"{task.env['name']}_expert.pt",
-        obs_dim=obs_dim,
-        act_dim=act_dim,
-        env_name=task.env["name"],
-    )
     buffer = PreferenceBuffer(max(job.budgets))
     ensemble = RewardModelEnsemble(
         obs_dim, act_dim, num_members=grid.members, num_cells=grid.hidden, depth=grid.depth, seed=job.seed
     )
-    generator = torch.Generator().manual_seed(job.seed)
+    labelling = job_labelling(job, task, ensemble, buffer, labeller)
+    generator = torch.Generator().manual_seed(job.seed)  # the loss's noise and the minibatch order
     loss = AnnotatedPreferenceLoss(ensemble, **{"saliency": grid.saliency, **condition.loss}, generator=generator)
-    optimizer = make_reward_optimizer(loss)
+    trainer = RewardTrainer(loss, generator=generator, **training_rule(grid))
     rows, start = [], time.perf_counter()
-    for budget in job.budgets:
+    for round_index, budget in enumerate(job.budgets):
         for _ in range(100):  # the skip teacher drops some pairs: ask again until the budget is met
             if len(buffer) >= budget:
                 break
-            labelled = teacher(queries.sample(budget - len(buffer)))
-            if oracle is not None and labelled.shape[0] > 0:
-                labelled = oracle(labelled)
-            if labeller is not None and labelled.shape[0] > 0:
-                labelled = labeller(labelled, ensemble)
-            if labelled.shape[0] > 0:
-                buffer.extend(labelled)
-        if grid.fixed_updates:
-            train_reward_model(
-                loss,
-                buffer,
-                optimizer,
-                max_epochs=grid.steps_per_round,
-                target_accuracy=None,
-                max_updates=grid.steps_per_round,
-                generator=generator,
-            )
-        else:
-            batches = math.ceil(len(buffer) / 32)
-            train_reward_model(
-                loss, buffer, optimizer, max_epochs=math.ceil(grid.steps_per_round / batches), generator=generator
-            )
+            labelling(budget - len(buffer), round_index)
+        trainer(buffer)
         accuracy, correlation, reward_scale = scores(ensemble, task)
         rows.append(
             {
@@ -362,6 +332,44 @@ def run_job(job: Job, grid: Grid, task: TaskData, labeller=None) -> list[dict]:
             }
         )
     return rows
+
+
+def job_labelling(job: Job, task: TaskData, ensemble, buffer: PreferenceBuffer, labeller=None) -> LabellingStep:
+    """The job's labelling: uniform draws from the task's training half, the job's B-Pref teacher (its
+    thresholds set once, from the training half's mean return), the condition's marks, then ``labeller``."""
+    obs_dim, act_dim = task.train["observation"].shape[-1], task.train["action"].shape[-1]
+    queries = TrajectoryBuffer(1000, SEGMENT_LENGTH, seed=job.seed)
+    queries.extend(task.train)
+    teacher = ScriptedTeacher.from_preset(job.teacher, seed=job.seed)
+    env_cfg = OmegaConf.create({"backend": "dm_control", **task.env})  # the benchmark's tasks are DMC's
+    teacher.update_thresholds(task.mean_episode_return, SEGMENT_LENGTH, max_episode_steps(env_cfg))
+    kind, restrictions = MARKS[ALL_CONDITIONS[job.condition].marks]
+    oracle = build_oracle(
+        kind,
+        restrictions,
+        seed=job.seed,
+        random_marks_seed=job.seed + 1,
+        expert_path=DATA / f"{task.env['name']}_expert.pt",
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        env_name=task.env["name"],
+    )
+    marks = oracle
+    if labeller is not None:  # the person's final marks, over the oracle's
+
+        def marks_then_labeller(labelled):
+            return labeller(labelled if oracle is None else oracle(labelled), ensemble)
+
+        marks = marks_then_labeller
+    return LabellingStep(queries, ensemble, teacher, buffer, oracle=marks, selection="uniform", update_thresholds=False)
+
+
+def training_rule(grid: Grid) -> dict:
+    """The :class:`~torchrl_annopref.hooks.RewardTrainer` rule of the grid: ``fixed_updates``, exactly
+    ``steps_per_round`` updates a round; else about that many epochs' worth, stopped at 97% accuracy."""
+    if grid.fixed_updates:
+        return {"max_epochs": grid.steps_per_round, "target_accuracy": None, "max_updates": grid.steps_per_round}
+    return {"updates_per_round": grid.steps_per_round}
 
 
 _WORKER: dict = {}

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-import torchrl_annopref.hooks.feedback as feedback_module
+import torchrl_annopref.hooks.labelling as labelling_module
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     GroundTruthOracle,
@@ -103,13 +103,13 @@ def test_the_next_round_is_every_frames_after_the_last_one_whatever_the_batch_si
 
 def test_first_round_is_uniform_then_the_selection(monkeypatch):
     methods = []
-    real = feedback_module.sample_queries
+    real = labelling_module.sample_queries
 
     def spy(pool, ensemble, num, method, **kwargs):
         methods.append(method)
         return real(pool, ensemble, num, method, **kwargs)
 
-    monkeypatch.setattr(feedback_module, "sample_queries", spy)
+    monkeypatch.setattr(labelling_module, "sample_queries", spy)
     feed(make_feedback(selection="entropy"), 200)
     assert methods == ["uniform", "entropy", "entropy"]
 
@@ -266,35 +266,66 @@ def test_a_teacher_that_stores_its_labels_is_not_stored_twice():
     assert len(feedback.preference_buffer) == 10
 
 
-def test_the_state_dict_loads_with_weights_only_and_holds_the_teachers_and_the_oracles(tmp_path):
+def test_the_state_dict_loads_with_weights_only_and_holds_each_parts_state(tmp_path):
     feedback = make_feedback(tmp_path)
     feed(feedback, 40)  # one round
     torch.save(feedback.state_dict(), tmp_path / "feedback.pt")
     saved = torch.load(tmp_path / "feedback.pt", weights_only=True)
-    assert saved["version"] == 2 and list(saved["teacher"]) == list(saved["oracle"]) == ["_extra_state"]
+    assert saved["version"] == 3
+    assert list(saved) == ["version", "schedule", "query_pool", "labelling", "trainer", "relabelling"]
+    assert saved["schedule"] == {"frames": 40, "next_round": 70, "rounds": 1, "queries_asked": 10}
+    assert list(saved["labelling"]["teacher"]) == list(saved["labelling"]["oracle"]) == ["_extra_state"]
+    assert saved["trainer"]["rounds_trained"] == 1 and saved["trainer"]["loss_generator"] is None
     make_feedback(tmp_path).load_state_dict(saved)
 
 
-def test_a_state_of_version_1_is_read_and_a_later_version_refused(tmp_path):
-    def noisy(seed):  # its labels draw from its generator
-        return make_feedback(tmp_path / "resumed", seed=seed, teacher=ScriptedTeacher.from_preset("noisy", seed=seed))
+def as_version_2(state: dict) -> dict:
+    """The flat dict the component wrote before the round had parts (version 2), from a version 3 state."""
+    labelling, trainer = state["labelling"], state["trainer"]
+    generator = trainer["loss_generator"]
+    return {
+        "version": 2,
+        **state["schedule"],
+        "labels_counted": labelling["labels_counted"],
+        "reward_updates": trainer["rounds_trained"],
+        "generator": trainer["generator"],
+        "query_pool": state["query_pool"],
+        "reward_model": trainer["reward_model"],
+        "reward_standardization": state["relabelling"]["standardization"],
+        "optimizer": trainer["optimizer"],
+        "loss_generators": [] if generator is None else [generator],
+        "teacher": labelling["teacher"],
+        "oracle": labelling["oracle"],
+    }
 
-    whole = make_feedback(tmp_path / "whole", teacher=ScriptedTeacher.from_preset("noisy", seed=0))
+
+@pytest.mark.parametrize("loss_generator", [False, True])
+def test_a_state_of_version_2_resumes_as_the_uninterrupted_run_and_version_1_is_refused(tmp_path, loss_generator):
+    def noisy(name, seed):  # its labels draw from its generator; the SmoothGrad loss from the loss's
+        feedback = make_feedback(tmp_path / name, seed=seed, teacher=ScriptedTeacher.from_preset("noisy", seed=seed))
+        if loss_generator:  # SmoothGrad saliency, its noise from the loss's generator
+            feedback.loss.explanation = "saliency"  # the loss's default saliency is SmoothGrad
+            feedback.loss.generator = torch.Generator().manual_seed(seed + 7)
+        return feedback
+
+    whole = noisy("whole", 0)
     feed(whole, 120)
-    first = noisy(0)
+    first = noisy("resumed", 0)
     feed(first, 50)
-    legacy = first.state_dict()  # as version 1 wrote it: ScriptedTeacher.state(), the oracle's generators
-    del legacy["version"]
-    legacy["teacher"] = legacy["teacher"]["_extra_state"]
-    legacy["oracle_generators"] = [legacy.pop("oracle")["_extra_state"]["rng_state"]]
-    resumed = noisy(5)
+    legacy = as_version_2(first.state_dict())
+    resumed = noisy("resumed", 5)
     resumed.load_state_dict(legacy)
     for start in range(50, 120, 10):
         resumed(collector_batch(start, 10))
-    assert resumed.rounds == whole.rounds == 3
+    assert resumed.rounds == whole.rounds == 3 and resumed.reward_updates == 3
     assert (whole.preference_buffer[:] == resumed.preference_buffer[:]).all()
-    with pytest.raises(ValueError, match="has version 3; .* reads versions 1 and 2"):
-        noisy(0).load_state_dict({**first.state_dict(), "version": 3})
+    for key, value in whole.reward_model.state_dict().items():
+        torch.testing.assert_close(resumed.reward_model.state_dict()[key], value, rtol=0, atol=0)
+    version_1 = {key: value for key, value in legacy.items() if key != "version"}
+    with pytest.raises(ValueError, match="has version 1 \\(written before .*reads versions 2 and 3"):
+        noisy("resumed", 0).load_state_dict(version_1)
+    with pytest.raises(ValueError, match="has version 4; .* reads versions 2 and 3"):
+        noisy("resumed", 0).load_state_dict({**first.state_dict(), "version": 4})
 
 
 def test_load_state_dict_refuses_a_state_of_another_buffer():
@@ -363,7 +394,7 @@ def test_registered_in_a_torchrl_trainer_it_runs_rounds_on_the_collected_batches
     ReplayBufferTrainer(replay, batch_size=8).register(trainer)
     feedback.replay_buffer = replay
     feedback.register(trainer)
-    assert trainer.state_dict()["preference_feedback"]["frames"] == 0  # saved with the trainer's checkpoints
+    assert trainer.state_dict()["preference_feedback"]["schedule"]["frames"] == 0  # saved with the trainer's checkpoints
     trainer.train()
     assert (feedback.frames, feedback.rounds, len(feedback.preference_buffer)) == (150, 2, 30)
 

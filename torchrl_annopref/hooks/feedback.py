@@ -1,4 +1,4 @@
-"""PEBBLE's feedback round as a component any TorchRL loop can drive."""
+"""PEBBLE's feedback round as a component any TorchRL loop can drive: the facade over the round's parts."""
 
 from __future__ import annotations
 
@@ -11,18 +11,32 @@ from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.trainers import Trainer, TrainerHookBase
 
-from torchrl_annopref._utils import check_int, check_number, make_generator
 from torchrl_annopref.data import PreferenceBuffer, PreferenceKeys, TrajectoryBuffer
+from torchrl_annopref.hooks.labelling import LabellingStep
+from torchrl_annopref.hooks.relabelling import ReplayRelabeller
+from torchrl_annopref.hooks.reward_trainer import RewardTrainer
+from torchrl_annopref.hooks.schedule import FeedbackSchedule
 from torchrl_annopref.objectives import AnnotatedPreferenceLoss
-from torchrl_annopref.queries import SELECTION_METHODS, sample_queries
 from torchrl_annopref.reward import RewardModelEnsemble, RewardModelTransform
-from torchrl_annopref.teachers import ScriptedTeacher
-from torchrl_annopref.training import MAX_EPOCHS, make_reward_optimizer, train_reward_model
+from torchrl_annopref.training import MAX_EPOCHS
 
 __all__ = ["PreferenceFeedback"]
 
 EVENTS = ("labelled", "round_end")
-_STATE_VERSION = 2  # 2: the teacher's and the oracle's state_dict (1: ScriptedTeacher.state(), oracle generators)
+# 3: one state_dict per part; 2: one flat dict (read); 1: before the teacher's and the oracle's state_dict (refused).
+_STATE_VERSION = 3
+
+
+def _part_attribute(part: str, name: str, doc: str) -> Any:
+    """An attribute of the facade that is ``name`` of its part ``part``, read and written there."""
+
+    def get(self):
+        return getattr(getattr(self, part), name)
+
+    def set_(self, value) -> None:
+        setattr(getattr(self, part), name, value)
+
+    return property(get, set_, doc=doc)
 
 
 class PreferenceFeedback(TrainerHookBase):
@@ -44,21 +58,28 @@ class PreferenceFeedback(TrainerHookBase):
     A round is due once ``start_frames`` frames are collected (PEBBLE: after the
     seed and state-entropy pre-training steps), then ``every`` frames after the
     previous round, until ``max_queries`` queries have been asked. A round
-    (:meth:`run_round`):
+    (:meth:`run_round`) runs the round's parts, each public with its own
+    ``state_dict`` (and held here as ``schedule``, ``labelling``, ``trainer`` and
+    ``relabelling``):
 
-    1. draws ``per_round`` queries from the pool: ``first_selection`` in the first
-       round (the ensemble knows nothing yet), ``selection`` after
-       (see :func:`~torchrl_annopref.sample_queries`);
-    2. labels them with ``teacher`` (its skip/equal thresholds updated first from the
-       pool's last 10 finished episodes, as B-Pref does) and, if given, marks steps
-       with ``oracle``;
-    3. stores them in the durable ``preference_buffer`` (a teacher whose ``buffer``
-       is this preference buffer, such as a
-       :class:`~torchrl_annopref.human.HumanTeacher`, stores them itself);
-    4. trains the reward model with :func:`~torchrl_annopref.train_reward_model`;
-    5. relabels ``replay_buffer`` in place with the new reward model.
+    1. :class:`~torchrl_annopref.hooks.FeedbackSchedule` says the round is due and how
+       many queries it asks (``per_round``, the last round what is left);
+    2. :class:`~torchrl_annopref.hooks.LabellingStep` draws them from the pool
+       (``first_selection`` in the first round, when the ensemble knows nothing yet,
+       ``selection`` after; see :func:`~torchrl_annopref.sample_queries`), has
+       ``teacher`` label them (its skip/equal thresholds updated first from the pool's
+       last 10 finished episodes, as B-Pref does) and, if given, ``oracle`` mark steps,
+       and stores them in the durable ``preference_buffer`` (a teacher whose ``buffer``
+       is this preference buffer, such as a :class:`~torchrl_annopref.human.HumanTeacher`,
+       stores them itself);
+    3. :class:`~torchrl_annopref.hooks.RewardTrainer` trains the reward model with
+       :func:`~torchrl_annopref.train_reward_model` (``batch_size``, ``max_epochs``,
+       ``target_accuracy``);
+    4. :class:`~torchrl_annopref.hooks.ReplayRelabeller` relabels ``replay_buffer`` in
+       place with the new reward model.
 
-    Labels stored by a run that died after step 3 and before its state was saved are
+    :meth:`from_parts` composes parts built otherwise (another training rule, say).
+    Labels stored by a run that died after step 2 and before its state was saved are
     used by the resumed run's next round instead of being asked again (a scripted
     teacher's round is drawn again and dropped, so every random stream goes on as in
     an uninterrupted run). A teacher that stores its labels itself (its ``buffer`` is
@@ -67,8 +88,8 @@ class PreferenceFeedback(TrainerHookBase):
     round that a dead run published, with their answers, instead of publishing more
     (docs/human.md). When training ends, :meth:`finish` tells such a teacher the run
     wants no more labels. Callbacks
-    registered for ``"labelled"`` run after step 3, those for ``"round_end"`` after
-    step 5; each is called as ``fn(feedback, metrics)`` (PEBBLE resets the critic at
+    registered for ``"labelled"`` run after step 2, those for ``"round_end"`` after
+    step 4; each is called as ``fn(feedback, metrics)`` (PEBBLE resets the critic at
     the end of the first round that trains the reward: ``feedback.reward_updates == 1``).
     Labels already in ``preference_buffer`` when the component is built are earlier
     labels: trained on from the first round, not counted as queries of this run.
@@ -115,7 +136,7 @@ class PreferenceFeedback(TrainerHookBase):
         max_episode_steps (int, optional): the env's episode length, for the teacher's
             thresholds; default: the longest episode in the pool.
         batch_size, max_epochs, target_accuracy: of :func:`~torchrl_annopref.train_reward_model`.
-            Defaults 32, 50, 0.97.
+            Defaults 32, 50, 0.97 (``None``: every round runs ``max_epochs`` epochs).
         generator (torch.Generator, optional) / seed (int, optional): the minibatch order
             of reward training.
 
@@ -160,83 +181,130 @@ class PreferenceFeedback(TrainerHookBase):
         max_episode_steps: int | None = None,
         batch_size: int = 32,
         max_epochs: int = MAX_EPOCHS,
-        target_accuracy: float = 0.97,
+        target_accuracy: float | None = 0.97,
         generator: torch.Generator | None = None,
         seed: int | None = None,
     ):
-        for name, value in (
-            ("every", every),
-            ("max_queries", max_queries),
-            ("per_round", per_round),
-            ("large_batch", large_batch),
-            ("batch_size", batch_size),
-            ("max_epochs", max_epochs),
-        ):
-            check_int(name, value)
-        check_int("start_frames", start_frames, low=0)
-        if max_episode_steps is not None:
-            check_int("max_episode_steps", max_episode_steps)
-        for name, method in (("selection", selection), ("first_selection", first_selection)):
-            if method not in SELECTION_METHODS:
-                raise ValueError(f"{name} must be one of {SELECTION_METHODS}, got {method!r}.")
-        check_number("target_accuracy", target_accuracy, 0, 1, low_open=True)
-        _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle)
-        self._query_pool = query_pool
-        self._pending: list[TensorDictBase] = []  # batches not moved into the pool yet
-        self.loss, self.preference_buffer = loss, preference_buffer
-        self.teacher: Any = teacher  # any callable; its state is saved where it has one
-        self.oracle: Any = oracle
-        self.optimizer = make_reward_optimizer(loss) if optimizer is None else optimizer
-        self.replay_buffer = replay_buffer
+        schedule = FeedbackSchedule(
+            start_frames=start_frames, every=every, max_queries=max_queries, per_round=per_round
+        )
+        labelling = LabellingStep(
+            query_pool,
+            loss.reward_model,
+            teacher,
+            preference_buffer,
+            oracle=oracle,
+            selection=selection,
+            first_selection=first_selection,
+            large_batch=large_batch,
+            max_episode_steps=max_episode_steps,
+        )
+        trainer = RewardTrainer(
+            loss,
+            optimizer,
+            batch_size=batch_size,
+            max_epochs=max_epochs,
+            target_accuracy=target_accuracy,
+            generator=generator,
+            seed=seed,
+        )
         if reward_transform is None:
             reward_transform = RewardModelTransform(
                 loss.reward_model, observation_key=query_pool.observation_key, action_key=query_pool.action_key
             )
-        self.reward_transform = reward_transform
-        self.every, self.max_queries, self.per_round = every, max_queries, per_round
-        self.selection, self.first_selection, self.large_batch = selection, first_selection, large_batch
-        self.max_episode_steps = max_episode_steps
-        self.train_options: dict[str, Any] = {
-            "batch_size": batch_size,
-            "max_epochs": max_epochs,
-            "target_accuracy": target_accuracy,
-        }
-        self.generator = make_generator(generator, seed)
+        self._compose(schedule, labelling, trainer, ReplayRelabeller(reward_transform, replay_buffer))
+
+    @classmethod
+    def from_parts(
+        cls,
+        schedule: FeedbackSchedule,
+        labelling: LabellingStep,
+        trainer: RewardTrainer,
+        relabelling: ReplayRelabeller,
+    ) -> PreferenceFeedback:
+        """The component over parts built by hand: ``labelling`` must select with the model ``trainer`` trains.
+
+        Examples:
+            >>> from torchrl_annopref import (AnnotatedPreferenceLoss, PreferenceBuffer, PreferenceFeedback,
+            ...     RewardModelEnsemble, RewardModelTransform, ScriptedTeacher, TrajectoryBuffer)
+            >>> from torchrl_annopref.hooks import FeedbackSchedule, LabellingStep, ReplayRelabeller, RewardTrainer
+            >>> ensemble = RewardModelEnsemble(3, 1, num_cells=8, depth=1, seed=0)
+            >>> feedback = PreferenceFeedback.from_parts(
+            ...     FeedbackSchedule(every=100, max_queries=40, per_round=20),
+            ...     LabellingStep(TrajectoryBuffer(20, segment_length=10, seed=0), ensemble,
+            ...                   ScriptedTeacher.from_preset("oracle", seed=0), PreferenceBuffer(40)),
+            ...     RewardTrainer(AnnotatedPreferenceLoss(ensemble), updates_per_round=20, seed=0),
+            ...     ReplayRelabeller(RewardModelTransform(ensemble)))
+            >>> feedback.trainer.epochs(64)  # 2 minibatches of 32 an epoch
+            10
+        """
+        feedback = cls.__new__(cls)
+        feedback._compose(schedule, labelling, trainer, relabelling)
+        return feedback
+
+    def _compose(self, schedule, labelling, trainer, relabelling) -> None:
+        if labelling.reward_model is not trainer.loss.reward_model:
+            raise ValueError(
+                "the labelling step selects queries with another reward model than the trainer trains: build "
+                "LabellingStep with the trainer's loss.reward_model."
+            )
+        _check_same_keys(
+            labelling.query_pool, trainer.loss, labelling.preference_buffer, labelling.teacher, labelling.oracle
+        )
+        self.schedule: FeedbackSchedule = schedule
+        self.labelling: LabellingStep = labelling
+        self.trainer: RewardTrainer = trainer
+        self.relabelling: ReplayRelabeller = relabelling
+        self._pending: list[TensorDictBase] = []  # batches not moved into the pool yet
         self.callbacks: dict[str, list[Callable]] = {event: [] for event in EVENTS}
-        # Counters, all in state_dict.
-        self.frames = 0
-        self.next_round = start_frames
-        self.rounds = 0
-        self.queries_asked = 0
-        self.reward_updates = 0  # rounds that trained the reward model
-        # Labels already stored are earlier data, trained on, not queries of this run; after load_state_dict, labels
-        # stored beyond the saved count are those of a round that died before its state was saved.
-        self.labels_counted = len(preference_buffer)
+
+    # The parts' settings and counters, read and written where they live.
+    frames = _part_attribute("schedule", "frames", "Frames collected.")
+    next_round = _part_attribute("schedule", "next_round", "The frame count at which the next round is due.")
+    rounds = _part_attribute("schedule", "rounds", "Rounds run.")
+    queries_asked = _part_attribute("schedule", "queries_asked", "Queries asked so far.")
+    every = _part_attribute("schedule", "every", "Frames between rounds.")
+    max_queries = _part_attribute("schedule", "max_queries", "Queries asked in all.")
+    per_round = _part_attribute("schedule", "per_round", "Queries per round.")
+    preference_buffer = _part_attribute("labelling", "preference_buffer", "Where labels are stored.")
+    teacher = _part_attribute("labelling", "teacher", "Labels the queries.")
+    oracle = _part_attribute("labelling", "oracle", "Marks steps of the labelled queries, or None.")
+    labels_counted = _part_attribute("labelling", "labels_counted", "The labels stored after the last round.")
+    selection = _part_attribute("labelling", "selection", "The query selection after the first round.")
+    first_selection = _part_attribute("labelling", "first_selection", "The first round's query selection.")
+    large_batch = _part_attribute("labelling", "large_batch", "Candidates scored per query kept.")
+    max_episode_steps = _part_attribute("labelling", "max_episode_steps", "The episode length for the thresholds.")
+    loss = _part_attribute("trainer", "loss", "The reward loss.")
+    optimizer = _part_attribute("trainer", "optimizer", "The reward model's optimiser.")
+    generator = _part_attribute("trainer", "generator", "The minibatch order's generator.")
+    reward_updates = _part_attribute("trainer", "rounds_trained", "Rounds that trained the reward model.")
+    replay_buffer = _part_attribute("relabelling", "replay_buffer", "Relabelled after each reward update, or None.")
+    reward_transform = _part_attribute("relabelling", "reward_transform", "The transform that relabels.")
 
     # -- what a loop calls ---------------------------------------------------------
     @property
     def reward_model(self) -> RewardModelEnsemble:
-        return self.loss.reward_model
+        return self.trainer.loss.reward_model
 
     @property
     def query_pool(self) -> TrajectoryBuffer:
         """The query pool, with every batch handed over so far."""
         self._move_pending()
-        return self._query_pool
+        return self.labelling.query_pool
 
     def _move_pending(self) -> None:
         if self._pending:
-            self._query_pool.extend(torch.cat(self._pending, dim=-1))  # time is the last batch dim
+            self.labelling.query_pool.extend(torch.cat(self._pending, dim=-1))  # time is the last batch dim
             self._pending = []
 
     @property
     def done(self) -> bool:
         """Every query of the budget has been asked."""
-        return self.queries_asked >= self.max_queries
+        return self.schedule.done
 
     @property
     def round_due(self) -> bool:
-        return not self.done and self.frames >= self.next_round
+        return self.schedule.due
 
     def extend(self, batch: TensorDictBase) -> None:
         """Adds a collector batch (``[T]`` or ``[num_envs, T]``) to the query pool and counts its frames."""
@@ -251,15 +319,16 @@ class PreferenceFeedback(TrainerHookBase):
                 "PreferenceFeedback takes unpadded batches: this one has a ('collector', 'mask') with "
                 "padding (split_trajs or trajs_per_batch); build the collector without them."
             )
-        if not len(self._query_pool) or (self._pending and batch.batch_size[:-1] != self._pending[-1].batch_size[:-1]):
+        pool = self.labelling.query_pool
+        if not len(pool) or (self._pending and batch.batch_size[:-1] != self._pending[-1].batch_size[:-1]):
             # The first batch, or another number of envs: straight into the pool, which refuses a bad one by name.
             self._move_pending()
-            self._query_pool.extend(batch)
+            pool.extend(batch)
         else:
             self._pending.append(batch)
             if len(self._pending) >= 1024:  # bounds the concatenation's cost and what is held
                 self._move_pending()
-        self.frames += batch.batch_size.numel()  # not batch.numel(): a TensorDict's is at least 1
+        self.schedule.count(batch.batch_size.numel())  # not batch.numel(): a TensorDict's is at least 1
 
     def __call__(self, batch: TensorDictBase) -> dict[str, float] | None:
         """:meth:`extend`, then :meth:`run_round` if one is due; returns its metrics, else ``None``."""
@@ -286,30 +355,10 @@ class PreferenceFeedback(TrainerHookBase):
     # -- the round -----------------------------------------------------------------
     def run_round(self) -> dict[str, float]:
         """One feedback round now, due or not; returns its metrics (``feedback/*``, ``reward/*``)."""
-        if self.done:
-            raise RuntimeError(
-                f"the feedback budget is spent: {self.queries_asked} of {self.max_queries} queries asked."
-            )
-        asked = min(self.per_round, self.max_queries - self.queries_asked)
-        stores_itself = getattr(self.teacher, "buffer", None) is self.preference_buffer
-        if stores_itself:
-            # Asked whatever the buffer holds: a teacher with label_round takes up the queries of a round a dead
-            # run published and stores each answer once; the labels that run stored are kept, not asked again.
-            self._label(asked)
-        elif len(self.preference_buffer) == self.labels_counted:
-            labelled = self._label(asked)
-            assert labelled is not None  # None only with simulated_only
-            if len(labelled):
-                self.preference_buffer.extend(labelled)
-        else:
-            # A run stored this round's labels and died: they are used, not asked again, and the round's draws
-            # are made again and dropped, so the streams go on as the dead run's did (else the next round repeats
-            # this round's draws and asks some of its queries twice). Only a scripted teacher labels again.
-            self._label(asked, simulated_only=True)
-        self.queries_asked += asked
-        self.labels_counted = len(self.preference_buffer)
-        self.rounds += 1
-        self.next_round = self.frames + self.every
+        asked = self.schedule.round_size()  # refuses a spent budget
+        self._move_pending()
+        self.labelling(asked, self.schedule.rounds)
+        self.schedule.round_ran(asked)
         metrics: dict[str, float] = {
             "feedback/labels": self.labels_counted,
             "feedback/queries": self.queries_asked,
@@ -318,33 +367,11 @@ class PreferenceFeedback(TrainerHookBase):
         }
         self._run_callbacks("labelled", metrics)
         if len(self.preference_buffer):  # a human teacher may not have answered yet
-            history = train_reward_model(
-                self.loss, self.preference_buffer, self.optimizer, generator=self.generator, **self.train_options
-            )
+            history = self.trainer(self.preference_buffer)
             metrics.update({f"reward/{k}": v for k, v in history[-1].items()})
-            self.reward_updates += 1
-            if self.replay_buffer is not None:
-                self.reward_transform.relabel_replay_buffer(self.replay_buffer)
+            self.relabelling()
         self._run_callbacks("round_end", metrics)
         return metrics
-
-    def _label(self, num_queries: int, simulated_only: bool = False) -> TensorDictBase | None:
-        """Draws ``num_queries`` queries, labels and marks them; ``simulated_only``: draws them, and labels
-        and marks them only with a :class:`~torchrl_annopref.ScriptedTeacher` (returns None otherwise)."""
-        if hasattr(self.teacher, "update_thresholds") and self.query_pool.episode_returns().numel():
-            episode_steps = self.max_episode_steps or max(len(ep) for ep in self.query_pool.episodes())
-            self.teacher.update_thresholds(
-                self.query_pool.mean_episode_return(last=10), self.query_pool.segment_length, episode_steps
-            )
-        method = self.first_selection if self.rounds == 0 else self.selection
-        queries = sample_queries(self.query_pool, self.reward_model, num_queries, method, large_batch=self.large_batch)
-        if simulated_only and not isinstance(self.teacher, ScriptedTeacher):
-            return None
-        if hasattr(self.teacher, "label_round"):  # a round is published once, whatever crashes and resumes
-            labelled = self.teacher.label_round(queries, self.rounds)
-        else:
-            labelled = self.teacher(queries)
-        return labelled if self.oracle is None or not len(labelled) else self.oracle(labelled)
 
     def finish(self) -> int:
         """The run wants no more labels. A teacher with ``finish`` (the
@@ -353,11 +380,7 @@ class PreferenceFeedback(TrainerHookBase):
         unanswered, so the labelling app offers them no more. Returns how many labels it stored.
         A loop calls it once its training ends; calling it again is harmless.
         """
-        before = len(self.preference_buffer)
-        if hasattr(self.teacher, "finish"):
-            self.teacher.finish()
-        self.labels_counted = len(self.preference_buffer)
-        return self.labels_counted - before
+        return self.labelling.finish()
 
     def _run_callbacks(self, event: str, metrics: dict) -> None:
         for fn in self.callbacks[event]:
@@ -365,69 +388,78 @@ class PreferenceFeedback(TrainerHookBase):
 
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Counters, the query pool, the reward model and its optimiser, the reward transform's
-        standardisation statistics, the loss's random generators and the ``state_dict()`` of the
-        teacher and of the oracle (their generators and thresholds; ``None`` for one without). The
-        labels themselves live in the durable preference buffer."""
+        """Each part's ``state_dict()`` and the query pool's, with the format's ``"version"`` (3):
+        ``"schedule"`` (the counters), ``"query_pool"``, ``"labelling"`` (the stored labels' count,
+        the teacher's and the oracle's state), ``"trainer"`` (the reward model, its optimiser, the
+        generators of the minibatch order and of the loss) and ``"relabelling"`` (the reward
+        transform's standardisation statistics). The labels themselves live in the durable
+        preference buffer."""
         return {
             "version": _STATE_VERSION,
-            "frames": self.frames,
-            "next_round": self.next_round,
-            "rounds": self.rounds,
-            "queries_asked": self.queries_asked,
-            "labels_counted": self.labels_counted,
-            "reward_updates": self.reward_updates,
-            "generator": self.generator.get_state(),
+            "schedule": self.schedule.state_dict(),
             "query_pool": self.query_pool.state_dict(),
-            "reward_model": self.reward_model.state_dict(),
-            "reward_standardization": _own_buffers(self.reward_transform),
-            "optimizer": self.optimizer.state_dict(),
-            # The loss keeps its generator as a plain attribute, outside its own state_dict.
-            "loss_generators": [g.get_state() for g in _generators(self.loss)],
-            "teacher": self.teacher.state_dict() if hasattr(self.teacher, "state_dict") else None,
-            "oracle": self.oracle.state_dict() if hasattr(self.oracle, "state_dict") else None,
+            "labelling": self.labelling.state_dict(),
+            "trainer": self.trainer.state_dict(),
+            "relabelling": self.relabelling.state_dict(),
         }
 
     def load_state_dict(self, state_dict: dict) -> None:
         """Restores :meth:`state_dict`; a later round then draws what the saved run would have.
 
-        Also reads the state of version 1 (before the teacher and the oracle had ``state_dict``).
+        Also reads the state of version 2 (one flat dict, before the round had parts); refuses
+        version 1's (before the teacher and the oracle had ``state_dict``).
         """
         version = state_dict.get("version", 1)
-        if version not in (1, _STATE_VERSION):
+        if version == 2:
+            state_dict = _from_version_2(state_dict)
+        elif version != _STATE_VERSION:
+            written = " (written before the teacher and the oracle had a state_dict)" if version == 1 else ""
             raise ValueError(
-                f"this PreferenceFeedback state has version {version}; this version of "
-                f"torchrl-annopref reads versions 1 and {_STATE_VERSION}."
+                f"this PreferenceFeedback state has version {version}{written}; this version of "
+                f"torchrl-annopref reads versions 2 and {_STATE_VERSION}: resume the run with the "
+                "torchrl-annopref that wrote it."
             )
-        if state_dict["labels_counted"] > len(self.preference_buffer):
-            raise ValueError(
-                f"this state counted {state_dict['labels_counted']} stored labels but the preference buffer holds "
-                f"{len(self.preference_buffer)}: it belongs to another preference buffer."
-            )
-        for key in ("frames", "next_round", "rounds", "queries_asked", "labels_counted", "reward_updates"):
-            setattr(self, key, state_dict[key])
-        self.generator.set_state(state_dict["generator"])
+        self.labelling.check_state_dict(state_dict["labelling"])  # before anything changes
+        self.trainer.load_state_dict(state_dict["trainer"])  # checks the loss's generator before it changes
+        self.schedule.load_state_dict(state_dict["schedule"])
         self._pending = []  # batches of the run before the load
-        self._query_pool.load_state_dict(state_dict["query_pool"])
-        self.reward_model.load_state_dict(state_dict["reward_model"])
-        for name, value in state_dict["reward_standardization"].items():
-            getattr(self.reward_transform, name).copy_(value)  # in place: the transform's clones share them
-        self.optimizer.load_state_dict(state_dict["optimizer"])
-        _set_states("loss", _generators(self.loss), state_dict["loss_generators"])
-        if hasattr(self.teacher, "load_state_dict"):
-            saved = state_dict["teacher"]
-            # Version 1 held ScriptedTeacher.state(), the extra state of its state_dict now.
-            self.teacher.load_state_dict({"_extra_state": saved} if version == 1 else saved)
-        if version == 1:  # the oracle's generators, in module order
-            _set_states("oracle", _generators(self.oracle), state_dict["oracle_generators"])
-        elif hasattr(self.oracle, "load_state_dict"):
-            self.oracle.load_state_dict(state_dict["oracle"])
+        self.labelling.query_pool.load_state_dict(state_dict["query_pool"])
+        self.relabelling.load_state_dict(state_dict["relabelling"])
+        self.labelling.load_state_dict(state_dict["labelling"])
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(frames={self.frames}, rounds={self.rounds}, queries_asked={self.queries_asked}"
             f"/{self.max_queries}, labels={self.labels_counted}, next_round={self.next_round})"
         )
+
+
+def _from_version_2(state: dict) -> dict:
+    """A state of version 2 (one flat dict over the round's objects) as version 3's, one entry per part."""
+    loss_generators = state["loss_generators"]  # the generators found in the loss's modules: the loss's own
+    if len(loss_generators) > 1:
+        raise ValueError(
+            f"this version 2 state holds {len(loss_generators)} generators of the loss; version 3 keeps one, "
+            "loss.generator: resume the run with the torchrl-annopref that wrote it."
+        )
+    return {
+        "version": 3,
+        "schedule": {key: state[key] for key in ("frames", "next_round", "rounds", "queries_asked")},
+        "query_pool": state["query_pool"],
+        "labelling": {
+            "labels_counted": state["labels_counted"],
+            "teacher": state["teacher"],
+            "oracle": state["oracle"],
+        },
+        "trainer": {
+            "rounds_trained": state["reward_updates"],
+            "generator": state["generator"],
+            "reward_model": state["reward_model"],
+            "optimizer": state["optimizer"],
+            "loss_generator": loss_generators[0] if loss_generators else None,
+        },
+        "relabelling": {"standardization": state["reward_standardization"]},
+    }
 
 
 def _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle) -> None:
@@ -448,23 +480,3 @@ def _check_same_keys(query_pool, loss, preference_buffer, teacher, oracle) -> No
                 f"{who} names the query entries differently from the query pool (theirs, the pool's): "
                 f"{differ}; build every component with the same keys=PreferenceKeys(...)."
             )
-
-
-def _own_buffers(module: nn.Module) -> dict[str, torch.Tensor]:
-    """``module``'s buffers, without its submodules' (the transform's, not its ensemble's)."""
-    return {name: buffer.clone() for name, buffer in module.named_buffers(recurse=False)}
-
-
-def _set_states(part: str, generators: list[torch.Generator], states: list[torch.Tensor]) -> None:
-    if len(generators) != len(states):
-        raise ValueError(f"the saved {part} had {len(states)} random generator(s), this one has {len(generators)}.")
-    for generator, saved in zip(generators, states):
-        generator.set_state(saved)
-
-
-def _generators(module) -> list[torch.Generator]:
-    """The random generators held by ``module`` and its submodules, in module order."""
-    if not isinstance(module, nn.Module):
-        return []
-    found = [getattr(m, "generator", None) for m in module.modules()]
-    return [g for g in found if isinstance(g, torch.Generator)]
