@@ -394,7 +394,9 @@ def test_registered_in_a_torchrl_trainer_it_runs_rounds_on_the_collected_batches
     ReplayBufferTrainer(replay, batch_size=8).register(trainer)
     feedback.replay_buffer = replay
     feedback.register(trainer)
-    assert trainer.state_dict()["preference_feedback"]["schedule"]["frames"] == 0  # saved with the trainer's checkpoints
+    assert (
+        trainer.state_dict()["preference_feedback"]["schedule"]["frames"] == 0
+    )  # saved with the trainer's checkpoints
     trainer.train()
     assert (feedback.frames, feedback.rounds, len(feedback.preference_buffer)) == (150, 2, 30)
 

@@ -16,6 +16,7 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 import reward_benchmark as rb  # noqa: E402
+import torchrl_annopref.hooks.reward_trainer as reward_trainer  # noqa: E402
 from checkpoint import save_replay_buffer  # noqa: E402
 from reward_dataset import load_trajectories, save_trajectories  # noqa: E402
 from torchrl_annopref import RewardModelEnsemble  # noqa: E402
@@ -88,13 +89,13 @@ def test_scores_match_an_independent_computation(task):
 @pytest.mark.parametrize("fixed", [True, False])
 def test_a_round_trains_a_fixed_number_of_updates_or_until_the_accuracy_target(task, monkeypatch, fixed):
     histories = []
-    original = rb.train_reward_model
+    original = reward_trainer.train_reward_model  # what the benchmark's RewardTrainer calls
 
     def spy(*args, **kwargs):
         histories.append(original(*args, **kwargs))
         return histories[-1]
 
-    monkeypatch.setattr(rb, "train_reward_model", spy)
+    monkeypatch.setattr(reward_trainer, "train_reward_model", spy)
     grid = rb.Grid(
         tasks=["toy"],
         seeds=1,
