@@ -229,8 +229,8 @@ def check_run(run_dir: Path, person: Person) -> dict:
     assert counts["pending"] == 0 and counts["labelled"] == counts["consumed"] == len(ids)
     assert queue.run_state()["finished"]
     saved = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert saved["state"]["finished"] and saved["feedback"]["queries_asked"] == BUDGET
-    assert saved["feedback"]["rounds"] == BUDGET // PER_ROUND
+    assert saved["state"]["finished"] and saved["feedback"]["schedule"]["queries_asked"] == BUDGET
+    assert saved["feedback"]["schedule"]["rounds"] == BUDGET // PER_ROUND
     return counts
 
 

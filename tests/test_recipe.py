@@ -143,9 +143,9 @@ def test_with_reward_standardize_sac_sees_the_final_reward_standardised_by_the_b
     run(tiny_cfg(tmp_path, "reward.standardize=true"))
     cfg = tiny_cfg(tmp_path)
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
-    stats = checkpoint["feedback"]["reward_standardization"]
+    stats = checkpoint["feedback"]["relabelling"]["standardization"]
     ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, cfg.seed)
-    ensemble.load_state_dict(checkpoint["feedback"]["reward_model"])
+    ensemble.load_state_dict(checkpoint["feedback"]["trainer"]["reward_model"])
     stored = load_replay_buffer(cfg, tmp_path, checkpoint)[:]
     with torch.no_grad():
         raw = ensemble.member_rewards(stored["observation"], stored["action"]).mean(0).unsqueeze(-1)
@@ -227,7 +227,7 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     assert len(replay_buffer) == 300
     assert [p.name for p in (tmp_path / "replay_buffer").iterdir()] == [checkpoint["replay_buffer"]]  # no stale saves
     ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
-    ensemble.load_state_dict(checkpoint["feedback"]["reward_model"])
+    ensemble.load_state_dict(checkpoint["feedback"]["trainer"]["reward_model"])
     stored = replay_buffer.storage[:300].clone()
     relabelled = make_replay_buffer(cfg)
     relabelled.extend(stored)

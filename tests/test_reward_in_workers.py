@@ -62,8 +62,8 @@ def test_a_run_with_the_reward_in_the_workers_keeps_their_copies_current(tmp_pat
     cfg = tiny_cfg(tmp_path)
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
-    ensemble.load_state_dict(checkpoint["feedback"]["reward_model"])
-    standardization = checkpoint["feedback"]["reward_standardization"]
+    ensemble.load_state_dict(checkpoint["feedback"]["trainer"]["reward_model"])
+    standardization = checkpoint["feedback"]["relabelling"]["standardization"]
     loc, scale = standardization["reward_loc"], standardization["reward_scale"]
     assert scale != 1.0  # refit by the rounds
     stored = load_replay_buffer(cfg, tmp_path, checkpoint)[:]
