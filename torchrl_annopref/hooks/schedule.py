@@ -60,7 +60,7 @@ class FeedbackSchedule:
 
     @property
     def due(self) -> bool:
-        """A round is due: the budget is not spent and ``next_round`` frames are collected."""
+        """Whether a round is due (the budget is not spent and ``next_round`` frames are collected)."""
         return not self.done and self.frames >= self.next_round
 
     def count(self, frames: int) -> None:
