@@ -11,9 +11,10 @@ so its returns span a random policy's to a partly trained one's. Its episodes ar
 alternately in two halves. A run (task, teacher, condition, seed) draws segment pairs of 50
 steps uniformly from the first half, has a B-Pref teacher label them and an explanation
 oracle mark steps, and adds them in rounds up to each label budget; after every round the
-reward model is trained as the recipe trains it (``train_reward_model``, not reset between
-rounds) and scored on the other half: **held-out preference accuracy** (2000 fixed pairs,
-against the true segment returns, exact ties left out) and the **per-step correlation**
+reward model is trained as the recipe trains it (the library's round parts, ``LabellingStep``
+and ``RewardTrainer``; not reset between rounds) and scored on the other half: **held-out
+preference accuracy** (2000 fixed pairs, against the true segment returns, exact ties left
+out) and the **per-step correlation**
 (Pearson) of the learned with the true reward over every held-out step. The same seed gives
 every condition the same queries, labels, marks' counts and initial weights, so differences
 between conditions are paired.
@@ -366,7 +367,8 @@ def job_labelling(job: Job, task: TaskData, ensemble, buffer: PreferenceBuffer, 
 
 def training_rule(grid: Grid) -> dict:
     """The :class:`~torchrl_annopref.hooks.RewardTrainer` rule of the grid: ``fixed_updates``, exactly
-    ``steps_per_round`` updates a round; else about that many epochs' worth, stopped at 97% accuracy."""
+    ``steps_per_round`` updates a round; else whole epochs of about that many updates in all, stopped after
+    the first epoch at 97% training accuracy."""
     if grid.fixed_updates:
         return {"max_epochs": grid.steps_per_round, "target_accuracy": None, "max_updates": grid.steps_per_round}
     return {"updates_per_round": grid.steps_per_round}
