@@ -1,4 +1,5 @@
-"""PreferenceFeedback: the schedule, one round end to end, batch shapes, callbacks, resume, the Trainer hook."""
+"""PreferenceFeedback: the schedule, one round end to end, batch shapes, callbacks, the Trainer hook (its checkpoints:
+test_feedback_state.py)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,13 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-import torchrl_annopref.hooks.feedback as feedback_module
+import torchrl_annopref.hooks.labelling as labelling_module
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     GroundTruthOracle,
     PreferenceBuffer,
     PreferenceFeedback,
     RewardModelEnsemble,
-    RewardModelTransform,
     ScriptedTeacher,
     TrajectoryBuffer,
 )
@@ -103,13 +103,13 @@ def test_the_next_round_is_every_frames_after_the_last_one_whatever_the_batch_si
 
 def test_first_round_is_uniform_then_the_selection(monkeypatch):
     methods = []
-    real = feedback_module.sample_queries
+    real = labelling_module.sample_queries
 
     def spy(pool, ensemble, num, method, **kwargs):
         methods.append(method)
         return real(pool, ensemble, num, method, **kwargs)
 
-    monkeypatch.setattr(feedback_module, "sample_queries", spy)
+    monkeypatch.setattr(labelling_module, "sample_queries", spy)
     feed(make_feedback(selection="entropy"), 200)
     assert methods == ["uniform", "entropy", "entropy"]
 
@@ -177,76 +177,6 @@ def test_callbacks_run_before_training_and_after_the_round():
         feedback.register_callback("before_round", labelled)
 
 
-def test_a_resumed_component_draws_exactly_what_the_uninterrupted_one_draws(tmp_path):
-    whole = make_feedback(tmp_path / "whole")
-    feed(whole, 200)
-
-    first = make_feedback(tmp_path / "resumed")
-    feed(first, 50)  # one round
-    torch.save(first.state_dict(), tmp_path / "feedback.pt")
-    resumed = make_feedback(tmp_path / "resumed")  # fresh objects over the same stored labels
-    assert len(resumed.preference_buffer) == 10
-    resumed.load_state_dict(torch.load(tmp_path / "feedback.pt", weights_only=False))
-    for start in range(50, 200, 10):
-        resumed(collector_batch(start, 10))
-    assert (resumed.rounds, resumed.queries_asked, resumed.frames) == (whole.rounds, whole.queries_asked, whole.frames)
-    a, b = whole.preference_buffer[:], resumed.preference_buffer[:]
-    assert (a == b).all()
-    for key, value in whole.reward_model.state_dict().items():
-        torch.testing.assert_close(resumed.reward_model.state_dict()[key], value)
-
-
-def test_labels_stored_before_a_crash_are_used_not_asked_again(tmp_path):
-    feedback = make_feedback(tmp_path)
-    feed(feedback, 40)  # round 1
-    saved = feedback.state_dict()
-
-    def crash(fb, metrics):
-        raise KeyboardInterrupt("killed after storing the labels")
-
-    feedback.register_callback("labelled", crash)
-    with pytest.raises(KeyboardInterrupt):
-        feed(feedback, 40)  # round 2 stores 10 labels, then dies before training
-    asked = []
-    teacher = ScriptedTeacher.from_preset("oracle", seed=0)
-    resumed = make_feedback(tmp_path, teacher=lambda q: asked.append(q) or teacher(q))
-    resumed.load_state_dict(saved)
-    assert len(resumed.preference_buffer) == 20
-    metrics = resumed.run_round()
-    assert asked == [] and metrics["feedback/labels"] == 20 and metrics["feedback/queries"] == 20
-
-
-def test_a_round_resumed_from_its_stored_labels_goes_on_as_the_uninterrupted_run(tmp_path):
-    whole = make_feedback(tmp_path / "whole", max_queries=40)
-    feed(whole, 200)
-
-    def until_due(fb, start):
-        while not fb.round_due:
-            fb.extend(collector_batch(start, 10))
-            start += 10
-        return start
-
-    def crash(fb, metrics):
-        raise KeyboardInterrupt("killed after storing the labels")
-
-    feedback = make_feedback(tmp_path / "resumed", max_queries=40)
-    start = until_due(feedback, 0)
-    feedback.run_round()
-    start = until_due(feedback, start)
-    saved = feedback.state_dict()  # round 2 is due: the recipe checkpoints here
-    feedback.register_callback("labelled", crash)
-    with pytest.raises(KeyboardInterrupt):
-        feedback.run_round()  # stores round 2's labels, then dies before training
-    resumed = make_feedback(tmp_path / "resumed", max_queries=40)
-    resumed.load_state_dict(saved)
-    resumed.run_round()  # round 2 from its stored labels
-    for t in range(start, 200, 10):
-        resumed(collector_batch(t, 10))
-    assert resumed.queries_asked == whole.queries_asked == 40
-    a, b = whole.preference_buffer[:], resumed.preference_buffer[:]
-    assert (a == b).all()  # rounds 3 and 4 drew what the uninterrupted run drew, none of round 2's again
-
-
 def test_a_teacher_that_stores_its_labels_is_not_stored_twice():
     class StoringTeacher:
         def __init__(self):
@@ -264,44 +194,6 @@ def test_a_teacher_that_stores_its_labels_is_not_stored_twice():
     teacher.buffer = feedback.preference_buffer
     feed(feedback, 40)
     assert len(feedback.preference_buffer) == 10
-
-
-def test_the_state_dict_loads_with_weights_only_and_holds_the_teachers_and_the_oracles(tmp_path):
-    feedback = make_feedback(tmp_path)
-    feed(feedback, 40)  # one round
-    torch.save(feedback.state_dict(), tmp_path / "feedback.pt")
-    saved = torch.load(tmp_path / "feedback.pt", weights_only=True)
-    assert saved["version"] == 2 and list(saved["teacher"]) == list(saved["oracle"]) == ["_extra_state"]
-    make_feedback(tmp_path).load_state_dict(saved)
-
-
-def test_a_state_of_version_1_is_read_and_a_later_version_refused(tmp_path):
-    def noisy(seed):  # its labels draw from its generator
-        return make_feedback(tmp_path / "resumed", seed=seed, teacher=ScriptedTeacher.from_preset("noisy", seed=seed))
-
-    whole = make_feedback(tmp_path / "whole", teacher=ScriptedTeacher.from_preset("noisy", seed=0))
-    feed(whole, 120)
-    first = noisy(0)
-    feed(first, 50)
-    legacy = first.state_dict()  # as version 1 wrote it: ScriptedTeacher.state(), the oracle's generators
-    del legacy["version"]
-    legacy["teacher"] = legacy["teacher"]["_extra_state"]
-    legacy["oracle_generators"] = [legacy.pop("oracle")["_extra_state"]["rng_state"]]
-    resumed = noisy(5)
-    resumed.load_state_dict(legacy)
-    for start in range(50, 120, 10):
-        resumed(collector_batch(start, 10))
-    assert resumed.rounds == whole.rounds == 3
-    assert (whole.preference_buffer[:] == resumed.preference_buffer[:]).all()
-    with pytest.raises(ValueError, match="has version 3; .* reads versions 1 and 2"):
-        noisy(0).load_state_dict({**first.state_dict(), "version": 3})
-
-
-def test_load_state_dict_refuses_a_state_of_another_buffer():
-    feedback = make_feedback()
-    feed(feedback, 40)
-    with pytest.raises(ValueError, match="counted 10 stored labels but the preference buffer holds 0"):
-        make_feedback().load_state_dict(feedback.state_dict())
 
 
 @pytest.mark.parametrize(
@@ -363,7 +255,9 @@ def test_registered_in_a_torchrl_trainer_it_runs_rounds_on_the_collected_batches
     ReplayBufferTrainer(replay, batch_size=8).register(trainer)
     feedback.replay_buffer = replay
     feedback.register(trainer)
-    assert trainer.state_dict()["preference_feedback"]["frames"] == 0  # saved with the trainer's checkpoints
+    assert (
+        trainer.state_dict()["preference_feedback"]["schedule"]["frames"] == 0
+    )  # saved with the trainer's checkpoints
     trainer.train()
     assert (feedback.frames, feedback.rounds, len(feedback.preference_buffer)) == (150, 2, 30)
 
@@ -471,15 +365,6 @@ def test_padded_batches_and_a_bad_first_batch_are_refused_at_once():
     assert feedback.frames == 0
 
 
-def test_a_failed_load_leaves_the_component_as_it_was():
-    feedback = make_feedback()
-    feed(feedback, 40)
-    fresh = make_feedback()
-    with pytest.raises(ValueError):
-        fresh.load_state_dict(feedback.state_dict())
-    assert (fresh.frames, fresh.rounds, fresh.queries_asked, fresh.labels_counted) == (0, 0, 0, 0)
-
-
 def test_reset_critic_waits_for_the_first_round_that_trains_the_reward():
     from types import SimpleNamespace
 
@@ -499,27 +384,3 @@ def test_reset_critic_waits_for_the_first_round_that_trains_the_reward():
         if feedback(collector_batch(start, 10)) is not None:
             weights.append((feedback.reward_updates, critic.qvalue_network_params["weight"][0].item()))
     assert weights == [(0, 4.0), (1, 0.0), (2, 3.0)]  # reset at the first trained round (frames 70), not after
-
-
-def test_the_reward_transforms_standardisation_is_fit_by_the_round_and_kept_in_the_state_dict(tmp_path):
-    def make():  # over the same stored labels
-        replay_buffer = ReplayBuffer(storage=LazyTensorStorage(500))
-        feedback = make_feedback(tmp_path, replay_buffer=replay_buffer)
-        feedback.reward_transform = RewardModelTransform(feedback.reward_model, standardize=True)  # the env's
-        return feedback, replay_buffer
-
-    feedback, replay_buffer = make()
-    for start in range(0, 100, 10):
-        batch = collector_batch(start, 10)
-        replay_buffer.extend(batch)
-        if feedback(batch) is not None:
-            break  # the statistics are of the transitions stored at the round
-    assert feedback.rounds == 1
-    learned = feedback.reward_model.member_rewards(replay_buffer[:]["observation"], replay_buffer[:]["action"]).mean(0)
-    loc, scale = float(learned.mean()), float(learned.std(correction=0))
-    assert float(feedback.reward_transform.reward_loc) == pytest.approx(loc, rel=1e-5)
-    assert float(feedback.reward_transform.reward_scale) == pytest.approx(scale, rel=1e-5)
-    restored, _ = make()
-    restored.load_state_dict(feedback.state_dict())
-    assert float(restored.reward_transform.reward_scale) == pytest.approx(scale, rel=1e-5)
-    assert float(restored.reward_transform.reward_loc) == pytest.approx(loc, rel=1e-5)

@@ -12,8 +12,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "torchrl_annopref"
 MAX_FILE_LINES, MAX_FUNCTION_LINES = 500, 60
-# Functions known to be longer, each with the change that is to shorten it.
-KNOWN_LONG = {"hooks/feedback.py:PreferenceFeedback.__init__"}  # the feedback round in parts (issue 29)
 
 
 def function_lengths(source: str):
@@ -55,7 +53,7 @@ def test_no_library_file_over_500_lines_and_no_function_over_60():
         if len(source.splitlines()) > MAX_FILE_LINES:
             long_files.append(f"{relative}: {len(source.splitlines())} lines")
         for name, lines in function_lengths(source):
-            if lines > MAX_FUNCTION_LINES and f"{relative}:{name}" not in KNOWN_LONG:
+            if lines > MAX_FUNCTION_LINES:
                 long_functions.append(f"{relative}:{name}: {lines} lines")
     assert not long_files, f"split these files by job (at most {MAX_FILE_LINES} lines): {long_files}"
     assert not long_functions, f"break these up into named steps (at most {MAX_FUNCTION_LINES} lines): {long_functions}"
