@@ -50,7 +50,7 @@ from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
 import torchrl_annopref.reward.ensemble as ensemble_module
-from _common import (
+from benchmarks._common import (
     interleaved,
     machine_line,
     max_relative_weight_grad_difference,

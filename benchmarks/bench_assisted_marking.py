@@ -46,11 +46,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import reward_benchmark as rb
-from _common import machine_line
+from benchmarks._common import machine_line
+from recipes import reward_benchmark as rb
 from torchrl_annopref import PreferenceKeys
 from torchrl_annopref.evaluation import bootstrap_ci
 from torchrl_annopref.teachers import PROPOSAL_PREFERENCES, MarkRestrictions, propose_marks

@@ -27,19 +27,15 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_line, recipe_config
-from bench_reward_round import ACT, OBS, VARIANTS, labelled_queries
-from sac_annopref import run
+from benchmarks._common import machine_line, recipe_config
+from benchmarks.bench_reward_round import ACT, OBS, VARIANTS, labelled_queries
+from recipes.sac_annopref import run
 from torchrl_annopref import AnnotatedPreferenceLoss, PreferenceBuffer, RewardModelEnsemble, train_reward_model
 
 #: ``--modes``: how the SAC update runs.

@@ -332,8 +332,7 @@ def main(argv=None) -> None:
     p.add_argument("--max-connections", type=int, default=None)
     p.add_argument("--request-timeout", type=float, default=10.0)
     args = p.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from _common import machine_line
+    from benchmarks._common import machine_line
 
     print(machine_line())
     print(

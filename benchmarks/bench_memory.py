@@ -54,15 +54,15 @@ def peak_rss() -> int:
 
 
 def config(*overrides):
-    from _common import recipe_config
+    from benchmarks._common import recipe_config
 
     return recipe_config("method=annopref", "logger.backend=csv", *overrides)
 
 
 def annopref_transition(cfg):
     """One transition as the recipe's annopref loop stores it (learned reward on the env)."""
-    from envs import env_dims, make_env
-    from reward_learning import make_reward_learning
+    from recipes.envs import env_dims, make_env
+    from recipes.reward_learning import make_reward_learning
 
     obs_dim, act_dim = env_dims(cfg.env)
     ensemble, _, _ = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed)
@@ -74,7 +74,7 @@ def annopref_transition(cfg):
 
 
 def measure_replay(n: int) -> dict:
-    from checkpoint import REPLAY_KEYS, make_replay_buffer
+    from recipes.checkpoint import REPLAY_KEYS, make_replay_buffer
 
     cfg = config(f"replay_buffer.size={n}")
     chunk = annopref_transition(cfg).select(*REPLAY_KEYS).expand(min(n, 10_000)).clone()
@@ -141,9 +141,9 @@ def measure_episodes(n: int, steps: int = 1000) -> dict:
 def measure_baseline() -> dict:
     import torch
 
-    from envs import env_dims, make_env
-    from reward_learning import make_reward_learning
-    from sac_agent import SACAgent
+    from recipes.envs import env_dims, make_env
+    from recipes.reward_learning import make_reward_learning
+    from recipes.sac_agent import SACAgent
 
     cfg = config()  # the paper's config: 1024x2 SAC nets, the 3 x 300 x 3 ensemble
     obs_dim, act_dim = env_dims(cfg.env)
@@ -162,7 +162,7 @@ def measure_reward_batch() -> dict:
     import torch
     from tensordict import TensorDict
 
-    from reward_learning import keep_freed_memory
+    from recipes.reward_learning import keep_freed_memory
     from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
 
     keep_freed_memory()
@@ -202,7 +202,6 @@ def measure_reward_batch() -> dict:
 def child(kind: str, n: int) -> None:
     import torch
 
-    sys.path.insert(0, str(RECIPES))
     torch.set_num_threads(1)
     fn = {
         "replay": measure_replay,
@@ -234,8 +233,7 @@ def main():
     args = parser.parse_args()
     if args.child:
         return child(args.child, args.n)
-    sys.path.insert(0, str(HERE))
-    from _common import machine_line
+    from benchmarks._common import machine_line
 
     start = time.perf_counter()
     print(machine_line(), f"{time.strftime('%Y-%m-%d %H:%M')}\n")

@@ -104,7 +104,7 @@ LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 
 
 def quick_config(frames: int, init: int, *overrides):
     """The quick preset over ``frames`` steps, no evaluation or checkpoint inside them, a metrics row per episode."""
-    from _common import recipe_config
+    from benchmarks._common import recipe_config
 
     return recipe_config(
         "preset=quick",
@@ -123,7 +123,7 @@ def quick_config(frames: int, init: int, *overrides):
 
 def measure_recipe(method: str, frames: int, init: int, *overrides) -> dict:
     """Runs the recipe; times the window between its metrics rows at ``init`` and the last one before ``frames``."""
-    import sac_annopref
+    from recipes import sac_annopref
 
     cfg = quick_config(frames, init, f"method={method}", *overrides)
     marks = []
@@ -166,7 +166,7 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
     from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
     from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 
-    from envs import max_episode_steps
+    from recipes.envs import max_episode_steps
 
     cfg = quick_config(frames, init, "method=sac")
     torch.manual_seed(cfg.seed)
@@ -291,11 +291,9 @@ def time_updates(rounds: int) -> None:
     """CPU ms per ``SACAgent.update`` for slow / fast / fast+compile, quick and paper sizes, interleaved."""
     import torch
 
-    sys.path.insert(0, str(RECIPES))
-    sys.path.insert(0, str(HERE))
-    from _common import machine_line
-    from envs import env_dims, make_env
-    from sac_agent import SACAgent
+    from benchmarks._common import machine_line
+    from recipes.envs import env_dims, make_env
+    from recipes.sac_agent import SACAgent
 
     torch.set_num_threads(1)
     print(machine_line(), time.strftime("%Y-%m-%d %H:%M"))
@@ -341,7 +339,6 @@ def time_updates(rounds: int) -> None:
 def child(args) -> None:
     import torch
 
-    sys.path.insert(0, str(RECIPES))
     torch.set_num_threads(1)
     load_start = os.getloadavg()[0]
     if args.child.startswith("example"):
@@ -371,8 +368,7 @@ def main():
     for loop in loops:
         if loop not in LOOPS:
             parser.error(f"unknown loop {loop!r}; choose from {LOOPS}")
-    sys.path.insert(0, str(HERE))
-    from _common import machine_line
+    from benchmarks._common import machine_line
 
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
     print(machine_line().replace("torch threads", "torch threads here"), "; each loop: 1 thread, own process")

@@ -31,7 +31,7 @@ import time
 import torch
 from torchrl.envs import Compose, DoubleToFloat, GymEnv, ParallelEnv, TransformedEnv
 
-from _common import interleaved, machine_line, paired_ratio
+from benchmarks._common import interleaved, machine_line, paired_ratio
 from torchrl_annopref import RewardModelEnsemble, RewardModelTransform
 
 

@@ -24,20 +24,14 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from tensordict import TensorDict
-
-from _common import interleaved, machine_line, paired_ratio, summary
-from reward_learning import keep_freed_memory
+from benchmarks._common import interleaved, machine_line, paired_ratio, summary
+from recipes.reward_learning import keep_freed_memory
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     PreferenceBuffer,

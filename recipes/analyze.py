@@ -44,7 +44,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from omegaconf import OmegaConf
 
-from reward_learning import METHODS
+from recipes.reward_learning import METHODS
 from torchrl_annopref.evaluation import AGGREGATES, bootstrap_ci, mean, probability_of_improvement
 from torchrl_annopref.teachers import PRESETS
 

@@ -19,8 +19,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from envs import BATCHED_ENVS, max_episode_steps
-from reward_learning import METHODS, ORACLES
+from recipes.envs import BATCHED_ENVS, max_episode_steps
+from recipes.reward_learning import METHODS, ORACLES
 from torchrl_annopref.device import checked_device
 from torchrl_annopref.human.queue import DB_FILE, HUMAN_DIR, QueryQueue
 from torchrl_annopref.objectives.annotated_preference import (

@@ -41,9 +41,9 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from envs import max_episode_steps
-from reward_dataset import load_trajectories
-from reward_learning import build_oracle
+from recipes.envs import max_episode_steps
+from recipes.reward_dataset import load_trajectories
+from recipes.reward_learning import build_oracle
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     PreferenceBuffer,

@@ -22,7 +22,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from checkpoint import load_replay_buffer
+from recipes.checkpoint import load_replay_buffer
 
 # The recipe's replay buffer stores these (utils.REPLAY_KEYS); "done" marks every episode end, truncations included.
 KEYS = ["observation", "action", ("next", "reward"), ("next", "done"), ("next", "terminated")]

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from analyze import AnalysisError, Grid, Run, counted, curve, load_run, plot_curves
+from recipes.analyze import AnalysisError, Grid, Run, counted, curve, load_run, plot_curves
 from torchrl_annopref._utils import check_int
 from torchrl_annopref.evaluation import (
     bootstrap_ci,

@@ -34,12 +34,12 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl._utils import logger as torchrl_logger
 from torchrl.collectors import Collector
 
-from checkpoint import REPLAY_KEYS, Checkpointer, StopRun, make_replay_buffer
-from config_schema import check_run_dir, resolve_device, validate_config
-from envs import env_dims, evaluate, make_env, random_policy_return
-from metrics import MetricsLog
-from reward_learning import keep_freed_memory, make_feedback, make_reward_learning
-from sac_agent import SACAgent
+from recipes.checkpoint import REPLAY_KEYS, Checkpointer, StopRun, make_replay_buffer
+from recipes.config_schema import check_run_dir, resolve_device, validate_config
+from recipes.envs import env_dims, evaluate, make_env, random_policy_return
+from recipes.metrics import MetricsLog
+from recipes.reward_learning import keep_freed_memory, make_feedback, make_reward_learning
+from recipes.sac_agent import SACAgent
 from torchrl_annopref import ResetCritic, RewardModelTransform, StateEntropyReward
 from torchrl_annopref.evaluation import held_out_pairs, recent_transitions, reward_quality
 from torchrl_annopref.seeding import spawn_seeds

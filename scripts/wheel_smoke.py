@@ -3,7 +3,8 @@
     python scripts/wheel_smoke.py --source-tree PATH   # PATH: the checkout, which must not be imported
 
 Checks what only an installed package can get wrong: a module or a data file left out of the wheel.
-1. ``torchrl_annopref`` comes from site-packages, not from the checkout; ``py.typed`` is installed.
+1. ``torchrl_annopref`` comes from site-packages, not from the checkout; ``py.typed`` is installed; the
+   checkout's own packages (``recipes``, ``benchmarks``: setup.py) are not.
 2. Every module of the package imports, and every name of every ``__all__`` resolves.
 3. One feedback round on Pendulum-v1: a random policy's episodes, 8 queries labelled by a scripted
    teacher, marked by the ground-truth oracle, stored and learned from.
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import pkgutil
 import sys
 import tempfile
@@ -31,7 +33,10 @@ def check_installed(source_tree: Path) -> Path:
         raise SystemExit(f"torchrl_annopref was imported from the source tree ({package}), not from the wheel.")
     if not (package / "py.typed").is_file():
         raise SystemExit(f"py.typed is missing from {package}: check [tool.setuptools.package-data].")
-    print(f"ok  installed at {package}")
+    shipped = [name for name in ("recipes", "benchmarks") if importlib.util.find_spec(name) is not None]
+    if shipped:
+        raise SystemExit(f"the wheel installed {shipped}: they are the checkout's packages (setup.py keeps them out).")
+    print(f"ok  installed at {package}, without the checkout's recipes and benchmarks")
     return package
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import functools
 import itertools
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +14,10 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from scipy.stats import trim_mean
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
+from recipes import analyze
+from recipes.metrics import CSV_FIELDS
 
-import analyze  # noqa: E402
-from metrics import CSV_FIELDS  # noqa: E402
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 REPS = 200  # bootstrap replicates: enough to check the intervals' shape, fast
 TASKS = ("walker-walk", "hopper-hop")
@@ -374,7 +372,7 @@ def test_launchers_compose():
             assert cfg.hydra.launcher._target_.endswith(launcher), overrides
         assert cfg.resume and cfg.threads == cfg.hydra.launcher.cpus_per_task
         assert cfg.hydra.launcher.max_num_timeout > 0  # requeued at the time limit, then resumed
-        assert cfg.hydra.launcher.setup == [f"export PYTHONPATH={Path.cwd()}/recipes:$PYTHONPATH"]  # finds utils.py
+        assert cfg.hydra.launcher.setup == [f"export PYTHONPATH={Path.cwd()}:$PYTHONPATH"]  # finds recipes.*
 
 
 def test_wandb_sweep_runs_the_same_grid():

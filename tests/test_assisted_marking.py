@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
@@ -10,13 +9,11 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+from benchmarks import bench_assisted_marking as bench
+from recipes import reward_benchmark as rb
+from torchrl_annopref import GroundTruthOracle, MarkRestrictions, propose_marks
 
-import bench_assisted_marking as bench  # noqa: E402
-import reward_benchmark as rb  # noqa: E402
-from torchrl_annopref import GroundTruthOracle, MarkRestrictions, propose_marks  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 T = 10
 FIFTH = MarkRestrictions(fraction=0.2)  # 2 steps a segment

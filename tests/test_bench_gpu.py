@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from test_recipe import checkout_env
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_gpu.py"
 
@@ -43,7 +44,7 @@ def test_the_gpu_benchmark_runs_on_the_cpu_and_prints_each_measurement():
         capture_output=True,
         text=True,
         timeout=1200,
-        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        env={**checkout_env(), "OMP_NUM_THREADS": "1"},
     )
     assert out.returncode == 0, out.stderr[-3000:]
     text = out.stdout

@@ -3,7 +3,6 @@ and what ``resume`` may do with what ``run_dir`` holds."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
@@ -11,16 +10,15 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import MissingConfigException
 from omegaconf import OmegaConf
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
+from conftest import make_queries
+from recipes.config_schema import ConfigError, check_run_dir, validate_config
+from recipes.reward_learning import METHODS
+from recipes.sac_annopref import run
+from test_recipe import tiny_cfg
+from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
+from torchrl_annopref.human import QueryQueue
 
-from config_schema import ConfigError, check_run_dir, validate_config  # noqa: E402
-from conftest import make_queries  # noqa: E402
-from reward_learning import METHODS  # noqa: E402
-from sac_annopref import run  # noqa: E402
-from test_recipe import tiny_cfg  # noqa: E402
-from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble  # noqa: E402
-from torchrl_annopref.human import QueryQueue  # noqa: E402
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
 def compose_recipe(*overrides):
@@ -154,6 +152,18 @@ def test_the_method_group_sets_what_the_method_implies_in_the_config(overrides, 
     cfg = compose_recipe(*overrides)
     r = cfg.reward
     assert (cfg.method, r.annotation_coef, r.structural_coef, r.explanation, cfg.feedback.oracle) == expected
+
+
+@pytest.mark.parametrize("overrides", [(), ("preset=quick", "env.name=cheetah-run"), ("method=pebble",)])
+def test_the_expert_config_is_the_recipes_with_the_sac_method_group(overrides):
+    """recipes/train_expert.yaml is config.yaml with ``method`` set to sac by the group, not in code: it composes to
+    exactly the recipe's config with ``method=sac`` (zeroed coefficients, no oracle), and the user still wins."""
+    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
+        expert = compose("train_expert", overrides=list(overrides))
+    assert expert == compose_recipe("method=sac", *overrides)
+    if not overrides:
+        assert (expert.method, expert.reward.annotation_coef, expert.feedback.oracle) == ("sac", 0.0, "none")
+    assert compose_recipe(*overrides).method != "sac"  # the comparison above is not the recipe's own default
 
 
 @pytest.mark.parametrize("epsilon", [0.0, 0.5, 1.0])

@@ -32,7 +32,6 @@ import re
 import shutil
 import signal
 import sqlite3
-import sys
 import traceback
 from pathlib import Path
 from types import SimpleNamespace
@@ -43,6 +42,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from conftest import make_queries
+from recipes.checkpoint import Checkpointer, make_replay_buffer
 from test_preference_buffer import write_format_1
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
@@ -53,9 +53,6 @@ from torchrl_annopref import (
     TrajectoryBuffer,
 )
 from torchrl_annopref.human.queue import QueryQueue
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from checkpoint import Checkpointer, make_replay_buffer
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="the kills run in forked children")
 

@@ -445,7 +445,7 @@ def _recipe(run_dir: Path, *overrides: str):
     import subprocess
     import sys
 
-    from test_recipe import TINY
+    from test_recipe import TINY, checkout_env
 
     args = [
         sys.executable,
@@ -456,7 +456,7 @@ def _recipe(run_dir: Path, *overrides: str):
         "feedback.human.poll_interval=0.02",
         *overrides,
     ]
-    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return subprocess.Popen(args, env=checkout_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
 @pytest.mark.slow  # each scenario runs the recipe two to five times in a subprocess: ~1 min each

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 import subprocess
 import sys
 import warnings
@@ -14,17 +15,24 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
+from recipes import analyze
+from recipes.checkpoint import StopRun, load_replay_buffer, make_replay_buffer
+from recipes.envs import env_dims, make_env, max_episode_steps, random_policy_return
+from recipes.reward_learning import make_reward_learning
+from recipes.sac_agent import SACAgent
+from recipes.sac_annopref import run
+from torchrl_annopref import PreferenceBuffer, ResetCritic, RewardModelTransform
+from torchrl_annopref.seeding import spawn_seeds
 
-import analyze  # noqa: E402
-from checkpoint import StopRun, load_replay_buffer, make_replay_buffer  # noqa: E402
-from envs import env_dims, make_env, max_episode_steps, random_policy_return  # noqa: E402
-from reward_learning import make_reward_learning  # noqa: E402
-from sac_agent import SACAgent  # noqa: E402
-from sac_annopref import run  # noqa: E402
-from torchrl_annopref import PreferenceBuffer, ResetCritic, RewardModelTransform  # noqa: E402
-from torchrl_annopref.seeding import spawn_seeds  # noqa: E402
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def checkout_env() -> dict[str, str]:
+    """The environment of a recipe's subprocess: this checkout's root first on ``PYTHONPATH``, so that its
+    ``recipes`` and ``torchrl_annopref`` are imported, not those of another checkout's editable install."""
+    path = os.pathsep.join(filter(None, [str(RECIPES.parent), os.environ.get("PYTHONPATH")]))
+    return {**os.environ, "PYTHONPATH": path}
+
 
 # walker-walk with an action repeat of 20: episodes of 50 steps, so a few hundred steps hold several.
 TINY = [
@@ -157,7 +165,7 @@ def test_with_reward_standardize_sac_sees_the_final_reward_standardised_by_the_b
 
 
 def test_the_reward_learning_parts_draw_from_independent_streams(tmp_path):
-    from reward_learning import make_feedback
+    from recipes.reward_learning import make_feedback
 
     cfg = tiny_cfg(tmp_path)
     ensemble, loss, optimizer = make_reward_learning(*env_dims(cfg.env), cfg, cfg.seed)
@@ -194,7 +202,7 @@ def test_the_reward_learning_parts_draw_from_independent_streams(tmp_path):
 
 def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
     # Crash right after the second round's labels are written, before its reward update and checkpoint.
-    import checkpoint as recipe_checkpoint
+    from recipes import checkpoint as recipe_checkpoint
 
     with pytest.raises(StopRun):
         run(tiny_cfg(tmp_path, "stop_after.labels=8"))
@@ -236,7 +244,7 @@ def test_resume_after_crash_loses_and_repeats_no_label(tmp_path, monkeypatch):
 
 
 def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monkeypatch):
-    import checkpoint as recipe_checkpoint
+    from recipes import checkpoint as recipe_checkpoint
 
     class Killed(Exception):
         pass
@@ -264,7 +272,7 @@ def test_killed_while_saving_resumes_from_the_previous_checkpoint(tmp_path, monk
 
 
 def test_a_sac_run_exports_its_trajectory_set(tmp_path):
-    from reward_dataset import load_trajectories, save_trajectories
+    from recipes.reward_dataset import load_trajectories, save_trajectories
 
     run(tiny_cfg(tmp_path / "run", "method=sac"))
     transitions = save_trajectories(tmp_path / "run", tmp_path / "set.pt")
@@ -280,6 +288,7 @@ def test_cfg_job_prints_the_paper_config():
 
     out = subprocess.run(
         [sys.executable, str(RECIPES / "sac_annopref.py"), "--cfg", "job"],
+        env=checkout_env(),
         capture_output=True,
         text=True,
         check=True,
@@ -343,6 +352,7 @@ def test_expert_then_ig_oracle(tmp_path):
             f"run_dir={tmp_path / 'expert'}",
             f"expert_out={expert}",
         ],
+        env=checkout_env(),
         check=True,
         capture_output=True,
     )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import sys
 from pathlib import Path
 
 import pytest
@@ -11,16 +10,15 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
+from recipes.checkpoint import load_replay_buffer
+from recipes.config_schema import ConfigError, resolve_device, validate_config
+from recipes.envs import env_dims, make_env
+from recipes.reward_learning import make_reward_learning
+from recipes.sac_annopref import EpisodeEnds, EpisodeReturns, run
+from test_recipe import tiny_cfg
+from torchrl_annopref import PreferenceBuffer
 
-from checkpoint import load_replay_buffer  # noqa: E402
-from config_schema import ConfigError, resolve_device, validate_config  # noqa: E402
-from envs import env_dims, make_env  # noqa: E402
-from reward_learning import make_reward_learning  # noqa: E402
-from sac_annopref import EpisodeEnds, EpisodeReturns, run  # noqa: E402
-from test_recipe import tiny_cfg  # noqa: E402
-from torchrl_annopref import PreferenceBuffer  # noqa: E402
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 

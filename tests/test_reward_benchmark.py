@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,13 +11,12 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
+from recipes import reward_benchmark as rb
+from recipes.checkpoint import save_replay_buffer
+from recipes.reward_dataset import load_trajectories, save_trajectories
+from torchrl_annopref import RewardModelEnsemble
 
-import reward_benchmark as rb  # noqa: E402
-from checkpoint import save_replay_buffer  # noqa: E402
-from reward_dataset import load_trajectories, save_trajectories  # noqa: E402
-from torchrl_annopref import RewardModelEnsemble  # noqa: E402
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 EPISODES, LENGTH, OBS, ACT = 8, 60, 3, 2
 ENV = {"name": "toy", "frame_skip": 10}

@@ -2,23 +2,21 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
+from recipes.checkpoint import load_replay_buffer
+from recipes.config_schema import ConfigError, validate_config
+from recipes.envs import env_dims, make_env
+from recipes.reward_learning import make_reward_learning
+from recipes.sac_annopref import run
+from test_recipe import tiny_cfg
+from torchrl_annopref import RewardModelTransform
 
-from checkpoint import load_replay_buffer  # noqa: E402
-from config_schema import ConfigError, validate_config  # noqa: E402
-from envs import env_dims, make_env  # noqa: E402
-from reward_learning import make_reward_learning  # noqa: E402
-from sac_annopref import run  # noqa: E402
-from test_recipe import tiny_cfg  # noqa: E402
-from torchrl_annopref import RewardModelTransform  # noqa: E402
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 WORKERS = ["env.num_envs=2", "collector.frames_per_batch=2", "env.reward_in_workers=true"]
 

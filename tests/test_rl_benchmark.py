@@ -3,24 +3,21 @@
 from __future__ import annotations
 
 import csv
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from omegaconf import OmegaConf
+from scipy import stats
+
+from recipes import analyze
+from recipes import rl_benchmark as rlb
+from recipes.config_schema import validate_config
+from recipes.metrics import CSV_FIELDS
+from test_config_schema import compose_recipe
+from torchrl_annopref.evaluation import exchange_rate, minimal_detectable_difference
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
-
-from scipy import stats  # noqa: E402
-
-import analyze  # noqa: E402
-import rl_benchmark as rlb  # noqa: E402
-from config_schema import validate_config  # noqa: E402
-from metrics import CSV_FIELDS  # noqa: E402
-from test_config_schema import compose_recipe  # noqa: E402
-from torchrl_annopref.evaluation import exchange_rate, minimal_detectable_difference  # noqa: E402
 
 
 def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():

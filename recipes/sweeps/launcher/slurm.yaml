@@ -16,6 +16,7 @@ hydra:
     timeout_min: 1440       # per job; a 2M-step run takes longer on CPU and is requeued
     max_num_timeout: 20
     array_parallelism: 120  # jobs of the array running at once
-    # The recipe imports its helper modules from recipes/ (envs, sac_agent, ...): a job's fresh Python must find them (launch from the repo root).
+    # The recipe imports its modules as recipes.<module> (recipes.envs, recipes.sac_agent, ...): a job's fresh Python
+    # finds them through the editable install, or, with this line, in the checkout it was launched from (the repo root).
     setup:
-      - export PYTHONPATH=${hydra.runtime.cwd}/recipes:$PYTHONPATH
+      - export PYTHONPATH=${hydra.runtime.cwd}:$PYTHONPATH
