@@ -2,8 +2,9 @@
 
     python recipes/train_expert.py [preset=quick] [env.name=cheetah-run] [expert_out=expert.pt]
 
-It is ``sac_annopref.py`` with ``method=sac`` (same config, builders and loop);
-at the end the agent's actor and first Q network are written in the format of
+It is ``sac_annopref.py`` with ``method=sac`` (same builders and loop): its config, ``train_expert.yaml``, is
+``config.yaml`` with the ``method`` group set to ``sac`` (``method/sac.yaml``), so the run's stored ``config.yaml``
+is the one that ran. At the end the agent's actor and first Q network are written in the format of
 :func:`torchrl_annopref.teachers.save_expert_checkpoint`, for
 ``python recipes/sac_annopref.py feedback.expert_path=<expert_out>``.
 """
@@ -14,19 +15,17 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf
 from torchrl._utils import logger as torchrl_logger
 
-from envs import env_dims, make_env
-from sac_agent import SACAgent
-from sac_annopref import run
+from recipes.envs import env_dims, make_env
+from recipes.sac_agent import SACAgent
+from recipes.sac_annopref import run
 from torchrl_annopref.teachers import save_expert_checkpoint
 
 
-@hydra.main(config_path=".", config_name="config", version_base="1.3")
+@hydra.main(config_path=".", config_name="train_expert", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    with open_dict(cfg):
-        cfg.method = "sac"
     summary = run(cfg)
     # Rebuild the agent from the run's last checkpoint and export its networks.
     obs_dim, act_dim = env_dims(cfg.env)
