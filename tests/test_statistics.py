@@ -7,12 +7,19 @@ from scipy import stats
 from torchrl_annopref.evaluation import (
     aggregate_with_ci,
     bootstrap_ci,
+    by_seed,
+    counted,
+    format_ci,
     iqm,
     mean,
+    mean_ci,
     median,
     optimality_gap,
+    paired_by_seed,
     performance_profile,
     probability_of_improvement,
+    ratio_of_means_ci,
+    verdict,
 )
 
 
@@ -258,3 +265,79 @@ def test_a_paired_bootstrap_draws_the_same_runs_of_every_array():
     assert bootstrap_ci(lambda d: float(d.mean()), a - b, reps=300, seed=3) == pytest.approx((estimate, low, high))
     with pytest.raises(ValueError, match="paired arrays must have one shape"):
         bootstrap_ci(lambda x, y: 0.0, a, b[:4], paired=True)
+
+
+# -- the benchmarks' cells: mean_ci, ratio_of_means_ci and the table helpers ------------------------------------
+def test_mean_ci_is_the_stratified_bootstrap_of_the_first_seeds_every_task_has():
+    columns = [[0.2, 0.5, 0.9, 0.4], [0.6, 0.1, 0.3]]  # 4 seeds of one task, 3 of the other
+    est, low, high = mean_ci(columns, reps=500, seed=3)
+    truncated = np.array([[0.2, 0.6], [0.5, 0.1], [0.9, 0.3]])  # [seeds, tasks], the first 3 of each
+    assert est == pytest.approx(truncated.mean())
+    # the interval by hand: each task's seeds resampled independently, the 2.5% and 97.5% quantiles of the means
+    draws = np.random.default_rng(3).integers(0, 3, size=(500, 3, 2))
+    means = truncated[draws, np.arange(2)[None, None, :]].mean(axis=(1, 2))
+    assert (low, high) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
+    assert mean_ci([[0.2, 0.5, 0.9, 123.0], [0.6, 0.1, 0.3]], reps=500, seed=3) == (est, low, high)  # 4th seed unused
+
+
+def test_mean_ci_with_one_seed_has_no_interval_and_with_none_no_value():
+    est, low, high = mean_ci([[0.3], [0.5, 0.9]])
+    assert est == pytest.approx(0.4) and np.isnan(low) and np.isnan(high)
+    assert mean_ci([[], [0.5, 0.6]]) is None
+    with pytest.raises(ValueError, match="NaN"):
+        mean_ci([[0.1, float("nan")]])
+
+
+def test_ratio_of_means_ci_resamples_the_seeds_of_both_sides_together():
+    x = [np.array([0.4, 0.8, 0.5, 0.7]), np.array([0.2, 0.3, 0.6])]
+    y = [np.array([1.0, 1.0, 0.9, 1.1]), np.array([0.5, 0.4, 0.8])]
+    est, low, high = ratio_of_means_ci(list(zip(x, y)), reps=400, seed=1)
+    xs, ys = np.array([a[:3] for a in x]).T, np.array([b[:3] for b in y]).T  # [3 seeds, 2 tasks]
+    assert est == pytest.approx(np.mean(xs.mean(0) / ys.mean(0)))
+    draws = np.random.default_rng(1).integers(0, 3, size=(400, 3, 2))  # one draw for x and y: paired
+    t = np.arange(2)[None, None, :]
+    shares = (xs[draws, t].mean(1) / ys[draws, t].mean(1)).mean(1)
+    assert (low, high) == pytest.approx(tuple(np.quantile(shares, [0.025, 0.975])))
+    one = ratio_of_means_ci([([0.3], [0.6])])
+    assert one[0] == pytest.approx(0.5) and np.isnan(one[1]) and np.isnan(one[2])
+    assert ratio_of_means_ci([([], [])]) is None
+
+
+ROWS = [
+    {"seed": 0, "condition": "a", "task": "t", "labels": 25, "score": 0.2},
+    {"seed": 0, "condition": "a", "task": "t", "labels": 50, "score": 0.6},
+    {"seed": 1, "condition": "a", "task": "t", "labels": 25, "score": float("nan")},
+    {"seed": 1, "condition": "a", "task": "t", "labels": 50, "score": 0.5},
+    {"seed": 2, "condition": "a", "task": "u", "labels": 25, "score": 0.9},
+    {"seed": 1, "condition": "b", "task": "t", "labels": 25, "score": 0.1},
+    {"seed": 0, "condition": "b", "task": "t", "labels": 25, "score": 0.3},
+]
+
+
+def test_by_seed_averages_the_matching_finite_rows_of_each_seed():
+    assert by_seed(ROWS, "score", condition="a", task="t") == pytest.approx({0: 0.4, 1: 0.5})  # NaN left out
+    assert by_seed(ROWS, "score", condition="a", labels=25) == pytest.approx({0: 0.2, 2: 0.9})
+    assert by_seed(ROWS, "missing", condition="a") == {}
+    assert by_seed(ROWS, "score", condition="c") == {}
+
+
+def test_paired_by_seed_pairs_the_seeds_both_have_in_seed_order():
+    d = paired_by_seed(ROWS, "score", "a", "b", task="t")
+    assert list(d) == [0, 1]
+    assert d == pytest.approx({0: 0.4 - 0.3, 1: 0.5 - 0.1})
+    assert paired_by_seed(ROWS, "score", "a", "b", task="u") == {}
+
+
+def test_the_cells_in_words():
+    assert format_ci((0.12345, -0.0004, 1.5)) == "0.123 [-0.000, 1.500]"
+    assert format_ci((0.5, float("nan"), float("nan"))) == "0.500 (1 seed)"
+    assert format_ci((0.05, -0.01, 0.125), digits=2, signed=True) == "+0.05 [-0.01, +0.12]"  # .125 rounds to even
+    with pytest.raises(ValueError, match="digits"):
+        format_ci((0.5, 0.4, 0.6), digits=-1)
+    assert [verdict(*ci) for ci in [(0.001, 0.2), (-0.2, -0.001), (0.0, 0.2), (-0.2, 0.0)]] == [
+        "better",
+        "worse",
+        "no difference shown",
+        "no difference shown",
+    ]
+    assert (counted(0, "run"), counted(1, "run"), counted(2, "cell")) == ("0 runs", "1 run", "2 cells")

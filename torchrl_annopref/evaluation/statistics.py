@@ -107,6 +107,65 @@ def bootstrap_ci(
     return float(statistic(*arrays)), float(low), float(high)
 
 
+def mean_ci(
+    columns, *, reps: int = 2000, confidence: float = 0.95, seed: int | None = 0
+) -> tuple[float, float, float] | None:
+    """The mean over seeds and tasks of per-task values, with its stratified-bootstrap interval.
+
+    ``columns`` holds one sequence per task of its values over seeds, in seed order; the counts may
+    differ: every task gives its first ``n`` values, ``n`` the smallest count, so that the scores are
+    ``[n, tasks]`` as :func:`bootstrap_ci` (with :func:`mean`) takes them. Returns ``(estimate, low,
+    high)``; with one seed the mean and NaN bounds (one value has no interval); ``None`` where a task
+    has no value.
+
+    Examples:
+        >>> est, low, high = mean_ci([[0.2, 0.4, 0.3], [0.5, 0.7]])  # two seeds of each task are used
+        >>> round(est, 3), low <= est <= high
+        (0.45, True)
+        >>> mean_ci([[0.2], [0.6, 0.8]])  # one seed: the mean, no interval
+        (0.4, nan, nan)
+        >>> mean_ci([[], [0.5]]) is None
+        True
+    """
+    n = min(len(c) for c in columns)
+    if n == 0:
+        return None
+    if n == 1:
+        return float(np.mean([c[0] for c in columns])), float("nan"), float("nan")
+    scores = np.array([list(c)[:n] for c in columns], dtype=float).T
+    return bootstrap_ci(mean, scores, reps=reps, confidence=confidence, seed=seed)
+
+
+def ratio_of_means_ci(
+    pairs, *, reps: int = 2000, confidence: float = 0.95, seed: int | None = 0
+) -> tuple[float, float, float] | None:
+    """The mean over tasks of ``mean(x) / mean(y)``, with a paired stratified-bootstrap interval over seeds.
+
+    ``pairs`` holds one ``(x, y)`` per task: the two values of each seed, ``x[i]`` and ``y[i]`` from seed
+    ``i`` (e.g. a condition's score and a reference's); every task gives its first ``n`` seeds, ``n``
+    the smallest count, and each replicate draws the same seeds of ``x`` and ``y`` (``paired=True``).
+    Returns ``(estimate, low, high)``; with one seed the ratio and NaN bounds; ``None`` without a seed.
+
+    Examples:
+        >>> est, low, high = ratio_of_means_ci([([0.4, 0.6, 0.5], [0.8, 1.0, 1.2])])
+        >>> round(est, 3), low <= est <= high
+        (0.5, True)
+        >>> ratio_of_means_ci([([0.3], [0.6]), ([0.2, 0.9], [0.4, 0.5])])  # one seed of the first task
+        (0.5, nan, nan)
+    """
+    n = min(len(x) for x, _ in pairs)
+    if n == 0:
+        return None
+    x, y = (np.array([list(p[i])[:n] for p in pairs], dtype=float).T for i in (0, 1))
+
+    def share(a: np.ndarray, b: np.ndarray) -> float:
+        return float((a.mean(0) / b.mean(0)).mean())
+
+    if n == 1:
+        return share(x, y), float("nan"), float("nan")
+    return bootstrap_ci(share, x, y, reps=reps, confidence=confidence, seed=seed, paired=True)
+
+
 def aggregate_with_ci(scores, *, reps: int = 2000, confidence: float = 0.95, seed: int | None = 0) -> dict:
     """``{name: (estimate, low, high)}`` for mean, median, IQM and optimality gap."""
     return {
