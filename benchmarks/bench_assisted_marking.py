@@ -48,8 +48,9 @@ import torch
 
 from benchmarks._common import machine_line
 from recipes import reward_benchmark as rb
+from recipes.reward_report import METRICS
 from torchrl_annopref import PreferenceKeys
-from torchrl_annopref.evaluation import bootstrap_ci
+from torchrl_annopref.evaluation import format_ci, mean_ci
 from torchrl_annopref.teachers import PROPOSAL_PREFERENCES, MarkRestrictions, propose_marks
 
 BUDGETS = (25, 50, 100, 300)
@@ -207,18 +208,11 @@ def _per_seed(rows, fn, **where) -> dict[tuple[str, int], float]:
 
 def _ci(values: dict[tuple[str, int], float], tasks) -> tuple[float, float, float] | None:
     """Mean over tasks of the mean over seeds, with a 95% bootstrap interval stratified by task."""
-    columns = [[v for (t, _), v in sorted(values.items()) if t == task] for task in tasks]
-    n = min((len(c) for c in columns), default=0)
-    if n == 0:
-        return None
-    return bootstrap_ci(lambda x: float(x.mean()), np.array([c[:n] for c in columns]).T)
+    return mean_ci([[v for (t, _), v in sorted(values.items()) if t == task] for task in tasks]) if tasks else None
 
 
 def _fmt(ci, digits=2, signed=False) -> str:
-    if ci is None:
-        return ""
-    sign = "+" if signed else ""
-    return f"{ci[0]:{sign}.{digits}f} [{ci[1]:{sign}.{digits}f}, {ci[2]:{sign}.{digits}f}]"
+    return "" if ci is None else format_ci(ci, digits=digits, signed=signed)
 
 
 def toggle_table(rows, tasks) -> list[str]:
@@ -310,7 +304,7 @@ def report(rows, tasks, command: str, seconds: float | None = None) -> str:
             "is 2 · precision − 1.\n",
         ]
     if {r["variant"] for r in rows} - {"checked"}:
-        for metric, title in rb.METRICS.items():
+        for metric, title in METRICS.items():
             lines += [f"## Accepting proposals unchecked: {title}\n", *bias_table(rows, tasks, metric), ""]
         share = accepted_share(rows)
         if share:

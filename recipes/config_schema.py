@@ -256,8 +256,14 @@ def _describe(error: dict) -> str:
 
 
 def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
+    """What the schema's per-field checks cannot see: the settings that must agree with one another."""
+    return _run_checks(cfg, episode_steps) + _feedback_checks(cfg, episode_steps)
+
+
+def _run_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
+    """The environment, the collector's batches, the device and the update agree."""
     problems = []
-    env, collector, feedback = cfg.env, cfg.collector, cfg.feedback
+    env, collector = cfg.env, cfg.collector
     if env.backend == "dm_control":
         from dm_control import suite
 
@@ -298,6 +304,13 @@ def _cross_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
             f"optim.utd_ratio: {cfg.optim.utd_ratio} x collector.frames_per_batch "
             f"{collector.frames_per_batch} makes no update per batch"
         )
+    return problems
+
+
+def _feedback_checks(cfg: DictConfig, episode_steps: int) -> list[str]:
+    """The feedback's settings agree with the method, the episode length and the run's length."""
+    problems = []
+    env, collector, feedback = cfg.env, cfg.collector, cfg.feedback
     if cfg.method != "sac":
         if feedback.segment_length > episode_steps:
             problems.append(

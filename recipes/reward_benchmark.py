@@ -36,7 +36,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -44,6 +43,7 @@ from tensordict import TensorDict
 from recipes.envs import max_episode_steps
 from recipes.reward_dataset import load_trajectories
 from recipes.reward_learning import build_oracle
+from recipes.reward_report import read_rows, write_report
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     PreferenceBuffer,
@@ -53,7 +53,6 @@ from torchrl_annopref import (
     make_reward_optimizer,
     train_reward_model,
 )
-from torchrl_annopref.evaluation import bootstrap_ci
 from torchrl_annopref.teachers import PRESETS, MarkRestrictions
 
 DATA = Path(__file__).resolve().parent / "data" / "reward_benchmark"
@@ -140,6 +139,14 @@ class Grid:
 
 TASKS = ["walker-walk", "cheetah-run", "cartpole-swingup"]
 BUDGETS = [25, 100, 300, 700]
+#: The report's order of its tables' rows (``recipes/reward_report.py``).
+REPORT_ORDER = {
+    "conditions": list(CONDITIONS),
+    "ablations": list(ABLATIONS),
+    "tasks": TASKS,
+    "teachers": TEACHERS,
+    "teacher_conditions": TEACHER_CONDITIONS,
+}
 GRIDS = {
     "smoke": Grid(
         tasks=["walker-walk"],
@@ -416,182 +423,6 @@ def run_grid(grid: Grid, out: Path, workers: int, resume: bool = False) -> list[
     return rows
 
 
-# -- report -------------------------------------------------------------------------------
-def read_rows(path: Path) -> list[dict]:
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    for row in rows:
-        for key in ("seed", "labels"):
-            row[key] = int(row[key])
-        for key in ("accuracy", "correlation", "reward_scale", "seconds"):
-            row[key] = float(row[key]) if row.get(key) not in (None, "") else math.nan  # older files lack reward_scale
-    return rows
-
-
-def _by_seed(rows, metric, **where) -> dict[int, float]:
-    """{seed: the metric averaged over the matching rows} (over the budgets, unless ``labels`` is given)."""
-    out = {}
-    for r in rows:
-        if all(r[k] == v for k, v in where.items()):
-            out.setdefault(r["seed"], []).append(r[metric])
-    return {s: float(np.mean(v)) for s, v in out.items()}
-
-
-def _paired_differences(rows, metric, condition, baseline, **where) -> dict[int, float]:
-    """{seed: condition - baseline}, for the seeds both have."""
-    a = _by_seed(rows, metric, condition=condition, **where)
-    b = _by_seed(rows, metric, condition=baseline, **where)
-    return {s: a[s] - b[s] for s in sorted(set(a) & set(b))}
-
-
-def _mean_ci(values) -> tuple[float, float, float]:
-    """Mean over seeds with a 95% bootstrap interval (one task: the stratified bootstrap is the plain one)."""
-    values = np.asarray(values, dtype=float).reshape(-1, 1)
-    return bootstrap_ci(lambda x: float(x.mean()), values)
-
-
-def _fmt(estimate, low, high) -> str:
-    return f"{estimate:.3f} [{low:.3f}, {high:.3f}]"
-
-
-def _verdict(low: float, high: float) -> str:
-    if low > 0:
-        return "better"
-    if high < 0:
-        return "worse"
-    return "no difference shown"
-
-
-METRICS = {"accuracy": "held-out preference accuracy", "correlation": "per-step reward correlation"}
-#: Tabled but not a score: how large the learned reward is, which sets how much SAC's entropy term weighs.
-SCALE = {"reward_scale": "learned reward scale (std of the per-step reward over the held-out steps)"}
-
-
-def write_report(rows: list[dict], out: Path, command: str) -> None:
-    """``results.md`` and ``reward_benchmark.png`` from the rows of :func:`run_grid`."""
-    lines = [
-        f"# Reward-learning benchmark\n\nMade by `{command}`; {len(rows)} rows of `results.csv`.",
-        "Intervals: 95% percentile bootstrap over seeds. Differences are paired by seed "
-        "(the same queries, labels and initial weights), averaged over the label budgets unless a budget is named.\n",
-    ]
-    oracle_rows = [r for r in rows if r["teacher"] == "oracle"]
-    main = [c for c in CONDITIONS if any(r["condition"] == c for r in oracle_rows)]
-    tasks = [t for t in TASKS if any(r["task"] == t for r in oracle_rows)] or sorted({r["task"] for r in rows})
-    has_scale = any(not math.isnan(r.get("reward_scale", math.nan)) for r in rows)
-    for metric, title in {**METRICS, **(SCALE if has_scale else {})}.items():
-        budgets = sorted({r["labels"] for r in oracle_rows if r["condition"] in main})
-        lines.append(f"## {title} (oracle teacher)\n")
-        for task in tasks:
-            lines.append(f"**{task}**\n")
-            lines.append("| condition | " + " | ".join(f"{b} labels" for b in budgets) + " |")
-            lines.append("|---|" + "---|" * len(budgets))
-            for c in main:
-                cells = []
-                for b in budgets:
-                    values = list(_by_seed(oracle_rows, metric, task=task, condition=c, labels=b).values())
-                    cells.append(_fmt(*_mean_ci(values)) if values else "")
-                lines.append(f"| {c} | " + " | ".join(cells) + " |")
-            lines.append("")
-    lines.append("## Verdicts (oracle teacher, mean over budgets, paired by seed)\n")
-    lines.append("| task | metric | comparison | difference [95% CI] | verdict |")
-    lines.append("|---|---|---|---|---|")
-    for task in tasks:
-        for metric in METRICS:
-            for c in main:
-                baselines = ["pebble", "structural_only", f"{c}+random"]
-                for baseline in baselines[:1] if c == "structural_only" else baselines:
-                    d = _paired_differences(oracle_rows, metric, c, baseline, task=task)
-                    if c not in ("pebble", baseline) and not c.endswith("+random") and len(d) >= 2:
-                        ci = _mean_ci(list(d.values()))
-                        lines.append(
-                            f"| {task} | {metric} | {c} − {baseline} | {_fmt(*ci)} | {_verdict(ci[1], ci[2])} |"
-                        )
-    lines.append("")
-    teachers = [t for t in TEACHERS if t != "oracle" and any(r["teacher"] == t for r in rows)]
-    if teachers:
-        lines.append("## Teachers: difference to PEBBLE (mean over tasks and budgets, paired by seed)\n")
-        lines.append("| teacher | condition | accuracy difference | correlation difference |")
-        lines.append("|---|---|---|---|")
-        for teacher in teachers:
-            for c in TEACHER_CONDITIONS[1:]:
-                cells = [_teacher_cell(rows, metric, tasks, teacher, c) for metric in METRICS]
-                lines.append(f"| {teacher} | {c} | " + " | ".join(cells) + " |")
-        lines.append("")
-    ablations = [c for c in ABLATIONS if any(r["condition"] == c for r in rows)]
-    if ablations:
-        task = next(r["task"] for r in rows if r["condition"] in ablations)
-        budgets = sorted({r["labels"] for r in rows if r["condition"] in ablations})
-        for metric, title in {**METRICS, **(SCALE if has_scale else {})}.items():
-            lines.append(f"## Ablations on {task}: {title}\n")
-            lines.append("| condition | " + " | ".join(f"{b} labels" for b in budgets) + " |")
-            lines.append("|---|" + "---|" * len(budgets))
-            for c in ["pebble", "structural_only", "paper", "standardized", "contribution", *ablations]:
-                values = [
-                    list(_by_seed(rows, metric, task=task, teacher="oracle", condition=c, labels=b).values())
-                    for b in budgets
-                ]
-                if any(values):
-                    lines.append(f"| {c} | " + " | ".join(_fmt(*_mean_ci(v)) if v else "" for v in values) + " |")
-            lines.append("")
-    (out / "results.md").write_text("\n".join(lines))
-    plot_labels_curves(oracle_rows, main, tasks, out / "reward_benchmark.png")
-
-
-def _teacher_cell(rows, metric, tasks, teacher, condition) -> str:
-    """Mean over tasks of the per-seed paired difference to PEBBLE; tasks are the bootstrap's strata."""
-    columns = [
-        list(_paired_differences(rows, metric, condition, "pebble", task=t, teacher=teacher).values()) for t in tasks
-    ]
-    n = min(len(c) for c in columns)
-    if n < 2:
-        return ""
-    return _fmt(*bootstrap_ci(lambda x: float(x.mean()), np.array([c[:n] for c in columns]).T))
-
-
-def plot_labels_curves(rows, conditions, tasks, path: Path) -> None:
-    """Score against labels, one panel per task and metric, one line per condition with its 95% band."""
-    import matplotlib
-    import matplotlib.ticker
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 7), squeeze=False, sharex=True)
-    colours = plt.get_cmap("tab10")
-    for j, task in enumerate(tasks):
-        for i, (metric, title) in enumerate(METRICS.items()):
-            ax = axes[i, j]
-            for k, c in enumerate(conditions):
-                budgets = sorted({r["labels"] for r in rows if r["task"] == task and r["condition"] == c})
-                stats = [
-                    _mean_ci(list(_by_seed(rows, metric, task=task, condition=c, labels=b).values())) for b in budgets
-                ]
-                if not stats:
-                    continue
-                mean, low, high = np.array(stats).T
-                style = "--" if c.endswith("+random") else "-"
-                colour = colours(k // 2 + 1 if c not in ("pebble", "structural_only") else (0 if c == "pebble" else 7))
-                ax.plot(budgets, mean, style, color=colour, label=c, marker="o", markersize=3)
-                ax.fill_between(budgets, low, high, color=colour, alpha=0.12)
-            ax.set_xscale("log")
-            ax.set_xticks(sorted({r["labels"] for r in rows if r["task"] == task}))
-            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-            ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
-            ax.set_title(f"{task}: {title}", fontsize=9)
-            ax.set_xlabel("labels (log scale)")
-            ax.grid(alpha=0.3)
-    handles, names = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="lower center", ncol=min(len(names), 8), fontsize=8, frameon=False)
-    fig.suptitle(
-        "Reward learning from preferences: mean over seeds, 95% bootstrap band "
-        "(dashed: the same loss with random marks)",
-        fontsize=10,
-    )
-    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def _results_of(command: str) -> list[str]:
     """The arguments of a benchmark command that decide its results (not ``--workers``)."""
     words = command.replace("--workers=", "--workers ").split()
@@ -644,7 +475,7 @@ def main(argv=None) -> None:
         args.out.mkdir(parents=True, exist_ok=True)
         command_file.write_text(command)
         rows = run_grid(grid, args.out, args.workers, resume=args.resume)
-    write_report(rows, args.out, command)
+    write_report(rows, args.out, command, **REPORT_ORDER)
     print(f"wrote {args.out / 'results.md'} and {args.out / 'reward_benchmark.png'}")
 
 

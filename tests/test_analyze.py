@@ -14,8 +14,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from scipy.stats import trim_mean
 
-from recipes import analyze
+from recipes import analyze, figures
 from recipes.metrics import CSV_FIELDS
+from recipes.runs import EVAL_EXTRAS, find_runs, load_run, method_label
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -89,7 +90,7 @@ def expected_matrix(teacher: str, method: str, seeds=SEEDS, tasks=TASKS) -> np.n
 
 def test_runs_are_found_and_grouped(full_grid):
     (full_grid / "walker-walk" / "oracle" / "annopref" / "seed0" / ".hydra").mkdir()  # hydra's own files: no run
-    runs, problems = analyze.find_runs([full_grid])
+    runs, problems = find_runs([full_grid])
     assert problems == []
     assert sorted(r.key for r in runs) == sorted(itertools.product(TASKS, TEACHERS, METHODS, SEEDS))
     run = next(r for r in runs if r.key == ("hopper-hop", "noisy", "pebble", 2))
@@ -145,9 +146,9 @@ def test_constant_scores_give_closed_form_aggregates_and_degenerate_intervals(tm
 
 
 def test_curves_are_the_mean_over_seeds(full_grid):
-    runs, _ = analyze.find_runs([full_grid])
+    runs, _ = find_runs([full_grid])
     cell = [r for r in runs if r.key[:3] == ("walker-walk", "oracle", "pebble")]
-    c = analyze.curve(cell, REPS)
+    c = figures.curve(cell, REPS)
     np.testing.assert_array_equal(c["step"], [100, 200, 300, 400])
     np.testing.assert_allclose(c["mean"], np.mean([r.scores for r in cell], 0))
     np.testing.assert_array_equal(c["n"], 4)
@@ -195,7 +196,7 @@ def test_a_resumed_run_replaces_the_rows_after_its_checkpoint(tmp_path):
         {"step": 400, "eval/score": 0.4},
         {"step": 400, "eval/score": 0.5},
     ]  # a finished run resumed once more evaluates again
-    run = analyze.load_run(write_run(tmp_path, "walker-walk", "oracle", "annopref", 0, rows=rows))
+    run = load_run(write_run(tmp_path, "walker-walk", "oracle", "annopref", 0, rows=rows))
     np.testing.assert_array_equal(run.steps, [100, 300, 400])
     np.testing.assert_allclose(run.scores, [0.1, 0.3, 0.5])
     np.testing.assert_array_equal(run.labels, [0, 0, 0])  # the killed run's labels at 200 and 300 are gone
@@ -209,9 +210,9 @@ def test_each_evaluation_keeps_the_learned_return_and_alpha_of_its_row(tmp_path)
         {"step": 200, "alpha": 0.15},
         {"step": 300, "eval/score": 0.3, "alpha": 0.1},
     ]  # no learned return
-    run = analyze.load_run(write_run(tmp_path, "walker-walk", "oracle", "annopref", 0, rows=rows))
+    run = load_run(write_run(tmp_path, "walker-walk", "oracle", "annopref", 0, rows=rows))
     np.testing.assert_array_equal(run.steps, [100, 300])
-    assert sorted(run.extras) == sorted(analyze.EVAL_EXTRAS)
+    assert sorted(run.extras) == sorted(EVAL_EXTRAS)
     np.testing.assert_allclose(run.extras["eval/learned_return"], [5.0, np.nan])
     np.testing.assert_allclose(run.extras["alpha"], [0.2, 0.1])
 
@@ -279,7 +280,7 @@ def test_a_cut_off_last_line_is_skipped(tmp_path):
     run_dir = write_run(tmp_path, "walker-walk", "oracle", "annopref", 0)
     with (run_dir / "metrics.csv").open("a") as f:
         f.write("450,12.")  # killed while writing
-    run = analyze.load_run(run_dir)
+    run = load_run(run_dir)
     assert run.last_step == TOTAL and len(run.scores) == 4
     assert "cut-off last line" in run.notes[0]
 
@@ -421,4 +422,4 @@ def test_loss_variants_and_controls_get_their_own_label(overrides, label):
         "feedback.oracle": "auto",
         **overrides,
     }
-    assert analyze.method_label(cfg) == label
+    assert method_label(cfg) == label

@@ -15,10 +15,10 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
-from recipes import analyze
 from recipes.checkpoint import StopRun, load_replay_buffer, make_replay_buffer
 from recipes.envs import env_dims, make_env, max_episode_steps, random_policy_return
 from recipes.reward_learning import make_reward_learning
+from recipes.runs import method_label, read_config
 from recipes.sac_agent import SACAgent
 from recipes.sac_annopref import run
 from torchrl_annopref import PreferenceBuffer, ResetCritic, RewardModelTransform
@@ -130,7 +130,7 @@ def test_tiny_run(tmp_path, method):
     header, *rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert "eval/return" in header and len(rows) >= 3
     # The stored config is what ran: method=pebble's group zeroed the coefficients and the oracle.
-    stored = analyze.read_config(tmp_path / "config.yaml")
+    stored = read_config(tmp_path / "config.yaml")
     ran = (
         stored["method"],
         stored["reward.annotation_coef"],
@@ -138,7 +138,7 @@ def test_tiny_run(tmp_path, method):
         stored["feedback.oracle"],
     )
     assert ran == ((method, 0.25, 0.1, "auto") if method == "annopref" else (method, 0.0, 0.0, "none"))
-    assert analyze.method_label(stored) == method
+    assert method_label(stored) == method
     if method == "sac":
         assert "labels" not in summary
         return

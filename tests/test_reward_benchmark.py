@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from recipes import reward_benchmark as rb
+from recipes import reward_report
 from recipes.checkpoint import save_replay_buffer
 from recipes.reward_dataset import load_trajectories, save_trajectories
 from torchrl_annopref import RewardModelEnsemble
@@ -189,7 +190,7 @@ def test_report_pairs_by_seed_and_says_the_verdict(tmp_path):
             "contribution": [0.4, 0.5, 0.6, 0.7],  # -0.1 for every seed
         }
     )
-    rb.write_report(rows, tmp_path, "python recipes/reward_benchmark.py --test")
+    reward_report.write_report(rows, tmp_path, "python recipes/reward_benchmark.py --test", **rb.REPORT_ORDER)
     text = (tmp_path / "results.md").read_text()
     assert "| walker-walk | correlation | structural_only − pebble | 0.100 [0.100, 0.100] | better |" in text
     assert "| walker-walk | correlation | paper − paper+random | 0.000 [0.000, 0.000] | no difference shown |" in text
@@ -254,7 +255,7 @@ def test_a_resumed_grid_keeps_its_rows_and_runs_only_the_missing_jobs(tmp_path):
     rows = rb.run_grid(grid, tmp_path, workers=1, resume=True)
     after = (tmp_path / "results.csv").read_text()
     assert after.startswith(before)  # appended, nothing rewritten
-    stored = rb.read_rows(tmp_path / "results.csv")
+    stored = reward_report.read_rows(tmp_path / "results.csv")
     assert sorted((r["condition"], r["seed"]) for r in stored) == [
         ("contribution", 0),
         ("contribution", 1),

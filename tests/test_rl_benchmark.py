@@ -10,10 +10,11 @@ import pytest
 from omegaconf import OmegaConf
 from scipy import stats
 
-from recipes import analyze
 from recipes import rl_benchmark as rlb
+from recipes import rl_comparisons, rl_grid, rl_report
 from recipes.config_schema import validate_config
 from recipes.metrics import CSV_FIELDS
+from recipes.runs import AnalysisError, find_runs, load_run
 from test_config_schema import compose_recipe
 from torchrl_annopref.evaluation import exchange_rate, minimal_detectable_difference
 
@@ -21,7 +22,7 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
 def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
-    tasks, conditions, seeds = rlb.sweep_grid()
+    tasks, conditions, seeds = rl_grid.sweep_grid()
     assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
     assert conditions == [
         "pebble",
@@ -31,7 +32,7 @@ def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
         "contribution_standardized",
         "paper",
     ]
-    assert rlb.CONDITIONS == [
+    assert rl_grid.CONDITIONS == [
         "contribution",
         "contribution_50labels",
         "contribution_random",
@@ -41,7 +42,7 @@ def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
         "pebble_200labels",
         "sac",
     ]
-    tasks, conditions, seeds = rlb.sweep_grid("rl_benchmark_spread")  # the same tasks and seeds, its own conditions
+    tasks, conditions, seeds = rl_grid.sweep_grid("rl_benchmark_spread")  # the same tasks and seeds, its own conditions
     assert tasks == ["walker-walk", "cheetah-run"] and seeds == [0, 1, 2, 3, 4]
     assert conditions == [
         "pebble",
@@ -52,7 +53,7 @@ def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
         "sac",
     ]
     with pytest.raises(ValueError, match="protocol must be one of"):
-        rlb.sweep_grid("rl_benchmark_other")
+        rl_grid.sweep_grid("rl_benchmark_other")
 
 
 @pytest.mark.parametrize(
@@ -157,7 +158,7 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
     from test_analyze import sweep_points
 
     jobs, _ = sweep_points("rl_benchmark")
-    tasks, conditions, seeds = rlb.sweep_grid()
+    tasks, conditions, seeds = rl_grid.sweep_grid()
     cells = {tuple(sorted(job)) for job in jobs}
     assert cells == {
         tuple(sorted([f"env.name={t}", f"+rl_condition={c}", f"seed={s}"]))
@@ -166,7 +167,7 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
         for s in seeds
     }
     spread_jobs, _ = sweep_points("rl_benchmark_spread")
-    tasks, conditions, seeds = rlb.sweep_grid("rl_benchmark_spread")
+    tasks, conditions, seeds = rl_grid.sweep_grid("rl_benchmark_spread")
     assert {tuple(sorted(job)) for job in spread_jobs} == {
         tuple(sorted([f"env.name={t}", f"+rl_condition={c}", f"seed={s}"]))
         for t in tasks
@@ -181,7 +182,7 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
                 point = dict(override.lstrip("+").split("=") for override in job)
                 expected = f"runs/rl_benchmark/{point['env.name']}/{point['rl_condition']}/seed{point['seed']}"
                 assert cfg.run_dir == f"{cfg.hydra.sweep.dir}/{cfg.hydra.sweep.subdir}" == expected
-                assert rlb.run_dir(
+                assert rl_grid.run_dir(
                     Path("runs/rl_benchmark"), point["env.name"], point["rl_condition"], int(point["seed"])
                 ) == Path(expected)
         finally:
@@ -223,7 +224,7 @@ def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
     directory = write_run(
         tmp_path / "walker-walk" / "contribution" / "seed2", "walker-walk", {}, 2, [0.1, 0.2, 0.3, 0.4, 0.6]
     )
-    row = rlb.row_of(analyze.load_run(directory), "contribution", last_k=2, minutes=3.25)
+    row = rl_grid.row_of(load_run(directory), "contribution", last_k=2, minutes=3.25)
     assert row == {
         "task": "walker-walk",
         "condition": "contribution",
@@ -234,11 +235,11 @@ def test_a_runs_row_has_its_final_score_and_auc(tmp_path):
         "steps": 500,
         "minutes": 3.2,
         "run_dir": str(directory),
-        **{field: "" for field in rlb.QUALITY_FIELDS},
+        **{field: "" for field in rl_grid.QUALITY_FIELDS},
     }  # none logged
     unfinished = write_run(tmp_path / "other", "walker-walk", {}, 0, [0.1], total=1000)
-    with pytest.raises(analyze.AnalysisError, match="not finished \\(step 100 of 1000\\)"):
-        rlb.row_of(analyze.load_run(unfinished), "contribution", last_k=2)
+    with pytest.raises(AnalysisError, match="not finished \\(step 100 of 1000\\)"):
+        rl_grid.row_of(load_run(unfinished), "contribution", last_k=2)
 
 
 def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run_ends(tmp_path, monkeypatch):
@@ -249,7 +250,7 @@ def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run
         made.append((task, condition, seed))
         if condition == "paper":
             return 1, 0.5, runs / "logs" / "x.log"  # a failed run: no row
-        write_run(rlb.run_dir(runs, task, condition, seed), task, {}, seed, [0.1, 0.3], total=200)
+        write_run(rl_grid.run_dir(runs, task, condition, seed), task, {}, seed, [0.1, 0.3], total=200)
         return 0, 1.0, runs / "logs" / "x.log"
 
     monkeypatch.setattr(rlb, "run_cell", fake_run_cell)
@@ -273,7 +274,7 @@ def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run
         ("walker-walk", "paper", 1),
         ("walker-walk", "pebble", 1),
     ]
-    rows = rlb.read_rows(results)
+    rows = rl_grid.read_rows(results)
     assert sorted((r["task"], r["seed"]) for r in rows) == [
         ("cheetah-run", 0),
         ("cheetah-run", 1),
@@ -281,7 +282,7 @@ def test_the_grid_runs_only_the_cells_the_csv_lacks_and_writes_a_row_as_each_run
         ("walker-walk", 1),
     ]
     assert {r["condition"] for r in rows} == {"pebble"} and all(r["final_score"] == pytest.approx(0.3) for r in rows)
-    curves = rlb.read_evals(results)  # each finished run's evaluations, beside its row
+    curves = rl_grid.read_evals(results)  # each finished run's evaluations, beside its row
     assert sorted((r.task, r.method, r.seed) for r in curves) == sorted((r["task"], "pebble", r["seed"]) for r in rows)
     assert all(r.steps.tolist() == [100, 200] and r.scores.tolist() == [0.1, 0.3] for r in curves)
 
@@ -301,12 +302,12 @@ def test_collect_adds_the_finished_runs_of_a_sweep_once(tmp_path):
     results = tmp_path / "rl.csv"
     for _ in range(2):
         rlb.main(["--csv", str(results), "--collect", str(root), "--last-k", "1"])
-    rows = rlb.read_rows(results)
+    rows = rl_grid.read_rows(results)
     assert [(r["condition"], r["labels"], r["seed"], r["final_score"], r["auc"]) for r in rows] == [
         ("contribution_50labels", 50, 1, 0.3, 0.3),
         ("pebble", 100, 0, 0.4, pytest.approx(0.3)),
     ]
-    curves = {(r.method, r.seed): r for r in rlb.read_evals(results)}
+    curves = {(r.method, r.seed): r for r in rl_grid.read_evals(results)}
     assert sorted(curves) == [("contribution_50labels", 1), ("pebble", 0)]
     assert curves[("pebble", 0)].scores.tolist() == [0.2, 0.4] and curves[("pebble", 0)].steps.tolist() == [100, 200]
 
@@ -316,13 +317,13 @@ def test_collect_gives_a_run_with_a_row_but_no_curve_its_curve(tmp_path):
     directory = write_run(
         root / "walker-walk" / "pebble" / "seed0", "walker-walk", {"method": "pebble"}, 0, [0.2, 0.4], total=200
     )
-    rlb.append_rows(
-        results, [rlb.row_of(analyze.load_run(directory), "pebble", last_k=1)], rlb.FIELDS
+    rl_grid.append_rows(
+        results, [rl_grid.row_of(load_run(directory), "pebble", last_k=1)], rl_grid.FIELDS
     )  # a row from before the curves
     rlb.main(["--csv", str(results), "--collect", str(root), "--last-k", "1"])
-    assert len(rlb.read_rows(results)) == 1
+    assert len(rl_grid.read_rows(results)) == 1
     ((method, scores, alpha),) = [
-        (r.method, r.scores.tolist(), r.extras["alpha"].tolist()) for r in rlb.read_evals(results)
+        (r.method, r.scores.tolist(), r.extras["alpha"].tolist()) for r in rl_grid.read_evals(results)
     ]
     assert (method, scores, alpha) == ("pebble", [0.2, 0.4], [0.01, 0.01])
 
@@ -330,18 +331,18 @@ def test_collect_gives_a_run_with_a_row_but_no_curve_its_curve(tmp_path):
 def test_a_run_killed_between_its_curve_and_its_row_is_recorded_once(tmp_path):
     directory = write_run(tmp_path / "run", "walker-walk", {}, 0, [0.2, 0.4], total=200)
     results = tmp_path / "rl.csv"
-    rlb.append_rows(
-        rlb.evals_path(results), rlb.eval_rows(analyze.load_run(directory), "pebble"), rlb.EVAL_FIELDS
+    rl_grid.append_rows(
+        rl_grid.evals_path(results), rl_grid.eval_rows(load_run(directory), "pebble"), rl_grid.EVAL_FIELDS
     )  # then killed
-    assert rlb.read_rows(results) == []
-    rlb.record_run(
-        results, analyze.load_run(directory), "pebble", last_k=1
+    assert rl_grid.read_rows(results) == []
+    rl_grid.record_run(
+        results, load_run(directory), "pebble", last_k=1
     )  # the next grid finds the cell missing and records it
-    rlb.record_run(
-        results, analyze.load_run(directory), "pebble", last_k=1
+    rl_grid.record_run(
+        results, load_run(directory), "pebble", last_k=1
     )  # and, were it recorded twice, still one row and curve
-    assert [(r["condition"], r["final_score"]) for r in rlb.read_rows(results)] == [("pebble", 0.4)]
-    (curve,) = rlb.read_evals(results)
+    assert [(r["condition"], r["final_score"]) for r in rl_grid.read_rows(results)] == [("pebble", 0.4)]
+    (curve,) = rl_grid.read_evals(results)
     assert curve.steps.tolist() == [100, 200] and curve.scores.tolist() == [0.2, 0.4]
 
 
@@ -354,7 +355,7 @@ def test_a_csv_with_other_columns_is_refused_and_kept(tmp_path):
         match="rl_evals.csv: its columns are task,condition,seed,step,labels,score, this "
         "version writes .*learned_return,alpha,pearson,spearman,accuracy; move it aside",
     ):
-        rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
+        rl_grid.record_run(tmp_path / "rl.csv", load_run(directory), "pebble", last_k=1)
     assert evals.read_text().endswith("0.1\n") and not (tmp_path / "rl.csv").exists()  # nothing written
 
 
@@ -374,16 +375,16 @@ def test_a_curve_without_the_extra_columns_reads_as_nan(tmp_path):
         directory / "config.yaml",
     )
     (directory / "metrics.csv").write_text("step,eval/score\n100,0.3\n")  # no learned return, no alpha logged
-    rlb.record_run(tmp_path / "rl.csv", analyze.load_run(directory), "pebble", last_k=1)
-    assert rlb.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,,,,"
-    (curve,) = rlb.read_evals(tmp_path / "rl.csv")
+    rl_grid.record_run(tmp_path / "rl.csv", load_run(directory), "pebble", last_k=1)
+    assert rl_grid.evals_path(tmp_path / "rl.csv").read_text().splitlines()[1] == "walker-walk,pebble,0,100,0,0.3,,,,,"
+    (curve,) = rl_grid.read_evals(tmp_path / "rl.csv")
     assert all(np.isnan(values).all() for values in curve.extras.values()) and len(curve.extras) == 5
     # an evals CSV from before the reward-quality columns (the first protocol's) reads them as NaN
     old = tmp_path / "old.csv"
-    rlb.evals_path(old).write_text(
+    rl_grid.evals_path(old).write_text(
         "task,condition,seed,step,labels,score,learned_return,alpha\nwalker-walk,pebble,0,100,0,0.3,30.0,0.01\n"
     )
-    (curve,) = rlb.read_evals(old)
+    (curve,) = rl_grid.read_evals(old)
     assert curve.extras["alpha"].tolist() == [0.01] and np.isnan(curve.extras["reward_quality/pearson"]).all()
 
 
@@ -391,14 +392,12 @@ def test_the_report_scores_the_curves_with_its_own_last_k(tmp_path):
     results = tmp_path / "rl.csv"
     for condition in ("pebble", "contribution"):
         directory = write_run(tmp_path / condition, "walker-walk", {}, 0, [0.1, 0.2, 0.6], total=300)
-        rlb.record_run(
-            results, analyze.load_run(directory), condition, last_k=1
-        )  # recorded with the last evaluation only
-    text = rlb.write_report(rlb.read_rows(results), results, last_k=2)
+        rl_grid.record_run(results, load_run(directory), condition, last_k=1)  # recorded with the last evaluation only
+    text = rl_report.write_report(rl_grid.read_rows(results), results, last_k=2)
     assert "| pebble | 100 | 0.400 (1 seed) | 0.400 (1 seed) |" in text  # (0.2 + 0.6) / 2, not the row's 0.6
     assert "| pebble | 100 | 0.300 (1 seed) |" in text  # AUC over all three
     with pytest.raises(ValueError, match="last_k must be a positive int, got 0"):
-        rlb.write_report(rlb.read_rows(results), results, last_k=0)
+        rl_report.write_report(rl_grid.read_rows(results), results, last_k=0)
 
 
 def test_label_efficiency_finds_the_smallest_budget_whose_paired_interval_reaches_zero(tmp_path):
@@ -430,7 +429,7 @@ def test_label_efficiency_finds_the_smallest_budget_whose_paired_interval_reache
         )
 
     def report(keep) -> str:
-        return rlb.write_report([r for r in rows if keep(r)], tmp_path / "rl.csv", last_k=5)
+        return rl_report.write_report([r for r in rows if keep(r)], tmp_path / "rl.csv", last_k=5)
 
     text = report(lambda r: True)
     assert "| 50 | contribution_50labels | -0.100 [-0.100, -0.100] below | -0.100 [-0.100, -0.100] below |" in text
@@ -443,7 +442,7 @@ def test_label_efficiency_finds_the_smallest_budget_whose_paired_interval_reache
     assert "| 100 | contribution | -0.025 [-0.050, 0.000] |" in two
     assert "walker-walk: none of 50 (100 not judged yet)" in two
     assert "walker-walk: not judged yet" in report(lambda r: r["seed"] == 0)
-    assert rlb._smallest_match({50: None, 100: "matches"}) == "100 (50 not judged yet)"
+    assert rl_comparisons._smallest_match({50: None, 100: "matches"}) == "100 (50 not judged yet)"
 
 
 def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time(tmp_path):
@@ -463,7 +462,7 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
             alpha=0.01 * (seed + 1),
             labels=labels,
         )
-        rlb.record_run(results, analyze.load_run(directory), condition, last_k=1, minutes=minutes)
+        rl_grid.record_run(results, load_run(directory), condition, last_k=1, minutes=minutes)
     assert rlb.main(["--csv", str(results), "--report"]) is None
     assert (tmp_path / "rl_curves.png").stat().st_size > 0
     text = (tmp_path / "rl.md").read_text()
@@ -504,7 +503,7 @@ def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(
                     "auc": 0.2,
                 }
             )
-    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    text = rl_report.write_report(rows, tmp_path / "rl.csv", last_k=5)
     assert (tmp_path / "rl.md").read_text() == text
 
     def paired_row(ruler: str, scope: str) -> list[str]:
@@ -555,7 +554,7 @@ def test_with_one_seed_the_report_gives_the_values_and_no_interval(tmp_path):
         for c, v in (("pebble", 0.179), ("contribution", 0.285))
     ]
     rows.append({**rows[0], "seed": 1, "condition": "pebble"})  # a second pebble seed with no pair
-    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    text = rl_report.write_report(rows, tmp_path / "rl.csv", last_k=5)
     assert "| contribution | 100 | 0.285 (1 seed) | 0.285 (1 seed) |" in text
     assert "| pebble | 100 | 0.179 [0.179, 0.179] |" in text  # two seeds, both 0.179: an interval
     assert "| contribution − pebble | final score | walker-walk | 1 | +0.106 | | | | | 1.00 |" in text
@@ -570,7 +569,7 @@ def test_analyze_names_a_methods_budgets_apart_when_they_differ(tmp_path):
             0,
             [0.2],
         )
-    runs, _ = analyze.find_runs([tmp_path])
+    runs, _ = find_runs([tmp_path])
     assert sorted(r.method for r in runs) == ["annopref-contribution (100 labels)", "annopref-contribution (50 labels)"]
 
 
@@ -580,7 +579,7 @@ def test_a_pooled_cell_over_fewer_seeds_than_a_task_has_says_so(tmp_path):
         for t, seeds in (("walker-walk", 3), ("cheetah-run", 2))
         for s in range(seeds)
     ]
-    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    text = rl_report.write_report(rows, tmp_path / "rl.csv", last_k=5)
     line = next(x for x in text.splitlines() if x.startswith("| pebble | 100 |"))
     # both tasks: seeds 0 and 1 of each, mean 0.15, while walker-walk's own cell has its three seeds (0.2)
     assert line.split("|")[4].strip().startswith("0.200 [") and line.split("|")[5].strip().startswith("0.150 [")
@@ -615,7 +614,7 @@ def spread_rows(seeds=4) -> list[dict]:
         for c, (score, quality) in level.items():
             for s in range(seeds):
                 wobble = 0.01 * ((s * 7 + len(c)) % 5 - 2)
-                q = {f"{m}_{k}": quality + wobble + shift for m in rlb.QUALITY for k in ("final", "mean")}
+                q = {f"{m}_{k}": quality + wobble + shift for m in rl_grid.QUALITY for k in ("final", "mean")}
                 rows.append(
                     {
                         "task": t,
@@ -632,7 +631,7 @@ def spread_rows(seeds=4) -> list[dict]:
 
 def test_the_spread_report_gives_the_ceiling_share_the_reward_quality_and_the_exchange_rate(tmp_path):
     rows = spread_rows()
-    text = rlb.write_report(rows, tmp_path / "rl_benchmark_spread.csv", last_k=5, protocol="rl_benchmark_spread")
+    text = rl_report.write_report(rows, tmp_path / "rl_benchmark_spread.csv", last_k=5, protocol="rl_benchmark_spread")
     assert text.startswith("# RL benchmark (rl_benchmark_spread)")
 
     def values(condition, task, metric="final_score"):
@@ -683,16 +682,18 @@ def test_the_spread_report_gives_the_ceiling_share_the_reward_quality_and_the_ex
     assert line.split("|")[4].strip() == sd and line.split("|")[5].strip() == sd  # the same wobble on both rulers
     assert "| walker-walk | sac | 4 |" in spread  # its return's spread, no quality
     # the old protocol's report of the same rows has no exchange rate without pebble_200labels
-    old = rlb.write_report([r for r in rows if r["condition"] != "pebble_200labels"], tmp_path / "rl.csv", last_k=5)
+    old = rl_report.write_report(
+        [r for r in rows if r["condition"] != "pebble_200labels"], tmp_path / "rl.csv", last_k=5
+    )
     assert "## Label exchange rate" not in old and "## Share of true-reward SAC" in old
 
 
 def test_the_exchange_rate_is_not_read_where_pebbles_quality_does_not_rise(tmp_path):
     rows = [
-        r if r["condition"] != "pebble_200labels" else {**r, **{f: r[f] - 0.2 for f in rlb.QUALITY_FIELDS}}
+        r if r["condition"] != "pebble_200labels" else {**r, **{f: r[f] - 0.2 for f in rl_grid.QUALITY_FIELDS}}
         for r in spread_rows()
     ]
-    text = rlb.write_report(rows, tmp_path / "rl.csv", last_k=5)
+    text = rl_report.write_report(rows, tmp_path / "rl.csv", last_k=5)
     rates = text.split("## Label exchange rate on the reward's quality")[1].split("##")[0]
     line = next(x for x in rates.splitlines() if x.startswith("| Pearson (final) | contribution | 100 |"))
     assert line.split("|")[4].strip().startswith("n/a [interval undefined: no rise in 100% of replicates]")
