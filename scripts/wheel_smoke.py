@@ -4,7 +4,7 @@
 
 Checks what only an installed package can get wrong: a module or a data file left out of the wheel.
 1. ``torchrl_annopref`` comes from site-packages, not from the checkout; ``py.typed`` is installed; the
-   checkout's own packages (``recipes``, ``benchmarks``: setup.py) are not.
+   checkout's own packages (``recipes``, ``benchmarks``: setup.py) are not among the wheel's files.
 2. Every module of the package imports, and every name of every ``__all__`` resolves.
 3. One feedback round on Pendulum-v1: a random policy's episodes, 8 queries labelled by a scripted
    teacher, marked by the ground-truth oracle, stored and learned from.
@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import pkgutil
 import sys
 import tempfile
 import time
+from importlib import metadata
 from pathlib import Path
 
 
@@ -33,7 +33,8 @@ def check_installed(source_tree: Path) -> Path:
         raise SystemExit(f"torchrl_annopref was imported from the source tree ({package}), not from the wheel.")
     if not (package / "py.typed").is_file():
         raise SystemExit(f"py.typed is missing from {package}: check [tool.setuptools.package-data].")
-    shipped = [name for name in ("recipes", "benchmarks") if importlib.util.find_spec(name) is not None]
+    # By the wheel's own file list: torchrl's wheel installs a top-level ``benchmarks`` folder of its own.
+    shipped = sorted({f.parts[0] for f in metadata.files("torchrl-annopref") or []} & {"recipes", "benchmarks"})
     if shipped:
         raise SystemExit(f"the wheel installed {shipped}: they are the checkout's packages (setup.py keeps them out).")
     print(f"ok  installed at {package}, without the checkout's recipes and benchmarks")
