@@ -1,0 +1,359 @@
+"""Where one step of the recipe goes, and how close its SAC update is to the machine's matmul limit.
+
+    python benchmarks/bench_step.py --profile [--method annopref] [--frames 6000] [--init 1000] [overrides ...]
+    python benchmarks/bench_step.py --flops [--rounds 5]
+
+``--profile`` runs ``recipes/sac_annopref.py preset=quick`` (one torch thread, the preset's sizes,
+``method=annopref`` unless told) with a clock around each part of the step and prints each part's
+share of the CPU time (``time.process_time``) between the recipe's metrics rows at ``--init`` and the last one before
+``--frames`` (the random seed steps, start-up and the end excluded; the window holds the
+state-entropy pre-training and the feedback rounds that fall in it). Each part's time is
+*exclusive*: a clock inside another (the learned reward inside the env step inside the
+Collector) is taken out of the outer one. The parts:
+
+- ``SAC update``: ``SACAgent.update`` (losses, backward, Adam, target update);
+- ``replay sample``, ``replay extend``: the replay buffer's ``sample`` and ``extend``;
+- ``state-entropy reward``: the k-NN reward of PEBBLE's pre-training (its steps only);
+- ``env physics``: dm_control's own ``Environment.step`` / ``reset`` (MuJoCo and the task's Python);
+- ``env wrapper + transforms``: TorchRL's ``DMControlEnv`` and ``TransformedEnv`` steps around the
+  physics (numpy to tensors, ``CatTensors``, ``DoubleToFloat``, ``StepCounter``) and
+  ``EnvBase.step_and_maybe_reset``'s own work;
+- ``policy forward``: ``SACAgent.act`` (the exploration action);
+- ``learned-reward transform``: ``RewardModelTransform._step`` (the ensemble on each transition);
+- ``Collector machinery``: what is left of each of the ``Collector``'s iterations;
+- ``feedback pool``: ``PreferenceFeedback.extend`` (the query pool's per-batch work);
+- ``feedback rounds``: ``PreferenceFeedback.run_round`` (queries, labels, reward training, relabelling)
+  and the checkpoint taken before each round;
+- ``episode bookkeeping``: the loop's ``EpisodeReturns.add`` and ``EpisodeEnds``;
+- ``logging``: ``MetricsLog`` rows and the loss read-back;
+- ``loop body, rest``: the rest of the window (the batch's ``select``/``reshape``, the progress bar).
+
+Each clock costs about a microsecond a call, a few calls a step. ``--flops`` counts the FLOPs of
+one ``SACAgent.update`` (``torch.utils.flop_counter.FlopCounterMode``), records the shapes of its
+matmuls, times each of them alone and a square matmul in the same process, and prints the update's
+fraction of the FLOP floor at the quick preset's sizes (256x2, batch 256) and at the paper's (1024x2,
+batch 512), for the eager and the compiled fused update.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "recipes"))
+sys.path.insert(0, str(HERE))
+
+PARTS = (
+    "SAC update",
+    "replay sample",
+    "state-entropy reward",
+    "env physics",
+    "env wrapper + transforms",
+    "policy forward",
+    "learned-reward transform",
+    "Collector machinery",
+    "replay extend",
+    "feedback pool",
+    "feedback rounds",
+    "episode bookkeeping",
+    "logging",
+)
+
+
+class ExclusiveClock:
+    """CPU seconds per part (``time.process_time``: waits for a core shared with other jobs are not
+    counted), each call's time less that of the clocked calls inside it."""
+
+    def __init__(self):
+        self.seconds = collections.defaultdict(float)
+        self.calls = collections.defaultdict(int)
+        self._inner = []  # per open call: seconds spent in clocked calls inside it
+
+    def reset(self) -> None:
+        self.seconds.clear()
+        self.calls.clear()
+
+    def _close(self, part: str, start: float) -> None:
+        elapsed = time.process_time() - start
+        self.seconds[part] += elapsed - self._inner.pop()
+        self.calls[part] += 1
+        if self._inner:
+            self._inner[-1] += elapsed
+
+    def wrap(self, owner, name: str, part: str) -> None:
+        """Replaces ``owner.name`` (a class's method) by a clocked call of it."""
+        fn = getattr(owner, name)
+
+        def clocked(*args, **kwargs):
+            self._inner.append(0.0)
+            start = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self._close(part, start)
+
+        setattr(owner, name, clocked)
+
+    def wrap_iterator(self, owner, name: str, part: str) -> None:
+        """Replaces ``owner.name`` (a method returning an iterator) by one whose every ``next`` is clocked."""
+        fn = getattr(owner, name)
+        clock = self
+
+        def clocked(*args, **kwargs):
+            iterator = iter(fn(*args, **kwargs))
+            while True:
+                clock._inner.append(0.0)
+                start = time.process_time()
+                try:
+                    item = next(iterator)
+                except StopIteration:
+                    clock._inner.pop()
+                    return
+                clock._close(part, start)
+                yield item
+
+        setattr(owner, name, clocked)
+
+
+def profile(args) -> None:
+    import torch
+    from dm_control.rl import control
+    from torchrl.collectors import Collector
+    from torchrl.data import ReplayBuffer
+    from torchrl.envs import DMControlEnv, EnvBase, TransformedEnv
+
+    import sac_annopref
+    from _common import machine_line
+    from bench_recipe import quick_config
+    from sac_agent import SACAgent
+    from torchrl_annopref import PreferenceFeedback, RewardModelTransform, StateEntropyReward
+
+    clock = ExclusiveClock()
+    for owner, name, part in (
+        (SACAgent, "update", "SAC update"),
+        (ReplayBuffer, "sample", "replay sample"),
+        (ReplayBuffer, "extend", "replay extend"),
+        (StateEntropyReward, "forward", "state-entropy reward"),
+        (control.Environment, "step", "env physics"),
+        (control.Environment, "reset", "env physics"),
+        (DMControlEnv, "_step", "env wrapper + transforms"),
+        (TransformedEnv, "_step", "env wrapper + transforms"),
+        (EnvBase, "step_and_maybe_reset", "env wrapper + transforms"),
+        (SACAgent, "act", "policy forward"),
+        (RewardModelTransform, "_step", "learned-reward transform"),
+        (PreferenceFeedback, "extend", "feedback pool"),
+        (PreferenceFeedback, "run_round", "feedback rounds"),
+        (sac_annopref.Checkpointer, "save", "feedback rounds"),
+        (sac_annopref.EpisodeReturns, "add", "episode bookkeeping"),
+        (sac_annopref.EpisodeEnds, "__call__", "episode bookkeeping"),
+    ):
+        clock.wrap(owner, name, part)
+    clock.wrap(sac_annopref, "loss_metrics", "logging")
+    clock.wrap_iterator(Collector, "iterator", "Collector machinery")
+
+    marks = []
+    log_row = sac_annopref.MetricsLog.__call__
+
+    def timed_row(self, step, metrics):  # the window's clock: the recipe's own metrics rows
+        start = time.process_time()
+        if step >= args.init and not marks:
+            clock.reset()
+        log_row(self, step, metrics)
+        if step >= args.init:
+            clock.seconds["logging"] += time.process_time() - start
+            marks.append((step, time.process_time(), time.perf_counter(), dict(clock.seconds), dict(clock.calls)))
+
+    sac_annopref.MetricsLog.__call__ = timed_row
+    cfg = quick_config(args.frames, args.init, f"method={args.method}", *args.overrides)
+    load = os.getloadavg()[0]
+    sac_annopref.run(cfg)
+    (step0, t0, w0, _, _), (step1, t1, w1, seconds, calls) = marks[0], [m for m in marks if m[0] < args.frames][-1]
+    steps, cpu = step1 - step0, t1 - t0
+    print(machine_line(), f"| torch threads in the run {torch.get_num_threads()}", time.strftime("%Y-%m-%d %H:%M"))
+    print(
+        f"method={args.method}, quick preset, steps {step0}-{step1} ({steps} steps, {cpu:.1f} s CPU, {w1 - w0:.1f} s "
+        f"wall, {steps / (w1 - w0):.1f} env steps/s), load {load:.2f} -> {os.getloadavg()[0]:.2f}"
+    )
+    print(f"overrides: {' '.join(args.overrides) or 'none'}\n")
+    print("| part | CPU ms per step | share of the step | calls per step |")
+    print("|---|---|---|---|")
+    rest = cpu - sum(seconds.values())
+    for part in PARTS:
+        if part in seconds:
+            print(
+                f"| {part} | {1e3 * seconds[part] / steps:.2f} | {100 * seconds[part] / cpu:.1f} % | "
+                f"{calls.get(part, 0) / steps:.2f} |"
+            )
+    print(f"| loop body, rest | {1e3 * rest / steps:.2f} | {100 * rest / cpu:.1f} % | |")
+    print(f"| **whole step** | **{1e3 * cpu / steps:.2f}** | 100 % | |")
+    outside = cpu - seconds.get("SAC update", 0.0)
+    print(f"\neverything outside the SAC update: {1e3 * outside / steps:.2f} ms per step, {100 * outside / cpu:.1f} %")
+
+
+MATMULS = ("mm", "addmm", "bmm", "baddbmm")
+
+
+def record_matmuls(fn) -> list:
+    """``(op, args' shapes and strides)`` of every matmul ``fn()`` runs, in order (forward and backward)."""
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    calls = []
+
+    class Recorder(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.overloadpacket.__name__
+            if name in MATMULS:
+                calls.append((name, [(a.shape, a.stride()) for a in args if isinstance(a, torch.Tensor)]))
+            return func(*args, **(kwargs or {}))
+
+    with Recorder():
+        fn()
+    return calls
+
+
+def time_calls(fns: dict, rounds: int, seconds: float = 0.3) -> dict[str, float]:
+    """Median CPU seconds per call of each function, over ``rounds`` interleaved rounds of ~``seconds`` each."""
+    times = {name: [] for name in fns}
+    repeats = {}
+    for name, fn in fns.items():
+        start = time.process_time()
+        fn()
+        repeats[name] = max(1, int(seconds / max(time.process_time() - start, 1e-6)))
+    names = list(fns)
+    for r in range(rounds):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            start = time.process_time()
+            for _ in range(repeats[name]):
+                fns[name]()
+            times[name].append((time.process_time() - start) / repeats[name])
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def matmul_floor(calls: list, rounds: int) -> float:
+    """Seconds the recorded matmuls take when each is run alone (same shapes, strides and op), in a loop."""
+    import torch
+
+    ops = []
+    for name, specs in calls:
+        # the same strides as recorded (transposed weights, the Q nets' broadcast input), over random storage
+        tensors = [
+            torch.randn(1 + sum((n - 1) * st for n, st in zip(shape, stride))).as_strided(shape, stride)
+            for shape, stride in specs
+        ]
+        ops.append((getattr(torch, name), tensors))
+
+    def all_matmuls():
+        for op, tensors in ops:
+            op(*tensors)
+
+    return time_calls({"matmuls": all_matmuls}, rounds)["matmuls"]
+
+
+def flops(args) -> None:
+    """The fused update's counted FLOPs, time and the floors, at the quick preset's and the paper's sizes."""
+    import torch
+    from tensordict import TensorDict
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from _common import machine_line
+    from bench_recipe import quick_config
+    from envs import env_dims, make_base_env
+    from sac_agent import SACAgent
+
+    print(machine_line(), time.strftime("%Y-%m-%d %H:%M"), "\n")
+    # The machine's matmul rate: square float32 matmuls on one thread, timed here, in this process.
+    rates = {}
+    for n in (256, 1024):
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        rates[n] = 2 * n**3 / time_calls({"mm": lambda a=a, b=b: torch.mm(a, b)}, args.rounds)["mm"]
+        print(f"square float32 matmul {n}x{n}x{n}, 1 thread: {rates[n] / 1e9:.1f} GFLOP/s")
+    peak = max(rates.values())
+    print()
+    print(
+        "| sizes | update | GFLOP per update (counted) | ms per update | floor at the best square rate (ms) | "
+        "fraction of it | its matmuls alone (ms) | fraction of that |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for label, sizes in (
+        ("quick preset: 256x2, batch 256", ["network.num_cells=[256,256]", "optim.batch_size=256"]),
+        ("paper: 1024x2, batch 512", ["network.num_cells=[1024,1024]", "optim.batch_size=512"]),
+    ):
+        cfg = quick_config(2000, 1000, "method=sac", *sizes)
+        obs_dim, act_dim = env_dims(cfg.env)
+        env = make_base_env(cfg.env)
+        spec = env.action_spec
+        env.close()
+        generator = torch.Generator().manual_seed(0)
+        batch_size = cfg.optim.batch_size
+
+        def batch():
+            obs, next_obs = torch.randn(2, batch_size, obs_dim, generator=generator)
+            return TensorDict(
+                {
+                    "observation": obs,
+                    "action": torch.rand(batch_size, act_dim, generator=generator) * 2 - 1,
+                    "next": {
+                        "observation": next_obs,
+                        "reward": torch.rand(batch_size, 1, generator=generator),
+                        "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
+                        "done": torch.zeros(batch_size, 1, dtype=torch.bool),
+                    },
+                },
+                [batch_size],
+            )
+
+        batches = [batch() for _ in range(4)]
+        agents = {}
+        for name, overrides in (("fused eager", ["optim.compile=false"]), ("fused compiled", ["optim.compile=true"])):
+            torch.manual_seed(0)
+            agents[name] = SACAgent(obs_dim, act_dim, spec, quick_config(2000, 1000, "method=sac", *sizes, *overrides))
+            for b in batches:  # warm-up (and compilation)
+                agents[name].update(b)
+        counter = FlopCounterMode(display=False)
+        with counter:
+            agents["fused eager"].update(batches[0])
+        total = counter.get_total_flops()
+        calls = record_matmuls(lambda: agents["fused eager"].update(batches[1]))
+        floor_alone = matmul_floor(calls, args.rounds)
+        step = iter(range(10**9))
+        times = time_calls(
+            {name: (lambda a=agent: a.update(batches[next(step) % 4])) for name, agent in agents.items()}, args.rounds
+        )
+        for name, seconds in times.items():
+            print(
+                f"| {label} | {name} | {total / 1e9:.3f} | {1e3 * seconds:.2f} | {1e3 * total / peak:.2f} | "
+                f"**{100 * total / peak / seconds:.0f} %** | {1e3 * floor_alone:.2f} | {100 * floor_alone / seconds:.0f} % |"
+            )
+        print(f"  ({len(calls)} matmuls per update; load {os.getloadavg()[0]:.2f})")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--profile", action="store_true", help="the share of each part of a recipe step")
+    parser.add_argument("--flops", action="store_true", help="the update against its FLOP floor")
+    parser.add_argument("--method", default="annopref", choices=("annopref", "pebble", "sac"))
+    parser.add_argument("--frames", type=int, default=6000)
+    parser.add_argument("--init", type=int, default=1000)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("overrides", nargs="*", help="recipe config overrides (key=value)")
+    args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    if args.profile:
+        profile(args)
+    if args.flops:
+        flops(args)
+    if not (args.profile or args.flops):
+        parser.error("give --profile and/or --flops")
+
+
+if __name__ == "__main__":
+    main()
