@@ -84,9 +84,14 @@ VARIANTS = {
     "slow": ["optim.fast_update=false", "optim.compile=false"],
     "paperloss": PAPER_LOSS,
     "4envs": BATCHED,
+    # Options measured against the default (docs/benchmarks.md, "One step of the recipe"):
+    "fpb10": ["collector.frames_per_batch=10"],  # 10 steps, then 10 updates: UTD 1 kept, not PEBBLE's order
+    "2threads": ["threads=2"],  # torch's intra-op threads on both cores
+    "2workers": ["env.num_envs=2", "env.batched=parallel", "collector.frames_per_batch=2"],  # envs in processes
 }
 LOOPS = (
     "example",
+    "example-real",
     "example-compile",
     "sac",
     "pebble",
@@ -98,6 +103,9 @@ LOOPS = (
     "annopref-paperloss",
     "sac-4envs",
     "annopref-4envs",
+    "annopref-fpb10",
+    "annopref-2threads",
+    "annopref-2workers",
 )
 LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
 
@@ -287,6 +295,62 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
     return {"steps": collected - start_frames, "wall": end - start, "cpu": end_cpu - start_cpu}
 
 
+def measure_real_example(sac_dir: str | None, frames: int, init: int, frames_per_batch: int) -> dict:
+    """TorchRL's own ``sota-implementations/sac/sac.py`` (from ``sac_dir``, a TorchRL checkout's folder),
+    on walker-walk with one env and no logger, timed as :func:`measure_example` times its re-creation.
+
+    Its own config except: dm_control's walker-walk (its ``env_maker`` passes no action repeat, so
+    each env step is one physics step, where the recipe's and the re-creation's are four), one env
+    (``env_per_collector=1``), the quick preset's replay size, seed frames ``init``, no logger and no
+    evaluation inside the window. The window opens at its second ``Collector`` iteration (after the
+    first update burst) and closes at ``collector.shutdown()``.
+    """
+    import runpy
+
+    from torchrl.collectors import Collector
+
+    if sac_dir is None:
+        sys.exit("example-real needs --torchrl-sac DIR: TorchRL's sota-implementations/sac folder (not in its wheel)")
+    marks = []
+    iterator, shutdown = Collector.iterator, Collector.shutdown
+
+    def timed_iterator(self):  # a clock reading before each batch is asked for
+        inner = iterator(self)
+        while True:
+            marks.append((time.perf_counter(), time.process_time()))
+            try:
+                yield next(inner)
+            except StopIteration:
+                return
+
+    def timed_shutdown(self, *a, **k):
+        marks.append((time.perf_counter(), time.process_time()))
+        return shutdown(self, *a, **k)
+
+    Collector.iterator, Collector.shutdown = timed_iterator, timed_shutdown
+    run_dir = tempfile.mkdtemp()
+    sys.argv = [
+        "sac.py",
+        "env.library=dm_control",
+        "env.name=walker",
+        "env.task=walk",
+        "collector.env_per_collector=1",
+        f"collector.total_frames={frames}",
+        f"collector.init_random_frames={init}",
+        f"collector.frames_per_batch={frames_per_batch}",
+        "collector.device=cpu",
+        "network.device=cpu",
+        "replay_buffer.size=100000",
+        "logger.backend=",
+        f"logger.eval_iter={10 * frames}",
+        f"hydra.run.dir={run_dir}",
+    ]
+    sys.path.insert(0, str(Path(sac_dir).resolve()))
+    runpy.run_path(str(Path(sac_dir) / "sac.py"), run_name="__main__")
+    (start, start_cpu), (end, end_cpu) = marks[1], marks[-1]
+    return {"steps": frames - frames_per_batch, "wall": end - start, "cpu": end_cpu - start_cpu}
+
+
 def time_updates(rounds: int) -> None:
     """CPU ms per ``SACAgent.update`` for slow / fast / fast+compile, quick and paper sizes, interleaved."""
     import torch
@@ -344,7 +408,9 @@ def child(args) -> None:
     sys.path.insert(0, str(RECIPES))
     torch.set_num_threads(1)
     load_start = os.getloadavg()[0]
-    if args.child.startswith("example"):
+    if args.child == "example-real":
+        result = measure_real_example(args.torchrl_sac, args.frames, args.init, args.example_frames_per_batch)
+    elif args.child.startswith("example"):
         result = measure_example(args.frames, args.init, args.example_frames_per_batch, args.child == "example-compile")
     else:
         method, _, variant = args.child.partition("-")
@@ -360,6 +426,7 @@ def main():
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--loops", default="example,sac,annopref")
     parser.add_argument("--example-frames-per-batch", type=int, default=1000, help="the example's default: 1000")
+    parser.add_argument("--torchrl-sac", help="TorchRL's sota-implementations/sac folder, for the example-real loop")
     parser.add_argument("--updates", action="store_true", help="time SACAgent.update alone (see above)")
     parser.add_argument("--child", choices=LOOPS, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -396,6 +463,7 @@ def main():
                 str(args.init),
                 "--example-frames-per-batch",
                 str(args.example_frames_per_batch),
+                *(["--torchrl-sac", args.torchrl_sac] if args.torchrl_sac else []),
             ]
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
@@ -426,6 +494,11 @@ def main():
         (a, b)
         for a, b in [
             ("sac", "example"),
+            ("annopref", "example-real"),
+            ("example", "example-real"),
+            ("annopref-fpb10", "annopref"),
+            ("annopref-2threads", "annopref"),
+            ("annopref-2workers", "annopref"),
             ("pebble", "example"),
             ("annopref", "example"),
             ("annopref-paperloss", "example"),

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import os
 import statistics
 import sys
@@ -218,8 +219,8 @@ def record_matmuls(fn) -> list:
     return calls
 
 
-def time_calls(fns: dict, rounds: int, seconds: float = 0.3) -> dict[str, float]:
-    """Median CPU seconds per call of each function, over ``rounds`` interleaved rounds of ~``seconds`` each."""
+def time_calls(fns: dict, rounds: int, seconds: float = 0.3) -> dict[str, list[float]]:
+    """CPU seconds per call of each function in each of ``rounds`` interleaved rounds of ~``seconds`` each."""
     times = {name: [] for name in fns}
     repeats = {}
     for name, fn in fns.items():
@@ -233,105 +234,112 @@ def time_calls(fns: dict, rounds: int, seconds: float = 0.3) -> dict[str, float]
             for _ in range(repeats[name]):
                 fns[name]()
             times[name].append((time.process_time() - start) / repeats[name])
-    return {name: statistics.median(t) for name, t in times.items()}
+    return times
 
 
-def matmul_floor(calls: list, rounds: int) -> float:
-    """Seconds the recorded matmuls take when each is run alone (same shapes, strides and op), in a loop."""
+def replay_matmuls(calls: list):
+    """A function running the recorded matmuls alone (same ops, shapes and strides, random data), in order."""
     import torch
 
     ops = []
     for name, specs in calls:
-        # the same strides as recorded (transposed weights, the Q nets' broadcast input), over random storage
+        # the recorded strides (transposed weights, the Q nets' broadcast input) over random storage
         tensors = [
             torch.randn(1 + sum((n - 1) * st for n, st in zip(shape, stride))).as_strided(shape, stride)
             for shape, stride in specs
         ]
         ops.append((getattr(torch, name), tensors))
 
-    def all_matmuls():
+    def run():
         for op, tensors in ops:
             op(*tensors)
 
-    return time_calls({"matmuls": all_matmuls}, rounds)["matmuls"]
+    return run
 
 
-def flops(args) -> None:
-    """The fused update's counted FLOPs, time and the floors, at the quick preset's and the paper's sizes."""
+def random_batch(batch_size: int, obs_dim: int, act_dim: int, seed: int):
+    """A replay-buffer batch of the recipe's keys, random values."""
     import torch
     from tensordict import TensorDict
+
+    generator = torch.Generator().manual_seed(seed)
+    obs, next_obs = torch.randn(2, batch_size, obs_dim, generator=generator)
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": torch.rand(batch_size, act_dim, generator=generator) * 2 - 1,
+            "next": {
+                "observation": next_obs,
+                "reward": torch.rand(batch_size, 1, generator=generator),
+                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
+                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
+            },
+        },
+        [batch_size],
+    )
+
+
+def update_against_floor(label: str, sizes: list[str], rounds: int) -> None:
+    """Prints the rows of one size: counted FLOPs, the updates' times and their fractions of the floors."""
+    import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from _common import machine_line
     from bench_recipe import quick_config
     from envs import env_dims, make_base_env
     from sac_agent import SACAgent
 
-    print(machine_line(), time.strftime("%Y-%m-%d %H:%M"), "\n")
-    # The machine's matmul rate: square float32 matmuls on one thread, timed here, in this process.
-    rates = {}
-    for n in (256, 1024):
-        a, b = torch.randn(n, n), torch.randn(n, n)
-        rates[n] = 2 * n**3 / time_calls({"mm": lambda a=a, b=b: torch.mm(a, b)}, args.rounds)["mm"]
-        print(f"square float32 matmul {n}x{n}x{n}, 1 thread: {rates[n] / 1e9:.1f} GFLOP/s")
-    peak = max(rates.values())
-    print()
+    cfg = quick_config(2000, 1000, "method=sac", *sizes)
+    obs_dim, act_dim = env_dims(cfg.env)
+    env = make_base_env(cfg.env)
+    spec = env.action_spec
+    env.close()
+    batches = [random_batch(cfg.optim.batch_size, obs_dim, act_dim, seed) for seed in range(4)]
+    agents = {}
+    for name, overrides in (("fused eager", ["optim.compile=false"]), ("fused compiled", ["optim.compile=true"])):
+        torch.manual_seed(0)
+        agents[name] = SACAgent(obs_dim, act_dim, spec, quick_config(2000, 1000, "method=sac", *sizes, *overrides))
+        for b in batches:  # warm-up (and compilation)
+            agents[name].update(b)
+    eager = agents["fused eager"]
+    counter = FlopCounterMode(display=False)
+    with counter:
+        eager.update(batches[0])
+    total = counter.get_total_flops()
+    calls = record_matmuls(functools.partial(eager.update, batches[1]))
+    n = int(cfg.network.num_cells[0])  # the square matmul of the hidden width
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    fns = {"square": functools.partial(torch.mm, a, b), "matmuls alone": replay_matmuls(calls)}
+    fns.update({name: functools.partial(agent.update, batches[2]) for name, agent in agents.items()})
+    times = time_calls(fns, rounds)
+    rate = statistics.median(2 * n**3 / t for t in times["square"])
+    alone = statistics.median(times["matmuls alone"])
     print(
-        "| sizes | update | GFLOP per update (counted) | ms per update | floor at the best square rate (ms) | "
-        "fraction of it | its matmuls alone (ms) | fraction of that |"
+        f"| {label} | {total / 1e9:.3f} ({len(calls)} matmuls) | {rate / 1e9:.1f} | {1e3 * total / rate:.2f} | "
+        f"{1e3 * alone:.2f} | | | |"
+    )
+    for name in agents:
+        ms = statistics.median(times[name])
+        floor = statistics.median(total / (2 * n**3) * t / u for t, u in zip(times["square"], times[name]))
+        own = statistics.median(m / u for m, u in zip(times["matmuls alone"], times[name]))
+        print(f"| | | | | | {name}: {1e3 * ms:.2f} | **{100 * floor:.0f} %** | {100 * own:.0f} % |")
+
+
+def flops(args) -> None:
+    """The fused update's counted FLOPs and time against its floors, at the quick preset's and the paper's sizes."""
+    from _common import machine_line
+
+    print(machine_line(), time.strftime("%Y-%m-%d %H:%M"), f"| {args.rounds} interleaved rounds\n")
+    print(
+        "| sizes | GFLOP per update (counted) | square matmul GFLOP/s | floor at that rate (ms) | "
+        "its matmuls alone (ms) | update (ms) | fraction of the floor | fraction of its matmuls alone |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for label, sizes in (
         ("quick preset: 256x2, batch 256", ["network.num_cells=[256,256]", "optim.batch_size=256"]),
         ("paper: 1024x2, batch 512", ["network.num_cells=[1024,1024]", "optim.batch_size=512"]),
     ):
-        cfg = quick_config(2000, 1000, "method=sac", *sizes)
-        obs_dim, act_dim = env_dims(cfg.env)
-        env = make_base_env(cfg.env)
-        spec = env.action_spec
-        env.close()
-        generator = torch.Generator().manual_seed(0)
-        batch_size = cfg.optim.batch_size
-
-        def batch():
-            obs, next_obs = torch.randn(2, batch_size, obs_dim, generator=generator)
-            return TensorDict(
-                {
-                    "observation": obs,
-                    "action": torch.rand(batch_size, act_dim, generator=generator) * 2 - 1,
-                    "next": {
-                        "observation": next_obs,
-                        "reward": torch.rand(batch_size, 1, generator=generator),
-                        "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
-                        "done": torch.zeros(batch_size, 1, dtype=torch.bool),
-                    },
-                },
-                [batch_size],
-            )
-
-        batches = [batch() for _ in range(4)]
-        agents = {}
-        for name, overrides in (("fused eager", ["optim.compile=false"]), ("fused compiled", ["optim.compile=true"])):
-            torch.manual_seed(0)
-            agents[name] = SACAgent(obs_dim, act_dim, spec, quick_config(2000, 1000, "method=sac", *sizes, *overrides))
-            for b in batches:  # warm-up (and compilation)
-                agents[name].update(b)
-        counter = FlopCounterMode(display=False)
-        with counter:
-            agents["fused eager"].update(batches[0])
-        total = counter.get_total_flops()
-        calls = record_matmuls(lambda: agents["fused eager"].update(batches[1]))
-        floor_alone = matmul_floor(calls, args.rounds)
-        step = iter(range(10**9))
-        times = time_calls(
-            {name: (lambda a=agent: a.update(batches[next(step) % 4])) for name, agent in agents.items()}, args.rounds
-        )
-        for name, seconds in times.items():
-            print(
-                f"| {label} | {name} | {total / 1e9:.3f} | {1e3 * seconds:.2f} | {1e3 * total / peak:.2f} | "
-                f"**{100 * total / peak / seconds:.0f} %** | {1e3 * floor_alone:.2f} | {100 * floor_alone / seconds:.0f} % |"
-            )
-        print(f"  ({len(calls)} matmuls per update; load {os.getloadavg()[0]:.2f})")
+        update_against_floor(label, sizes, args.rounds)
+    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
 def main():
