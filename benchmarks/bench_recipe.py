@@ -311,20 +311,22 @@ def measure_real_example(sac_dir: str | None, frames: int, init: int, frames_per
 
     if sac_dir is None:
         sys.exit("example-real needs --torchrl-sac DIR: TorchRL's sota-implementations/sac folder (not in its wheel)")
-    marks = []
+    marks, end = [], []  # a clock reading before each batch is asked for; one at the first shutdown
     iterator, shutdown = Collector.iterator, Collector.shutdown
 
-    def timed_iterator(self):  # a clock reading before each batch is asked for
+    def timed_iterator(self):
         inner = iterator(self)
         while True:
             marks.append((time.perf_counter(), time.process_time()))
             try:
                 yield next(inner)
             except StopIteration:
+                marks.pop()
                 return
 
     def timed_shutdown(self, *a, **k):
-        marks.append((time.perf_counter(), time.process_time()))
+        if not end:
+            end.append((time.perf_counter(), time.process_time()))
         return shutdown(self, *a, **k)
 
     Collector.iterator, Collector.shutdown = timed_iterator, timed_shutdown
@@ -347,8 +349,9 @@ def measure_real_example(sac_dir: str | None, frames: int, init: int, frames_per
     ]
     sys.path.insert(0, str(Path(sac_dir).resolve()))
     runpy.run_path(str(Path(sac_dir) / "sac.py"), run_name="__main__")
-    (start, start_cpu), (end, end_cpu) = marks[1], marks[-1]
-    return {"steps": frames - frames_per_batch, "wall": end - start, "cpu": end_cpu - start_cpu}
+    (start, start_cpu), (stop, stop_cpu) = marks[1], end[0]
+    # the window: every batch but the first, with its updates
+    return {"steps": (len(marks) - 1) * frames_per_batch, "wall": stop - start, "cpu": stop_cpu - start_cpu}
 
 
 def time_updates(rounds: int) -> None:
@@ -481,6 +484,9 @@ def main():
     def fps(loop, r):
         return results[loop][r]["steps"] / results[loop][r]["wall"]
 
+    def cpu_per_step(loop, r):  # the whole process's CPU time: both threads' for a two-thread loop
+        return results[loop][r]["cpu"] / results[loop][r]["steps"]
+
     print("\nmedians over rounds:")
     for loop in loops:
         rates = [fps(loop, r) for r in range(args.rounds)]
@@ -489,7 +495,7 @@ def main():
             f"  {loop:16s} {statistics.median(rates):6.1f} env steps/s (runs {min(rates):.1f}-{max(rates):.1f})   "
             f"{statistics.median(cpu):6.1f} ms CPU/step"
         )
-    print("ratios (median of per-round ratios of env steps/s):")
+    print("ratios (median of per-round ratios of env steps/s, every round shown; and of CPU time per step):")
     pairs = [
         (a, b)
         for a, b in [
@@ -522,7 +528,11 @@ def main():
     ]
     for a, b in pairs:
         ratios = [fps(a, r) / fps(b, r) for r in range(args.rounds)]
-        print(f"  {a} / {b}: x{statistics.median(ratios):.2f} (rounds {min(ratios):.2f}-{max(ratios):.2f})")
+        cpu_ratios = [cpu_per_step(b, r) / cpu_per_step(a, r) for r in range(args.rounds)]
+        print(
+            f"  {a} / {b}: x{statistics.median(ratios):.2f} (rounds {', '.join(f'{x:.2f}' for x in ratios)}); "
+            f"by CPU time per step x{statistics.median(cpu_ratios):.2f} ({', '.join(f'{x:.2f}' for x in cpu_ratios)})"
+        )
     print(f"\nload average at the end: {os.getloadavg()}")
 
 

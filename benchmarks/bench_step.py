@@ -342,10 +342,56 @@ def flops(args) -> None:
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
+def collector_step(args) -> None:
+    """CPU ms per ``Collector`` step (env, exploration policy, learned reward) with the env on device ``cpu``
+    (as the recipe made it before) and device-less (as it makes it now), interleaved, same nets."""
+    import torch
+    from torchrl.collectors import Collector
+
+    from _common import machine_line
+    from bench_recipe import quick_config
+    from envs import env_dims, make_env
+    from reward_learning import make_reward_learning
+    from sac_agent import SACAgent
+
+    cfg = quick_config(args.frames, args.init, "method=annopref")
+    obs_dim, act_dim = env_dims(cfg.env)
+    ensemble, _, _ = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed, "cpu")
+    iterators = {}
+    for name in ("env on device cpu (before)", "device-less env (the recipe now)"):
+        env = make_env(cfg.env, cfg.env.seed, ensemble)
+        agent = SACAgent(obs_dim, act_dim, env.action_spec_unbatched, cfg)
+        device = torch.device("cpu") if "before" in name else env.device  # a Collector on cpu moves the env there
+        collector = Collector(
+            env, agent.act, frames_per_batch=1, total_frames=-1, trust_policy=True, track_traj_ids=False, device=device
+        )
+        iterators[name] = iter(collector)
+    steps = 200
+    times = time_calls({name: functools.partial(_steps, it, steps) for name, it in iterators.items()}, args.rounds)
+    print(machine_line(), time.strftime("%Y-%m-%d %H:%M"), f"| {args.rounds} interleaved rounds of {steps} steps")
+    before, after = times.values()
+    for name, t in times.items():
+        print(
+            f"  {name:34s} {1e3 * statistics.median(t) / steps:.3f} ms CPU per step (rounds: "
+            + ", ".join(f"{1e3 * x / steps:.2f}" for x in t)
+            + ")"
+        )
+    print(
+        f"  before / after: x{statistics.median(b / a for b, a in zip(before, after)):.3f} "
+        f"(rounds {min(b / a for b, a in zip(before, after)):.3f}-{max(b / a for b, a in zip(before, after)):.3f})"
+    )
+
+
+def _steps(iterator, count: int) -> None:
+    for _ in range(count):
+        next(iterator)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--profile", action="store_true", help="the share of each part of a recipe step")
     parser.add_argument("--flops", action="store_true", help="the update against its FLOP floor")
+    parser.add_argument("--collector", action="store_true", help="a Collector step, env on cpu vs device-less")
     parser.add_argument("--method", default="annopref", choices=("annopref", "pebble", "sac"))
     parser.add_argument("--frames", type=int, default=6000)
     parser.add_argument("--init", type=int, default=1000)
@@ -359,8 +405,10 @@ def main():
         profile(args)
     if args.flops:
         flops(args)
-    if not (args.profile or args.flops):
-        parser.error("give --profile and/or --flops")
+    if args.collector:
+        collector_step(args)
+    if not (args.profile or args.flops or args.collector):
+        parser.error("give --profile, --flops or --collector")
 
 
 if __name__ == "__main__":

@@ -33,8 +33,10 @@ def make_base_env(env_cfg, device: torch.device | str = "cpu") -> TransformedEnv
 
     ``env_cfg.backend`` is ``dm_control`` (``env_cfg.name`` = ``domain-task``, e.g.
     ``walker-walk``; the observation dict is concatenated) or ``gym`` (a gymnasium id).
-    The physics run on the CPU; ``device`` is where the env's tensors are put.
+    The physics run on the CPU; ``device`` is where the env's tensors are put. A CPU env is made
+    without a device (:func:`torchrl_device`).
     """
+    device = torchrl_device(device)
     if env_cfg.backend == "dm_control":
         domain, task = env_cfg.name.split("-", 1)
         base = DMControlEnv(domain, task, frame_skip=env_cfg.frame_skip, device=device)
@@ -46,6 +48,17 @@ def make_base_env(env_cfg, device: torch.device | str = "cpu") -> TransformedEnv
     else:
         raise ValueError(f"env.backend must be 'dm_control' or 'gym', got {env_cfg.backend!r}.")
     return TransformedEnv(base, Compose(*transforms, StepCounter()))
+
+
+def torchrl_device(device: torch.device | str | None) -> torch.device | None:
+    """``device`` as the recipe hands it to TorchRL's envs and ``Collector``: ``None`` for the CPU.
+
+    The tensors are on the CPU either way; a device-less TorchRL env skips the cast of every
+    step's TensorDict to its device, ~0.5 ms of a walker step (docs/benchmarks.md, "One step of the recipe").
+    """
+    if device is None or torch.device(device).type == "cpu":
+        return None
+    return torch.device(device)
 
 
 def make_env(

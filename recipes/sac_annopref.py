@@ -163,7 +163,7 @@ def run(cfg: DictConfig) -> dict:
         init_random_frames=max(0, init_frames - state["step"]),
         trust_policy=True,
         track_traj_ids=False,
-        device=device,
+        device=env.device,  # None for a CPU env (envs.torchrl_device): no per-step casts to the same device
     )
     updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
     pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
