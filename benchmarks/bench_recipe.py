@@ -18,6 +18,23 @@ Loops (``--loops``, comma-separated):
   evaluation every 25k frames never falls inside these runs) and ``timeit``'s
   printing. The env is the recipe's (DMC walker-walk, ``env.frame_skip`` of
   the quick preset), not the example's gym default.
+
+  How it was checked against the real example: line by line against
+  ``sota-implementations/sac/sac.py``, ``utils.py`` and ``config.yaml`` of TorchRL's commit 6e18e35
+  (the 0.14.0 version bump, the release the recipe runs on; the three files are unchanged from there to
+  the snapshot's head of 2026-08-22), and by timing both side by side (``example`` against
+  ``example-real``, docs/benchmarks.md). Same: the transforms, ``ParallelEnv(serial_for_single=True)``,
+  the networks and their lazy initialisation on a fake tensordict, ``SACLoss`` and ``SoftUpdate``
+  settings, the three Adams under ``group_optimizers``, the replay buffer (``prefetch=3``), the loop
+  (collect, ``update_policy_weights_``, extend, ``frames_per_batch x UTD`` cloned updates, the metrics).
+  Different: the action repeat (the real ``env_maker`` passes none to ``DMControlEnv``, so its env step
+  is one physics step, here four), ``alpha_init`` (the preset's 0.1 against its 1.0; no effect on speed),
+  and what it wraps around the loop and leaves out here: ``timeit`` around each phase, the tqdm bar,
+  ``torch.set_float32_matmul_precision("high")`` (no effect on CPU float32), the eval env it builds.
+- ``example-real``: TorchRL's own ``sac.py`` run from ``--torchrl-sac DIR`` (that folder of a TorchRL
+  checkout; it is not in the wheel) with one env, walker-walk through its ``dm_control`` branch (action
+  repeat 1, as it makes the env), the quick preset's replay size and seed frames, no logger; timed
+  over the same window (see :func:`measure_real_example`).
 - ``example-compile``: the same with the example's ``compile.compile=True``
   (``compile_with_warmup`` of the update and a compiled collector policy).
 - ``sac``, ``pebble``, ``annopref``: ``recipes/sac_annopref.py preset=quick`` with
@@ -29,6 +46,9 @@ Loops (``--loops``, comma-separated):
   preset's ``contribution`` loss.
 - ``sac-4envs``, ``annopref-4envs``: the same on four copies of the task (``env.num_envs=4`` in a
   ``SerialEnv``, ``collector.frames_per_batch=4``: one update per collected transition, as before).
+- ``annopref-fpb10``: ``collector.frames_per_batch=10``: ten env steps, then ten updates (UTD 1 kept,
+  PEBBLE's step-update alternation not); ``annopref-2threads``: ``threads=2``; ``annopref-2workers``:
+  two envs in a ``ParallelEnv`` (a process each), two steps then two updates.
 - ``sac-eager``, ``annopref-eager``: the same with ``optim.compile=false``;
   ``sac-slow``, ``annopref-slow``: with ``optim.fast_update=false`` too (the
   update as SACLoss, SoftUpdate and for-loop Adam compute it, as before).
