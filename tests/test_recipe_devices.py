@@ -16,7 +16,7 @@ sys.path.insert(0, str(RECIPES))
 
 from checkpoint import load_replay_buffer  # noqa: E402
 from config_schema import ConfigError, resolve_device, validate_config  # noqa: E402
-from envs import env_dims, make_env  # noqa: E402
+from envs import env_dims, make_env, torchrl_device  # noqa: E402
 from reward_learning import make_reward_learning  # noqa: E402
 from sac_annopref import EpisodeEnds, EpisodeReturns, run  # noqa: E402
 from test_recipe import tiny_cfg  # noqa: E402
@@ -30,6 +30,23 @@ def test_auto_is_cuda_where_there_is_one_else_the_cpu():
     assert resolve_device("cpu") == torch.device("cpu")
     if torch.cuda.is_available():
         assert resolve_device("cuda") == torch.device("cuda", 0)  # with its index, as modules report theirs
+
+
+def test_a_cpu_env_is_made_without_a_device_and_a_gpu_one_keeps_its_own(tmp_path):
+    """A device-less TorchRL env skips the per-step cast to its device; its tensors are on the CPU all the same."""
+    assert (
+        torchrl_device("cpu") is None and torchrl_device(torch.device("cpu")) is None and torchrl_device(None) is None
+    )
+    assert torchrl_device("cuda:1") == torch.device("cuda", 1)  # naming a GPU needs none here
+    cfg = tiny_cfg(tmp_path)
+    ensemble, _, _ = make_reward_learning(*env_dims(cfg.env), cfg, seed=0)
+    env = make_env(cfg.env, 0, ensemble, device="cpu")
+    try:
+        assert env.device is None
+        td = env.rollout(3)
+        assert {t.device for t in td.values(True, True)} == {torch.device("cpu")}
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize(
