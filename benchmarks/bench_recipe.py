@@ -18,6 +18,23 @@ Loops (``--loops``, comma-separated):
   evaluation every 25k frames never falls inside these runs) and ``timeit``'s
   printing. The env is the recipe's (DMC walker-walk, ``env.frame_skip`` of
   the quick preset), not the example's gym default.
+
+  How it was checked against the real example: line by line against
+  ``sota-implementations/sac/sac.py``, ``utils.py`` and ``config.yaml`` of TorchRL's commit 6e18e35
+  (the 0.14.0 version bump, the release the recipe runs on; the three files are unchanged from there to
+  the snapshot's head of 2026-08-22), and by timing both side by side (``example`` against
+  ``example-real``, docs/benchmarks.md). Same: the transforms, ``ParallelEnv(serial_for_single=True)``,
+  the networks and their lazy initialisation on a fake tensordict, ``SACLoss`` and ``SoftUpdate``
+  settings, the three Adams under ``group_optimizers``, the replay buffer (``prefetch=3``), the loop
+  (collect, ``update_policy_weights_``, extend, ``frames_per_batch x UTD`` cloned updates, the metrics).
+  Different: the action repeat (the real ``env_maker`` passes none to ``DMControlEnv``, so its env step
+  is one physics step, here four), ``alpha_init`` (the preset's 0.1 against its 1.0; no effect on speed),
+  and what it wraps around the loop and leaves out here: ``timeit`` around each phase, the tqdm bar,
+  ``torch.set_float32_matmul_precision("high")`` (no effect on CPU float32), the eval env it builds.
+- ``example-real``: TorchRL's own ``sac.py`` run from ``--torchrl-sac DIR`` (that folder of a TorchRL
+  checkout; it is not in the wheel) with one env, walker-walk through its ``dm_control`` branch (action
+  repeat 1, as it makes the env), the quick preset's replay size and seed frames, no logger; timed
+  over the same window (see :func:`measure_real_example`).
 - ``example-compile``: the same with the example's ``compile.compile=True``
   (``compile_with_warmup`` of the update and a compiled collector policy).
 - ``sac``, ``pebble``, ``annopref``: ``recipes/sac_annopref.py preset=quick`` with
@@ -29,6 +46,9 @@ Loops (``--loops``, comma-separated):
   preset's ``contribution`` loss.
 - ``sac-4envs``, ``annopref-4envs``: the same on four copies of the task (``env.num_envs=4`` in a
   ``SerialEnv``, ``collector.frames_per_batch=4``: one update per collected transition, as before).
+- ``annopref-fpb10``: ``collector.frames_per_batch=10``: ten env steps, then ten updates (UTD 1 kept,
+  PEBBLE's step-update alternation not); ``annopref-2threads``: ``threads=2``; ``annopref-2workers``:
+  two envs in a ``ParallelEnv`` (a process each), two steps then two updates.
 - ``sac-eager``, ``annopref-eager``: the same with ``optim.compile=false``;
   ``sac-slow``, ``annopref-slow``: with ``optim.fast_update=false`` too (the
   update as SACLoss, SoftUpdate and for-loop Adam compute it, as before).
@@ -84,9 +104,14 @@ VARIANTS = {
     "slow": ["optim.fast_update=false", "optim.compile=false"],
     "paperloss": PAPER_LOSS,
     "4envs": BATCHED,
+    # Options measured against the default (docs/benchmarks.md, "One step of the recipe"):
+    "fpb10": ["collector.frames_per_batch=10"],  # 10 steps, then 10 updates: UTD 1 kept, not PEBBLE's order
+    "2threads": ["threads=2"],  # torch's intra-op threads on both cores
+    "2workers": ["env.num_envs=2", "env.batched=parallel", "collector.frames_per_batch=2"],  # envs in processes
 }
 LOOPS = (
     "example",
+    "example-real",
     "example-compile",
     "sac",
     "pebble",
@@ -98,6 +123,9 @@ LOOPS = (
     "annopref-paperloss",
     "sac-4envs",
     "annopref-4envs",
+    "annopref-fpb10",
+    "annopref-2threads",
+    "annopref-2workers",
 )
 LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
 
@@ -287,6 +315,65 @@ def measure_example(frames: int, init: int, frames_per_batch: int, compile_updat
     return {"steps": collected - start_frames, "wall": end - start, "cpu": end_cpu - start_cpu}
 
 
+def measure_real_example(sac_dir: str | None, frames: int, init: int, frames_per_batch: int) -> dict:
+    """TorchRL's own ``sota-implementations/sac/sac.py`` (from ``sac_dir``, a TorchRL checkout's folder),
+    on walker-walk with one env and no logger, timed as :func:`measure_example` times its re-creation.
+
+    Its own config except: dm_control's walker-walk (its ``env_maker`` passes no action repeat, so
+    each env step is one physics step, where the recipe's and the re-creation's are four), one env
+    (``env_per_collector=1``), the quick preset's replay size, seed frames ``init``, no logger and no
+    evaluation inside the window. The window opens at its second ``Collector`` iteration (after the
+    first update burst) and closes at ``collector.shutdown()``.
+    """
+    import runpy
+
+    from torchrl.collectors import Collector
+
+    if sac_dir is None:
+        sys.exit("example-real needs --torchrl-sac DIR: TorchRL's sota-implementations/sac folder (not in its wheel)")
+    marks, end = [], []  # a clock reading before each batch is asked for; one at the first shutdown
+    iterator, shutdown = Collector.iterator, Collector.shutdown
+
+    def timed_iterator(self):
+        inner = iterator(self)
+        while True:
+            marks.append((time.perf_counter(), time.process_time()))
+            try:
+                yield next(inner)
+            except StopIteration:
+                marks.pop()
+                return
+
+    def timed_shutdown(self, *a, **k):
+        if not end:
+            end.append((time.perf_counter(), time.process_time()))
+        return shutdown(self, *a, **k)
+
+    Collector.iterator, Collector.shutdown = timed_iterator, timed_shutdown
+    run_dir = tempfile.mkdtemp()
+    sys.argv = [
+        "sac.py",
+        "env.library=dm_control",
+        "env.name=walker",
+        "env.task=walk",
+        "collector.env_per_collector=1",
+        f"collector.total_frames={frames}",
+        f"collector.init_random_frames={init}",
+        f"collector.frames_per_batch={frames_per_batch}",
+        "collector.device=cpu",
+        "network.device=cpu",
+        "replay_buffer.size=100000",
+        "logger.backend=",
+        f"logger.eval_iter={10 * frames}",
+        f"hydra.run.dir={run_dir}",
+    ]
+    sys.path.insert(0, str(Path(sac_dir).resolve()))
+    runpy.run_path(str(Path(sac_dir) / "sac.py"), run_name="__main__")
+    (start, start_cpu), (stop, stop_cpu) = marks[1], end[0]
+    # the window: every batch but the first, with its updates
+    return {"steps": (len(marks) - 1) * frames_per_batch, "wall": stop - start, "cpu": stop_cpu - start_cpu}
+
+
 def time_updates(rounds: int) -> None:
     """CPU ms per ``SACAgent.update`` for slow / fast / fast+compile, quick and paper sizes, interleaved."""
     import torch
@@ -341,7 +428,9 @@ def child(args) -> None:
 
     torch.set_num_threads(1)
     load_start = os.getloadavg()[0]
-    if args.child.startswith("example"):
+    if args.child == "example-real":
+        result = measure_real_example(args.torchrl_sac, args.frames, args.init, args.example_frames_per_batch)
+    elif args.child.startswith("example"):
         result = measure_example(args.frames, args.init, args.example_frames_per_batch, args.child == "example-compile")
     else:
         method, _, variant = args.child.partition("-")
@@ -357,6 +446,7 @@ def main():
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--loops", default="example,sac,annopref")
     parser.add_argument("--example-frames-per-batch", type=int, default=1000, help="the example's default: 1000")
+    parser.add_argument("--torchrl-sac", help="TorchRL's sota-implementations/sac folder, for the example-real loop")
     parser.add_argument("--updates", action="store_true", help="time SACAgent.update alone (see above)")
     parser.add_argument("--child", choices=LOOPS, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -392,6 +482,7 @@ def main():
                 str(args.init),
                 "--example-frames-per-batch",
                 str(args.example_frames_per_batch),
+                *(["--torchrl-sac", args.torchrl_sac] if args.torchrl_sac else []),
             ]
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
@@ -409,6 +500,9 @@ def main():
     def fps(loop, r):
         return results[loop][r]["steps"] / results[loop][r]["wall"]
 
+    def cpu_per_step(loop, r):  # the whole process's CPU time: both threads' for a two-thread loop
+        return results[loop][r]["cpu"] / results[loop][r]["steps"]
+
     print("\nmedians over rounds:")
     for loop in loops:
         rates = [fps(loop, r) for r in range(args.rounds)]
@@ -417,11 +511,16 @@ def main():
             f"  {loop:16s} {statistics.median(rates):6.1f} env steps/s (runs {min(rates):.1f}-{max(rates):.1f})   "
             f"{statistics.median(cpu):6.1f} ms CPU/step"
         )
-    print("ratios (median of per-round ratios of env steps/s):")
+    print("ratios (median of per-round ratios of env steps/s, every round shown; and of CPU time per step):")
     pairs = [
         (a, b)
         for a, b in [
             ("sac", "example"),
+            ("annopref", "example-real"),
+            ("example", "example-real"),
+            ("annopref-fpb10", "annopref"),
+            ("annopref-2threads", "annopref"),
+            ("annopref-2workers", "annopref"),
             ("pebble", "example"),
             ("annopref", "example"),
             ("annopref-paperloss", "example"),
@@ -445,7 +544,11 @@ def main():
     ]
     for a, b in pairs:
         ratios = [fps(a, r) / fps(b, r) for r in range(args.rounds)]
-        print(f"  {a} / {b}: x{statistics.median(ratios):.2f} (rounds {min(ratios):.2f}-{max(ratios):.2f})")
+        cpu_ratios = [cpu_per_step(b, r) / cpu_per_step(a, r) for r in range(args.rounds)]
+        print(
+            f"  {a} / {b}: x{statistics.median(ratios):.2f} (rounds {', '.join(f'{x:.2f}' for x in ratios)}); "
+            f"by CPU time per step x{statistics.median(cpu_ratios):.2f} ({', '.join(f'{x:.2f}' for x in cpu_ratios)})"
+        )
     print(f"\nload average at the end: {os.getloadavg()}")
 
 
