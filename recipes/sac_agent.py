@@ -96,6 +96,37 @@ class ReLUKeepingOutput(torch.autograd.Function):
         return grad * output.sign()
 
 
+def _check_supported(loss: SACLoss, networks: SACNetworks) -> None:
+    """Refuses a SACLoss or networks outside what :class:`FusedSACLoss` computes, naming what it covers."""
+    if (
+        loss.value_network_params is not None
+        or loss.loss_function != "l2"
+        or loss.reduction != "mean"
+        or loss.skip_done_states
+        or loss.delay_actor
+        or loss.fixed_alpha
+        or loss.min_log_alpha is not None
+        or loss.max_log_alpha is not None
+    ):
+        raise ValueError(
+            "FusedSACLoss covers SACLoss v2 (no value network) with an l2 critic loss, mean "
+            "reduction and a learned, unbounded temperature only (the recipe's SAC)."
+        )
+    kwargs = dict(networks.distribution_kwargs)
+    if (
+        networks.distribution_class is not TanhNormal
+        or kwargs.get("tanh_loc", False)
+        or not kwargs.get("safe_tanh", True)
+    ):
+        raise ValueError("FusedSACLoss expects the actor's TanhNormal without tanh_loc and with safe_tanh.")
+    (obs_key,) = networks.actor.in_keys
+    layer_types = (nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Identity)
+    if sorted(networks.qvalue.in_keys) != sorted([obs_key, loss.tensor_keys.action]) or not all(
+        isinstance(m, layer_types) for m in networks.q_mlp
+    ):
+        raise ValueError("FusedSACLoss expects Q(observation, action) to be an MLP of Linear layers and activations.")
+
+
 class FusedSACLoss:
     """``SACLoss.forward`` for the recipe's networks, computed straight on the loss's own parameters.
 
@@ -124,31 +155,12 @@ class FusedSACLoss:
         compile: bool = False,
         cudagraphs: bool = False,
     ):
-        if (
-            loss.value_network_params is not None
-            or loss.loss_function != "l2"
-            or loss.reduction != "mean"
-            or loss.skip_done_states
-            or loss.delay_actor
-            or loss.fixed_alpha
-            or loss.min_log_alpha is not None
-            or loss.max_log_alpha is not None
-        ):
-            raise ValueError(
-                "FusedSACLoss covers SACLoss v2 (no value network) with an l2 critic loss, mean "
-                "reduction and a learned, unbounded temperature only (the recipe's SAC)."
-            )
+        _check_supported(loss, networks)
         self.loss = loss
         self.keys = loss.tensor_keys
         self.actor_net = networks.policy_net  # observation -> (loc, scale)
         (self.obs_key,) = networks.actor.in_keys
         self.dist_class, self.dist_kwargs = networks.distribution_class, dict(networks.distribution_kwargs)
-        if (
-            self.dist_class is not TanhNormal
-            or self.dist_kwargs.get("tanh_loc", False)
-            or not self.dist_kwargs.get("safe_tanh", True)
-        ):
-            raise ValueError("FusedSACLoss expects the actor's TanhNormal without tanh_loc and with safe_tanh.")
         # TanhNormal's map from the normal draw to an action: the tanh clamped as SafeTanhTransform clamps it,
         # then the affine map onto the action bounds when they are not [-1, 1].
         low, high = (torch.as_tensor(self.dist_kwargs.get(k, v)) for k, v in (("low", -1.0), ("high", 1.0)))
@@ -157,12 +169,6 @@ class FusedSACLoss:
         )
         self.q_in_keys = list(networks.qvalue.in_keys)
         self.q_layers = list(networks.q_mlp)
-        if sorted(self.q_in_keys) != sorted([self.obs_key, self.keys.action]) or not all(
-            isinstance(m, (nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Identity)) for m in self.q_layers
-        ):
-            raise ValueError(
-                "FusedSACLoss expects Q(observation, action) to be an MLP of Linear layers and activations."
-            )
         live, target = loss.qvalue_network_params, loss.target_qvalue_network_params
 
         def linear_params(params):  # SACLoss stacks each Q parameter as [num_q, ...] under the module's own keys

@@ -577,3 +577,26 @@ def test_a_run_dir_holding_a_run_is_refused_without_resume_and_a_batch_must_divi
         run(tiny_cfg(tmp_path, "method=sac"))
     with pytest.raises(ValueError, match="frames_per_batch: 3 must divide the episode length \\(50 steps\\)"):
         run(tiny_cfg(tmp_path / "other", "collector.frames_per_batch=3"))
+
+
+def test_the_fused_loss_refuses_what_it_does_not_compute(tmp_path):
+    """FusedSACLoss refuses a SACLoss, an actor distribution or a Q network outside what it computes."""
+    import re
+    from copy import copy
+
+    from torchrl.data import Bounded
+
+    from recipes.sac_agent import FusedSACLoss
+
+    agent = SACAgent(3, 2, Bounded(low=-1.0, high=1.0, shape=(2,)), tiny_cfg(tmp_path))
+    delayed = copy(agent.loss)
+    delayed.delay_actor = True
+    with pytest.raises(ValueError, match="^" + re.escape("FusedSACLoss covers SACLoss v2 (no value network)")):
+        FusedSACLoss(delayed, agent.networks, agent.target_updater)
+    tanh_loc = agent.networks._replace(distribution_kwargs={**agent.networks.distribution_kwargs, "tanh_loc": True})
+    with pytest.raises(ValueError, match="^FusedSACLoss expects the actor's TanhNormal without tanh_loc"):
+        FusedSACLoss(agent.loss, tanh_loc, agent.target_updater)
+    conv = agent.networks._replace(q_mlp=torch.nn.Sequential(torch.nn.Conv1d(1, 1, 1)))
+    with pytest.raises(ValueError, match="^FusedSACLoss expects Q.observation, action. to be an MLP"):
+        FusedSACLoss(agent.loss, conv, agent.target_updater)
+    assert FusedSACLoss(agent.loss, agent.networks, agent.target_updater).num_q == 2  # the recipe's own is covered
