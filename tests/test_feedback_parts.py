@@ -4,6 +4,7 @@ each one's state_dict round trip, the schedule against an independent computatio
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -380,3 +381,206 @@ def test_the_facades_attributes_are_its_parts():
     replay = ReplayBuffer(storage=LazyTensorStorage(10))
     feedback.replay_buffer = replay
     assert feedback.relabelling.replay_buffer is replay and feedback.loss is feedback.trainer.loss
+
+
+# -- what the mutation run found untested (docs/mutation_testing.md) ---------------------------------
+def test_the_schedules_defaults_and_its_refusal_of_a_negative_round():
+    schedule = FeedbackSchedule()
+    assert (schedule.next_round, schedule.every, schedule.max_queries, schedule.per_round) == (0, 20_000, 700, 70)
+    schedule.round_ran(0)  # a round that asked nothing (a human teacher's) counts as a round
+    assert (schedule.rounds, schedule.queries_asked, schedule.next_round) == (1, 0, 20_000)
+    with pytest.raises(ValueError, match=r"^queries must be an int >= 0, got -1\.$"):
+        schedule.round_ran(-1)
+    assert repr(schedule) == (
+        "FeedbackSchedule(frames=0, next_round=20000, rounds=1, queries_asked=0/700, every=20000, per_round=70)"
+    )
+
+
+class RoundTeacher:
+    """A teacher with ``label_round`` (as the human teacher), scripted underneath; records the rounds it was
+    asked for, stores its labels itself when given the buffer, and has a state and a ``finish``."""
+
+    def __init__(self, buffer=None, late: int = 0):
+        self.scripted, self.buffer, self.late = ScriptedTeacher.from_preset("oracle", seed=0), buffer, late
+        self.rounds: list[int] = []
+        self.state = {"answered": 0}
+
+    def __call__(self, queries):
+        raise AssertionError("a teacher with label_round is asked through it")
+
+    def label_round(self, queries, round_index):
+        self.rounds.append(round_index)
+        labelled = self.scripted(queries)
+        self.state["answered"] += len(labelled)
+        self.last = labelled
+        if self.buffer is not None:
+            self.buffer.extend(labelled)
+        return labelled
+
+    def finish(self):  # ``late`` answers arrived after the last round (here: the last round's first ones again)
+        if self.late:
+            self.buffer.extend(self.last[: self.late])
+
+    def state_dict(self):
+        return dict(self.state)
+
+    def load_state_dict(self, state):
+        self.state = dict(state)
+
+
+def spy_on_selection(monkeypatch) -> list[tuple[str, dict]]:
+    calls = []
+    real = labelling_module.sample_queries
+
+    def spy(pool, ensemble, num, method, **kwargs):
+        calls.append((method, kwargs))
+        return real(pool, ensemble, num, method, **kwargs)
+
+    monkeypatch.setattr(labelling_module, "sample_queries", spy)
+    return calls
+
+
+def round_step(buffer, teacher, **kwargs) -> LabellingStep:
+    ensemble = RewardModelEnsemble(OBS, 2, num_members=2, num_cells=8, depth=1, seed=0)
+    return LabellingStep(pool_of(100), ensemble, teacher, buffer, large_batch=2, **kwargs)
+
+
+@pytest.mark.parametrize("stores_itself", [False, True])
+def test_a_teacher_with_label_round_is_asked_each_round_by_its_index(monkeypatch, stores_itself):
+    calls = spy_on_selection(monkeypatch)
+    buffer = PreferenceBuffer(30)
+    teacher = RoundTeacher(buffer if stores_itself else None)
+    step = round_step(buffer, teacher)
+    assert step.stores_itself is stores_itself
+    assert [step(4, r) for r in (0, 1)] == [4, 4] and len(buffer) == 8  # each label stored once
+    assert teacher.rounds == [0, 1] and [c[0] for c in calls] == ["uniform", "disagreement"]
+    assert all(kwargs == {"large_batch": 2} for _, kwargs in calls)
+    assert (buffer[:]["preference"] == teacher.scripted(buffer[:])["preference"]).all()  # the drawn queries
+
+
+def test_a_round_a_dead_run_stored_is_drawn_again_with_the_first_rounds_selection(monkeypatch, tmp_path):
+    dead = labelling_step(PreferenceBuffer(30, path=tmp_path / "labels"))
+    dead(8, 0)  # stored; the run dies before any state is saved
+    calls = spy_on_selection(monkeypatch)
+    resumed = labelling_step(PreferenceBuffer(30, path=tmp_path / "labels"))
+    resumed.labels_counted = 0  # the state of a run that saved none
+    assert resumed(8, 0) == 8 and len(resumed.preference_buffer) == 8  # the dead round's labels, none asked
+    assert [c[0] for c in calls] == ["uniform"]
+
+
+def test_the_labelling_step_saves_and_loads_its_teachers_state_and_none_for_a_plain_callable():
+    step = round_step(PreferenceBuffer(30), RoundTeacher())
+    assert step.update_thresholds is True  # the default
+    step(4, 0)
+    saved = step.state_dict()
+    assert saved == {"labels_counted": 4, "teacher": {"answered": 4}, "oracle": None}
+    other = round_step(step.preference_buffer, RoundTeacher())
+    other.load_state_dict(saved)
+    assert other.teacher.state == {"answered": 4} and other.labels_counted == 4
+    plain = round_step(PreferenceBuffer(30), lambda queries: queries[:0])
+    assert plain.state_dict() == {"labels_counted": 0, "teacher": None, "oracle": None}
+    plain.load_state_dict(plain.state_dict())  # nothing to load into a callable without state
+
+
+def test_finish_stores_the_teachers_late_answers_and_counts_them():
+    buffer = PreferenceBuffer(30)
+    step = round_step(buffer, RoundTeacher(buffer, late=3))
+    step(4, 0)
+    assert step.finish() == 3 and step.labels_counted == len(buffer) == 7
+    assert round_step(PreferenceBuffer(30), lambda queries: queries).finish() == 0  # no finish: nothing stored
+
+
+def test_the_teachers_thresholds_follow_the_mean_return_of_the_last_ten_episodes():
+    batch = collector_batch(0, 15 * 20)  # 15 episodes of 20 steps
+    pool = TrajectoryBuffer(20, segment_length=T, seed=0)
+    pool.extend(batch)
+    returns = batch["next", "reward"].reshape(15, 20).sum(-1)  # apart from the pool
+    step = labelling_step(PreferenceBuffer(30), pool=pool)
+    step(4, 0)
+    assert step.teacher.margin == pytest.approx(float(returns[-10:].mean()) * T / 20, rel=1e-5)
+    assert float(returns[-10:].mean()) != pytest.approx(float(returns[-11:].mean()), rel=1e-2)  # the test can tell
+
+
+def test_the_reward_trainers_defaults_and_the_arguments_it_is_given():
+    loss = AnnotatedPreferenceLoss(RewardModelEnsemble(OBS, 2, num_cells=8, depth=1, seed=0))
+    default = RewardTrainer(loss)
+    assert (default.batch_size, default.max_epochs, default.target_accuracy, default.updates_per_round) == (
+        32,
+        50,
+        0.97,
+        None,
+    )
+    optimizer = torch.optim.SGD(loss.reward_model.parameters(), lr=0.1)
+    generator = torch.Generator().manual_seed(3)
+    given = RewardTrainer(loss, optimizer, max_epochs=3, generator=generator)
+    assert given.optimizer is optimizer and given.generator is generator and given.max_epochs == given.epochs(9) == 3
+    assert RewardTrainer(loss, updates_per_round=4).max_epochs is None
+    assert repr(given) == (
+        "RewardTrainer(max_epochs=3, batch_size=32, target_accuracy=0.97, max_updates=None, rounds_trained=0)"
+    )
+    assert repr(RewardTrainer(loss, batch_size=8, target_accuracy=None, max_updates=9, updates_per_round=4)) == (
+        "RewardTrainer(updates=4, batch_size=8, target_accuracy=None, max_updates=9, rounds_trained=0)"
+    )
+
+
+def test_the_reward_trainer_steps_its_own_optimiser():
+    buffer = PreferenceBuffer(40)
+    buffer.extend(labels(16, seed=0))
+    trainer = reward_trainer(0, max_epochs=1, target_accuracy=None)
+    assert not trainer.optimizer.state
+    trainer(buffer)
+    params = list(trainer.loss.reward_model.parameters())
+    assert all(trainer.optimizer.state[p]["step"] == 2 for p in params)  # 16 labels in minibatches of 8
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (
+            {"max_epochs": 3, "updates_per_round": 5},
+            "give max_epochs or updates_per_round, not both: updates_per_round sets the epochs of each round.",
+        ),
+        ({"max_epochs": 0}, "max_epochs must be a positive int, got 0."),
+        ({"target_accuracy": 1.5}, "target_accuracy must be in (0, 1], got 1.5."),
+    ],
+)
+def test_the_reward_trainer_refuses_bad_arguments_with_the_whole_message(kwargs, message):
+    loss = AnnotatedPreferenceLoss(RewardModelEnsemble(OBS, 2, num_cells=8, depth=1, seed=0))
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        RewardTrainer(loss, **kwargs)
+
+
+def test_a_trainer_state_refuses_the_other_generator_with_the_whole_message():
+    fix = "build the loss as the saved run did (AnnotatedPreferenceLoss(generator=...))."
+    with_generator = reward_trainer(0)
+    without = RewardTrainer(AnnotatedPreferenceLoss(RewardModelEnsemble(OBS, 2, num_cells=8, depth=1, seed=0)))
+    message = f"the saved loss had a random generator; this loss has none: {fix}"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        without.load_state_dict(with_generator.state_dict())
+    message = f"the saved loss had no random generator; this loss has one: {fix}"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        with_generator.load_state_dict(without.state_dict())
+
+
+def test_a_loss_without_a_generator_attribute_is_saved_with_none():
+    from types import SimpleNamespace
+
+    ensemble = RewardModelEnsemble(OBS, 2, num_cells=8, depth=1, seed=0)
+    trainer = RewardTrainer(SimpleNamespace(reward_model=ensemble), torch.optim.SGD(ensemble.parameters(), lr=0.1))
+    assert trainer.state_dict()["loss_generator"] is None
+
+
+def test_the_facades_attribute_is_read_and_written_on_its_part():
+    from types import SimpleNamespace
+
+    from torchrl_annopref.hooks.feedback import _part_attribute
+
+    class Facade:
+        value = _part_attribute("part", "value", "The part's value.")
+
+    facade = Facade()
+    facade.part = SimpleNamespace(value=1)
+    assert facade.value == 1
+    facade.value = 2
+    assert facade.part.value == 2 and vars(facade) == {"part": facade.part}  # written on the part, not the facade
+    assert Facade.value.__doc__ == "The part's value."
