@@ -3,6 +3,8 @@ test_feedback_state.py)."""
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -384,3 +386,134 @@ def test_reset_critic_waits_for_the_first_round_that_trains_the_reward():
         if feedback(collector_batch(start, 10)) is not None:
             weights.append((feedback.reward_updates, critic.qvalue_network_params["weight"][0].item()))
     assert weights == [(0, 4.0), (1, 0.0), (2, 3.0)]  # reset at the first trained round (frames 70), not after
+
+
+# -- what the mutation run found untested (docs/mutation_testing.md) ---------------------------------
+def build(**kwargs) -> PreferenceFeedback:
+    """A component over a fresh model with only ``kwargs`` given, every other argument its default."""
+    ensemble = RewardModelEnsemble(OBS, ACT, num_members=2, num_cells=16, depth=1, seed=0)
+    options = {"teacher": ScriptedTeacher(), **kwargs}
+    teacher = options.pop("teacher")
+    return PreferenceFeedback(
+        TrajectoryBuffer(10, segment_length=T, seed=0),
+        AnnotatedPreferenceLoss(ensemble),
+        PreferenceBuffer(10),
+        teacher,
+        **options,
+    )
+
+
+def test_the_constructors_defaults_and_arguments_reach_its_parts():
+    default = build()
+    assert (default.next_round, default.every, default.max_queries, default.per_round) == (0, 20_000, 700, 70)
+    assert (default.trainer.batch_size, default.trainer.max_epochs, default.trainer.target_accuracy) == (32, 50, 0.97)
+    assert (default.selection, default.first_selection, default.large_batch, default.max_episode_steps) == (
+        "disagreement",
+        "uniform",
+        10,
+        None,
+    )
+    generator = torch.Generator().manual_seed(1)
+    given = build(generator=generator, batch_size=5, selection="uniform", first_selection="disagreement")
+    assert given.generator is generator and given.trainer.batch_size == 5
+    optimizer = torch.optim.SGD(given.reward_model.parameters(), lr=0.1)
+    given = build(optimizer=optimizer, large_batch=3, max_episode_steps=20, first_selection="disagreement")
+    assert given.optimizer is optimizer
+    assert (given.first_selection, given.large_batch, given.max_episode_steps) == ("disagreement", 3, 20)
+
+
+def test_the_refusals_of_a_batch_are_whole_sentences():
+    feedback = make_feedback()
+    feedback.extend(collector_batch(0, 5))  # the first batch goes into the pool, the next is held
+    batch = collector_batch(5, 5)
+    feedback.extend(batch)
+    message = (
+        "PreferenceFeedback.extend got the same TensorDict twice (a collector with return_same_td=True?): "
+        "pass batch.clone()."
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        feedback.extend(batch)
+    padded = collector_batch(10, 10)
+    padded.set(("collector", "mask"), torch.arange(10) < 4)
+    message = (
+        "PreferenceFeedback takes unpadded batches: this one has a ('collector', 'mask') with padding "
+        "(split_trajs or trajs_per_batch); build the collector without them."
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        feedback.extend(padded)
+
+
+@pytest.mark.parametrize("num_envs, batches", [(None, 1 + 1024), (2, 1 + 3)])
+def test_batches_are_held_and_moved_into_the_pool_in_one_concatenation(num_envs, batches):
+    feedback = make_feedback()
+    pool = feedback.labelling.query_pool
+    extend, sizes = pool.extend, []
+    pool.extend = lambda batch: (sizes.append(tuple(batch.batch_size)), extend(batch))[1]
+    frames = 1 if num_envs is None else 5
+    for start in range(0, batches * frames, frames):
+        feedback.extend(collector_batch(start, frames, num_envs=num_envs))
+    if num_envs is None:  # the first straight in; 1024 held, then moved at once
+        assert sizes == [(1,), (1024,)]
+    else:  # the first straight in; the rest held until the pool is read
+        assert sizes == [(2, 5)]
+        assert len(feedback.query_pool) and sizes == [(2, 5), (2, 15)]
+    assert feedback.frames == batches * frames * (num_envs or 1)
+
+
+def test_a_rounds_metrics_are_the_counters_and_the_last_epochs_training():
+    feedback = make_feedback(target_accuracy=None)  # 3 epochs of one minibatch
+    metrics = feed(feedback, 40)[0][1]
+    counters = {key: value for key, value in metrics.items() if key.startswith("feedback/")}
+    assert counters == {"feedback/labels": 10, "feedback/queries": 10, "feedback/annotated": 10, "feedback/rounds": 1}
+    assert (metrics["reward/epoch"], metrics["reward/updates"]) == (2, 3)  # the last epoch's
+    assert repr(feedback) == "PreferenceFeedback(frames=40, rounds=1, queries_asked=10/25, labels=10, next_round=70)"
+
+
+def test_a_teacher_or_an_oracles_module_with_other_keys_is_refused_by_name():
+    from torch import nn
+
+    from torchrl_annopref import PreferenceKeys
+
+    other = PreferenceKeys(observation="obs")
+    fix = "; build every component with the same keys=PreferenceKeys(...)."
+    differ = "names the query entries differently from the query pool (theirs, the pool's): "
+    message = f"the teacher {differ}{{'observation': ('obs', 'observation')}}{fix}"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        build(teacher=ScriptedTeacher(keys=other))
+
+    class Wrapped(nn.Module):  # an oracle whose keys are its inner module's
+        def __init__(self):
+            super().__init__()
+            self.inner = GroundTruthOracle(keys=other)
+
+    message = f"the oracle {differ}{{'observation': ('obs', 'observation')}}{fix}"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        build(oracle=Wrapped())
+    assert build(oracle=lambda labelled: labelled).oracle is not None  # a plain callable has no keys to check
+
+
+def test_reset_critic_state_round_trip_without_targets_and_with_an_optimiser_that_has_no_state():
+    from types import SimpleNamespace
+
+    from torchrl_annopref import ResetCritic
+
+    def critic(value):
+        return SimpleNamespace(qvalue_network_params=TensorDict({"weight": torch.full((3,), value)}, []))
+
+    message = (
+        "SimpleNamespace has no 'target_qvalue_network_params': name its critic parameters with "
+        "params_key / target_params_key."
+    )
+    with pytest.raises(AttributeError, match=f"^{re.escape(message)}$"):
+        ResetCritic(critic(0.0))
+    first = critic(0.0)
+    weight = first.qvalue_network_params["weight"].requires_grad_()
+    reset = ResetCritic(first, torch.optim.Adam([weight]), target_params_key=None)
+    reset.reset()  # no Adam state yet: nothing to clear
+    saved = reset.state_dict()
+    assert list(saved) == ["initial"] and torch.equal(saved["initial"]["weight"], torch.zeros(3))
+    moved = critic(5.0)
+    again = ResetCritic(moved, target_params_key=None)  # built later, from moved weights
+    again.load_state_dict(saved)
+    again.reset()
+    assert torch.equal(moved.qvalue_network_params["weight"], torch.zeros(3))

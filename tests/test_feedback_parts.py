@@ -584,3 +584,13 @@ def test_the_facades_attribute_is_read_and_written_on_its_part():
     facade.value = 2
     assert facade.part.value == 2 and vars(facade) == {"part": facade.part}  # written on the part, not the facade
     assert Facade.value.__doc__ == "The part's value."
+
+
+def test_parts_of_two_models_are_refused_with_the_whole_message():
+    schedule, labelling, _, relabelling = parts()
+    message = (
+        "the labelling step selects queries with another reward model than the trainer trains: build "
+        "LabellingStep with the trainer's loss.reward_model."
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        PreferenceFeedback.from_parts(schedule, labelling, parts(seed=1)[2], relabelling)

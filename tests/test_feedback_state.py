@@ -3,6 +3,8 @@ that died are used, not asked again, the state's format (version 3, version 2 re
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -181,3 +183,22 @@ def test_the_reward_transforms_standardisation_is_fit_by_the_round_and_kept_in_t
     restored.load_state_dict(feedback.state_dict())
     assert float(restored.reward_transform.reward_scale) == pytest.approx(scale, rel=1e-5)
     assert float(restored.reward_transform.reward_loc) == pytest.approx(loc, rel=1e-5)
+
+
+def test_the_refusals_of_another_version_are_whole_sentences():
+    feedback = make_feedback()
+    state = feedback.state_dict()
+    message = (
+        "this PreferenceFeedback state has version 4; this version of torchrl-annopref reads versions 2 and 3: "
+        "resume the run with the torchrl-annopref that wrote it."
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        feedback.load_state_dict({**state, "version": 4})
+    generator = torch.Generator().manual_seed(0).get_state()
+    two = {**as_version_2(state), "loss_generators": [generator, generator]}
+    message = (
+        "this version 2 state holds 2 generators of the loss; version 3 keeps one, loss.generator: resume the run "
+        "with the torchrl-annopref that wrote it."
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        feedback.load_state_dict(two)
