@@ -449,3 +449,19 @@ def test_a_batch_on_another_device_is_moved_to_the_ensembles(ens):
             torch.testing.assert_close(out[key].cpu(), reference[key], rtol=1e-5, atol=1e-6)
     loss.reward_model.cpu()
     assert loss(batch.cuda())["loss_preference"].device.type == "cpu"
+
+
+def test_a_batch_without_an_entry_is_refused_with_the_whole_message():
+    import re
+
+    ens = RewardModelEnsemble(3, 2, num_members=2, num_cells=8, depth=1, seed=0)
+    loss = AnnotatedPreferenceLoss(ens, saliency="gradient")
+    queries = make_queries(4, 5, 3, 2).exclude(("segment_1", "action"))
+    have = sorted(map(str, queries.keys(True, True)))
+    expected = (
+        f"AnnotatedPreferenceLoss reads ('segment_1', 'action'), which the batch lacks (it has {have}); "
+        "name the entries with keys=PreferenceKeys(...) or set_keys(...)."
+    )
+    assert "('segment_0', 'action')" in have and "segment_0" not in have  # leaves, nested: the listing's content
+    with pytest.raises(KeyError, match="^" + re.escape(repr(expected)) + "$"):
+        loss(queries)
