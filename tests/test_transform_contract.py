@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import pickle
+import re
 
 import cloudpickle
 import pytest
@@ -246,12 +247,18 @@ def test_unpicklable_attribute_named_with_the_fix(owner):
     target.scale_fn = lambda z: torch.ops.aten.tanh(z)  # cloudpickle cannot store it: it reaches torch.ops
     name = type(target).__name__
     for dumps in (pickle.dumps, cloudpickle.dumps):
-        with pytest.raises(
-            TypeError,
-            match=rf"{name} cannot be pickled: its attribute 'scale_fn' holds .*lambda.*"
-            r"module-level function",
-        ):
+        with pytest.raises(TypeError) as refused:
             dumps(transform)
+        message = str(refused.value)
+        # the error cloudpickle raised is quoted in the middle; the rest is the whole sentence
+        head, _, rest = message.partition(", which cannot (")
+        assert re.fullmatch(rf"{name} cannot be pickled: its attribute 'scale_fn' holds <function .*<lambda>.*>", head)
+        assert rest.startswith(f"{type(refused.value.__cause__).__name__}: ")
+        assert rest.endswith(
+            "). A spawned ParallelEnv pickles its workers' envs, and their transforms with them. Hold a "
+            "module-level function or a plain object there rather than a lambda, a local function or an object "
+            "tied to this process, or delete the attribute before pickling."
+        )
 
 
 # -- the reward in the workers, kept current ----------------------------------------------------------
