@@ -59,6 +59,14 @@ def pool(renamed: bool) -> TrajectoryBuffer:
     return TrajectoryBuffer(10, segment_length=T, seed=0)
 
 
+def filled_pool(keys: PreferenceKeys) -> TrajectoryBuffer:
+    """A pool of 100 steps (five episodes) under ``keys``' names."""
+    queries_pool = pool(keys is RENAMED)
+    for start in range(0, 100, 25):
+        queries_pool.extend(transitions(start, 25, keys is RENAMED))
+    return queries_pool
+
+
 def loss_module(keys: PreferenceKeys) -> AnnotatedPreferenceLoss:
     ensemble = RewardModelEnsemble(OBS, ACT, num_members=2, num_cells=16, depth=1, seed=0)
     return AnnotatedPreferenceLoss(ensemble, saliency="gradient", generator=torch.Generator().manual_seed(0), keys=keys)
@@ -76,9 +84,7 @@ def assert_same(a: TensorDict, b: TensorDict) -> None:
 
 def run_by_hand(keys: PreferenceKeys, path) -> tuple:
     """Pool → selection → teacher → oracle → random marks → stored buffer → reward training, under ``keys``."""
-    queries_pool = pool(keys is RENAMED)
-    for start in range(0, 100, 25):
-        queries_pool.extend(transitions(start, 25, keys is RENAMED))
+    queries_pool = filled_pool(keys)
     loss = loss_module(keys)
     queries = sample_queries(queries_pool, loss.reward_model, 12, "disagreement", large_batch=3)
     labelled = ScriptedTeacher.from_preset("noisy", seed=0, keys=keys)(queries)
@@ -269,9 +275,7 @@ def _critic() -> torch.nn.Module:
 
 
 def _labelled(keys: PreferenceKeys) -> TensorDict:
-    queries_pool = pool(keys is RENAMED)
-    for start in range(0, 100, 25):
-        queries_pool.extend(transitions(start, 25, keys is RENAMED))
+    queries_pool = filled_pool(keys)
     return ScriptedTeacher.from_preset("oracle", seed=0, keys=keys)(sample_queries(queries_pool, None, 6, "uniform"))
 
 
