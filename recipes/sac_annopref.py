@@ -11,7 +11,8 @@ One loop for the three methods; the method only switches pieces on and off:
 
 The loop is TorchRL's: a ``Collector`` over the training env (whose outermost
 transform writes the learned reward), a replay buffer, SAC updates; the feedback
-rounds are the library's ``PreferenceFeedback``. Feedback rounds, evaluations and
+rounds are the library's ``PreferenceFeedback``. ``TrainingRun`` holds one run's pieces and
+names its steps. Feedback rounds, evaluations and
 checkpoints happen at episode ends, so a resumed run starts at an episode boundary, as
 the killed one was (its env is seeded anew, so the episodes after it are not the
 killed run's). The config is checked before anything is built (``config_schema.py``);
@@ -47,171 +48,228 @@ from torchrl_annopref.seeding import spawn_seeds
 
 def run(cfg: DictConfig) -> dict:
     """Trains one run; returns its final counters and last evaluation."""
-    episode_steps = validate_config(cfg)  # before anything is built or written
-    resume = check_run_dir(cfg)
-    learned = cfg.method != "sac"
-    run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    # The run's resolved config beside its metrics, so analysis needs nothing else (recipes/analyze.py).
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    checkpointer = Checkpointer(run_dir)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if cfg.keep_freed_memory:
-        keep_freed_memory()
-    torch.manual_seed(cfg.seed)
-    device = resolve_device(cfg.device)
+    return TrainingRun(cfg).train()
 
-    # Environments: the training env carries the learned reward; the eval env only the true one.
-    obs_dim, act_dim = env_dims(cfg.env)
-    ensemble = loss_reward = optim_reward = None
-    if learned:
-        ensemble, loss_reward, optim_reward = make_reward_learning(obs_dim, act_dim, cfg, cfg.seed, device)
-    env = make_env(
-        cfg.env,
-        cfg.env.seed,
-        ensemble,
-        standardize_reward=cfg.reward.standardize,
-        record_physics=learned and cfg.feedback.teacher == "human",
-        num_envs=cfg.env.num_envs,
-        device=device,
-        reward_in_workers=cfg.env.reward_in_workers,
-    )
-    eval_env = make_env(cfg.env, cfg.env.eval_seed, device=device)
-    reward_key = ("next", "env_reward") if learned else ("next", "reward")
 
-    # Agent, replay buffer, and the PEBBLE pieces, all on the run's device.
-    agent = SACAgent(obs_dim, act_dim, env.action_spec_unbatched, cfg, device)  # one env's, also for a batched env
-    replay_buffer = make_replay_buffer(cfg, device)
-    entropy_reward = StateEntropyReward(replay_buffer, k=cfg.pebble.knn_k).to(device)
-    feedback = None
-    if learned:
+class TrainingRun:
+    """One run of the recipe: built from its config (checked first), then trained batch by batch.
+
+    Building writes the run's resolved config beside its metrics, builds the envs, the agent, the replay buffer
+    and (for a learned reward) the feedback round, and restores a checkpoint when resuming. :meth:`train` runs
+    the Collector loop; feedback rounds, evaluations and checkpoints happen between episodes
+    (:meth:`between_episodes`).
+    """
+
+    def __init__(self, cfg: DictConfig):
+        self.cfg = cfg
+        self.episode_steps = validate_config(cfg)  # before anything is built or written
+        self.resume = check_run_dir(cfg)
+        self.learned = cfg.method != "sac"
+        self.run_dir = Path(cfg.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        # The run's resolved config beside its metrics, so analysis needs nothing else (recipes/analyze.py).
+        (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        self.checkpointer = Checkpointer(self.run_dir)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        if cfg.keep_freed_memory:
+            keep_freed_memory()
+        torch.manual_seed(cfg.seed)
+        self.device = resolve_device(cfg.device)
+        self._build_envs()
+        # Agent, replay buffer, and the PEBBLE pieces, all on the run's device.
+        self.agent = SACAgent(  # one env's action spec, also for a batched env
+            self.obs_dim, self.act_dim, self.env.action_spec_unbatched, cfg, self.device
+        )
+        self.replay_buffer = make_replay_buffer(cfg, self.device)
+        self.entropy_reward = StateEntropyReward(self.replay_buffer, k=cfg.pebble.knn_k).to(self.device)
+        self.feedback = self._build_feedback() if self.learned else None
+        self.quality_seed = spawn_seeds(cfg.seed, "reward_quality")["reward_quality"]
+        self.state = self._start_state()
+        self.last_eval: dict = {}
+
+    def _build_envs(self) -> None:
+        """The training env, which carries the learned reward, and the eval env, which has only the true one."""
+        cfg = self.cfg
+        self.obs_dim, self.act_dim = env_dims(cfg.env)
+        self.ensemble = self.loss_reward = self.optim_reward = None
+        if self.learned:
+            self.ensemble, self.loss_reward, self.optim_reward = make_reward_learning(
+                self.obs_dim, self.act_dim, cfg, cfg.seed, self.device
+            )
+        self.env = make_env(
+            cfg.env,
+            cfg.env.seed,
+            self.ensemble,
+            standardize_reward=cfg.reward.standardize,
+            record_physics=self.learned and cfg.feedback.teacher == "human",
+            num_envs=cfg.env.num_envs,
+            device=self.device,
+            reward_in_workers=cfg.env.reward_in_workers,
+        )
+        self.eval_env = make_env(cfg.env, cfg.env.eval_seed, device=self.device)
+        self.reward_key = ("next", "env_reward") if self.learned else ("next", "reward")
+
+    def _build_feedback(self):
+        """The feedback round and its callbacks: worker sync, PEBBLE's critic reset, the reward-quality metrics."""
+        cfg, env = self.cfg, self.env
         # With the reward in the workers, this process relabels through a transform of its own, whose
         # state reaches the workers' copies after every round (and after a checkpoint is loaded).
-        reward_transform = (
-            RewardModelTransform(ensemble, standardize=cfg.reward.standardize)
+        self.reward_transform = (
+            RewardModelTransform(self.ensemble, standardize=cfg.reward.standardize)
             if cfg.env.reward_in_workers
             else env.transform[-1]
         )
         feedback = make_feedback(
-            cfg, run_dir, loss_reward, optim_reward, replay_buffer, reward_transform, episode_steps, obs_dim, act_dim
+            cfg,
+            self.run_dir,
+            self.loss_reward,
+            self.optim_reward,
+            self.replay_buffer,
+            self.reward_transform,
+            self.episode_steps,
+            self.obs_dim,
+            self.act_dim,
         )
         if cfg.env.reward_in_workers:
-            feedback.register_callback("round_end", lambda fb, metrics: reward_transform.sync_workers(env))
-        feedback.register_callback("round_end", ResetCritic(agent.loss, agent.optimizer))  # PEBBLE, after round 1
-        feedback.register_callback("round_end", lambda fb, metrics: metrics.update(measure_reward()))
+            feedback.register_callback("round_end", lambda fb, metrics: self.reward_transform.sync_workers(env))
+        feedback.register_callback("round_end", ResetCritic(self.agent.loss, self.agent.optimizer))  # after round 1
+        feedback.register_callback("round_end", lambda fb, metrics: metrics.update(self.measure_reward()))
         if cfg.stop_after.labels is not None:
             feedback.register_callback("labelled", stop_after_labels(cfg.stop_after.labels))
+        return feedback
 
-    def measure_reward() -> dict:
-        """``reward_quality/*``: the learned reward against the true one on the agent's recent data (one host read)."""
-        return measure_reward_quality(cfg.eval.reward_quality, ensemble, replay_buffer, feedback, quality_seed)
-
-    quality_seed = spawn_seeds(cfg.seed, "reward_quality")["reward_quality"]
-    state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
-    if resume:
-        state = checkpointer.load(cfg, agent, entropy_reward, feedback, replay_buffer)
-        if learned and cfg.env.reward_in_workers:
-            reward_transform.sync_workers(env)
-        if feedback is not None:  # every env starts anew: steps of episodes cut by the checkpoint end there
-            feedback.query_pool.drop_running_episodes()
-        torchrl_logger.info(f"resumed {run_dir} at step {state['step']}")
-    if state["random_return"] is None:
-        state["random_return"] = random_policy_return(
-            cfg.env, cfg.eval.episodes, episode_steps, spawn_seeds(cfg.seed, "random_policy")["random_policy"]
+    def _start_state(self) -> dict:
+        """The loop's counters: a fresh run's, or the checkpoint's when resuming; with the random policy's return."""
+        cfg = self.cfg
+        state = {"step": 0, "next_eval": cfg.eval.every, "next_checkpoint": cfg.checkpoint.every, "random_return": None}
+        if self.resume:
+            state = self.checkpointer.load(cfg, self.agent, self.entropy_reward, self.feedback, self.replay_buffer)
+            if self.learned and cfg.env.reward_in_workers:
+                self.reward_transform.sync_workers(self.env)
+            if self.feedback is not None:  # every env starts anew: steps of episodes cut by the checkpoint end there
+                self.feedback.query_pool.drop_running_episodes()
+            torchrl_logger.info(f"resumed {self.run_dir} at step {state['step']}")
+        if state["random_return"] is None:
+            seed = spawn_seeds(cfg.seed, "random_policy")["random_policy"]
+            state["random_return"] = random_policy_return(cfg.env, cfg.eval.episodes, self.episode_steps, seed)
+        torchrl_logger.info(
+            f"a uniformly random policy's true return: {state['random_return']:.1f} "
+            f"({cfg.eval.episodes} episodes, the reference for eval/return)"
         )
-    torchrl_logger.info(
-        f"a uniformly random policy's true return: {state['random_return']:.1f} "
-        f"({cfg.eval.episodes} episodes, the reference for eval/return)"
-    )
+        return state
 
-    total_frames, init_frames, stop_frames = (
-        cfg.collector.total_frames,
-        cfg.collector.init_random_frames,
-        cfg.stop_after.frames,
-    )
-    last_eval, out = {}, None
+    def measure_reward(self) -> dict:
+        """``reward_quality/*``: the learned reward against the true one on the agent's recent data (one host read)."""
+        return measure_reward_quality(
+            self.cfg.eval.reward_quality, self.ensemble, self.replay_buffer, self.feedback, self.quality_seed
+        )
 
-    def save_checkpoint():
-        checkpointer.save(state, agent, entropy_reward, feedback, replay_buffer)
+    def save_checkpoint(self) -> None:
+        self.checkpointer.save(self.state, self.agent, self.entropy_reward, self.feedback, self.replay_buffer)
 
-    def between_episodes(step: int) -> dict:
+    def between_episodes(self, step: int) -> dict:
         """Feedback round, evaluation and checkpoint, each when due: they happen at episode ends."""
-        nonlocal last_eval
-        metrics = {}
-        if feedback is not None and feedback.round_due:
-            save_checkpoint()  # a crash during the round resumes here, with its labels kept
-            metrics.update(feedback.run_round())
+        cfg, state, metrics = self.cfg, self.state, {}
+        if self.feedback is not None and self.feedback.round_due:
+            self.save_checkpoint()  # a crash during the round resumes here, with its labels kept
+            metrics.update(self.feedback.run_round())
             state["next_checkpoint"] = step  # checkpoint the finished round now
-        if step >= state["next_eval"] or step >= total_frames:
-            last_eval = evaluate(eval_env, agent.actor, cfg.eval.episodes, episode_steps, ensemble, cfg.env.score_max)
-            metrics.update(last_eval)
-            if learned:
-                metrics.update(measure_reward())
+        if step >= state["next_eval"] or step >= cfg.collector.total_frames:
+            self.last_eval = evaluate(
+                self.eval_env, self.agent.actor, cfg.eval.episodes, self.episode_steps, self.ensemble, cfg.env.score_max
+            )
+            metrics.update(self.last_eval)
+            if self.learned:
+                metrics.update(self.measure_reward())
             state["next_eval"] = step + cfg.eval.every
         if step >= state["next_checkpoint"]:
             state["next_checkpoint"] = step + cfg.checkpoint.every
-            save_checkpoint()
+            self.save_checkpoint()
         return metrics
 
-    log = MetricsLog(cfg, run_dir, resume)
-    collector = Collector(
-        env,
-        agent.act,
-        frames_per_batch=cfg.collector.frames_per_batch,
-        total_frames=total_frames - state["step"],
-        init_random_frames=max(0, init_frames - state["step"]),
-        trust_policy=True,
-        track_traj_ids=False,
-        device=env.device,  # None for a CPU env (envs.torchrl_device): no per-step casts to the same device
-    )
-    updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
-    pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
-    episode = EpisodeReturns(reward_key)
-    episode_end = EpisodeEnds(cfg.env, episode_steps)
-    start_time, start_step, next_log = time.time(), state["step"], state["step"] + cfg.logger.log_every
-    metrics = between_episodes(state["step"]) if resume else {}  # a checkpoint is taken at an episode end
+    def _collector(self) -> Collector:
+        """TorchRL's Collector over the training env, for the frames the run has left."""
+        cfg, step = self.cfg, self.state["step"]
+        return Collector(
+            self.env,
+            self.agent.act,
+            frames_per_batch=cfg.collector.frames_per_batch,
+            total_frames=cfg.collector.total_frames - step,
+            init_random_frames=max(0, cfg.collector.init_random_frames - step),
+            trust_policy=True,
+            track_traj_ids=False,
+            device=self.env.device,  # None for a CPU env (envs.torchrl_device): no per-step casts to the same device
+        )
 
-    for batch in collector:  # [T] for one env, [num_envs, T] for a batched one
-        replay_buffer.extend(batch.select(*REPLAY_KEYS, strict=False).reshape(-1))
-        if feedback is not None:
-            feedback.extend(batch)
-        state["step"] = step = state["step"] + batch.numel()
-        pbar.update(batch.numel())
-        episode.add(batch)
-        if episode_end(batch, step) or step >= total_frames:
-            metrics.update(between_episodes(step))
-        if step >= init_frames:  # SAC: on the state-entropy reward until the first learned one, then on that
-            for _ in range(updates_per_batch):
-                sample = replay_buffer.sample()
-                out = agent.update(entropy_reward(sample) if learned and feedback.reward_updates == 0 else sample)
-        if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
-            log(
-                step,
-                {
-                    **metrics,
-                    **episode.read(),
-                    **loss_metrics(out),
-                    "fps": (step - start_step) / (time.time() - start_time),
-                    "time": time.time() - start_time,
-                },
-            )
-            metrics, next_log = {}, step + cfg.logger.log_every
-        if stop_frames is not None and step >= stop_frames:
-            raise StopRun(f"stop_after.frames={stop_frames} reached")
+    def train(self) -> dict:
+        """Collects, stores and updates until ``collector.total_frames``; returns :meth:`finish`'s summary."""
+        cfg, state = self.cfg, self.state
+        total_frames, init_frames, stop_frames = (
+            cfg.collector.total_frames,
+            cfg.collector.init_random_frames,
+            cfg.stop_after.frames,
+        )
+        log = MetricsLog(cfg, self.run_dir, self.resume)
+        collector = self._collector()
+        updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
+        pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
+        episode = EpisodeReturns(self.reward_key)
+        episode_end = EpisodeEnds(cfg.env, self.episode_steps)
+        start_time, self.start_step = time.time(), state["step"]
+        next_log, out = state["step"] + cfg.logger.log_every, None
+        metrics = self.between_episodes(state["step"]) if self.resume else {}  # a checkpoint is at an episode end
 
-    collector.shutdown(close_env=False)
-    pbar.close()
-    if feedback is not None:  # people's answers since the last round are stored; the app asks no more
-        feedback.finish()
-    save_checkpoint()
-    env.close(raise_if_closed=False)  # a batched env's workers may be shut down with the collector
-    eval_env.close()
-    summary = {"step": state["step"], "start_step": start_step, **last_eval, "random/return": state["random_return"]}
-    if feedback is not None:
-        summary.update(labels=feedback.labels_counted, queries=feedback.queries_asked, rounds=feedback.rounds)
-    torchrl_logger.info(f"done: {summary}")
-    return summary
+        for batch in collector:  # [T] for one env, [num_envs, T] for a batched one
+            self.replay_buffer.extend(batch.select(*REPLAY_KEYS, strict=False).reshape(-1))
+            if self.feedback is not None:
+                self.feedback.extend(batch)
+            state["step"] = step = state["step"] + batch.numel()
+            pbar.update(batch.numel())
+            episode.add(batch)
+            if episode_end(batch, step) or step >= total_frames:
+                metrics.update(self.between_episodes(step))
+            if step >= init_frames:
+                out = self.update(updates_per_batch)
+            if step >= next_log or "eval/return" in metrics or "feedback/labels" in metrics:
+                elapsed = time.time() - start_time
+                rates = {"fps": (step - self.start_step) / elapsed, "time": elapsed}
+                log(step, {**metrics, **episode.read(), **loss_metrics(out), **rates})
+                metrics, next_log = {}, step + cfg.logger.log_every
+            if stop_frames is not None and step >= stop_frames:
+                raise StopRun(f"stop_after.frames={stop_frames} reached")
+        collector.shutdown(close_env=False)
+        pbar.close()
+        return self.finish()
+
+    def update(self, updates: int):
+        """``updates`` SAC updates, on the state-entropy reward until the first learned one, then on that; returns
+        the last update's losses."""
+        out = None
+        for _ in range(updates):
+            sample = self.replay_buffer.sample()
+            pretraining = self.learned and self.feedback.reward_updates == 0
+            out = self.agent.update(self.entropy_reward(sample) if pretraining else sample)
+        return out
+
+    def finish(self) -> dict:
+        """Stores the last answers and checkpoint, closes the envs; returns the run's counters and last evaluation."""
+        if self.feedback is not None:  # people's answers since the last round are stored; the app asks no more
+            self.feedback.finish()
+        self.save_checkpoint()
+        self.env.close(raise_if_closed=False)  # a batched env's workers may be shut down with the collector
+        self.eval_env.close()
+        summary = {
+            "step": self.state["step"],
+            "start_step": self.start_step,
+            **self.last_eval,
+            "random/return": self.state["random_return"],
+        }
+        if self.feedback is not None:
+            feedback = self.feedback
+            summary.update(labels=feedback.labels_counted, queries=feedback.queries_asked, rounds=feedback.rounds)
+        torchrl_logger.info(f"done: {summary}")
+        return summary
 
 
 class EpisodeReturns:

@@ -1,5 +1,5 @@
-"""The library's files stay of one job each: none over 500 lines, no function over 60 lines (its docstring not
-counted), and the names that moved to private modules are still importable from their old homes."""
+"""The library's and the recipes' files stay of one job each: none over 500 lines, no function over 60 lines (its
+docstring not counted), and the names that moved to private modules are still importable from their old homes."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGE = ROOT / "torchrl_annopref"
+CHECKED = [ROOT / "torchrl_annopref", ROOT / "recipes"]
 MAX_FILE_LINES, MAX_FUNCTION_LINES = 500, 60
 
 
@@ -45,11 +45,12 @@ def test_function_lengths_are_measured():
     assert function_lengths(source) == [("f", 3), ("C.g", 2)]
 
 
-def test_no_library_file_over_500_lines_and_no_function_over_60():
+@pytest.mark.parametrize("package", CHECKED, ids=lambda path: path.name)
+def test_no_file_over_500_lines_and_no_function_over_60(package):
     long_files, long_functions = [], []
-    for path in sorted(PACKAGE.rglob("*.py")):
+    for path in sorted(package.rglob("*.py")):
         source = path.read_text(encoding="utf-8")
-        relative = path.relative_to(PACKAGE).as_posix()
+        relative = path.relative_to(ROOT).as_posix()
         if len(source.splitlines()) > MAX_FILE_LINES:
             long_files.append(f"{relative}: {len(source.splitlines())} lines")
         for name, lines in function_lengths(source):
