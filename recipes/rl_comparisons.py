@@ -31,6 +31,7 @@ COMPARISONS = [
     ("paper", "pebble"),
     ("pebble_200labels", "pebble"),
     ("contribution", "pebble_200labels"),
+    ("contribution_fpb10", "contribution"),
 ]
 #: Label efficiency: the contribution loss at each of its budgets against PEBBLE's 100 labels.
 EFFICIENCY_BASELINE, EFFICIENCY_CONDITIONS = "pebble", ("contribution_50labels", "contribution")

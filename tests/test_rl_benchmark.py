@@ -35,6 +35,7 @@ def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
     assert rl_grid.CONDITIONS == [
         "contribution",
         "contribution_50labels",
+        "contribution_fpb10",
         "contribution_random",
         "contribution_standardized",
         "paper",
@@ -65,6 +66,7 @@ def test_the_grid_is_two_tasks_six_conditions_five_seeds_of_50k_steps():
         ("contribution_50labels", "annopref", 50, 5),
         ("pebble_200labels", "pebble", 200, 20),
         ("sac", "sac", 100, 10),
+        ("contribution_fpb10", "annopref", 100, 10),
     ],
 )
 def test_the_spread_protocol_gives_every_budget_ten_rounds_5000_steps_apart(
@@ -88,6 +90,8 @@ def test_the_spread_protocol_gives_every_budget_ten_rounds_5000_steps_apart(
         "eval.reward_quality.transitions": 10000,
         "network.num_cells": [256, 256],
         "reward.explanation": "contribution",
+        "collector.frames_per_batch": 10 if condition == "contribution_fpb10" else 1,
+        "optim.utd_ratio": 1.0,
     }.items():
         assert OmegaConf.select(cfg, key) == value, key
     start = cfg.collector.init_random_frames + cfg.collector.unsup_frames
