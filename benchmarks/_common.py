@@ -1,5 +1,6 @@
-"""Helpers shared by the benchmark scripts: the recipe's config, interleaved timing rounds, paired
-ratios, the machine, and the check that the ensemble and its per-member copies got the same gradients."""
+"""Helpers shared by the benchmark scripts: the recipe's config (and the quick preset's, as the benchmarks time
+it), interleaved timing rounds, paired ratios, the machine, and the check that the ensemble and its per-member
+copies got the same gradients."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import math
 import os
 import platform
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,6 +23,26 @@ def recipe_config(*overrides: str):
 
     with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
         return compose("config", overrides=list(overrides))
+
+
+LOG_EVERY = 250  # one quick-preset episode (1000 physics steps / action repeat 4)
+
+
+def quick_config(frames: int, init: int, *overrides):
+    """The quick preset over ``frames`` steps, no evaluation or checkpoint inside them, a metrics row per episode."""
+    return recipe_config(
+        "preset=quick",
+        f"collector.total_frames={frames}",
+        f"collector.init_random_frames={init}",
+        f"collector.unsup_frames={init}",
+        f"eval.every={10 * frames}",
+        f"checkpoint.every={10 * frames}",
+        "logger.backend=csv",
+        "logger.progress_bar=false",
+        f"logger.log_every={LOG_EVERY}",
+        f"run_dir={tempfile.mkdtemp()}",
+        *overrides,
+    )
 
 
 def machine_line() -> str:
@@ -72,8 +94,8 @@ def paired_ratio(times: dict, num: str, den: str) -> float:
     return statistics.median(a / b for a, b in zip(times[num], times[den]))
 
 
-def ratio_line(times: dict, label: str, num: str, den: str, indent: int = 2) -> None:
-    print(f"{' ' * indent}{label:<44} {paired_ratio(times, num, den):.2f}x")
+def ratio_line(times: dict, label: str, num: str, den: str, indent: int = 2, fmt: str = ".2f") -> None:
+    print(f"{' ' * indent}{label:<44} {paired_ratio(times, num, den):{fmt}}x")
 
 
 def summary(times: dict, unit: float = 1e3, suffix: str = "ms") -> None:

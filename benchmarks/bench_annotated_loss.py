@@ -42,28 +42,26 @@ import argparse
 import os
 import statistics
 import time
-from collections import defaultdict
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
-from torch.utils.flop_counter import FlopCounterMode
 
 import torchrl_annopref.reward.ensemble as ensemble_module
 from benchmarks._common import (
     interleaved,
     machine_line,
     max_relative_weight_grad_difference,
-    paired_ratio,
+    ratio_line,
     summary,
 )
+from benchmarks._op_breakdown import count_flops, profile_breakdown
 from torchrl_annopref import AnnotatedPreferenceLoss, RewardModelEnsemble
 
 OBS_DIM, ACT_DIM, T = 24, 6, 50  # DMC walker-walk, the paper's segment length
 ALPHA1, ALPHA2, NOISE, SMOOTHING = 0.25, 0.1, 0.01, 0.1  # the loss's defaults (the paper's)
 
 
-# -- timing helpers (same protocol as bench_ensemble.py) ---------------------------
 # -- data and losses ---------------------------------------------------------------
 def make_batch(n_pairs: int, seed: int, mark_fraction: float = 0.1) -> TensorDict:
     """A PreferenceBuffer-shaped batch: every pair annotated, ~10% of steps marked."""
@@ -142,124 +140,18 @@ def check_against_naive(ens, members, batch, samples: int) -> None:
         raise SystemExit("ours and the naive reference disagree: the comparison would be meaningless")
 
 
-class _GlobalOnly:
-    """Stands in for FlopCounterMode's module tracker: counts everything under "Global".
-
-    The tracker's tensor hooks refuse ``autograd.grad`` on a leaf input (the
-    naive reference does exactly that), and per-module counts are not needed.
-    """
-
-    parents = {"Global"}
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+# -- the timed variants ----------------------------------------------------------
+def variant_names(K: int, chunks: int) -> tuple[str, str, str]:
+    """The names of the main variant, of its naive reference and of its chunked form, as :func:`make_steps` keys
+    them."""
+    return f"ours K={K}", f"naive K={K} (double backward)", f"ours K={K}, {chunks} chunks (grad. accum.)"
 
 
-def count_flops(fn) -> tuple[float, dict]:
-    counter = FlopCounterMode(display=False)
-    counter.mod_tracker = _GlobalOnly()
-    with counter:
-        fn()
-    by_op = {str(k): v for k, v in counter.get_flop_counts().get("Global", {}).items()}
-    return float(counter.get_total_flops()), by_op
-
-
-# -- profile -----------------------------------------------------------------------
-_MATMUL = {
-    "aten::bmm",
-    "aten::mm",
-    "aten::addmm",
-    "aten::baddbmm",
-    "aten::addbmm",
-    "aten::matmul",
-    "aten::linear",
-    "aten::dot",
-}
-_MEMORY = {
-    "aten::copy_",
-    "aten::clone",
-    "aten::contiguous",
-    "aten::fill_",
-    "aten::zero_",
-    "aten::zeros",
-    "aten::zeros_like",
-    "aten::constant_pad_nd",
-    "aten::cat",
-    "aten::stack",
-    "aten::index",
-    "aten::index_select",
-    "aten::empty",
-    "aten::empty_like",
-    "aten::empty_strided",
-    "aten::new_zeros",
-    "aten::_to_copy",
-    "aten::expand",
-    "aten::reshape",
-    "aten::view",
-    "aten::as_strided",
-    "aten::narrow",
-    "aten::slice",
-    "aten::select",
-    "aten::transpose",
-    "aten::permute",
-    "aten::squeeze",
-    "aten::unsqueeze",
-    "aten::t",
-    "aten::detach",
-    "aten::_unsafe_view",
-    "aten::unbind",
-    "aten::ones_like",
-}
-_REDUCTION = {
-    "aten::sum",
-    "aten::mean",
-    "aten::std",
-    "aten::var",
-    "aten::std_mean",
-    "aten::var_mean",
-    "aten::max",
-    "aten::any",
-}
-
-
-def profile_breakdown(step, label: str, top: int = 14) -> None:
-    from torch.profiler import ProfilerActivity, profile
-
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        step()
-    events = prof.key_averages()
-    total = sum(e.self_cpu_time_total for e in events)
-    buckets = defaultdict(float)
-    for e in events:
-        name = e.key
-        if name in _MATMUL:
-            bucket = "matmul (bmm/mm/addmm)"
-        elif name in _MEMORY:
-            bucket = "memory (copy/fill/pad/cat/views)"
-        elif name in _REDUCTION:
-            bucket = "reductions (sum/mean/std)"
-        elif name.startswith("aten::"):
-            bucket = "elementwise (activations, their backward, mul/add/abs/sgn, BCE, randn...)"
-        else:
-            bucket = "autograd / Python frames"
-        buckets[bucket] += e.self_cpu_time_total
-    print(f"\n[profile] {label}: one batch under torch.profiler, self CPU time {total / 1e6:.2f} s")
-    for bucket, t in sorted(buckets.items(), key=lambda kv: -kv[1]):
-        print(f"  {100 * t / total:5.1f}%  {bucket}")
-    if top:
-        print("  top ops by self time:")
-    for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]:
-        print(f"    {100 * e.self_cpu_time_total / total:5.1f}%  {e.key:<34} calls {e.count:4d}")
-
-
-# -- main ------------------------------------------------------------------------
 def make_steps(ens, members, batch, K, gen, chunks):
     """The timed variants, each a zero-arg forward+backward of one batch."""
+    main_name, naive_name, chunk_name = variant_names(K, chunks)
     losses = {
-        f"ours K={K}": AnnotatedPreferenceLoss(ens, smoothgrad_samples=K, generator=gen),
+        main_name: AnnotatedPreferenceLoss(ens, smoothgrad_samples=K, generator=gen),
         "plain (coefs 0)": AnnotatedPreferenceLoss(ens, annotation_coef=0.0, structural_coef=0.0),
         "ours K=1": AnnotatedPreferenceLoss(ens, smoothgrad_samples=1, generator=gen),
         "ours gradient": AnnotatedPreferenceLoss(ens, saliency="gradient"),
@@ -288,8 +180,8 @@ def make_steps(ens, members, batch, K, gen, chunks):
 
     steps = {name: ours_step(loss) for name, loss in losses.items()}
     if chunks > 1:
-        steps[f"ours K={K}, {chunks} chunks (grad. accum.)"] = ours_step(losses[f"ours K={K}"], chunks)
-    steps[f"naive K={K} (double backward)"] = naive_step("smoothgrad", K)
+        steps[chunk_name] = ours_step(losses[main_name], chunks)
+    steps[naive_name] = naive_step("smoothgrad", K)
     steps["naive gradient (double backward)"] = naive_step("gradient", 1)
     return steps, losses
 
@@ -408,7 +300,7 @@ def allocator_compare(n_procs: int, n_pairs: int, K: int, seed: int, threads: in
     print(f"  ratio default / tuned (median over process pairs): {statistics.median(per_pair):.2f}x")
 
 
-def main():
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     parser.add_argument("--quick", action="store_true", help="8 pairs, 2 rounds")
@@ -428,7 +320,117 @@ def main():
     )
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def batch_flops(ens, members, gen, n_pairs: int, K: int, seed: int) -> tuple[dict[str, float], float]:
+    """Matmul FLOPs of one batch of each variant, printed; returns them and the main variant's without the width
+    padding (its useful work)."""
+    main_name, naive_name, _ = variant_names(K, 1)
+    # FLOPs are exactly linear in the number of pairs (every matmul has
+    # pairs x 2 x T (x K) rows and fixed weight shapes): count on 2 pairs, scale.
+    small_pairs = 2
+    small_fns, _ = make_steps(ens, members, make_batch(small_pairs, seed + 3), K, gen, 1)
+    scale = n_pairs / small_pairs
+    flops = {}
+    counted = (
+        main_name,
+        "plain (coefs 0)",
+        "ours K=1",
+        "ours gradient",
+        naive_name,
+        "naive gradient (double backward)",
+    )
+    for name in counted:
+        flops[name], by_op = count_flops(small_fns[name])
+        flops[name] *= scale
+        if name == main_name:
+            main_by_op = {k: v * scale for k, v in by_op.items()}
+    ensemble_module._PAD_TO = 1
+    try:
+        flops_useful = count_flops(small_fns[main_name])[0] * scale
+    finally:
+        ensemble_module._PAD_TO = 16
+    print("\nFLOPs (FlopCounterMode, matmuls only) of one batch:")
+    ops = ", ".join(f"{k} {v / 1e9:.1f}" for k, v in main_by_op.items())
+    print(
+        f"  {main_name}: {flops[main_name] / 1e9:.1f} GFLOP as executed ({ops}); "
+        f"{flops_useful / 1e9:.1f} GFLOP without the width padding (useful work)"
+    )
+    for name, f in flops.items():
+        if name != main_name:
+            print(f"  {name}: {f / 1e9:.2f} GFLOP")
+    return flops, flops_useful
+
+
+def add_variants(fns, losses, ens, batch, K: int, *, pad_variant: bool, compile_loss: bool) -> None:
+    """Adds the 4096x4096 matmul (the rate to compare with) and the opt-in variants to the timed ``fns``."""
+    main_name = variant_names(K, 1)[0]
+    a = torch.randn(4096, 4096)
+    b = torch.randn(4096, 4096)
+    fns["matmul 4096x4096 fp32"] = lambda: torch.mm(a, b)
+    if pad_variant:
+
+        def nopad():
+            ensemble_module._PAD_TO = 1
+            try:
+                fns[main_name]()
+            finally:
+                ensemble_module._PAD_TO = 16
+
+        fns[f"{main_name}, no width padding"] = nopad
+    if compile_loss:
+        compiled = torch.compile(ours_total)
+        main_loss = losses[main_name]
+
+        def compiled_step():
+            ens.zero_grad(set_to_none=True)
+            compiled(main_loss, batch).backward()
+
+        t0 = time.perf_counter()
+        compiled_step()
+        print(f"torch.compile: first call (compilation) {time.perf_counter() - t0:.1f} s")
+        fns[f"{main_name}, torch.compile"] = compiled_step
+
+
+def print_ratios(times: dict, K: int, chunks: int, *, pad_variant: bool, compiled: bool) -> None:
+    main_name, naive_name, chunk_name = variant_names(K, chunks)
+    print("\nratios (median of per-round ratios):")
+    ratio_line(times, f"{main_name} / plain batch", main_name, "plain (coefs 0)", fmt=".1f")
+    ratio_line(times, f"naive K={K} / {main_name}", naive_name, main_name)
+    ratio_line(times, "naive gradient / ours gradient", "naive gradient (double backward)", "ours gradient")
+    ratio_line(times, f"{main_name} / ours K=1", main_name, "ours K=1", fmt=".1f")
+    ratio_line(times, "ours K=1 / plain batch", "ours K=1", "plain (coefs 0)", fmt=".1f")
+    ratio_line(times, "ours gradient / plain batch", "ours gradient", "plain (coefs 0)", fmt=".1f")
+    if chunks > 1:
+        ratio_line(times, f"{main_name} whole batch / {chunks} chunks", main_name, chunk_name)
+    if pad_variant:
+        ratio_line(times, f"{main_name} no padding / padded", f"{main_name}, no width padding", main_name)
+    if compiled:
+        ratio_line(times, f"{main_name} eager / torch.compile", main_name, f"{main_name}, torch.compile")
+
+
+def print_rates(times: dict, flops: dict, flops_useful: float, K: int, chunks: int) -> None:
+    """The achieved arithmetic rates, against the 4096x4096 matmul's in the same rounds."""
+    main_name, naive_name, chunk_name = variant_names(K, chunks)
+    flops_main = flops[main_name]
+    mm_flops = 2 * 4096**3
+    mm_times = times["matmul 4096x4096 fp32"]
+    mm_rate = statistics.median(mm_flops / t for t in mm_times) / 1e9
+    print(f"\nachieved arithmetic rate (4096^2 fp32 matmul in the same rounds: {mm_rate:.1f} GFLOP/s), goal >= 60%:")
+    for name in [main_name] + ([chunk_name] if chunks > 1 else []):
+        rate = statistics.median(flops_main / t for t in times[name]) / 1e9
+        share = statistics.median((flops_main / t) / (mm_flops / tm) for t, tm in zip(times[name], mm_times))
+        print(
+            f"  {name}: {rate:.1f} GFLOP/s as executed = {100 * share:.0f}% of the matmul rate "
+            f"({100 * share * flops_useful / flops_main:.0f}% counting only unpadded, useful FLOPs)"
+        )
+    naive_rate = statistics.median(flops[naive_name] / t for t in times[naive_name]) / 1e9
+    print(f"  {naive_name}: {naive_rate:.1f} GFLOP/s on {flops[naive_name] / 1e9:.1f} GFLOP")
+
+
+def main():
+    args = parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     if args.child:
@@ -451,117 +453,23 @@ def main():
     batch = make_batch(n_pairs, args.seed + 1)
     gen = torch.Generator().manual_seed(args.seed + 2)
     fns, losses = make_steps(ens, members, batch, K, gen, chunks)
-    main_name, naive_name = f"ours K={K}", f"naive K={K} (double backward)"
-    chunk_name = f"ours K={K}, {chunks} chunks (grad. accum.)"
+    main_name, naive_name, chunk_name = variant_names(K, chunks)
 
     # Correctness first (it also warms up both heavy variants).
     if not args.allocator_compare:
         check_against_naive(ens, members, batch, K)
-
-    # FLOPs are exactly linear in the number of pairs (every matmul has
-    # pairs x 2 x T (x K) rows and fixed weight shapes): count on 2 pairs, scale.
-    small_pairs = 2
-    small_fns, _ = make_steps(ens, members, make_batch(small_pairs, args.seed + 3), K, gen, 1)
-    scale = n_pairs / small_pairs
-    flops = {}
-    counted = (
-        main_name,
-        "plain (coefs 0)",
-        "ours K=1",
-        "ours gradient",
-        naive_name,
-        "naive gradient (double backward)",
-    )
-    for name in counted:
-        flops[name], by_op = count_flops(small_fns[name])
-        flops[name] *= scale
-        if name == main_name:
-            main_by_op = {k: v * scale for k, v in by_op.items()}
-    ensemble_module._PAD_TO = 1
-    try:
-        flops_useful = count_flops(small_fns[main_name])[0] * scale
-    finally:
-        ensemble_module._PAD_TO = 16
-    flops_main = flops[main_name]
-    print("\nFLOPs (FlopCounterMode, matmuls only) of one batch:")
-    ops = ", ".join(f"{k} {v / 1e9:.1f}" for k, v in main_by_op.items())
-    print(
-        f"  {main_name}: {flops_main / 1e9:.1f} GFLOP as executed ({ops}); "
-        f"{flops_useful / 1e9:.1f} GFLOP without the width padding (useful work)"
-    )
-    for name, f in flops.items():
-        if name != main_name:
-            print(f"  {name}: {f / 1e9:.2f} GFLOP")
+    flops, flops_useful = batch_flops(ens, members, gen, n_pairs, K, args.seed)
     if args.allocator_compare:
-        allocator_compare(args.allocator_compare, n_pairs, K, args.seed, args.threads, flops_main)
+        allocator_compare(args.allocator_compare, n_pairs, K, args.seed, args.threads, flops[main_name])
         return
-
-    a = torch.randn(4096, 4096)
-    b = torch.randn(4096, 4096)
-    fns["matmul 4096x4096 fp32"] = lambda: torch.mm(a, b)
-    if args.pad_variant:
-
-        def nopad():
-            ensemble_module._PAD_TO = 1
-            try:
-                fns[main_name]()
-            finally:
-                ensemble_module._PAD_TO = 16
-
-        fns[f"{main_name}, no width padding"] = nopad
-    if args.compile:
-        compiled = torch.compile(ours_total)
-        main_loss = losses[main_name]
-
-        def compiled_step():
-            ens.zero_grad(set_to_none=True)
-            compiled(main_loss, batch).backward()
-
-        t0 = time.perf_counter()
-        compiled_step()
-        print(f"torch.compile: first call (compilation) {time.perf_counter() - t0:.1f} s")
-        fns[f"{main_name}, torch.compile"] = compiled_step
+    add_variants(fns, losses, ens, batch, K, pad_variant=args.pad_variant, compile_loss=args.compile)
 
     print("\ntimes per batch (forward+backward):")
     # The chunked variant runs the same code as the main one, already warm.
     times = interleaved(fns, rounds, warm={main_name, naive_name, chunk_name})
     summary(times)
-
-    mm_flops = 2 * 4096**3
-    mm_times = times["matmul 4096x4096 fp32"]
-
-    def rate_share(name):
-        rate = statistics.median(flops_main / t for t in times[name]) / 1e9
-        share = statistics.median((flops_main / t) / (mm_flops / tm) for t, tm in zip(times[name], mm_times))
-        return rate, share
-
-    def ratio_line(label, num, den, fmt=".2f"):
-        print(f"  {label:<44} {paired_ratio(times, num, den):{fmt}}x")
-
-    print("\nratios (median of per-round ratios):")
-    ratio_line(f"{main_name} / plain batch", main_name, "plain (coefs 0)", ".1f")
-    ratio_line(f"naive K={K} / {main_name}", naive_name, main_name)
-    ratio_line("naive gradient / ours gradient", "naive gradient (double backward)", "ours gradient")
-    ratio_line(f"{main_name} / ours K=1", main_name, "ours K=1", ".1f")
-    ratio_line("ours K=1 / plain batch", "ours K=1", "plain (coefs 0)", ".1f")
-    ratio_line("ours gradient / plain batch", "ours gradient", "plain (coefs 0)", ".1f")
-    if chunks > 1:
-        ratio_line(f"{main_name} whole batch / {chunks} chunks", main_name, chunk_name)
-    if args.pad_variant:
-        ratio_line(f"{main_name} no padding / padded", f"{main_name}, no width padding", main_name)
-    if args.compile:
-        ratio_line(f"{main_name} eager / torch.compile", main_name, f"{main_name}, torch.compile")
-
-    mm_rate = statistics.median(mm_flops / t for t in mm_times) / 1e9
-    print(f"\nachieved arithmetic rate (4096^2 fp32 matmul in the same rounds: {mm_rate:.1f} GFLOP/s), goal >= 60%:")
-    for name in [main_name] + ([chunk_name] if chunks > 1 else []):
-        rate, share = rate_share(name)
-        print(
-            f"  {name}: {rate:.1f} GFLOP/s as executed = {100 * share:.0f}% of the matmul rate "
-            f"({100 * share * flops_useful / flops_main:.0f}% counting only unpadded, useful FLOPs)"
-        )
-    naive_rate = statistics.median(flops[naive_name] / t for t in times[naive_name]) / 1e9
-    print(f"  {naive_name}: {naive_rate:.1f} GFLOP/s on {flops[naive_name] / 1e9:.1f} GFLOP")
+    print_ratios(times, K, chunks, pad_variant=args.pad_variant, compiled=args.compile)
+    print_rates(times, flops, flops_useful, K, chunks)
 
     saliency_agreement(ens, batch, K, args.seed + 4)
     if not args.no_profile:
