@@ -116,15 +116,13 @@ class ExclusiveClock:
         setattr(owner, name, clocked)
 
 
-def profile(args) -> None:
-    import torch
+def clock_recipe_parts() -> ExclusiveClock:
+    """An :class:`ExclusiveClock` around each part of the recipe's step (the parts of the module docstring)."""
     from dm_control.rl import control
     from torchrl.collectors import Collector
     from torchrl.data import ReplayBuffer
     from torchrl.envs import DMControlEnv, EnvBase, TransformedEnv
 
-    from benchmarks._common import machine_line
-    from benchmarks.bench_recipe import quick_config
     from recipes import sac_annopref
     from recipes.sac_agent import SACAgent
     from torchrl_annopref import PreferenceFeedback, RewardModelTransform, StateEntropyReward
@@ -151,20 +149,39 @@ def profile(args) -> None:
         clock.wrap(owner, name, part)
     clock.wrap(sac_annopref, "loss_metrics", "logging")
     clock.wrap_iterator(Collector, "iterator", "Collector machinery")
+    return clock
+
+
+def clock_rows(clock: ExclusiveClock, init: int) -> list:
+    """Makes the recipe's metrics rows the window's clock: from the first at step ``init`` on, each appends
+    ``(step, CPU time, wall time, seconds per part, calls per part)`` to the list returned (the clock reset at the
+    first, the row's own time counted as logging)."""
+    from recipes import sac_annopref
 
     marks = []
     log_row = sac_annopref.MetricsLog.__call__
 
-    def timed_row(self, step, metrics):  # the window's clock: the recipe's own metrics rows
+    def timed_row(self, step, metrics):
         start = time.process_time()
-        if step >= args.init and not marks:
+        if step >= init and not marks:
             clock.reset()
         log_row(self, step, metrics)
-        if step >= args.init:
+        if step >= init:
             clock.seconds["logging"] += time.process_time() - start
             marks.append((step, time.process_time(), time.perf_counter(), dict(clock.seconds), dict(clock.calls)))
 
     sac_annopref.MetricsLog.__call__ = timed_row
+    return marks
+
+
+def profile(args) -> None:
+    import torch
+
+    from benchmarks._common import machine_line, quick_config
+    from recipes import sac_annopref
+
+    clock = clock_recipe_parts()
+    marks = clock_rows(clock, args.init)
     cfg = quick_config(args.frames, args.init, f"method={args.method}", *args.overrides)
     load = os.getloadavg()[0]
     sac_annopref.run(cfg)
@@ -176,6 +193,11 @@ def profile(args) -> None:
         f"wall, {steps / (w1 - w0):.1f} env steps/s), load {load:.2f} -> {os.getloadavg()[0]:.2f}"
     )
     print(f"overrides: {' '.join(args.overrides) or 'none'}\n")
+    print_parts(seconds, calls, steps, cpu)
+
+
+def print_parts(seconds: dict, calls: dict, steps: int, cpu: float) -> None:
+    """The profile's table: each part's CPU ms and share per step, then what lies outside the SAC update."""
     print("| part | CPU ms per step | share of the step | calls per step |")
     print("|---|---|---|---|")
     rest = cpu - sum(seconds.values())
@@ -278,7 +300,7 @@ def update_against_floor(label: str, sizes: list[str], rounds: int) -> None:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from benchmarks.bench_recipe import quick_config
+    from benchmarks._common import quick_config
     from recipes.envs import env_dims, make_base_env
     from recipes.sac_agent import SACAgent
 
@@ -342,8 +364,7 @@ def collector_step(args) -> None:
     import torch
     from torchrl.collectors import Collector
 
-    from benchmarks._common import machine_line
-    from benchmarks.bench_recipe import quick_config
+    from benchmarks._common import machine_line, quick_config
     from recipes.envs import env_dims, make_env
     from recipes.reward_learning import make_reward_learning
     from recipes.sac_agent import SACAgent
