@@ -195,30 +195,14 @@ def run_benchmark(
 
     ``queries`` defaults to what ``expected_rate`` labels/s would use up, with room to spare.
     """
-    sys.path.insert(0, str(ROOT))
-    from tests.test_human_api import make_pending
-    from torchrl_annopref.human import QueryQueue
-
     workdir = Path(workdir)
     queries = queries or int(expected_rate * seconds * rounds * 2 * 1.5) + 100 * labellers
-    queue = QueryQueue(workdir / "run", env_name="walker-walk")
-    qids = []
-    while len(qids) < queries:  # in chunks: one TensorDict of all of them would be large
-        qids += queue.publish(make_pending(min(1000, queries - len(qids)), seed=len(qids)))
+    qids = _publish(workdir / "run", queries)
     log = open(workdir / "server.log", "wb")
     port_file = workdir / "port"
     server = subprocess.Popen(
-        [
-            sys.executable,
-            __file__,
-            "--serve",
-            str(workdir / "run"),
-            str(port_file),
-            str(int(plain)),
-            str(server_fd_limit or 0),
-            str(max_connections or 0),
-            str(request_timeout),
-        ],
+        [sys.executable, __file__, "--serve", str(workdir / "run"), str(port_file), str(int(plain))]
+        + [str(server_fd_limit or 0), str(max_connections or 0), str(request_timeout)],
         stdout=log,
         stderr=subprocess.STDOUT,
     )
@@ -232,47 +216,9 @@ def run_benchmark(
         results = {"no idle": [], "with idle": []}
         for _ in range(rounds):
             for phase in results:
-                holder = None
-                if phase == "with idle":
-                    holder = subprocess.Popen(
-                        [sys.executable, __file__, "--hold", str(port), str(idle), idle_mode],
-                        stdin=subprocess.PIPE,
-                        stdout=subprocess.PIPE,
-                        text=True,
-                    )
-                    assert holder.stdout.readline().strip() == "ready"
-                    # connected on the client's side; wait until the server has accepted them too
-                    # (all of them, or as many as its cap keeps: the count stops growing)
-                    seen, steady, wait_until = -1, 0, time.time() + 30
-                    while steady < 5 and time.time() < wait_until:
-                        fds = _proc_stats(server.pid)["server_fds"]
-                        if fds >= idle:
-                            break
-                        seen, steady = fds, steady + 1 if fds == seen else 0
-                        time.sleep(0.1)
-                    time.sleep(0.5)
-                outs = [{"latency": [], "at": [], "errors": [], "ran_out": False} for _ in range(labellers)]
-                end = time.perf_counter() + seconds
-                threads = [
-                    threading.Thread(target=_labeller, args=(port, per_labeller[i], end, pause, outs[i]))
-                    for i in range(labellers)
-                ]
-                t0 = time.perf_counter()
-                [t.start() for t in threads]
-                [t.join() for t in threads]
-                elapsed = time.perf_counter() - t0
-                for i, out in enumerate(outs):  # later phases answer the queries after these
-                    per_labeller[i] = per_labeller[i][len(out["latency"]) + len(out["errors"]) :]
-                slowest = sorted(((x, at - t0) for o in outs for x, at in zip(o["latency"], o["at"])), reverse=True)
-                stats = {
-                    "latency": [x for o in outs for x in o["latency"]],
-                    "slowest": slowest[:5],
-                    "errors": [x for o in outs for x in o["errors"]],
-                    "ran_out": any(o["ran_out"] for o in outs),
-                    "seconds": elapsed,
-                    **_proc_stats(server.pid),
-                    "log_bytes": os.path.getsize(workdir / "server.log"),
-                }
+                holder = _hold_idle(server.pid, port, idle, idle_mode) if phase == "with idle" else None
+                stats = _label_phase(port, per_labeller, seconds, pause)
+                stats.update(_proc_stats(server.pid), log_bytes=os.path.getsize(workdir / "server.log"))
                 if holder is not None:
                     stats.update(json.loads(holder.communicate(input="", timeout=60)[0]))
                 results[phase].append(stats)
@@ -285,6 +231,65 @@ def run_benchmark(
             server.kill()
             server.wait()
         log.close()
+
+
+def _publish(run_dir: Path, queries: int) -> list[str]:
+    """Publishes ``queries`` pending queries (fake segments) in a new queue at ``run_dir``; returns their ids."""
+    sys.path.insert(0, str(ROOT))
+    from tests.test_human_api import make_pending
+    from torchrl_annopref.human import QueryQueue
+
+    queue = QueryQueue(run_dir, env_name="walker-walk")
+    qids = []
+    while len(qids) < queries:  # in chunks: one TensorDict of all of them would be large
+        qids += queue.publish(make_pending(min(1000, queries - len(qids)), seed=len(qids)))
+    return qids
+
+
+def _hold_idle(server_pid: int, port: int, idle: int, idle_mode: str) -> subprocess.Popen:
+    """Starts the idle holder (process 2) and waits until the server holds its connections."""
+    holder = subprocess.Popen(
+        [sys.executable, __file__, "--hold", str(port), str(idle), idle_mode],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert holder.stdout.readline().strip() == "ready"
+    # connected on the client's side; wait until the server has accepted them too
+    # (all of them, or as many as its cap keeps: the count stops growing)
+    seen, steady, wait_until = -1, 0, time.time() + 30
+    while steady < 5 and time.time() < wait_until:
+        fds = _proc_stats(server_pid)["server_fds"]
+        if fds >= idle:
+            break
+        seen, steady = fds, steady + 1 if fds == seen else 0
+        time.sleep(0.1)
+    time.sleep(0.5)
+    return holder
+
+
+def _label_phase(port: int, per_labeller: list[list[str]], seconds: float, pause: float) -> dict:
+    """One phase: a labeller thread per list of ``per_labeller`` for ``seconds``; drops the queries each answered
+    from its list (later phases answer the ones after them) and returns what they saw."""
+    outs = [{"latency": [], "at": [], "errors": [], "ran_out": False} for _ in per_labeller]
+    end = time.perf_counter() + seconds
+    threads = [
+        threading.Thread(target=_labeller, args=(port, qids, end, pause, out)) for qids, out in zip(per_labeller, outs)
+    ]
+    t0 = time.perf_counter()
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    elapsed = time.perf_counter() - t0
+    for i, out in enumerate(outs):
+        per_labeller[i] = per_labeller[i][len(out["latency"]) + len(out["errors"]) :]
+    slowest = sorted(((x, at - t0) for o in outs for x, at in zip(o["latency"], o["at"])), reverse=True)
+    return {
+        "latency": [x for o in outs for x in o["latency"]],
+        "slowest": slowest[:5],
+        "errors": [x for o in outs for x in o["errors"]],
+        "ran_out": any(o["ran_out"] for o in outs),
+        "seconds": elapsed,
+    }
 
 
 def _summary(rounds: list[dict]) -> dict:
@@ -311,14 +316,22 @@ def _summary(rounds: list[dict]) -> dict:
     }
 
 
-def main(argv=None) -> None:
-    if argv is None and len(sys.argv) > 1 and sys.argv[1] in ("--serve", "--hold"):
-        role, *rest = sys.argv[1:]
-        if role == "--serve":
-            run_dir, port_file, plain, fd_limit, cap, timeout = rest
-            return serve(run_dir, port_file, plain == "1", int(fd_limit) or None, int(cap) or None, float(timeout))
-        port, count, mode = rest
-        return hold(int(port), int(count), mode)
+ROWS = (  # the table's rows: label, key of the phase's summary, format
+    ("labels/s", "labels_per_s", "{:.1f}"),
+    ("label POST p50 (ms)", "p50_ms", "{:.1f}"),
+    ("label POST p99 (ms)", "p99_ms", "{:.1f}"),
+    ("label POST max (ms)", "max_ms", "{:.1f}"),
+    ("labels answered", "labels", "{}"),
+    ("failed requests", "errors", "{}"),
+    ("idle connections held (min)", "held", "{}"),
+    ("idle connections reopened", "reopened", "{}"),
+    ("server open fds (max)", "server_fds", "{}"),
+    ("server RSS (MiB)", "server_rss_mib", "{:.0f}"),
+    ("server log (bytes, cumulative)", "log_bytes", "{}"),
+)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--labellers", type=int, default=4)
     p.add_argument("--idle", type=int, default=1000)
@@ -331,7 +344,31 @@ def main(argv=None) -> None:
     p.add_argument("--server-fd-limit", type=int, default=None, help="the server's file-descriptor soft limit")
     p.add_argument("--max-connections", type=int, default=None)
     p.add_argument("--request-timeout", type=float, default=10.0)
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def print_table(res: dict, idle: int) -> None:
+    """The two phases side by side, then what failed and whether a labeller ran out of queries."""
+    a, b = res["no idle"], res["with idle"]
+    print(f"{'':32}{'no idle':>14}{f'{idle} idle':>14}")
+    for label, key, fmt in ROWS:
+        print(f"{label:32}{fmt.format(a[key]):>14}{fmt.format(b[key]):>14}")
+    for name, r in res.items():
+        if r["error_kinds"]:
+            print(f"{name}: failures {r['error_kinds']}")
+        if r["ran_out"]:
+            print(f"{name}: a labeller ran out of queries before the phase ended (the rate is a lower bound)")
+
+
+def main(argv=None) -> None:
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] in ("--serve", "--hold"):
+        role, *rest = sys.argv[1:]
+        if role == "--serve":
+            run_dir, port_file, plain, fd_limit, cap, timeout = rest
+            return serve(run_dir, port_file, plain == "1", int(fd_limit) or None, int(cap) or None, float(timeout))
+        port, count, mode = rest
+        return hold(int(port), int(count), mode)
+    args = parse_args(argv)
     from benchmarks._common import machine_line
 
     print(machine_line())
@@ -357,28 +394,7 @@ def main(argv=None) -> None:
             max_connections=args.max_connections,
             request_timeout=args.request_timeout,
         )
-    a, b = res["no idle"], res["with idle"]
-    rows = [
-        ("labels/s", "labels_per_s", "{:.1f}"),
-        ("label POST p50 (ms)", "p50_ms", "{:.1f}"),
-        ("label POST p99 (ms)", "p99_ms", "{:.1f}"),
-        ("label POST max (ms)", "max_ms", "{:.1f}"),
-        ("labels answered", "labels", "{}"),
-        ("failed requests", "errors", "{}"),
-        ("idle connections held (min)", "held", "{}"),
-        ("idle connections reopened", "reopened", "{}"),
-        ("server open fds (max)", "server_fds", "{}"),
-        ("server RSS (MiB)", "server_rss_mib", "{:.0f}"),
-        ("server log (bytes, cumulative)", "log_bytes", "{}"),
-    ]
-    print(f"{'':32}{'no idle':>14}{f'{args.idle} idle':>14}")
-    for label, key, fmt in rows:
-        print(f"{label:32}{fmt.format(a[key]):>14}{fmt.format(b[key]):>14}")
-    for name, r in res.items():
-        if r["error_kinds"]:
-            print(f"{name}: failures {r['error_kinds']}")
-        if r["ran_out"]:
-            print(f"{name}: a labeller ran out of queries before the phase ended (the rate is a lower bound)")
+    print_table(res, args.idle)
 
 
 if __name__ == "__main__":
