@@ -1,5 +1,6 @@
-"""The library's and the recipes' files stay of one job each: none over 500 lines, no function over 60 lines (its
-docstring not counted), and the names that moved to private modules are still importable from their old homes."""
+"""The library's, the recipes' and the benchmarks' files stay of one job each: none over 500 lines, no function
+over 60 lines (its docstring not counted), and the names that moved to private modules are still importable from
+their old homes."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CHECKED = [ROOT / "torchrl_annopref", ROOT / "recipes"]
+CHECKED = [ROOT / "torchrl_annopref", ROOT / "recipes", ROOT / "benchmarks"]
 MAX_FILE_LINES, MAX_FUNCTION_LINES = 500, 60
 
 
