@@ -196,13 +196,15 @@ def time_updates(rounds: int) -> None:
 def child(args) -> None:
     import torch
 
-    from benchmarks._sac_example import measure_example, measure_real_example
-
     torch.set_num_threads(1)
     load_start = os.getloadavg()[0]
     if args.child == "example-real":
+        from benchmarks._sac_example import measure_real_example
+
         result = measure_real_example(args.torchrl_sac, args.frames, args.init, args.example_frames_per_batch)
     elif args.child.startswith("example"):
+        from benchmarks._sac_example import measure_example
+
         result = measure_example(args.frames, args.init, args.example_frames_per_batch, args.child == "example-compile")
     else:
         method, _, variant = args.child.partition("-")
