@@ -207,11 +207,7 @@ def run_benchmark(
         stderr=subprocess.STDOUT,
     )
     try:
-        deadline = time.time() + 60
-        while not (port_file.exists() and port_file.read_text()) and time.time() < deadline:
-            time.sleep(0.05)
-        port = int(port_file.read_text())
-        time.sleep(0.5)
+        port = _wait_until_serving(server, port_file, timeout=60)
         per_labeller = [qids[i::labellers] for i in range(labellers)]
         results = {"no idle": [], "with idle": []}
         for _ in range(rounds):
@@ -231,6 +227,27 @@ def run_benchmark(
             server.kill()
             server.wait()
         log.close()
+
+
+def _wait_until_serving(server: subprocess.Popen, port_file: Path, timeout: float) -> int:
+    """The server's port, once it answers ``GET /api/status`` (its socket is bound before it listens: a fixed
+    wait after the port file lost the first phase's requests to refused connections on a loaded machine)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise RuntimeError(f"the app's server exited with {server.returncode} before serving (server.log)")
+        if port_file.exists() and port_file.read_text():
+            conn = http.client.HTTPConnection("127.0.0.1", int(port_file.read_text()), timeout=1)
+            try:
+                conn.request("GET", "/api/status", headers={"Host": "localhost"})
+                if conn.getresponse().status == 200:
+                    return int(port_file.read_text())
+            except OSError:
+                pass  # not listening yet
+            finally:
+                conn.close()
+        time.sleep(0.05)
+    raise RuntimeError(f"the app's server did not answer GET /api/status within {timeout:.0f} s (server.log)")
 
 
 def _publish(run_dir: Path, queries: int) -> list[str]:

@@ -25,6 +25,7 @@ The builders live beside this file: ``envs.py`` (environments, evaluation),
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -339,12 +340,20 @@ class EpisodeEnds:
 def measure_reward_quality(qcfg, ensemble, replay_buffer, feedback, seed: int) -> dict:
     """:func:`~torchrl_annopref.evaluation.reward_quality` of ``ensemble`` on the replay buffer's last
     ``qcfg.transitions`` transitions and ``qcfg.pairs`` held-out pairs of the query pool (no step of a labelled
-    query; drawn anew with ``seed`` at each call, docs/decisions.md), as ``reward_quality/*`` metrics."""
+    query; drawn anew with ``seed`` at each call, docs/decisions.md), as ``reward_quality/*`` metrics. When
+    no window of the query pool is free of labels (a short run, or labels over every window), the correlations
+    alone, with ``accuracy`` NaN and ``pairs`` 0: a measure must not end the run."""
     labelled = feedback.preference_buffer
-    queries = held_out_pairs(
-        feedback.query_pool, qcfg.pairs, labelled=labelled[:] if len(labelled) else None, seed=seed
-    )
+    try:
+        queries = held_out_pairs(
+            feedback.query_pool, qcfg.pairs, labelled=labelled[:] if len(labelled) else None, seed=seed
+        )
+    except ValueError as err:  # the config is checked at start-up: only "no window left" reaches here
+        torchrl_logger.warning(f"reward_quality/accuracy not measured: {err}")
+        queries = None
     quality = reward_quality(ensemble, recent_transitions(replay_buffer, qcfg.transitions), queries)
+    if queries is None:
+        quality.update(accuracy=math.nan, pairs=0)
     return {f"reward_quality/{name}": value for name, value in quality.items()}
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import csv
+import math
 import os
 import subprocess
 import sys
@@ -145,6 +147,17 @@ def test_tiny_run(tmp_path, method):
     buffer = PreferenceBuffer(12, path=tmp_path / "preferences")
     assert summary["labels"] == len(buffer) == 12
     assert buffer.num_annotated == (12 if method == "annopref" else 0)
+
+
+def test_a_pool_whose_every_window_is_labelled_measures_the_correlations_alone_and_the_run_goes_on(tmp_path):
+    # Segments as long as the episodes: each episode is one window, and every round's labels cover the pool.
+    summary = run(tiny_cfg(tmp_path, "feedback.segment_length=50"))
+    assert summary["step"] == 300 and summary["labels"] == 12
+    rows = [r for r in csv.DictReader((tmp_path / "metrics.csv").open()) if r["reward_quality/pearson"]]
+    assert len(rows) >= summary["rounds"]  # every round and evaluation measured the reward
+    for row in rows:
+        assert -1 <= float(row["reward_quality/pearson"]) <= 1 and -1 <= float(row["reward_quality/spearman"]) <= 1
+        assert math.isnan(float(row["reward_quality/accuracy"])) and float(row["reward_quality/pairs"]) == 0
 
 
 def test_with_reward_standardize_sac_sees_the_final_reward_standardised_by_the_buffers_statistics(tmp_path):
