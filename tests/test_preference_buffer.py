@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from conftest import make_queries
-from torchrl_annopref import PreferenceBuffer
+from torchrl_annopref import PreferenceBuffer, PreferenceKeys
 
 
 def write_format_1(path: Path, queries, capacity: int) -> None:
@@ -1059,10 +1059,33 @@ def test_state_dict_round_trip_is_exact_and_loads_only_into_an_empty_buffer(tmp_
     labels = state["labels"]
     for bad, error, message in [
         ({**state, "capacity": 20}, ValueError, r"^the state_dict is of a PreferenceBuffer of capacity 20, not 10; "),
-        ({**state, "extra": 1}, ValueError, r"^state_dict must be a PreferenceBuffer.state_dict\(\)"),
+        (
+            {**state, "extra": 1},
+            ValueError,
+            "^"
+            + re.escape(
+                "state_dict must be a PreferenceBuffer.state_dict(): a dict of 'capacity', 'labels' and "
+                "'query_ids', got ['capacity', 'extra', 'labels', 'query_ids']."
+            )
+            + "$",
+        ),
+        (
+            "state.pt",  # the file, not what torch.load read from it: shown as it is
+            ValueError,
+            "^"
+            + re.escape(
+                "state_dict must be a PreferenceBuffer.state_dict(): a dict of 'capacity', 'labels' and "
+                "'query_ids', got 'state.pt'."
+            )
+            + "$",
+        ),
         ({**state, "query_ids": ["a", "a", None, None, None]}, ValueError, r"query_ids repeat \['a'\]"),
         ({**state, "query_ids": ["a", 3, None, None, None]}, TypeError, "non-empty strings, got 3"),
-        ({**state, "query_ids": []}, ValueError, "one id .* per row"),
+        (
+            {**state, "query_ids": []},
+            ValueError,
+            r"^the state_dict's query_ids must be a list of one id \(a string or None\) per row of its labels\.$",
+        ),
         (
             {**state, "labels": {**labels, "preference": torch.tensor([0.0, 0.3, 1.0, 1.0, 1.0])}},
             ValueError,
@@ -1219,6 +1242,10 @@ def test_a_storage_a_preference_buffer_cannot_use_is_refused_by_name(tmp_path):
 
     used = LazyTensorStorage(10)
     ReplayBuffer(storage=used).extend(make_queries(2))
+    emptied = LazyTensorStorage(10)  # its rows are gone, but their shapes are fixed
+    used_once = ReplayBuffer(storage=emptied)
+    used_once.extend(make_queries(2, T=3))
+    used_once.empty()
     cases = [  # (capacity, storage, path, error, the whole message)
         (None, None, None, TypeError, "PreferenceBuffer needs a capacity or a storage."),
         (
@@ -1245,6 +1272,15 @@ def test_a_storage_a_preference_buffer_cannot_use_is_refused_by_name(tmp_path):
             "storage must be empty and not initialised (a lazy storage), got a TensorStorage holding 10 rows: "
             "a PreferenceBuffer holds only the labels it checked.",
         ),
+        (
+            None,
+            emptied,
+            None,
+            ValueError,
+            "storage must be empty and not initialised (a lazy storage), got a LazyTensorStorage "
+            "holding 0 rows: a PreferenceBuffer holds only the labels it checked.",
+        ),
+        (None, LazyTensorStorage(0), None, ValueError, "the storage's max_size must be a positive int, got 0."),
         (
             None,
             LazyTensorStorage(10, ndim=2),
@@ -1283,3 +1319,175 @@ def test_a_storage_a_preference_buffer_cannot_use_is_refused_by_name(tmp_path):
         assert str(raised.value) == message
     assert not (tmp_path / "b").exists()
     assert PreferenceBuffer(10, storage=LazyTensorStorage(10)).capacity == 10  # agreeing is fine
+    beside = PreferenceBuffer(storage=LazyMemmapStorage(10, scratch_dir=tmp_path / "b-rows"), path=tmp_path / "b")
+    beside.extend(make_queries(2))  # a scratch_dir outside path (even with path's name as a prefix) is fine
+    assert _equal(PreferenceBuffer(10, path=tmp_path / "b")[:], beside[:])
+
+
+# -- the write checks' and the store's every refusal, whole, with nothing stored lost ---------------------
+def _without(*keys):
+    return lambda q: q.exclude(*keys)
+
+
+def _setting(key, value):
+    return lambda q: q.set(key, value)
+
+
+def _both_rewards(first, second):
+    return lambda q: q.set(("segment_0", "env_reward"), first).set(("segment_1", "env_reward"), second)
+
+
+REFUSED_WRITES = [  # (what is wrong with 3 queries, error, the whole message)
+    (
+        _without(("segment_0", "observation")),
+        KeyError,
+        "queries lack the required entry ('segment_0', 'observation').",
+    ),
+    (_without(("segment_1", "action")), KeyError, "queries lack the required entry ('segment_1', 'action')."),
+    (_without("preference"), KeyError, "queries lack the required entry 'preference'."),
+    (
+        _setting(("segment_0", "action"), torch.zeros(3, 6)),
+        ValueError,
+        "('segment_0', 'action') must be [N, T, action_dim], got shape (3, 6).",
+    ),
+    (
+        _both_rewards(torch.zeros(3, 6, dtype=torch.int64), torch.zeros(3, 6)),
+        TypeError,
+        "('segment_0', 'env_reward') must be a floating-point tensor, got dtype torch.int64.",
+    ),
+    (
+        _both_rewards(torch.zeros(3, 6), torch.zeros(3, 5)),
+        ValueError,
+        "('segment_1', 'env_reward') must be [N, T] = [3, 6], got shape (3, 5).",
+    ),
+    (
+        _setting(("segment_1", "env_reward"), torch.zeros(3, 6)),
+        KeyError,
+        "env_reward must be given for both segments or for neither.",
+    ),
+    (
+        _without(("segment_0", "explanation")),
+        KeyError,
+        "explanation must be given for both segments or for neither.",
+    ),
+    (_setting("preference", torch.zeros(3, 1)), ValueError, "'preference' must be [N] = [3], got shape (3, 1)."),
+]
+
+
+@pytest.mark.parametrize("mutate, error, message", REFUSED_WRITES, ids=[c[2][:40] for c in REFUSED_WRITES])
+def test_a_refused_write_gets_its_whole_message_and_stores_nothing(tmp_path, mutate, error, message):
+    buf = PreferenceBuffer(10, path=tmp_path / "b")
+    good = make_queries(2, seed=5)
+    buf.extend(good)
+    before = snapshot(tmp_path / "b")
+    with pytest.raises(error) as raised:
+        buf.extend(mutate(make_queries(3)))
+    assert raised.value.args[0] == message
+    assert len(buf) == 2 and _equal(buf[:], good) and snapshot(tmp_path / "b") == before
+
+
+def test_the_refused_preferences_are_listed_up_to_five():
+    buf = PreferenceBuffer(10)
+    q = make_queries(7)
+    q["preference"] = torch.tensor([0.25, 0.75, 2.0, 3.0, 4.0, 5.0, 6.0])
+    with pytest.raises(ValueError) as raised:
+        buf.extend(q)
+    assert (
+        str(raised.value)
+        == "'preference' must be 0, 0.5 or 1 (P(segment_1 ≻ segment_0)), got [0.25, 0.75, 2.0, 3.0, 4.0]."
+    )
+    assert len(buf) == 0
+
+
+def test_a_missing_entry_under_renamed_keys_names_the_buffer_keys():
+    keys = PreferenceKeys(segment_0="left", segment_1="right", observation="obs", preference="label")
+    buf = PreferenceBuffer(10, keys=keys)
+    q = PreferenceKeys().rename(make_queries(2), keys)
+    buf.extend(q)
+    with pytest.raises(KeyError) as raised:
+        buf.extend(q.exclude(("right", "obs")))
+    assert raised.value.args[0] == f"queries lack the required entry ('right', 'obs') (the buffer's keys are {keys})."
+    with pytest.raises(KeyError) as raised:
+        buf.extend(make_queries(2))  # the canonical names are not this buffer's
+    assert raised.value.args[0] == f"queries lack the required entry ('left', 'obs') (the buffer's keys are {keys})."
+    assert len(buf) == 2
+
+
+def test_every_float_entry_is_stored_as_float32():
+    q = make_queries(3, env_reward=True)
+    for key in q.keys(True, True):
+        if q[key].is_floating_point():
+            q[key] = q[key].double() if key == "preference" else q[key].double() / 3  # rounded once, to float32
+    buf = PreferenceBuffer(5)
+    buf.extend(q)
+    stored = buf[:]
+    floats = [k for k in q.keys(True, True) if q[k].is_floating_point()]
+    assert len(floats) == 7  # the preference and each segment's observation, action and env_reward
+    for key in floats:
+        assert stored[key].dtype == torch.float32 and torch.equal(stored[key], q[key].float()), key
+
+
+def test_load_refuses_bad_arguments_before_reading_and_keeps_the_schema(tmp_path):
+    with pytest.raises(TypeError) as raised:
+        PreferenceBuffer.load(tmp_path / "nothing here", keys="label")
+    assert str(raised.value) == "keys must be a PreferenceKeys, got str."
+    with pytest.raises(TypeError) as raised:
+        PreferenceBuffer.load(tmp_path / "nothing here", device=1.5)
+    assert str(raised.value) == "device must be a torch.device, a str or an int (or None), got 1.5."
+    PreferenceBuffer(10, path=tmp_path / "b").extend(make_queries(2))
+    loaded = PreferenceBuffer.load(tmp_path / "b")
+    assert loaded.segment_length == 6
+    with pytest.raises(ValueError) as raised:
+        loaded.extend(make_queries(1, T=5))
+    assert str(raised.value) == "queries do not match the buffer's schema; (stored, given): {'segment_length': (6, 5)}."
+    assert len(loaded) == 2
+
+
+def test_a_path_that_holds_no_store_is_refused_with_the_whole_message(tmp_path):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    (tmp_path / "file").write_text("my notes")
+    with pytest.raises(PreferenceStoreError) as raised:
+        PreferenceBuffer(10, path=tmp_path / "file")
+    assert str(raised.value) == _problem(tmp_path, "file", "is a file, not a PreferenceBuffer folder")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    for name in "gfedcba":
+        (folder / name).write_text(name)
+    before = snapshot(folder)
+    with pytest.raises(PreferenceStoreError) as raised:
+        PreferenceBuffer.load(folder)
+    assert str(raised.value) == _problem(
+        folder,
+        "preference_buffer.json",
+        f"is missing, but {folder} holds ['a', 'b', 'c', 'd', 'e']: the store's index is gone",
+    )
+    assert snapshot(folder) == before and (tmp_path / "file").read_text() == "my notes"
+
+
+def test_a_format_1_storage_that_tensordict_cannot_read_is_refused_by_name(tmp_path):
+    from torchrl_annopref.data import PreferenceStoreError
+
+    path = tmp_path / "b"
+    write_format_1(path, make_queries(3), 10)
+    index = path / "replay_buffer" / "storage" / "meta.json"
+    entries = json.loads(index.read_text())
+    del entries["_type"]  # every size still agrees; only TensorDict.load_memmap fails
+    index.write_text(json.dumps(entries))
+    before = snapshot(path)
+    with pytest.raises(PreferenceStoreError) as raised:
+        PreferenceBuffer(10, path=path)
+    assert str(raised.value) == _problem(path, "replay_buffer/storage", "cannot be read (KeyError: '_type')")
+    assert snapshot(path) == before
+
+
+def test_a_leftover_that_cannot_be_removed_does_not_fail_a_committed_save(tmp_path):
+    path = tmp_path / "b"
+    buf = PreferenceBuffer(10, path=path)
+    buf.extend(make_queries(2))
+    (tmp_path / ".b.old").write_text("not a folder")  # named as format 1's copy; rmtree cannot remove it
+    (tmp_path / ".b.tmp-0123456789ab").mkdir()  # a first save's folder, which can
+    q = make_queries(3, seed=1)
+    assert buf.extend(q).tolist() == [2, 3, 4]  # committed, so held in memory too
+    assert len(buf) == 5 and _equal(PreferenceBuffer(10, path=path)[:], buf[:])
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".b.old", "b"]

@@ -195,8 +195,11 @@ def test_add_refuses_what_extend_refuses_and_changes_nothing(tmp_path, mutate, e
 
 def test_add_refuses_a_batch_a_repeated_id_and_a_full_buffer():
     buf = PreferenceBuffer(2)
-    with pytest.raises(ValueError, match=r"add takes one query, batch_size \[\], got batch_size \(2,\); .* extend"):
+    with pytest.raises(ValueError) as raised:
         buf.add(make_queries(2))
+    assert str(raised.value) == (
+        "add takes one query, batch_size [], got batch_size (2,); store a batch [N] of queries with extend."
+    )
     with pytest.raises(TypeError, match="query must be a TensorDict, got dict"):
         buf.add({"preference": torch.tensor(1.0)})
     buf.add(make_queries(1)[0], query_id="q")
