@@ -1,6 +1,6 @@
 """A human round across two processes, killed anywhere: every acknowledged label stored exactly once.
 
-The trainer (a forked child running :class:`PreferenceFeedback` with a :class:`HumanTeacher`, and
+The trainer (a child forked by a forkserver, running :class:`PreferenceFeedback` with a :class:`HumanTeacher`, and
 checkpointing as the recipe does: before a due round, after it, and after ``finish`` at the end)
 and a person answering through the labelling app's HTTP API (in this process, as the page's app.js
 does: ``GET /api/next``, ``POST /api/queries/{id}/label``) share one run directory. The trainer is
@@ -51,7 +51,9 @@ from torchrl_annopref import (
 )
 from torchrl_annopref.human import HumanTeacher, QueryQueue, create_app
 
-pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="the trainer runs in forked children")
+pytestmark = pytest.mark.skipif(
+    "forkserver" not in multiprocessing.get_all_start_methods(), reason="the trainers are forked by a forkserver"
+)
 
 BUDGET, PER_ROUND, EVERY, FRAMES, SEGMENT = 9, 3, 40, 160, 5
 POLICIES = {  # the HumanTeacher options a run may use
@@ -121,30 +123,42 @@ def trainer(run_dir: Path, policy: str) -> None:
     save()
 
 
-def start_trainer(run_dir: Path, policy: str, kill_at: int | None = None) -> int:
-    pid = os.fork()
-    if pid == 0:
-        status = 1
-        try:
-            multiprocessing.set_start_method("fork", force=True)  # as in test_fault_injection: no semaphores left
-            torch.set_num_threads(1)
-            if kill_at is not None:
-                _kill_at(kill_at)
-            trainer(run_dir, policy)
-            status = 0
-        except BaseException:  # noqa: BLE001 - the forked trainer reports any failure, then exits
-            traceback.print_exc()
-        finally:
-            os._exit(status)
-    return pid
+# The trainers are forked by a forkserver, a process of one thread: a child forked from this process could inherit a
+# lock that one of its threads held at the fork (the app's worker thread under TestClient, inside SQLite), and once
+# hung for ever on SQLite's allocator mutex before its first query.
+FORKSERVER = multiprocessing.get_context("forkserver")
+# The heavy imports done once, in the server, so that each trainer imports only the tests' own code (the server
+# cannot preload this module: Python 3.11's forkserver imports its preload before it sets sys.path, where tests/ is).
+FORKSERVER.set_forkserver_preload(
+    ["torch", "tensordict", "torchrl_annopref", "torchrl_annopref.human", "fastapi.testclient", "pytest"]
+)
 
 
-def exited(pid: int, block: bool = False) -> int | None:
-    """None while ``pid`` runs; then -signal if killed, else its exit status."""
-    done, status = os.waitpid(pid, 0 if block else os.WNOHANG)
-    if not done:
-        return None
-    return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+def _trainer_process(run_dir: Path, policy: str, kill_at: int | None) -> None:
+    status = 1
+    try:
+        multiprocessing.set_start_method("fork", force=True)  # as in test_fault_injection: no semaphores left
+        torch.set_num_threads(1)
+        if kill_at is not None:
+            _kill_at(kill_at)
+        trainer(run_dir, policy)
+        status = 0
+    except BaseException:  # noqa: BLE001 - the trainer reports any failure, then exits
+        traceback.print_exc()
+    finally:
+        os._exit(status)  # no file operation of multiprocessing's own after the trainer's (the kill points)
+
+
+def start_trainer(run_dir: Path, policy: str, kill_at: int | None = None) -> multiprocessing.Process:
+    trainer_process = FORKSERVER.Process(target=_trainer_process, args=(run_dir, policy, kill_at))
+    trainer_process.start()
+    return trainer_process
+
+
+def exited(trainer_process: multiprocessing.Process, block: bool = False) -> int | None:
+    """None while the trainer runs; then -signal if killed, else its exit status."""
+    trainer_process.join(None if block else 0)
+    return trainer_process.exitcode
 
 
 # -- the person ----------------------------------------------------------------------------------
@@ -184,15 +198,15 @@ class Person:
         self.post(query["id"], self.answer_for(query["id"], query["length"]))
         return True
 
-    def answer_while(self, pid: int, *, kill_after: int | None = None) -> int:
-        """Answers until the trainer ``pid`` exits (or is killed once ``kill_after`` answers are acknowledged)."""
+    def answer_while(self, trainer_process, *, kill_after: int | None = None) -> int:
+        """Answers until the trainer exits (or is killed once ``kill_after`` answers are acknowledged)."""
         while True:
-            status = exited(pid)
+            status = exited(trainer_process)
             if status is not None:
                 return status
             if kill_after is not None and len(self.acknowledged) >= kill_after:
-                os.kill(pid, signal.SIGKILL)
-                return exited(pid, block=True)
+                os.kill(trainer_process.pid, signal.SIGKILL)
+                return exited(trainer_process, block=True)
             if not self.answer_one():
                 time.sleep(0.002)
 
@@ -385,7 +399,7 @@ def test_an_app_killed_before_or_after_a_labels_commit_loses_nothing_and_the_ret
     stores the label (before) or finds it stored and says saved, 200 (after); the run then stores it once."""
     for kill_after_commit in (False, True):
         run_dir = tmp_path / f"after-commit-{kill_after_commit}"
-        pid = start_trainer(run_dir, "wait")
+        trainer_process = start_trainer(run_dir, "wait")
         with app_client(run_dir) as client:
             person = Person(client)
             while (query := client.get("/api/next").json()["query"]) is None:
@@ -404,7 +418,7 @@ def test_an_app_killed_before_or_after_a_labels_commit_loses_nothing_and_the_ret
             retry = person.post(qid, body)
             assert retry.status_code == (200 if kill_after_commit else 201), retry.text
             assert retry.json()["label"]["choice"] == "right"
-            assert person.answer_while(pid) == 0
+            assert person.answer_while(trainer_process) == 0
             check_run(run_dir, person)
             other = client.post(f"/api/queries/{qid}/label", json={"preference": "left"})
             assert other.status_code == 409  # another answer to it is still a conflict
