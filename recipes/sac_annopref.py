@@ -87,6 +87,7 @@ class TrainingRun:
         self.feedback = self._build_feedback() if self.learned else None
         self.quality_seed = spawn_seeds(cfg.seed, "reward_quality")["reward_quality"]
         self.state = self._start_state()
+        self.start_step = self.state["step"]  # where this process's share of the run begins
         self.last_eval: dict = {}
 
     def _build_envs(self) -> None:
@@ -217,7 +218,7 @@ class TrainingRun:
         pbar = tqdm.tqdm(total=total_frames, initial=state["step"], disable=not cfg.logger.progress_bar)
         episode = EpisodeReturns(self.reward_key)
         episode_end = EpisodeEnds(cfg.env, self.episode_steps)
-        start_time, self.start_step = time.time(), state["step"]
+        start_time = time.time()
         next_log, out = state["step"] + cfg.logger.log_every, None
         metrics = self.between_episodes(state["step"]) if self.resume else {}  # a checkpoint is at an episode end
 
