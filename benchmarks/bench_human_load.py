@@ -42,7 +42,6 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
 IDLE_PAYLOADS = {
     "nothing": b"",
     "head": b"GET /api/status HTTP/1.1\r\nHost: localhost\r\n",
@@ -68,10 +67,9 @@ def serve(
     import uvicorn
 
     torch.set_num_threads(1)
-    sys.path.insert(0, str(ROOT))
-    from tests.test_human_api import FakeRenderer
     from torchrl_annopref.human import create_app
     from torchrl_annopref.human.app import run_server, server_config
+    from torchrl_annopref.human.testing import FakeRenderer
 
     app = create_app(run_dir, renderer=FakeRenderer(), prerender=0)
     if plain:
@@ -252,14 +250,13 @@ def _wait_until_serving(server: subprocess.Popen, port_file: Path, timeout: floa
 
 def _publish(run_dir: Path, queries: int) -> list[str]:
     """Publishes ``queries`` pending queries (fake segments) in a new queue at ``run_dir``; returns their ids."""
-    sys.path.insert(0, str(ROOT))
-    from tests.test_human_api import make_pending
     from torchrl_annopref.human import QueryQueue
+    from torchrl_annopref.human.testing import random_pending_queries
 
     queue = QueryQueue(run_dir, env_name="walker-walk")
     qids = []
     while len(qids) < queries:  # in chunks: one TensorDict of all of them would be large
-        qids += queue.publish(make_pending(min(1000, queries - len(qids)), seed=len(qids)))
+        qids += queue.publish(random_pending_queries(min(1000, queries - len(qids)), seed=len(qids)))
     return qids
 
 

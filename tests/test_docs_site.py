@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 
 import torchrl_annopref
-from test_human_browser import CHROMIUM, CHROMIUM_ARGS  # the browser test's Chromium, one set of flags
+from torchrl_annopref.human.testing import CHROMIUM, CHROMIUM_ARGS
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"

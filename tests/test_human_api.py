@@ -20,35 +20,9 @@ from fastapi.testclient import TestClient
 
 from torchrl_annopref import PreferenceBuffer
 from torchrl_annopref.human import FrameCache, HumanTeacher, QueryConflict, QueryQueue, create_app
+from torchrl_annopref.human.testing import FakeRenderer, random_pending_queries
 
 T, OBS, ACT = 6, 4, 2
-
-
-def make_pending(n, T=T, seed=0, physics=True):
-    g = torch.Generator().manual_seed(seed)
-    td = TensorDict({}, batch_size=[n])
-    for seg in ("segment_0", "segment_1"):
-        td[seg, "observation"] = torch.randn(n, T, OBS, generator=g)
-        td[seg, "action"] = torch.randn(n, T, ACT, generator=g)
-        td[seg, "env_reward"] = torch.randn(n, T, generator=g)
-        if physics:
-            td[seg, "physics"] = torch.randn(n, T, 3, generator=g, dtype=torch.float64)
-    return td
-
-
-class FakeRenderer:
-    """16x16 frames whose colour encodes (segment observation, step); counts its calls."""
-
-    def __init__(self, delay=0.0):
-        self.calls, self.delay = 0, delay
-
-    def __call__(self, render_info, segment):
-        self.calls += 1
-        obs = segment["observation"]
-        for t in range(obs.shape[0]):
-            if self.delay:
-                time.sleep(self.delay)
-            yield np.full((16, 16, 3), (t * 20) % 256, dtype=np.uint8)
 
 
 @pytest.fixture
@@ -59,7 +33,7 @@ def run_dir(tmp_path):
 @pytest.fixture
 def published(run_dir):
     queue = QueryQueue(run_dir, env_name="walker-walk")
-    qids = queue.publish(make_pending(3))
+    qids = queue.publish(random_pending_queries(3))
     return queue, qids
 
 
@@ -84,9 +58,26 @@ def error_of(r):
 
 
 # -- queue and storage -----------------------------------------------------------------------
+def test_random_pending_queries_seeded_publishable_and_checked(run_dir):
+    a, b = random_pending_queries(2, steps=3, seed=4), random_pending_queries(2, steps=3, seed=4)
+    assert all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
+    assert not torch.equal(
+        a["segment_0", "observation"], random_pending_queries(2, steps=3, seed=5)["segment_0", "observation"]
+    )
+    assert (
+        a["segment_0", "physics"].dtype == torch.float64
+        and "physics" not in random_pending_queries(1, physics=False)["segment_0"]
+    )
+    qids = QueryQueue(run_dir).publish(a)  # the queue's own checks accept the layout
+    assert len(qids) == 2
+    for bad in ({"n": 0}, {"n": 2, "steps": 0}):
+        with pytest.raises(ValueError, match="n >= 1 and steps >= 1"):
+            random_pending_queries(**bad)
+
+
 def test_publish_label_consume_roundtrip_into_preference_buffer(run_dir):
     queue = QueryQueue(run_dir, env_name="walker-walk")
-    pending = make_pending(4)
+    pending = random_pending_queries(4)
     qids = queue.publish(pending)
     assert len(set(qids)) == 4 and queue.counts() == dict(
         total=4, pending=4, labelled=0, skipped=0, consumed=0, withdrawn=0
@@ -137,7 +128,7 @@ def test_consume_into_buffer_is_all_or_nothing(published, tmp_path):
 
 
 def make_bad_schema():
-    td = make_pending(1, T=3, physics=False)
+    td = random_pending_queries(1, steps=3, physics=False)
     td["preference"] = torch.tensor([1.0])
     return td
 
@@ -213,7 +204,7 @@ def test_next_pending_passes_by_and_wraps_round(tmp_path):
     """next_pending against the rule written out over the full pending list, for every label state
     of six queries and every ``after``."""
     queue = QueryQueue(tmp_path, env_name="walker-walk")
-    qids = queue.publish(make_pending(6))
+    qids = queue.publish(random_pending_queries(6))
     rng = np.random.default_rng(0)
     for _ in range(12):
         for qid in [q for q in qids if queue.label(q) is None and rng.random() < 0.3]:
@@ -480,7 +471,7 @@ def test_frame_cache_reports_renderer_errors(published):
 
 def test_human_teacher_no_wait_and_wait(run_dir):
     teacher = HumanTeacher(run_dir, env_name="walker-walk", wait=False)
-    got = teacher(make_pending(2))
+    got = teacher(random_pending_queries(2))
     assert got.shape == (0,)
     queue = QueryQueue(run_dir)
     queue.add_label(teacher.last_query_ids[0], "right", mask(1), mask(), labeller="p")
@@ -498,14 +489,14 @@ def test_human_teacher_no_wait_and_wait(run_dir):
     th = threading.Thread(target=person)
     th.start()
     t0 = time.time()
-    got = waiting(make_pending(2, seed=1))
+    got = waiting(random_pending_queries(2, seed=1))
     th.join()
     assert time.time() - t0 < 5
     assert got["preference"].tolist() == [0.0]  # the skipped one is not returned
     # the old unlabelled query is still pending; a timeout returns what arrived
     short = HumanTeacher(run_dir, wait=True, timeout=0.1, poll_interval=0.02)
     t0 = time.time()
-    assert short(make_pending(1, seed=2)).shape == (0,) and time.time() - t0 < 2
+    assert short(random_pending_queries(1, seed=2)).shape == (0,) and time.time() - t0 < 2
     assert queue.counts()["pending"] == 2
 
 

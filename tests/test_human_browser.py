@@ -17,18 +17,7 @@ import pytest
 import torch
 
 from human_server import live_server
-
-CHROMIUM = os.environ.get("ANNOPREF_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from torchrl_annopref.human.testing import CHROMIUM, CHROMIUM_ARGS, random_pending_queries
 
 T = 12
 
@@ -55,9 +44,7 @@ def stripes(render_info, segment):
 
 
 def _pending():
-    from tests.test_human_api import make_pending
-
-    pending = make_pending(2, T=T)
+    pending = random_pending_queries(2, steps=T)
     pending["segment_0", "observation"][..., 0, 0] = -1.0
     pending["segment_1", "observation"][..., 0, 0] = 1.0
     return pending

@@ -8,17 +8,18 @@ import numpy as np
 import pytest
 import torch
 
-from test_human_api import make_pending, mask
+from test_human_api import mask
 from torchrl_annopref.human import QueryQueue
 from torchrl_annopref.human.report import summarize_label_costs, write_label_cost_report
+from torchrl_annopref.human.testing import random_pending_queries
 
 
 @pytest.fixture
 def answered(tmp_path):
     """Two rounds of four; round 2 with proposals; times set by hand in the database."""
     queue = QueryQueue(tmp_path / "run")
-    plain = queue.publish(make_pending(4, seed=0), round_index=0)
-    proposed = make_pending(4, seed=1)
+    plain = queue.publish(random_pending_queries(4, seed=0), round_index=0)
+    proposed = random_pending_queries(4, seed=1)
     proposed["segment_0", "proposal"] = torch.tensor([mask(1, 2)] * 4)
     proposed["segment_1", "proposal"] = torch.tensor([mask(3)] * 4)
     assisted = queue.publish(proposed, round_index=1)

@@ -41,7 +41,6 @@ pytest.importorskip("httpx")
 from fastapi.testclient import TestClient
 
 from test_fault_injection import _kill_at
-from test_human_api import FakeRenderer
 from torchrl_annopref import (
     AnnotatedPreferenceLoss,
     PreferenceBuffer,
@@ -50,6 +49,7 @@ from torchrl_annopref import (
     TrajectoryBuffer,
 )
 from torchrl_annopref.human import HumanTeacher, QueryQueue, create_app
+from torchrl_annopref.human.testing import FakeRenderer
 
 pytestmark = pytest.mark.skipif(
     "forkserver" not in multiprocessing.get_all_start_methods(), reason="the trainers are forked by a forkserver"
@@ -345,7 +345,7 @@ def test_a_trainer_killed_after_each_answer_resumes_and_stores_every_acknowledge
 _APP_CHILD = """
 import json, os, signal, sqlite3, sys
 from fastapi.testclient import TestClient
-from test_human_api import FakeRenderer
+from torchrl_annopref.human.testing import FakeRenderer
 from torchrl_annopref.human import QueryQueue, create_app
 run_dir, qid, body, after = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4] == "after"
 

@@ -15,10 +15,11 @@ pytest.importorskip("httpx")
 from fastapi.testclient import TestClient
 
 from human_server import live_server
-from test_human_api import FakeRenderer, T, make_pending, mask
+from test_human_api import T, mask
 from torchrl_annopref import PreferenceBuffer
 from torchrl_annopref.human import FrameCache, HumanTeacher, QueryQueue, create_app
 from torchrl_annopref.human.queue import QueryClosed, QueryConflict
+from torchrl_annopref.human.testing import FakeRenderer, random_pending_queries
 
 
 @pytest.fixture
@@ -33,36 +34,40 @@ def client_of(queue, **kwargs):
 
 # -- rounds, room, finish -------------------------------------------------------------------------
 def test_a_round_is_published_once_and_taken_up_again_by_its_number(queue):
-    first = queue.publish(make_pending(3, seed=0), round_index=0)
-    again = queue.publish(make_pending(3, seed=1), round_index=0)  # a resumed trainer's new draw of round 0
+    first = queue.publish(random_pending_queries(3, seed=0), round_index=0)
+    again = queue.publish(random_pending_queries(3, seed=1), round_index=0)  # a resumed trainer's new draw of round 0
     assert again == first == queue.round_ids(0) and queue.counts()["total"] == 3
-    second = queue.publish(make_pending(3, seed=2), round_index=1)
+    second = queue.publish(random_pending_queries(3, seed=2), round_index=1)
     assert set(second).isdisjoint(first) and queue.counts()["total"] == 6
     with pytest.raises(ValueError, match="round 1 was published with 3 queries, now with 2"):
-        queue.publish(make_pending(2), round_index=1)
+        queue.publish(random_pending_queries(2), round_index=1)
     with pytest.raises(ValueError, match="round_index must be an int >= 0"):
-        queue.publish(make_pending(2), round_index=-1)
-    assert queue.publish(make_pending(2)) != queue.publish(make_pending(2))  # no round: always new queries
+        queue.publish(random_pending_queries(2), round_index=-1)
+    assert queue.publish(random_pending_queries(2)) != queue.publish(
+        random_pending_queries(2)
+    )  # no round: always new queries
 
 
 def test_the_teacher_takes_up_the_answers_given_to_a_round_before_it_resumed(tmp_path):
     run_dir = tmp_path / "run"
     buffer = PreferenceBuffer(10, path=run_dir / "preferences")
     dead = HumanTeacher(run_dir, buffer=buffer, wait=False)
-    qids = dead.publish(make_pending(3, physics=False), round_index=0)  # then the trainer dies
+    qids = dead.publish(random_pending_queries(3, physics=False), round_index=0)  # then the trainer dies
     dead.queue.add_label(qids[0], "left", mask(1), mask())
     dead.queue.add_label(qids[2], "right")
     resumed = HumanTeacher(run_dir, buffer=PreferenceBuffer(10, path=run_dir / "preferences"), wait=False)
-    labelled = resumed.label_round(make_pending(3, seed=9, physics=False), 0)
+    labelled = resumed.label_round(random_pending_queries(3, seed=9, physics=False), 0)
     assert len(labelled) == 2 and resumed.queue.counts()["total"] == 3
     assert resumed.buffer.query_ids == [qids[0], qids[2]]
     assert labelled["preference"].tolist() == [0.0, 1.0] and labelled["segment_0", "explanation"][0].tolist() == mask(1)
     stored_obs = resumed.buffer[:]["segment_0", "observation"]
-    assert torch.equal(stored_obs[0], make_pending(3, physics=False)["segment_0", "observation"][0])  # the dead run's
+    assert torch.equal(
+        stored_obs[0], random_pending_queries(3, physics=False)["segment_0", "observation"][0]
+    )  # the dead run's
 
 
 def test_consume_takes_no_more_than_the_store_has_room_for_and_keeps_the_rest(tmp_path, queue):
-    qids = queue.publish(make_pending(5, physics=False))
+    qids = queue.publish(random_pending_queries(5, physics=False))
     for qid in qids:
         queue.add_label(qid, "equal")
     buffer = PreferenceBuffer(3, path=tmp_path / "labels")
@@ -72,7 +77,7 @@ def test_consume_takes_no_more_than_the_store_has_room_for_and_keeps_the_rest(tm
 
 
 def test_add_label_refuses_what_the_store_has_no_room_for_before_storing_it(queue):
-    qids = queue.publish(make_pending(4, physics=False))
+    qids = queue.publish(random_pending_queries(4, physics=False))
     queue.set_room(2)
     queue.add_label(qids[0], "left")
     queue.add_label(qids[1], "skip")  # a skip is never stored: it takes no room
@@ -86,7 +91,7 @@ def test_add_label_refuses_what_the_store_has_no_room_for_before_storing_it(queu
 
 
 def test_finish_stores_what_was_answered_and_withdraws_the_rest_and_the_app_says_so(tmp_path, queue):
-    qids = queue.publish(make_pending(3, physics=False))
+    qids = queue.publish(random_pending_queries(3, physics=False))
     queue.add_label(qids[0], "left")
     buffer = PreferenceBuffer(5, path=tmp_path / "labels")
     assert len(queue.finish(buffer=buffer)) == 1 and buffer.query_ids == [qids[0]]
@@ -99,7 +104,7 @@ def test_finish_stores_what_was_answered_and_withdraws_the_rest_and_the_app_says
         r = c.post(f"/api/queries/{qids[1]}/label", json={"preference": "right"})
         assert r.status_code == 410 and "withdrawn: the run needs no more labels" in r.json()["error"]["message"]
         assert queue.label(qids[1]) is None
-    again = queue.publish(make_pending(1, physics=False))  # a run continued: new queries are offered again
+    again = queue.publish(random_pending_queries(1, physics=False))  # a run continued: new queries are offered again
     assert queue.run_state()["finished"] is False and queue.next_pending() == again[0]
 
 
@@ -108,7 +113,7 @@ def test_an_old_database_is_migrated_with_nothing_lost(tmp_path):
     run_dir = tmp_path / "run"
     (run_dir / "human").mkdir(parents=True)
     old = QueryQueue(tmp_path / "template")
-    qids = old.publish(make_pending(2, physics=False))
+    qids = old.publish(random_pending_queries(2, physics=False))
     old.add_label(qids[0], "right", mask(2), mask())
     with sqlite3.connect(old.path) as src, sqlite3.connect(run_dir / "human" / "queue.sqlite") as dst:
         dst.executescript("""
@@ -147,7 +152,7 @@ def test_an_old_database_is_migrated_with_nothing_lost(tmp_path):
 
 # -- retries, strict JSON, HEAD ---------------------------------------------------------------------
 def test_a_retried_answer_already_stored_is_saved_and_another_answer_is_a_conflict(queue):
-    qid = queue.publish(make_pending(1, physics=False))[0]
+    qid = queue.publish(random_pending_queries(1, physics=False))[0]
     body = {"preference": "left", "explanation_0": mask(0, 3), "explanation_1": mask()}
     with client_of(queue) as c:
         assert c.post(f"/api/queries/{qid}/label", json=body).status_code == 201
@@ -173,7 +178,7 @@ def test_a_retried_answer_already_stored_is_saved_and_another_answer_is_a_confli
     ],
 )
 def test_a_body_that_is_not_strict_json_gets_422_and_nothing_is_stored(queue, body, reason):
-    qid = queue.publish(make_pending(1, physics=False))[0]
+    qid = queue.publish(random_pending_queries(1, physics=False))[0]
     with client_of(queue) as c:
         r = c.post(f"/api/queries/{qid}/label", content=body, headers={"Content-Type": "application/json"})
     assert r.status_code == 422 and reason in r.json()["error"]["message"], r.text
@@ -181,7 +186,7 @@ def test_a_body_that_is_not_strict_json_gets_422_and_nothing_is_stored(queue, bo
 
 
 def test_head_is_answered_on_every_get_endpoint_like_get_without_a_body(queue):
-    qid = queue.publish(make_pending(1))[0]
+    qid = queue.publish(random_pending_queries(1))[0]
     with client_of(queue) as c:
         c.get(f"/api/queries/{qid}/frames/0/0.jpg")  # rendered, so that the frame exists
         for path in (
@@ -199,7 +204,7 @@ def test_head_is_answered_on_every_get_endpoint_like_get_without_a_body(queue):
 
 
 def test_frames_ready_counts_the_frames_an_earlier_app_left_on_disk(queue):
-    qid = queue.publish(make_pending(1))[0]
+    qid = queue.publish(random_pending_queries(1))[0]
     first = FrameCache(queue, FakeRenderer(), prerender=0)
     first._render(qid)
     for t in range(3, T):  # as if that app died after step 3 of both clips
@@ -226,7 +231,7 @@ def _raw_request(port: int, head: bytes) -> bytes:
 
 @pytest.mark.parametrize("size, refused", [(8 * 1024, False), (20 * 1024, True), (100 * 1024, True)])
 def test_a_request_head_over_16_kib_gets_400_even_in_one_write(queue, size, refused):
-    queue.publish(make_pending(1))
+    queue.publish(random_pending_queries(1))
     app = create_app(queue, renderer=FakeRenderer(), prerender=0, start_renderer=False)
     filler = b"X-Filler: " + b"a" * size + b"\r\n"
     head = b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n" + filler + b"Connection: close\r\n\r\n"
@@ -243,7 +248,7 @@ def test_a_request_head_over_16_kib_gets_400_even_in_one_write(queue, size, refu
 
 # -- proposed marks and the cost of an answer ---------------------------------------------------------
 def with_proposals(n, steps_0, steps_1, seed=0):
-    queries = make_pending(n, seed=seed)
+    queries = random_pending_queries(n, seed=seed)
     queries["segment_0", "proposal"] = torch.tensor([mask(*steps_0)] * n)
     queries["segment_1", "proposal"] = torch.tensor([mask(*steps_1)] * n)
     return queries
@@ -253,7 +258,7 @@ def test_proposals_are_published_shown_and_kept_beside_the_final_marks(queue):
     import time
 
     qid = queue.publish(with_proposals(1, [1, 2], [4]))[0]
-    plain = queue.publish(make_pending(1, seed=1))[0]
+    plain = queue.publish(random_pending_queries(1, seed=1))[0]
     with client_of(queue) as c:
         before = time.time()
         shown = c.get("/api/next").json()["query"]
@@ -323,14 +328,14 @@ def test_proposals_hidden_by_the_page_count_every_mark_as_added(queue):
     ],
 )
 def test_a_bad_cost_field_gets_422_and_nothing_is_stored(queue, body, field):
-    qid = queue.publish(make_pending(1))[0]
+    qid = queue.publish(random_pending_queries(1))[0]
     with client_of(queue) as c:
         r = c.post(f"/api/queries/{qid}/label", json={"preference": "left", **body})
     assert r.status_code == 422 and field in r.json()["error"]["message"] and queue.label(qid) is None
 
 
 def test_proposals_for_one_segment_or_of_the_wrong_shape_are_refused_by_name(queue):
-    one = make_pending(2)
+    one = random_pending_queries(2)
     one["segment_0", "proposal"] = torch.zeros(2, T, dtype=torch.bool)
     with pytest.raises(KeyError, match="propose for both segments or neither"):
         queue.publish(one)
@@ -339,7 +344,7 @@ def test_proposals_for_one_segment_or_of_the_wrong_shape_are_refused_by_name(que
     with pytest.raises(ValueError, match=r"\('segment_1', 'proposal'\) must be bool \[N, T\] = \[2, 6\]"):
         queue.publish(bad)
     with pytest.raises(ValueError, match="toggles must be an int >= 0"):
-        queue.add_label(queue.publish(make_pending(1))[0], "left", toggles=-2)
+        queue.add_label(queue.publish(random_pending_queries(1))[0], "left", toggles=-2)
     assert queue.counts()["total"] == 1
 
 
@@ -353,11 +358,11 @@ def test_the_teacher_publishes_proposals_from_round_1_on_and_not_again_for_a_tak
         return queries
 
     teacher = HumanTeacher(tmp_path / "run", wait=False, proposer=proposer)
-    first = teacher.label_round(make_pending(2, seed=0), 0)
+    first = teacher.label_round(random_pending_queries(2, seed=0), 0)
     assert len(first) == 0 and calls == []  # round 0: nothing to propose yet
     assert all(teacher.queue.get(q)["proposals"] is None for q in teacher.queue.round_ids(0))
-    teacher.label_round(make_pending(3, seed=1), 1)
+    teacher.label_round(random_pending_queries(3, seed=1), 1)
     assert calls == [3]
     assert all(teacher.queue.get(q)["proposals"] == [[True] * T, [False] * T] for q in teacher.queue.round_ids(1))
-    teacher.label_round(make_pending(3, seed=2), 1)  # round 1 taken up after a crash: not proposed again
+    teacher.label_round(random_pending_queries(3, seed=2), 1)  # round 1 taken up after a crash: not proposed again
     assert calls == [3] and teacher.queue.counts()["total"] == 5

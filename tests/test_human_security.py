@@ -15,9 +15,10 @@ pytest.importorskip("uvicorn")
 from fastapi.testclient import TestClient
 
 from human_server import live_server
-from tests.test_human_api import FakeRenderer, error_of, make_pending
+from tests.test_human_api import error_of
 from torchrl_annopref.human import QueryQueue, create_app
 from torchrl_annopref.human.app import SECURITY_HEADERS, RateLimitFilter, server_config
+from torchrl_annopref.human.testing import FakeRenderer, random_pending_queries
 
 
 @pytest.fixture
@@ -27,7 +28,7 @@ def queue(tmp_path):
 
 @pytest.fixture
 def qids(queue):
-    return queue.publish(make_pending(3))
+    return queue.publish(random_pending_queries(3))
 
 
 # -- cross-site requests ---------------------------------------------------------------------
@@ -321,7 +322,10 @@ def run_cli(monkeypatch, capsys, *args):
         sockets[0].close()
 
     monkeypatch.setattr(app_module, "run_server", fake_run)
-    assert main([*args, "--renderer", "tests.test_human_api:FakeRenderer", "--prerender", "0", "--port", "0"]) == 0
+    assert (
+        main([*args, "--renderer", "torchrl_annopref.human.testing:FakeRenderer", "--prerender", "0", "--port", "0"])
+        == 0
+    )
     return capsys.readouterr().err, served["app"], served["port"]
 
 
@@ -339,7 +343,7 @@ def test_cli_port_out_of_range_is_a_usage_error(tmp_path, capsys, port):
 
 
 def test_cli_allow_no_token_warns_and_keeps_the_host_guard(tmp_path, monkeypatch, capsys):
-    QueryQueue(tmp_path, env_name="walker-walk").publish(make_pending(1))
+    QueryQueue(tmp_path, env_name="walker-walk").publish(random_pending_queries(1))
     err, app, port = run_cli(
         monkeypatch,
         capsys,
@@ -372,7 +376,15 @@ def test_cli_refuses_a_malformed_allowed_host(tmp_path, capsys):
     from torchrl_annopref.human.__main__ import main
 
     with pytest.raises(SystemExit):
-        main([str(tmp_path), "--allowed-host", "lab*.example", "--renderer", "tests.test_human_api:FakeRenderer"])
+        main(
+            [
+                str(tmp_path),
+                "--allowed-host",
+                "lab*.example",
+                "--renderer",
+                "torchrl_annopref.human.testing:FakeRenderer",
+            ]
+        )
     assert "--allowed-host 'lab*.example' is not a host name, '*.domain' or '*'" in capsys.readouterr().err
 
 

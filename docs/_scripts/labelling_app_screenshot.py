@@ -21,18 +21,9 @@ from playwright.sync_api import expect, sync_playwright
 
 from torchrl_annopref.human import DMCRenderer, QueryQueue, create_app
 from torchrl_annopref.human.demo import publish_demo
+from torchrl_annopref.human.testing import CHROMIUM, CHROMIUM_ARGS
 
 OUT = Path(__file__).resolve().parents[1] / "img" / "labelling_app.png"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 def main():
@@ -49,8 +40,8 @@ def main():
     with sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(
             tempfile.mkdtemp(),
-            executable_path="/usr/bin/chromium",
-            args=ARGS,
+            executable_path=CHROMIUM,
+            args=CHROMIUM_ARGS,
             headless=True,
             viewport={"width": 1000, "height": 760},
         )
