@@ -43,7 +43,7 @@ from recipes.metrics import MetricsLog
 from recipes.reward_learning import keep_freed_memory, make_feedback, make_reward_learning
 from recipes.sac_agent import SACAgent
 from torchrl_annopref import ResetCritic, RewardModelTransform, StateEntropyReward
-from torchrl_annopref.evaluation import held_out_pairs, recent_transitions, reward_quality
+from torchrl_annopref.evaluation import NoHeldOutWindow, held_out_pairs, recent_transitions, reward_quality
 from torchrl_annopref.seeding import spawn_seeds
 
 
@@ -349,7 +349,7 @@ def measure_reward_quality(qcfg, ensemble, replay_buffer, feedback, seed: int) -
         queries = held_out_pairs(
             feedback.query_pool, qcfg.pairs, labelled=labelled[:] if len(labelled) else None, seed=seed
         )
-    except ValueError as err:  # the config is checked at start-up: only "no window left" reaches here
+    except NoHeldOutWindow as err:
         torchrl_logger.warning(f"reward_quality/accuracy not measured: {err}")
         queries = None
     quality = reward_quality(ensemble, recent_transitions(replay_buffer, qcfg.transitions), queries)

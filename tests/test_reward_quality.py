@@ -9,7 +9,13 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_annopref import RewardModelEnsemble, TrajectoryBuffer
-from torchrl_annopref.evaluation import held_out_pairs, recent_transitions, reward_quality, step_correlations
+from torchrl_annopref.evaluation import (
+    NoHeldOutWindow,
+    held_out_pairs,
+    recent_transitions,
+    reward_quality,
+    step_correlations,
+)
 
 
 def test_step_correlations_equal_scipys_with_and_without_ties():
@@ -93,9 +99,9 @@ def test_held_out_pairs_share_no_step_with_a_labelled_query_and_cover_every_othe
 
 def test_held_out_pairs_refuse_a_pool_whose_every_window_is_labelled():
     pool = filled_pool(episodes=1, length=4, segment_length=4)
-    with pytest.raises(ValueError, match="every window of the query pool's 1 episodes holds a labelled step"):
+    with pytest.raises(NoHeldOutWindow, match="every window of the query pool's 1 episodes holds a labelled step"):
         held_out_pairs(pool, 2, labelled=pool.sample(1), seed=0)
-    with pytest.raises(ValueError, match="no episode of segment_length=8 steps"):
+    with pytest.raises(NoHeldOutWindow, match="no episode of segment_length=8 steps"):
         held_out_pairs(filled_pool(segment_length=8, length=6), 2)
 
 

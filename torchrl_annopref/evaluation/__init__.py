@@ -2,6 +2,7 @@
 tables and the learned reward's quality."""
 
 from torchrl_annopref.evaluation.reward_quality import (
+    NoHeldOutWindow,
     held_out_pairs,
     recent_transitions,
     reward_quality,
@@ -30,6 +31,7 @@ from torchrl_annopref.evaluation.tables import by_seed, counted, format_ci, pair
 
 __all__ = [
     "AGGREGATES",
+    "NoHeldOutWindow",
     "aggregate_with_ci",
     "bootstrap_ci",
     "by_seed",

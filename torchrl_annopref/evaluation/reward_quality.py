@@ -24,7 +24,12 @@ from torchrl.data import ReplayBuffer
 from torchrl_annopref._utils import check_int
 from torchrl_annopref.data import PreferenceKeys, TrajectoryBuffer
 
-__all__ = ["held_out_pairs", "recent_transitions", "reward_quality", "step_correlations"]
+__all__ = ["NoHeldOutWindow", "held_out_pairs", "recent_transitions", "reward_quality", "step_correlations"]
+
+
+class NoHeldOutWindow(ValueError):
+    """The query pool holds no window :func:`held_out_pairs` may draw: no episode is a segment long, or every
+    window holds a labelled step. A state of the run, not a bad argument: collecting more makes it pass."""
 
 
 def recent_transitions(replay_buffer: ReplayBuffer, num: int) -> TensorDictBase:
@@ -98,7 +103,7 @@ def held_out_pairs(
     and the pool's own generator (the queries' stream) is not touched.
 
     Returns a query TensorDict ``[num_pairs]`` in the pool's layout (its ``keys``),
-    on the pool's device. Raises ``ValueError`` if no window is left.
+    on the pool's device. Raises :class:`NoHeldOutWindow` (a ``ValueError``) if no window is left.
 
     Examples:
         >>> import torch
@@ -116,7 +121,7 @@ def held_out_pairs(
     keys, T = query_pool.keys, query_pool.segment_length
     episodes = [ep for ep in query_pool.episodes() if ep.batch_size[0] >= T]
     if not episodes:
-        raise ValueError(f"the query pool has no episode of segment_length={T} steps yet: collect more first.")
+        raise NoHeldOutWindow(f"the query pool has no episode of segment_length={T} steps yet: collect more first.")
     steps = cast(TensorDictBase, torch.cat(episodes))  # TensorDicts concatenate into one
     lengths = torch.tensor([ep.batch_size[0] for ep in episodes])
     offsets = torch.cumsum(lengths, 0) - lengths
@@ -135,7 +140,7 @@ def held_out_pairs(
         covered = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(taken.long(), 0)])
         starts = starts[covered[starts + T] == covered[starts]]  # no labelled step inside
     if not len(starts):
-        raise ValueError(
+        raise NoHeldOutWindow(
             f"every window of the query pool's {len(episodes)} episodes holds a labelled step: "
             "no held-out pair can be drawn."
         )
