@@ -1,5 +1,5 @@
 """Helpers shared by the benchmark scripts: the recipe's config (and the quick preset's, as the benchmarks time
-it), interleaved timing rounds, paired ratios, the machine, and the check that the ensemble and its per-member
+it), a random replay batch, interleaved timing rounds, paired ratios, the machine, and the check that the ensemble and its per-member
 copies got the same gradients."""
 
 from __future__ import annotations
@@ -42,6 +42,27 @@ def quick_config(frames: int, init: int, *overrides):
         f"logger.log_every={LOG_EVERY}",
         f"run_dir={tempfile.mkdtemp()}",
         *overrides,
+    )
+
+
+def random_batch(batch_size: int, obs_dim: int, act_dim: int, seed: int):
+    """A replay-buffer batch of the recipe's keys, random values."""
+    from tensordict import TensorDict
+
+    generator = torch.Generator().manual_seed(seed)
+    obs, next_obs = torch.randn(2, batch_size, obs_dim, generator=generator)
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": torch.rand(batch_size, act_dim, generator=generator) * 2 - 1,
+            "next": {
+                "observation": next_obs,
+                "reward": torch.rand(batch_size, 1, generator=generator),
+                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
+                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
+            },
+        },
+        [batch_size],
     )
 
 

@@ -1,10 +1,12 @@
-"""Where one call's work goes, by op: its matmul FLOPs (``FlopCounterMode``) and its CPU time under
-``torch.profiler``, bucketed into matmuls, memory traffic, reductions, elementwise ops and the rest."""
+"""Where one call's work goes, by op: its matmul FLOPs (``FlopCounterMode``), its CPU time under
+``torch.profiler`` bucketed into matmuls, memory traffic, reductions, elementwise ops and the rest, and its
+matmuls recorded (ops, shapes, strides) to be replayed alone."""
 
 from __future__ import annotations
 
 from collections import defaultdict
 
+import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 
@@ -118,3 +120,42 @@ def profile_breakdown(step, label: str, top: int = 14) -> None:
         print("  top ops by self time:")
     for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]:
         print(f"    {100 * e.self_cpu_time_total / total:5.1f}%  {e.key:<34} calls {e.count:4d}")
+
+
+MATMULS = ("mm", "addmm", "bmm", "baddbmm")
+
+
+def record_matmuls(fn) -> list:
+    """``(op, args' shapes and strides)`` of every matmul ``fn()`` runs, in order (forward and backward)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    calls = []
+
+    class Recorder(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.overloadpacket.__name__
+            if name in MATMULS:
+                calls.append((name, [(a.shape, a.stride()) for a in args if isinstance(a, torch.Tensor)]))
+            return func(*args, **(kwargs or {}))
+
+    with Recorder():
+        fn()
+    return calls
+
+
+def replay_matmuls(calls: list):
+    """A function running the recorded matmuls alone (same ops, shapes and strides, random data), in order."""
+    ops = []
+    for name, specs in calls:
+        # the recorded strides (transposed weights, the Q nets' broadcast input) over random storage
+        tensors = [
+            torch.randn(1 + sum((n - 1) * st for n, st in zip(shape, stride))).as_strided(shape, stride)
+            for shape, stride in specs
+        ]
+        ops.append((getattr(torch, name), tensors))
+
+    def run():
+        for op, tensors in ops:
+            op(*tensors)
+
+    return run

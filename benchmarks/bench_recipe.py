@@ -49,6 +49,12 @@ Loops (``--loops``, comma-separated):
 - ``annopref-fpb10``: ``collector.frames_per_batch=10``: ten env steps, then ten updates (UTD 1 kept,
   PEBBLE's step-update alternation not); ``annopref-2threads``: ``threads=2``; ``annopref-2workers``:
   two envs in a ``ParallelEnv`` (a process each), two steps then two updates.
+- ``floor``: the work no loop of this algorithm can leave out, and nothing else: per env step, dm_control's
+  ``Environment.step`` at the preset's action repeat (the physics and the task's Python, the calls the profile's
+  ``env physics`` row clocks, with uniform random actions) and the 28 matmuls of one SAC update at the preset's
+  sizes, replayed alone (same ops, shapes and strides as recorded from ``SACAgent.update``, on random data;
+  ``benchmarks/_op_breakdown.py``). Its rate over another loop's is the most any implementation doing those
+  matmuls on this core could gain over it: ``floor / example-real`` bounds ``annopref / example-real``.
 - ``sac-eager``, ``annopref-eager``: the same with ``optim.compile=false``;
   ``sac-slow``, ``annopref-slow``: with ``optim.fast_update=false`` too (the
   update as SACLoss, SoftUpdate and for-loop Adam compute it, as before).
@@ -121,6 +127,7 @@ LOOPS = (
     "annopref-fpb10",
     "annopref-2threads",
     "annopref-2workers",
+    "floor",
 )
 
 
@@ -142,6 +149,44 @@ def measure_recipe(method: str, frames: int, init: int, *overrides) -> dict:
     first = next(m for m in marks if m[0] >= init)
     last = [m for m in marks if m[0] < frames][-1]
     return {"steps": last[0] - first[0], "wall": last[1] - first[1], "cpu": last[2] - first[2]}
+
+
+def measure_floor(frames: int, init: int) -> dict:
+    """Times ``frames - init`` steps of :data:`LOOPS`' ``floor``: the physics and the update's matmuls alone."""
+    import numpy as np
+    from dm_control import suite
+
+    from benchmarks._common import quick_config, random_batch
+    from benchmarks._op_breakdown import record_matmuls, replay_matmuls
+    from recipes.envs import env_dims, make_base_env
+    from recipes.sac_agent import SACAgent
+
+    cfg = quick_config(frames, init, "method=sac", "optim.compile=false")
+    obs_dim, act_dim = env_dims(cfg.env)
+    spec_env = make_base_env(cfg.env)
+    agent = SACAgent(obs_dim, act_dim, spec_env.action_spec, cfg)
+    spec_env.close()
+    matmuls = replay_matmuls(
+        record_matmuls(lambda: agent.update(random_batch(cfg.optim.batch_size, obs_dim, act_dim, 0)))
+    )
+    domain, task = cfg.env.name.split("-", 1)
+    env = suite.load(domain, task, task_kwargs={"random": 0})
+    bounds = env.action_spec()
+    actions = np.random.default_rng(0).uniform(bounds.minimum, bounds.maximum, (1000, act_dim))
+    env.reset()
+
+    def step(t: int) -> None:
+        for _ in range(cfg.env.frame_skip):
+            if env.step(actions[t % 1000]).last():
+                env.reset()
+        matmuls()
+
+    for t in range(20):  # warm-up
+        step(t)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for t in range(frames - init):
+        step(t)
+    return {"steps": frames - init, "wall": time.perf_counter() - wall, "cpu": time.process_time() - cpu}
 
 
 def time_updates(rounds: int) -> None:
@@ -202,6 +247,8 @@ def child(args) -> None:
         from benchmarks._sac_example import measure_real_example
 
         result = measure_real_example(args.torchrl_sac, args.frames, args.init, args.example_frames_per_batch)
+    elif args.child == "floor":
+        result = measure_floor(args.frames, args.init)
     elif args.child.startswith("example"):
         from benchmarks._sac_example import measure_example
 
@@ -217,6 +264,8 @@ def child(args) -> None:
 RATIOS = (
     ("sac", "example"),
     ("annopref", "example-real"),
+    ("floor", "example-real"),
+    ("annopref", "floor"),
     ("example", "example-real"),
     ("annopref-fpb10", "annopref"),
     ("annopref-2threads", "annopref"),

@@ -213,28 +213,6 @@ def print_parts(seconds: dict, calls: dict, steps: int, cpu: float) -> None:
     print(f"\neverything outside the SAC update: {1e3 * outside / steps:.2f} ms per step, {100 * outside / cpu:.1f} %")
 
 
-MATMULS = ("mm", "addmm", "bmm", "baddbmm")
-
-
-def record_matmuls(fn) -> list:
-    """``(op, args' shapes and strides)`` of every matmul ``fn()`` runs, in order (forward and backward)."""
-    import torch
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    calls = []
-
-    class Recorder(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            name = func.overloadpacket.__name__
-            if name in MATMULS:
-                calls.append((name, [(a.shape, a.stride()) for a in args if isinstance(a, torch.Tensor)]))
-            return func(*args, **(kwargs or {}))
-
-    with Recorder():
-        fn()
-    return calls
-
-
 def time_calls(fns: dict, rounds: int, seconds: float = 0.3) -> dict[str, list[float]]:
     """CPU seconds per call of each function in each of ``rounds`` interleaved rounds of ~``seconds`` each."""
     times = {name: [] for name in fns}
@@ -253,54 +231,13 @@ def time_calls(fns: dict, rounds: int, seconds: float = 0.3) -> dict[str, list[f
     return times
 
 
-def replay_matmuls(calls: list):
-    """A function running the recorded matmuls alone (same ops, shapes and strides, random data), in order."""
-    import torch
-
-    ops = []
-    for name, specs in calls:
-        # the recorded strides (transposed weights, the Q nets' broadcast input) over random storage
-        tensors = [
-            torch.randn(1 + sum((n - 1) * st for n, st in zip(shape, stride))).as_strided(shape, stride)
-            for shape, stride in specs
-        ]
-        ops.append((getattr(torch, name), tensors))
-
-    def run():
-        for op, tensors in ops:
-            op(*tensors)
-
-    return run
-
-
-def random_batch(batch_size: int, obs_dim: int, act_dim: int, seed: int):
-    """A replay-buffer batch of the recipe's keys, random values."""
-    import torch
-    from tensordict import TensorDict
-
-    generator = torch.Generator().manual_seed(seed)
-    obs, next_obs = torch.randn(2, batch_size, obs_dim, generator=generator)
-    return TensorDict(
-        {
-            "observation": obs,
-            "action": torch.rand(batch_size, act_dim, generator=generator) * 2 - 1,
-            "next": {
-                "observation": next_obs,
-                "reward": torch.rand(batch_size, 1, generator=generator),
-                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
-                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
-            },
-        },
-        [batch_size],
-    )
-
-
 def update_against_floor(label: str, sizes: list[str], rounds: int) -> None:
     """Prints the rows of one size: counted FLOPs, the updates' times and their fractions of the floors."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from benchmarks._common import quick_config
+    from benchmarks._common import quick_config, random_batch
+    from benchmarks._op_breakdown import record_matmuls, replay_matmuls
     from recipes.envs import env_dims, make_base_env
     from recipes.sac_agent import SACAgent
 

@@ -1,4 +1,5 @@
-"""benchmarks/bench_step.py: its exclusive clock gives each part its own time, nested calls taken out."""
+"""benchmarks/bench_step.py: its exclusive clock gives each part its own time, nested calls taken out; the
+update's matmuls replayed alone are its own."""
 
 from __future__ import annotations
 
@@ -71,3 +72,35 @@ def test_a_raising_call_is_still_counted_and_leaves_the_clock_balanced(clock):
     Part().outer()
     assert timer.seconds == {"inner": 1.0, "outer": 1.0}
     assert timer._inner == []
+
+
+def test_the_replayed_matmuls_are_the_updates_own_and_carry_all_its_flops():
+    """The ``floor`` loop of bench_recipe.py and ``--flops`` time the update's matmuls replayed alone: the replay
+    must run the same ops at the same shapes and strides, and hold every FLOP the counter finds in the update."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from benchmarks._common import quick_config, random_batch
+    from benchmarks._op_breakdown import record_matmuls, replay_matmuls
+    from recipes.envs import env_dims, make_base_env
+    from recipes.sac_agent import SACAgent
+
+    cfg = quick_config(
+        2000, 1000, "method=sac", "optim.compile=false", "network.num_cells=[24,24]", "optim.batch_size=8"
+    )
+    obs_dim, act_dim = env_dims(cfg.env)
+    env = make_base_env(cfg.env)
+    agent = SACAgent(obs_dim, act_dim, env.action_spec, cfg)
+    env.close()
+    batch = random_batch(8, obs_dim, act_dim, seed=0)
+    calls = record_matmuls(lambda: agent.update(batch))
+    assert len(calls) >= 20 and {name for name, _ in calls} <= {"mm", "addmm", "bmm", "baddbmm"}
+    replay = replay_matmuls(calls)
+    assert record_matmuls(replay) == calls
+
+    def flops(fn):
+        counter = FlopCounterMode(display=False)
+        with counter:
+            fn()
+        return counter.get_total_flops()
+
+    assert flops(replay) == flops(lambda: agent.update(batch)) > 0
