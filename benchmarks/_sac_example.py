@@ -184,7 +184,10 @@ def measure_real_example(sac_dir: str | None, frames: int, init: int, frames_per
     first update burst) and closes at ``collector.shutdown()``.
     """
     if sac_dir is None:
-        sys.exit("example-real needs --torchrl-sac DIR: TorchRL's sota-implementations/sac folder (not in its wheel)")
+        sys.exit(
+            "example-real needs --torchrl-sac DIR: the sota-implementations/sac folder of a TorchRL checkout "
+            "(the wheel installs its .py files but not the config.yaml they run with)"
+        )
     marks, end = [], []  # a clock reading before each batch is asked for; one at the first shutdown
     iterator, shutdown = Collector.iterator, Collector.shutdown
 

@@ -5,7 +5,8 @@
 Loops (``--loops``, comma-separated):
 
 - ``example``: TorchRL's SAC example (``sota-implementations/sac/sac.py`` and
-  ``utils.py`` in TorchRL's repository; it is not in the pip package),
+  ``utils.py`` in TorchRL's repository; torchrl 0.14.1's wheel installs the two under
+  ``site-packages/sota-implementations/sac`` but not the ``config.yaml`` they run with),
   re-created here with its structure: a ``Collector`` over
   ``ParallelEnv(1, serial_for_single=True)`` with the example's transforms
   (``InitTracker``, ``StepCounter``, ``DoubleToFloat``, ``RewardSum``), its
@@ -32,7 +33,7 @@ Loops (``--loops``, comma-separated):
   and what it wraps around the loop and leaves out here: ``timeit`` around each phase, the tqdm bar,
   ``torch.set_float32_matmul_precision("high")`` (no effect on CPU float32), the eval env it builds.
 - ``example-real``: TorchRL's own ``sac.py`` run from ``--torchrl-sac DIR`` (that folder of a TorchRL
-  checkout; it is not in the wheel) with one env, walker-walk through its ``dm_control`` branch (action
+  checkout, for its ``config.yaml``) with one env, walker-walk through its ``dm_control`` branch (action
   repeat 1, as it makes the env), the quick preset's replay size and seed frames, no logger; timed
   over the same window (see ``measure_real_example`` in ``benchmarks/_sac_example.py``).
 - ``example-compile``: the same with the example's ``compile.compile=True``
