@@ -226,15 +226,17 @@ def reward_seen(curves: list[Run], last_k: int) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
 
-    def mean(values: list[np.ndarray]) -> float:  # over seeds, of each run's last last_k evaluations
-        return float(np.nanmean([np.nanmean(v[-last_k:]) for v in values]))
+    def mean(values: list[np.ndarray], fmt: str) -> str:  # over seeds, of each run's last last_k evaluations
+        tails = [v[-last_k:] for v in values if np.isfinite(v[-last_k:]).any()]
+        return format(float(np.mean([np.nanmean(v) for v in tails])), fmt) if tails else "—"
 
     for (task, condition), runs in sorted(cells.items()):
+        labelled = all(r.labels.max() > 0 for r in runs)  # `sac` learns no reward: no labels, no learned return
         lines.append(
-            f"| {task} | {condition} | {len(runs)} | {1000 * mean([r.scores for r in runs]):.0f} | "
-            f"{mean([r.extras['eval/learned_return'] for r in runs]):.1f} | "
-            f"{mean([r.extras['alpha'] for r in runs]):.4f} | "
-            f"{max(int(r.steps[np.argmax(r.labels >= r.labels.max())]) for r in runs)} |"
+            f"| {task} | {condition} | {len(runs)} | {mean([1000 * r.scores for r in runs], '.0f')} | "
+            f"{mean([r.extras['eval/learned_return'] for r in runs], '.1f')} | "
+            f"{mean([r.extras['alpha'] for r in runs], '.4f')} | "
+            + (f"{max(int(r.steps[np.argmax(r.labels >= r.labels.max())]) for r in runs)} |" if labelled else "— |")
         )
     return lines + [""]
 

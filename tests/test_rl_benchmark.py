@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -194,10 +195,19 @@ def test_the_cluster_sweep_is_the_same_grid_and_names_each_cell_its_run_dir():
 
 
 def write_run(
-    directory: Path, task: str, condition_cfg: dict, seed: int, scores, *, total=500, alpha=0.01, labels=None
+    directory: Path,
+    task: str,
+    condition_cfg: dict,
+    seed: int,
+    scores,
+    *,
+    total=500,
+    alpha=0.01,
+    labels=None,
+    learned=True,
 ) -> Path:
     """A finished run as the recipe leaves it: evaluations every 100 steps with ``scores``, the learned
-    return 100 × score, SAC's ``alpha`` and, if given, the ``labels`` logged so far."""
+    return 100 × score (unless not ``learned``, as `sac`), SAC's ``alpha`` and, if given, the ``labels``."""
     directory.mkdir(parents=True)
     cfg = {
         "method": "annopref",
@@ -215,7 +225,7 @@ def write_run(
             {
                 "step": 100 * (i + 1),
                 "eval/score": s,
-                "eval/learned_return": 100 * s,
+                **({"eval/learned_return": 100 * s} if learned else {}),
                 "alpha": alpha,
                 **({"feedback/labels": labels[i]} if labels else {}),
             }
@@ -478,13 +488,34 @@ def test_the_report_draws_the_curves_from_the_curves_csv_and_states_the_run_time
     # every run's evaluations are 0.1, 0.2 (both within the last 5); the two pebble seeds' final scores are equal
     within, between = np.std([0.1, 0.2], ddof=1) / np.sqrt(2), 0.0
     # true return 1000 x mean score, learned return 100 x mean score, alpha: pebble seeds 0.01 and 0.02
-    # all labels by: seed 0 had its 40 at step 200, seed 1 at 100; with none logged, 0 labels from the first
+    # all labels by: seed 0 had its 40 at step 200, seed 1 at 100; a run with no label logged (as `sac`) has none
     assert "| walker-walk | pebble | 2 | 150 | 15.0 | 0.0150 | 200 |" in text
-    assert "| walker-walk | contribution | 1 | 150 | 15.0 | 0.0100 | 100 |" in text
+    assert "| walker-walk | contribution | 1 | 150 | 15.0 | 0.0100 | — |" in text
     assert (
         f"policy's drift together; mean over 3 runs): {within:.3f}. Between seeds (std of the final scores of one "
         f"task and condition, mean over 1 cell): {between:.3f}."
     ) in text
+
+
+def test_the_reward_sac_saw_has_no_learned_return_or_labels_for_true_reward_sac(tmp_path):
+    results = tmp_path / "rl.csv"
+    for condition, learned in (("pebble", True), ("sac", False)):
+        directory = write_run(
+            tmp_path / condition,
+            "walker-walk",
+            {},
+            0,
+            [0.1, 0.3],
+            total=200,
+            labels=[40, 40] if learned else None,
+            learned=learned,
+        )
+        rl_grid.record_run(results, load_run(directory), condition, last_k=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "Mean of empty slice" from sac's all-NaN learned return
+        text = rl_report.write_report(rl_grid.read_rows(results), results, last_k=2)
+    assert "| walker-walk | pebble | 1 | 200 | 20.0 | 0.0100 | 100 |" in text
+    assert "| walker-walk | sac | 1 | 200 | — | 0.0100 | — |" in text
 
 
 def test_the_report_pairs_by_seed_and_its_intervals_and_p_improvement_are_right(tmp_path):
