@@ -1,6 +1,6 @@
 """Helpers shared by the benchmark scripts: the recipe's config (and the quick preset's, as the benchmarks time
-it), a random replay batch, interleaved timing rounds, paired ratios, the machine, and the check that the ensemble and its per-member
-copies got the same gradients."""
+it), a random replay batch, interleaved timing rounds, paired ratios, the machine, and the check that the ensemble
+and its per-member copies got the same gradients."""
 
 from __future__ import annotations
 

@@ -77,10 +77,8 @@ def test_a_raising_call_is_still_counted_and_leaves_the_clock_balanced(clock):
 def test_the_replayed_matmuls_are_the_updates_own_and_carry_all_its_flops():
     """The ``floor`` loop of bench_recipe.py and ``--flops`` time the update's matmuls replayed alone: the replay
     must run the same ops at the same shapes and strides, and hold every FLOP the counter finds in the update."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     from benchmarks._common import quick_config, random_batch
-    from benchmarks._op_breakdown import record_matmuls, replay_matmuls
+    from benchmarks._op_breakdown import count_flops, record_matmuls, replay_matmuls
     from recipes.envs import env_dims, make_base_env
     from recipes.sac_agent import SACAgent
 
@@ -96,11 +94,4 @@ def test_the_replayed_matmuls_are_the_updates_own_and_carry_all_its_flops():
     assert len(calls) >= 20 and {name for name, _ in calls} <= {"mm", "addmm", "bmm", "baddbmm"}
     replay = replay_matmuls(calls)
     assert record_matmuls(replay) == calls
-
-    def flops(fn):
-        counter = FlopCounterMode(display=False)
-        with counter:
-            fn()
-        return counter.get_total_flops()
-
-    assert flops(replay) == flops(lambda: agent.update(batch)) > 0
+    assert count_flops(replay)[0] == count_flops(lambda: agent.update(batch))[0] > 0

@@ -22,7 +22,7 @@ from torchrl_annopref import PreferenceBuffer
 from torchrl_annopref.human import FrameCache, HumanTeacher, QueryConflict, QueryQueue, create_app
 from torchrl_annopref.human.testing import FakeRenderer, random_pending_queries
 
-T, OBS, ACT = 6, 4, 2
+T = 6  # the steps of random_pending_queries' segments, its default
 
 
 @pytest.fixture
